@@ -1,0 +1,156 @@
+"""The `distmocap` command line: a thin click layer over the library.
+
+Each command parses its options, calls the library, and turns a `DistmocapError` into a one-line
+message with a non-zero exit code. Internal errors are reported in one line too (``--debug``
+shows the traceback).
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import sys
+from pathlib import Path
+
+import click
+
+from . import __version__
+from .errors import DistmocapError
+
+log = logging.getLogger("distmocap")
+
+EXIT_USER_ERROR = 1
+EXIT_INTERNAL_ERROR = 3
+EXIT_INTERRUPTED = 130
+
+
+def _report_errors(fn):
+    """Run a command body; user errors and crashes become one line on stderr and an exit code."""
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        ctx = click.get_current_context()
+        debug = ctx.find_root().params.get("debug", False)
+        try:
+            return fn(*args, **kwargs)
+        except DistmocapError as exc:
+            if debug:
+                raise
+            click.echo(f"distmocap {ctx.info_name}: error: {exc}", err=True)
+            ctx.exit(EXIT_USER_ERROR)
+        except KeyboardInterrupt:
+            click.echo(f"distmocap {ctx.info_name}: interrupted", err=True)
+            ctx.exit(EXIT_INTERRUPTED)
+        except (click.exceptions.Exit, click.ClickException, click.Abort):
+            raise
+        except Exception as exc:  # noqa: BLE001 - the promise is: never a traceback
+            if debug:
+                raise
+            msg = str(exc).splitlines()[0] if str(exc) else ""
+            click.echo(f"distmocap {ctx.info_name}: internal error: {type(exc).__name__}: {msg} "
+                       "(rerun with --debug for the traceback)", err=True)
+            ctx.exit(EXIT_INTERNAL_ERROR)
+
+    return wrapper
+
+
+def _existing_file(path: str, what: str) -> Path:
+    p = Path(path)
+    if not p.exists():
+        raise DistmocapError(f"{p}: {what} file not found")
+    if p.is_dir():
+        raise DistmocapError(f"{p}: is a directory, expected a {what} file")
+    return p
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(__version__, prog_name="distmocap")
+@click.option("--debug", is_flag=True, help="Show Python tracebacks for errors.")
+@click.option("-v", "--verbose", count=True, help="More log output (-v info, -vv debug).")
+def main(debug, verbose):
+    """distmocap: reconstruct 3D marker positions from many calibrated cameras.
+
+    Generate synthetic captures, plan the reconstruction tree, reconstruct (centralized,
+    in-process tree, or distributed over one OS process per tree node) and evaluate against
+    ground truth. File formats: docs/formats.md.
+    """
+    level = logging.WARNING - 10 * verbose
+    logging.basicConfig(level=max(level, logging.DEBUG), stream=sys.stderr,
+                        format="%(levelname)s %(name)s: %(message)s")
+
+
+@main.command()
+@click.option("--config", "config_path", required=True, metavar="SCENE.toml",
+              help="Scene config (see configs/ and docs/scenarios.md).")
+@click.option("--out", "out_dir", required=True, metavar="DIR",
+              help="Output folder: calibration.toml, centroids.csv, truth.csv.")
+@click.option("--frames", type=click.IntRange(min=1), default=None,
+              help="Override the number of frames of the scene.")
+@click.option("--noise-px", type=click.FloatRange(min=0), default=None,
+              help="Override the Gaussian centroid noise sigma in pixels.")
+@click.option("--seed", type=int, default=None, help="Override the scene's random seed.")
+@click.option("--quiet", is_flag=True, help="No progress bar and no statistics.")
+@click.option("--json", "as_json", is_flag=True, help="Print the statistics as one JSON object.")
+@_report_errors
+def generate(config_path, out_dir, frames, noise_px, seed, quiet, as_json):
+    """Generate a synthetic capture: calibration, 2D centroids and 3D ground truth.
+
+    Deterministic by seed. Prints the scene statistics (views per marker, centroids per camera,
+    markers seen by at least 3 cameras).
+    """
+    from .jobs import load_scene_for_generate
+
+    from .scene.scenarios import write_scene
+
+    cfg = load_scene_for_generate(_existing_file(config_path, "scene config"),
+                                  frames=frames, noise_px=noise_px, seed=seed)
+    stats = write_scene(cfg, Path(out_dir), progress=not quiet and not as_json)
+    if as_json:
+        click.echo(json.dumps(stats.to_dict()))
+    elif not quiet:
+        click.echo(stats.format())
+        click.echo(f"wrote {out_dir}")
+
+
+@main.command()
+@click.option("--truth", "truth_path", required=True, metavar="TRUTH.csv",
+              help="Ground truth CSV (frame,marker,x,y,z,n_views).")
+@click.option("--recon", "recon_path", required=True, metavar="OUT.csv|OUT.c3d",
+              help="Reconstruction to score (CSV or C3D).")
+@click.option("--tolerance-mm", type=click.FloatRange(min=0, min_open=True), default=15.0,
+              show_default=True, help="Largest distance at which a point matches a marker.")
+@click.option("--min-rays", type=click.IntRange(min=1), default=3, show_default=True,
+              help="A truth marker is reconstructable when seen by at least this many cameras.")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@click.option("--per-frame", "per_frame", default=None, metavar="FRAMES.csv",
+              help="Also write one row per frame to this CSV.")
+@_report_errors
+def evaluate(truth_path, recon_path, tolerance_mm, min_rays, as_json, per_frame):
+    """Score a reconstruction against ground truth: found, missed, ghosts, RMS error.
+
+    Per frame, reconstructed points are assigned one-to-one to truth markers within the
+    tolerance (optimal assignment). Missed = reconstructable markers left unmatched;
+    ghosts = reconstructed points left unmatched.
+    """
+    from .evaluate import evaluate as run_evaluation
+    from .io.recon import open_recon
+    from .io.truth import iter_truth
+
+    truth = iter_truth(_existing_file(truth_path, "truth"))
+    recon = open_recon(_existing_file(recon_path, "reconstruction"))
+    result = run_evaluation(truth, recon, tolerance_m=tolerance_mm / 1000.0, min_rays=min_rays)
+    if per_frame:
+        result.write_per_frame_csv(per_frame)
+    if as_json:
+        click.echo(json.dumps(result.to_dict()))
+    else:
+        click.echo(result.summary_table())
+
+
+def run_main():  # pragma: no cover - console entry point alias
+    main()
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()

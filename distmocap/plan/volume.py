@@ -1,0 +1,175 @@
+"""Which cameras can see which part of the capture volume.
+
+The capture volume is cut into cubic voxels. A camera *may see* a voxel when some point of the
+voxel can be in front of it, inside its image and within its visibility range ``d_min..d_max``
+(the voxel's centre is tested with a margin of the voxel's half diagonal). The result is a sparse
+voxel x camera matrix. From it:
+
+- the shared volume of two cameras (thesis eq. 4.4): the number of voxels both may see, used to
+  order camera pairs in the centralized reconstructor and as the volume cost of the affinity plan;
+- the cameras that may see a 3D point (the row of its voxel), used to back-project hypotheses only
+  into cameras that can hold one of their rays.
+
+Shape letters: C cameras, V voxels, N points.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..geometry.camera import Rig, distort_normalized
+
+__all__ = ["CaptureVolume", "VisibilityGrid", "default_volume", "visibility_grid"]
+
+
+@dataclass(frozen=True)
+class CaptureVolume:
+    """An axis-aligned box in the world, metres: ``lo`` (3,) and ``hi`` (3,)."""
+
+    lo: tuple
+    hi: tuple
+
+    def __post_init__(self):
+        lo = np.asarray(self.lo, float)
+        hi = np.asarray(self.hi, float)
+        if lo.shape != (3,) or hi.shape != (3,) or not np.all(np.isfinite(lo)) \
+                or not np.all(np.isfinite(hi)) or np.any(hi <= lo):
+            raise ValueError(f"capture volume must have finite lo < hi, got {self.lo}..{self.hi}")
+        object.__setattr__(self, "lo", tuple(float(v) for v in lo))
+        object.__setattr__(self, "hi", tuple(float(v) for v in hi))
+
+
+def default_volume(rig: Rig) -> CaptureVolume:
+    """The capture volume a rig implies when none is configured.
+
+    The horizontal extent of the camera centres (at least 1 m each way around their mean) and
+    heights from the floor (z = 0, or the lowest camera if it is below 0) to the highest camera.
+    For ceiling grids and wall rings this is the room.
+    """
+    c = rig.centers
+    lo = c.min(axis=0)
+    hi = c.max(axis=0)
+    mid = 0.5 * (lo + hi)
+    lo = np.minimum(lo, mid - 1.0)
+    hi = np.maximum(hi, mid + 1.0)
+    lo[2] = min(0.0, c[:, 2].min())
+    hi[2] = max(c[:, 2].max(), lo[2] + 1.0)
+    return CaptureVolume(tuple(lo), tuple(hi))
+
+
+@dataclass(frozen=True, eq=False)
+class VisibilityGrid:
+    """Voxel x camera visibility of a rig over a capture volume.
+
+    Attributes
+    ----------
+    lo : (3,) ndarray, metres, corner of voxel (0, 0, 0)
+    voxel_m : float, voxel edge
+    shape : (3,) int, voxels along x, y, z
+    sees : (V, C) scipy.sparse.csr_matrix of bool; row v lists the cameras that may see voxel v
+        (voxels in C order: index = (ix * ny + iy) * nz + iz)
+    """
+
+    lo: np.ndarray
+    voxel_m: float
+    shape: tuple
+    sees: sp.csr_matrix
+
+    @property
+    def n_cameras(self) -> int:
+        return self.sees.shape[1]
+
+    @cached_property
+    def shared(self) -> np.ndarray:
+        """(C, C) int64 number of voxels both cameras may see (diagonal: voxels each sees)."""
+        m = self.sees.astype(np.int64)
+        return np.asarray((m.T @ m).todense())
+
+    def voxel_of(self, X) -> np.ndarray:
+        """(N,) voxel index of points X (N, 3); points outside the grid take the nearest voxel."""
+        X = np.asarray(X, dtype=float)
+        ijk = np.floor((X - self.lo) / self.voxel_m).astype(np.int64)
+        ijk = np.clip(ijk, 0, np.asarray(self.shape) - 1)
+        return (ijk[:, 0] * self.shape[1] + ijk[:, 1]) * self.shape[2] + ijk[:, 2]
+
+    def cameras_of(self, X):
+        """Cameras that may see each point.
+
+        Parameters
+        ----------
+        X : (N, 3) ndarray, metres
+
+        Returns
+        -------
+        point : (Q,) int64, index of the point
+        cam : (Q,) int32, a camera that may see it
+        """
+        vox = self.voxel_of(X)
+        ptr = self.sees.indptr
+        counts = ptr[vox + 1] - ptr[vox]
+        point = np.repeat(np.arange(len(vox), dtype=np.int64), counts)
+        starts = np.repeat(ptr[vox] - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
+        pos = np.arange(int(counts.sum()), dtype=np.int64) + starts
+        return point, self.sees.indices[pos].astype(np.int32)
+
+
+def visibility_grid(rig: Rig, volume: CaptureVolume | None = None, voxel_m: float = 0.5,
+                    max_voxels: int = 4_000_000) -> VisibilityGrid:
+    """Voxelize the capture volume and test every voxel against every camera.
+
+    Parameters
+    ----------
+    rig : Rig
+    volume : CaptureVolume or None for `default_volume(rig)`
+    voxel_m : float, voxel edge in metres
+    max_voxels : int, refuse grids larger than this (memory guard)
+
+    Returns
+    -------
+    VisibilityGrid
+    """
+    if not (voxel_m > 0):
+        raise ValueError(f"voxel_m must be > 0, got {voxel_m}")
+    volume = volume or default_volume(rig)
+    lo = np.asarray(volume.lo)
+    hi = np.asarray(volume.hi)
+    shape = np.maximum(np.ceil((hi - lo) / voxel_m).astype(np.int64), 1)
+    n_vox = int(np.prod(shape))
+    if n_vox > max_voxels:
+        raise ValueError(f"capture volume of {n_vox} voxels of {voxel_m} m is too large "
+                         f"(limit {max_voxels}); use larger voxels")
+    axes = [lo[i] + (np.arange(shape[i]) + 0.5) * voxel_m for i in range(3)]
+    gx, gy, gz = np.meshgrid(*axes, indexing="ij")
+    centres = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1)
+    half_diag = 0.5 * np.sqrt(3.0) * voxel_m
+    rows, cols = [], []
+    for c in range(len(rig)):
+        Xc = centres @ rig.R[c].T + rig.t[c]
+        depth = Xc[:, 2]
+        dist = np.linalg.norm(Xc, axis=1)
+        ok = (depth > -half_diag) & (dist >= rig.d_min[c] - half_diag) & \
+             (dist <= rig.d_max[c] + half_diag)
+        idx = np.flatnonzero(ok)
+        z = np.maximum(depth[idx], 1e-3)
+        xn = distort_normalized(Xc[idx, :2] / z[:, None], rig.dist[c])
+        u = rig.K[c, 0, 0] * xn[:, 0] + rig.K[c, 0, 1] * xn[:, 1] + rig.K[c, 0, 2]
+        v = rig.K[c, 1, 1] * xn[:, 1] + rig.K[c, 1, 2]
+        margin = rig.focal_px[c] * half_diag / z
+        w, h = rig.size[c]
+        inside = (u > -margin) & (u < w + margin) & (v > -margin) & (v < h + margin)
+        # points right next to the camera centre: any direction may be in view
+        inside |= dist[idx] < half_diag
+        sel = idx[inside]
+        rows.append(sel)
+        cols.append(np.full(len(sel), c, dtype=np.int32))
+    rows = np.concatenate(rows) if rows else np.zeros(0, np.int64)
+    cols = np.concatenate(cols) if cols else np.zeros(0, np.int32)
+    sees = sp.csr_matrix((np.ones(len(rows), dtype=bool), (rows, cols)),
+                         shape=(n_vox, len(rig)))
+    sees.sort_indices()
+    return VisibilityGrid(lo=lo, voxel_m=float(voxel_m), shape=tuple(int(s) for s in shape),
+                          sees=sees)

@@ -1,0 +1,222 @@
+"""The centralized reconstructor: Vicon's routine (thesis chapter 2, functions C.1 and C.2).
+
+Per frame:
+
+1. Every centroid is undistorted to ideal pixels (`centroids_from_frame`).
+2. C.1 — camera pairs are taken in order of how much capture volume they share (pairs that
+   share none are never tried). For each pair, the free centroid pairs whose Sampson error is
+   under ``sampson_px`` are triangulated; each two-ray point is back-projected into every other
+   camera that may see it, takes the nearest free centroid within ``distance2d3d_px``, and is
+   re-triangulated from all its rays (dropping a ray whose residual stays above
+   ``distance2d3d_px``). A point with at least ``min_rays`` rays is BIG and claims its rays, so
+   they are not tried again. Score = rays, then RMS residual.
+3. C.2 — points are taken best score first: a BIG point is accepted; a smaller one is accepted
+   only if none of its rays is claimed by an accepted point, otherwise it loses those rays, is
+   re-triangulated and re-queued, or deleted below two rays.
+4. Output: points with at least ``min_rays_out`` rays.
+
+Vectorized, not a Python loop over centroid pairs: camera pairs are processed in *rounds*, the
+next pairs in volume order up to ``pair_budget`` centroid combinations with the centroids still
+free; a round runs C.1 for all its pairs at once, and the claims of its BIG points (resolved
+best score first, exactly as C.2 would) take effect before the next round. Early rounds, over the
+best pairs, claim most centroids, so later rounds cover thousands of pairs cheaply. Two-ray
+candidates of one round that describe the same point (closer than ``distance3d_m``) are reduced
+to the one with the smallest Sampson error before back-projection. At the end, BIG points closer
+than ``distance3d_m`` whose rays agree with one point (a marker split in two) are merged.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ..geometry.camera import Rig
+from ..geometry.epipolar import fundamental_matrices
+from ..plan.volume import CaptureVolume, VisibilityGrid, visibility_grid
+from .frame import Centroids, Hypotheses, concat_hypotheses
+from .kernels import (add_rays, dedupe_close, gather_rays, match_pairs, merge_close,
+                      pair_hypotheses, refine, resolve)
+from .params import ReconstructionParams
+
+GATHER_PASSES = 2
+"""Back-projection passes per round: the second uses the point re-triangulated from the first."""
+
+__all__ = ["centroids_from_frame", "CentralizedReconstructor", "FrameResult", "pair_order"]
+
+
+def centroids_from_frame(frame: int, cam, uv_distorted, rig: Rig, gid_offset: int = 0) -> Centroids:
+    """The centroid table of one frame as it enters the reconstructor (undistorted once).
+
+    Parameters
+    ----------
+    frame : int, capture frame number
+    cam : (K,) int, camera index of each centroid
+    uv_distorted : (K, 2) float, pixels as the cameras report them
+    rig : Rig
+    gid_offset : int, first global id (ids are ``gid_offset + row``)
+    """
+    cam = np.asarray(cam, dtype=np.int32)
+    uv = rig.undistort(cam, np.asarray(uv_distorted, dtype=float)) if len(cam) else \
+        np.zeros((0, 2))
+    K = len(cam)
+    return Centroids(np.full(K, frame, np.int64), cam, uv,
+                     np.arange(gid_offset, gid_offset + K, dtype=np.int64))
+
+
+def pair_order(grid: VisibilityGrid, cameras=None) -> np.ndarray:
+    """Camera pairs that share volume, in *layers* of best partners.
+
+    Pairs are ranked by the number of voxels they share. Layer 1 is the greedy matching of the
+    ranked pairs (the best pair, then the best pair of two cameras not yet used, ...), as in the
+    first level of the thesis's affinity plan; layer 2 the greedy matching of the pairs left, and
+    so on. Pairs come layer by layer, best first within a layer: every camera is tried with its
+    best partner before any camera is tried with its second best, so the first round of C.1
+    reaches every marker and claims most centroids.
+
+    Parameters
+    ----------
+    grid : VisibilityGrid
+    cameras : (C',) int or None, restrict to pairs within these cameras
+
+    Returns
+    -------
+    pairs : (P, 2) int64, ``a < b``
+    """
+    shared = grid.shared
+    C = len(shared)
+    a, b = np.triu_indices(C, 1)
+    if cameras is not None:
+        mask = np.zeros(C, dtype=bool)
+        mask[np.asarray(cameras)] = True
+        keep = mask[a] & mask[b]
+        a, b = a[keep], b[keep]
+    s = shared[a, b]
+    keep = s > 0
+    a, b, s = a[keep], b[keep], s[keep]
+    order = np.lexsort((b, a, -s))
+    a, b = a[order], b[order]
+    layer = np.empty(len(a), np.int64)
+    used = [set() for _ in range(C)]  # layers in which each camera already has a partner
+    for k, (i, j) in enumerate(zip(a.tolist(), b.tolist())):
+        L = 0
+        while L in used[i] or L in used[j]:
+            L += 1
+        used[i].add(L)
+        used[j].add(L)
+        layer[k] = L
+    order = np.argsort(layer, kind="stable")
+    return np.stack([a[order], b[order]], axis=1).astype(np.int64)
+
+
+@dataclass
+class FrameResult:
+    """What the reconstructor made of one frame."""
+
+    frame: int
+    points: Hypotheses
+    n_centroids: int
+    stats: dict = field(default_factory=dict)
+
+
+class CentralizedReconstructor:
+    """Thesis functions C.1 and C.2 over a rig; set up once, then `reconstruct` frame by frame.
+
+    Parameters
+    ----------
+    rig : Rig
+    params : ReconstructionParams
+    grid : VisibilityGrid or None (built from the rig and ``params.volume``)
+    """
+
+    def __init__(self, rig: Rig, params: ReconstructionParams | None = None,
+                 grid: VisibilityGrid | None = None):
+        self.rig = rig
+        self.params = params or ReconstructionParams()
+        p = self.params
+        if grid is None:
+            volume = CaptureVolume(tuple(p.volume[:3]), tuple(p.volume[3:])) if p.volume else None
+            grid = visibility_grid(rig, volume, p.voxel_m)
+        self.grid = grid
+        self.pairs = pair_order(grid)
+        self.F = fundamental_matrices(rig, self.pairs) if len(self.pairs) else np.zeros((0, 3, 3))
+        self.P = rig.P
+
+    def reconstruct(self, cent: Centroids) -> FrameResult:
+        """Reconstruct one frame (a centroid table whose gids are its rows)."""
+        t0 = time.perf_counter()
+        p = self.params
+        C = len(self.rig)
+        K = len(cent)
+        frame = int(cent.frame[0]) if K else -1
+        alive = np.ones(K, dtype=bool)
+        claimed = np.zeros(0, np.int64)
+        gid_to_row = {}  # not needed when gids are rows; see below
+        rows_are_gids = K == 0 or (cent.gid[0] == 0 and np.array_equal(cent.gid, np.arange(K)))
+        if not rows_are_gids:
+            order = np.argsort(cent.gid)
+            gid_to_row = (cent.gid[order], order)
+        accepted, small = [], []
+        n_rounds = n_candidates = n_pairs_tried = 0
+        start = 0
+        cam_counts = np.bincount(cent.cam, minlength=C)
+        while start < len(self.pairs):
+            combos = cam_counts[self.pairs[start:, 0]] * cam_counts[self.pairs[start:, 1]]
+            csum = np.cumsum(combos)
+            if csum[-1] == 0:
+                break
+            end = start + max(1, int(np.searchsorted(csum, p.pair_budget, side="right")))
+            sel = slice(start, end)
+            start = end
+            n_rounds += 1
+            live = np.flatnonzero(alive)
+            sub = cent.take(live)
+            ia, ib, _, err = match_pairs(sub, self.F[sel], self.pairs[sel], p.sampson, C)
+            n_pairs_tried += end - sel.start
+            if len(ia) == 0:
+                continue
+            n_candidates += len(ia)
+            hyp, kept = pair_hypotheses(sub, ia, ib, self.P)
+            err = err[kept]
+            keep = dedupe_close(hyp, p.distance3d, err)
+            hyp = hyp.take(keep)
+            for _ in range(GATHER_PASSES):
+                owner, rows, _ = gather_rays(hyp, sub, self.P, C, p.distance2d3d, self.grid)
+                hyp = add_rays(hyp, owner, sub, rows)
+                hyp = refine(hyp, self.P, p.distance2d3d, max_drop=p.max_outlier_drops)
+            big = hyp.n_rays >= p.min_rays
+            acc, demoted, claimed = resolve(hyp.take(big), self.P, p.min_rays, claimed,
+                                            outlier_px=p.distance2d3d)
+            accepted.append(acc)
+            if p.rays_out < p.min_rays:
+                small.append(hyp.take(~big))
+                small.append(demoted)
+            if len(acc):
+                if rows_are_gids:
+                    taken = acc.ray_gid
+                else:
+                    g, o = gid_to_row
+                    taken = o[np.searchsorted(g, acc.ray_gid)]
+                alive[taken] = False
+                cam_counts = np.bincount(cent.cam[alive], minlength=C)
+        points = concat_hypotheses(accepted)
+        n_merged = 0
+        if p.merge_duplicates and len(points) > 1:
+            points, n_merged = merge_close(points, self.P, p.distance3d,
+                                           max_residual_px=p.distance2d3d)
+        if p.rays_out < p.min_rays and small:
+            extra, _, claimed = resolve(concat_hypotheses(small), self.P, p.rays_out, claimed,
+                                        outlier_px=p.distance2d3d)
+            points = concat_hypotheses([points, extra])
+        points = points.take(points.n_rays >= p.rays_out)
+        stats = {
+            "rounds": n_rounds,
+            "pairs_tried": n_pairs_tried,
+            "candidates": n_candidates,
+            "merged": n_merged,
+            "points": len(points),
+            "free_centroids": int(alive.sum()),
+            "compute_s": time.perf_counter() - t0,
+        }
+        return FrameResult(frame, points, K, stats)

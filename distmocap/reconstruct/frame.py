@@ -1,0 +1,183 @@
+"""The two structures every reconstruction mode shares: a centroid table and hypotheses.
+
+Per frame everything is arrays (struct of arrays, never a Python object per point):
+
+- `Centroids`: the 2D centroids a camera set reports for a frame, already undistorted to ideal
+  pixels, each with a *global id* (`gid`): its row in the frame's full centroid table. A batch of
+  several frames is the same table with a `frame` column (frame number per row); gids are unique
+  within a batch.
+- `Hypotheses`: 3D points, each with its rays as CSR (``ray_ptr``) over ray arrays. A ray carries its
+  camera, its ideal-pixel coordinates and the gid of its centroid, so that a hypothesis can be
+  re-triangulated anywhere (a tree node no longer holds the centroids its children deleted).
+
+Claiming a centroid (the thesis's "marking") is dropping its gid from the alive table; merging two
+hypotheses is concatenating their ray lists.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+__all__ = ["Centroids", "Hypotheses", "concat_hypotheses", "concat_centroids"]
+
+
+def _check(name, arr, shape, dtype):
+    arr = np.asarray(arr, dtype=dtype)
+    if arr.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, arr.shape)):
+        raise ValueError(f"{name} must be {shape}, got {arr.shape}")
+    return arr
+
+
+@dataclass(frozen=True, eq=False)
+class Centroids:
+    """A centroid table (one frame, one node's share of it, or a batch of frames).
+
+    Attributes
+    ----------
+    frame : (K,) int64, capture frame number of each centroid
+    cam : (K,) int32, camera index into the rig
+    uv : (K, 2) float64, ideal (undistorted) pixels
+    gid : (K,) int64, global id, unique within the batch
+    """
+
+    frame: np.ndarray
+    cam: np.ndarray
+    uv: np.ndarray
+    gid: np.ndarray
+
+    def __post_init__(self):
+        K = len(np.asarray(self.cam))
+        object.__setattr__(self, "frame", _check("frame", self.frame, (K,), np.int64))
+        object.__setattr__(self, "cam", _check("cam", self.cam, (K,), np.int32))
+        object.__setattr__(self, "uv", _check("uv", self.uv, (K, 2), np.float64))
+        object.__setattr__(self, "gid", _check("gid", self.gid, (K,), np.int64))
+
+    def __len__(self):
+        return len(self.cam)
+
+    @classmethod
+    def empty(cls):
+        return cls(np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros((0, 2)),
+                   np.zeros(0, np.int64))
+
+    def take(self, index) -> "Centroids":
+        """Rows `index` (bool mask or integer indices)."""
+        return Centroids(self.frame[index], self.cam[index], self.uv[index], self.gid[index])
+
+
+@dataclass(frozen=True, eq=False)
+class Hypotheses:
+    """3D point hypotheses with their rays (CSR).
+
+    Attributes
+    ----------
+    frame : (H,) int64, capture frame number
+    X : (H, 3) float64, metres
+    rms_px : (H,) float64, RMS reprojection residual of the rays, ideal pixels
+    ray_ptr : (H+1,) int64, rays of hypothesis h are ``ray_ptr[h]:ray_ptr[h+1]``
+    ray_gid : (R,) int64, centroid global id of each ray
+    ray_cam : (R,) int32, camera of each ray
+    ray_uv : (R, 2) float64, ideal pixels of each ray
+    """
+
+    frame: np.ndarray
+    X: np.ndarray
+    rms_px: np.ndarray
+    ray_ptr: np.ndarray
+    ray_gid: np.ndarray
+    ray_cam: np.ndarray
+    ray_uv: np.ndarray
+
+    def __post_init__(self):
+        H = len(np.asarray(self.X))
+        ptr = _check("ray_ptr", self.ray_ptr, (H + 1,), np.int64)
+        R = int(ptr[-1]) if H else 0
+        if H and (ptr[0] != 0 or np.any(np.diff(ptr) < 0)):
+            raise ValueError("ray_ptr must start at 0 and be non-decreasing")
+        object.__setattr__(self, "ray_ptr", ptr)
+        object.__setattr__(self, "frame", _check("frame", self.frame, (H,), np.int64))
+        object.__setattr__(self, "X", _check("X", self.X, (H, 3), np.float64))
+        object.__setattr__(self, "rms_px", _check("rms_px", self.rms_px, (H,), np.float64))
+        object.__setattr__(self, "ray_gid", _check("ray_gid", self.ray_gid, (R,), np.int64))
+        object.__setattr__(self, "ray_cam", _check("ray_cam", self.ray_cam, (R,), np.int32))
+        object.__setattr__(self, "ray_uv", _check("ray_uv", self.ray_uv, (R, 2), np.float64))
+
+    def __len__(self):
+        return len(self.X)
+
+    @classmethod
+    def empty(cls):
+        return cls(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros(1, np.int64),
+                   np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros((0, 2)))
+
+    @property
+    def n_rays(self) -> np.ndarray:
+        """(H,) int64 number of rays per hypothesis."""
+        return np.diff(self.ray_ptr)
+
+    @property
+    def ray_owner(self) -> np.ndarray:
+        """(R,) int64 hypothesis index of each ray."""
+        return np.repeat(np.arange(len(self), dtype=np.int64), self.n_rays)
+
+    def take(self, index) -> "Hypotheses":
+        """Hypotheses `index` (bool mask or integer indices), rays carried along."""
+        index = np.arange(len(self))[index] if np.asarray(index).dtype == bool else \
+            np.asarray(index, dtype=np.int64)
+        counts = self.n_rays[index]
+        ptr = np.zeros(len(index) + 1, np.int64)
+        np.cumsum(counts, out=ptr[1:])
+        rays = _csr_rows(self.ray_ptr, index, counts)
+        return Hypotheses(self.frame[index], self.X[index], self.rms_px[index], ptr,
+                          self.ray_gid[rays], self.ray_cam[rays], self.ray_uv[rays])
+
+    def cameras_of(self, h: int, names) -> tuple:
+        """Camera names of hypothesis `h`'s rays (for output files)."""
+        s, e = self.ray_ptr[h], self.ray_ptr[h + 1]
+        return tuple(names[c] for c in self.ray_cam[s:e])
+
+
+def _csr_rows(ptr, index, counts=None):
+    """Flat positions of the CSR rows `index` of a CSR with pointers `ptr` (vectorized)."""
+    if counts is None:
+        counts = ptr[index + 1] - ptr[index]
+    total = int(counts.sum())
+    if total == 0:
+        return np.zeros(0, np.int64)
+    starts = ptr[index]
+    offsets = np.repeat(starts - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
+    return np.arange(total, dtype=np.int64) + offsets
+
+
+def concat_hypotheses(parts) -> Hypotheses:
+    """Concatenate hypothesis sets (ray pointers shifted)."""
+    parts = [p for p in parts if len(p)]
+    if not parts:
+        return Hypotheses.empty()
+    if len(parts) == 1:
+        return parts[0]
+    ptrs = [parts[0].ray_ptr]
+    shift = parts[0].ray_ptr[-1]
+    for p in parts[1:]:
+        ptrs.append(p.ray_ptr[1:] + shift)
+        shift += p.ray_ptr[-1]
+    return Hypotheses(np.concatenate([p.frame for p in parts]),
+                      np.concatenate([p.X for p in parts]),
+                      np.concatenate([p.rms_px for p in parts]),
+                      np.concatenate(ptrs),
+                      np.concatenate([p.ray_gid for p in parts]),
+                      np.concatenate([p.ray_cam for p in parts]),
+                      np.concatenate([p.ray_uv for p in parts]))
+
+
+def concat_centroids(parts) -> Centroids:
+    """Concatenate centroid tables."""
+    parts = [p for p in parts if len(p)]
+    if not parts:
+        return Centroids.empty()
+    if len(parts) == 1:
+        return parts[0]
+    return Centroids(np.concatenate([p.frame for p in parts]), np.concatenate([p.cam for p in parts]),
+                     np.concatenate([p.uv for p in parts]), np.concatenate([p.gid for p in parts]))

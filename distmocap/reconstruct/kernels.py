@@ -1,0 +1,573 @@
+"""The reconstruction kernels every mode shares (centralized, in-process tree, process tree).
+
+All functions are pure and vectorized over centroids and hypotheses; the only Python loops run
+over a handful of resolution passes. Tables may hold a batch of several frames: centroids and
+hypotheses of different frames never combine (a *virtual camera* ``frame_slot * C + cam`` keeps
+them apart in every index).
+
+Kernels
+-------
+- `match_pairs`: epipolar candidates (Sampson error) between the centroids of camera pairs.
+- `pair_hypotheses`: two-ray hypotheses from candidate pairs (triangulated).
+- `dedupe_close`: one representative of hypotheses closer than a radius (same frame).
+- `gather_rays`: back-project hypotheses into cameras, add the nearest free centroid in each.
+- `refine`: re-triangulate, dropping the worst ray while it is an outlier.
+- `resolve`: claim rays best-score first so that no centroid belongs to two hypotheses (C.2).
+- `merge_close`: merge hypotheses closer than a radius (3D + 3D), re-triangulated from the union.
+
+Shape letters: C cameras, K centroids, H hypotheses, R rays, P camera pairs.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+from scipy.spatial import cKDTree
+
+from ..geometry.triangulate import rms_residual, triangulate, triangulate_pairs
+from .frame import Centroids, Hypotheses, concat_hypotheses
+
+__all__ = [
+    "frame_slots",
+    "match_pairs",
+    "pair_hypotheses",
+    "dedupe_close",
+    "gather_rays",
+    "add_rays",
+    "refine",
+    "resolve",
+    "merge_close",
+    "drop_rays",
+    "score_order",
+]
+
+FRAME_SEPARATION_M = 1.0e6
+"""Offset between frames of a batch in 3D KD-trees (far beyond any capture volume)."""
+
+
+@njit(cache=True, nogil=True)
+def _epipolar_candidates(uv, order, start, counts, va, vb, vpair, F, max_err):  # pragma: no cover
+    """Compiled body of `match_pairs`: every centroid pair of every virtual camera pair.
+
+    For virtual pair v the candidates are the centroids ``order[start[va[v]] + i]`` of camera a
+    and ``order[start[vb[v]] + j]`` of camera b whose Sampson error under ``F[vpair[v]]`` is below
+    `max_err`. numba: one pass, no temporaries per combination (measured ~20x the numpy version).
+    """
+    total = 0
+    for v in range(len(va)):
+        total += counts[va[v]] * counts[vb[v]]
+    out_a = np.empty(total, np.int64)
+    out_b = np.empty(total, np.int64)
+    out_p = np.empty(total, np.int64)
+    out_e = np.empty(total, np.float64)
+    lt0 = np.empty(0, np.float64)
+    lt1 = np.empty(0, np.float64)
+    n = 0
+    lim2 = max_err * max_err
+    for v in range(len(va)):
+        f = F[vpair[v]]
+        sa, na = start[va[v]], counts[va[v]]
+        sb, nb = start[vb[v]], counts[vb[v]]
+        if len(lt0) < nb:
+            lt0 = np.empty(nb, np.float64)
+            lt1 = np.empty(nb, np.float64)
+        for j in range(nb):
+            rb = order[sb + j]
+            ub, wb = uv[rb, 0], uv[rb, 1]
+            lt0[j] = f[0, 0] * ub + f[1, 0] * wb + f[2, 0]
+            lt1[j] = f[0, 1] * ub + f[1, 1] * wb + f[2, 1]
+        for i in range(na):
+            ra = order[sa + i]
+            ua, wa = uv[ra, 0], uv[ra, 1]
+            l0 = f[0, 0] * ua + f[0, 1] * wa + f[0, 2]
+            l1 = f[1, 0] * ua + f[1, 1] * wa + f[1, 2]
+            l2 = f[2, 0] * ua + f[2, 1] * wa + f[2, 2]
+            ll = l0 * l0 + l1 * l1
+            for j in range(nb):
+                rb = order[sb + j]
+                num = uv[rb, 0] * l0 + uv[rb, 1] * l1 + l2
+                den = ll + lt0[j] * lt0[j] + lt1[j] * lt1[j]
+                if num * num < lim2 * den:
+                    out_a[n] = ra
+                    out_b[n] = rb
+                    out_p[n] = vpair[v]
+                    out_e[n] = abs(num) / np.sqrt(den)
+                    n += 1
+    return out_a[:n], out_b[:n], out_p[:n], out_e[:n]
+
+
+@njit(cache=True, nogil=True)
+def _nearest_centroid(qu, qv, qcam, u_sorted, v_sorted, row_sorted, start, counts,
+                      radius):  # pragma: no cover
+    """Compiled body of `gather_rays`: nearest centroid of virtual camera qcam within radius.
+
+    The centroids of each virtual camera are sorted by u (``u_sorted`` etc., segments
+    ``start:start + counts``); a binary search finds the window ``|u - qu| <= radius``.
+    Returns the row (-1 if none) and the distance of each query.
+    """
+    Q = len(qu)
+    best_row = np.full(Q, -1, np.int64)
+    best_d = np.full(Q, np.inf)
+    r2 = radius * radius
+    for q in range(Q):
+        c = qcam[q]
+        s, n = start[c], counts[c]
+        if n == 0:
+            continue
+        lo = s + np.searchsorted(u_sorted[s:s + n], qu[q] - radius)
+        bd = r2
+        br = -1
+        k = lo
+        while k < s + n and u_sorted[k] <= qu[q] + radius:
+            du = u_sorted[k] - qu[q]
+            dv = v_sorted[k] - qv[q]
+            d2 = du * du + dv * dv
+            if d2 <= bd:
+                bd = d2
+                br = row_sorted[k]
+            k += 1
+        if br >= 0:
+            best_row[q] = br
+            best_d[q] = np.sqrt(bd)
+    return best_row, best_d
+
+
+def frame_slots(*frame_arrays):
+    """Map frame numbers to slots 0..B-1 consistently across several arrays.
+
+    Returns
+    -------
+    frames : (B,) int64 sorted unique frame numbers
+    slots : list of arrays, the slot of every element of each input array
+    """
+    allf = np.concatenate([np.asarray(f, dtype=np.int64) for f in frame_arrays]) \
+        if frame_arrays else np.zeros(0, np.int64)
+    frames = np.unique(allf)
+    return frames, [np.searchsorted(frames, f) for f in frame_arrays]
+
+
+def _segments(keys, n_keys):
+    """Sort order, start and count of each key 0..n_keys-1."""
+    order = np.argsort(keys, kind="stable")
+    counts = np.bincount(keys, minlength=n_keys)
+    start = np.zeros(n_keys, np.int64)
+    np.cumsum(counts[:-1], out=start[1:])
+    return order, start, counts
+
+
+def match_pairs(cent: Centroids, F, pairs, sampson_px, n_cameras):
+    """Epipolar candidates between the centroids of camera pairs, every frame of the batch.
+
+    For every camera pair ``(a, b)`` and every frame, all combinations of a centroid of ``a``
+    and one of ``b`` whose Sampson error is below `sampson_px` (thesis function C.1 / 2D+2D).
+
+    Parameters
+    ----------
+    cent : Centroids, the free centroids (ideal pixels)
+    F : (P, 3, 3) ndarray, fundamental matrices, ``x_b^T F x_a = 0`` in ideal pixels
+    pairs : (P, 2) int ndarray, camera indices (a, b)
+    sampson_px : float, gate on the Sampson error, pixels
+    n_cameras : int, C
+
+    Returns
+    -------
+    ia, ib : (N,) int64, rows of `cent` in cameras a and b
+    pair : (N,) int64, index into `pairs`
+    error_px : (N,) float64, Sampson error, pixels
+    """
+    pairs = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    F = np.asarray(F, dtype=float).reshape(-1, 3, 3)
+    if len(F) != len(pairs):
+        raise ValueError(f"F must be ({len(pairs)}, 3, 3), got {F.shape}")
+    empty = (np.zeros(0, np.int64),) * 3 + (np.zeros(0),)
+    if len(cent) == 0 or len(pairs) == 0:
+        return empty
+    C = int(n_cameras)
+    frames, (slot,) = frame_slots(cent.frame)
+    B = len(frames)
+    order, start, counts = _segments(slot * C + cent.cam, B * C)
+    # virtual pairs: every pair in every frame slot, kept where both cameras hold centroids
+    va = (np.arange(B)[:, None] * C + pairs[None, :, 0]).ravel()
+    vb = (np.arange(B)[:, None] * C + pairs[None, :, 1]).ravel()
+    vpair = np.tile(np.arange(len(pairs)), B)
+    keep = (counts[va] > 0) & (counts[vb] > 0)
+    va, vb, vpair = va[keep], vb[keep], vpair[keep]
+    if len(va) == 0:
+        return empty
+    return _epipolar_candidates(cent.uv, order.astype(np.int64), start, counts, va, vb,
+                                vpair.astype(np.int64), F, float(sampson_px))
+
+
+def pair_hypotheses(cent: Centroids, ia, ib, P, refine_passes=1):
+    """Two-ray hypotheses from candidate centroid pairs (rows of `cent`).
+
+    Parameters
+    ----------
+    cent : Centroids
+    ia, ib : (N,) int, rows of `cent`
+    P : (C, 3, 4) ndarray, projection matrices (ideal pixels)
+
+    Returns
+    -------
+    hyp : Hypotheses, one per candidate that could be triangulated (in front of both cameras,
+        rays not near-parallel); rms_px is 0 (two rays meet exactly in the linear solution's
+        sense only after refinement)
+    kept : (H,) int64, index of each hypothesis's candidate pair
+    """
+    ia = np.asarray(ia, dtype=np.int64)
+    ib = np.asarray(ib, dtype=np.int64)
+    if len(ia) == 0:
+        return Hypotheses.empty(), np.zeros(0, np.int64)
+    X = triangulate_pairs(P[cent.cam[ia]], cent.uv[ia], P[cent.cam[ib]], cent.uv[ib],
+                          refine=refine_passes)
+    kept = np.flatnonzero(np.all(np.isfinite(X), axis=1))
+    ia, ib, X = ia[kept], ib[kept], X[kept]
+    H = len(ia)
+    rows = np.stack([ia, ib], axis=1).ravel()
+    hyp = Hypotheses(cent.frame[ia], X, np.zeros(H), np.arange(0, 2 * H + 1, 2),
+                     cent.gid[rows], cent.cam[rows], cent.uv[rows])
+    return hyp, kept
+
+
+def _frame_offset_points(X, frame):
+    _, (slot,) = frame_slots(frame)
+    Y = np.array(X, dtype=float)
+    Y[:, 2] += slot * FRAME_SEPARATION_M
+    return Y
+
+
+def dedupe_close(hyp: Hypotheses, radius_m, priority) -> np.ndarray:
+    """Indices of one representative per cluster of hypotheses closer than `radius_m`.
+
+    Clusters are connected components of the "closer than radius, same frame" graph; each keeps
+    its member with the lowest `priority` value.
+
+    Parameters
+    ----------
+    hyp : Hypotheses
+    radius_m : float
+    priority : (H,) float, lower is better (e.g. Sampson error)
+
+    Returns
+    -------
+    keep : (H',) int64, sorted indices into `hyp`
+    """
+    H = len(hyp)
+    if H <= 1:
+        return np.arange(H, dtype=np.int64)
+    tree = cKDTree(_frame_offset_points(hyp.X, hyp.frame))
+    ij = tree.query_pairs(radius_m, output_type="ndarray")
+    if len(ij) == 0:
+        return np.arange(H, dtype=np.int64)
+    graph = coo_matrix((np.ones(len(ij), dtype=np.int8), (ij[:, 0], ij[:, 1])), shape=(H, H))
+    _, label = connected_components(graph, directed=False)
+    order = np.lexsort((np.asarray(priority, dtype=float), label))
+    first = np.ones(H, dtype=bool)
+    first[1:] = label[order][1:] != label[order][:-1]
+    return np.sort(order[first])
+
+
+def add_rays(hyp: Hypotheses, owner, cent: Centroids, rows) -> Hypotheses:
+    """Hypotheses with extra rays: centroid ``rows[i]`` of `cent` joins hypothesis ``owner[i]``."""
+    owner = np.asarray(owner, dtype=np.int64)
+    rows = np.asarray(rows, dtype=np.int64)
+    if len(owner) == 0:
+        return hyp
+    all_owner = np.concatenate([hyp.ray_owner, owner])
+    order = np.argsort(all_owner, kind="stable")
+    ptr = np.zeros(len(hyp) + 1, np.int64)
+    np.cumsum(np.bincount(all_owner, minlength=len(hyp)), out=ptr[1:])
+    gid = np.concatenate([hyp.ray_gid, cent.gid[rows]])[order]
+    cam = np.concatenate([hyp.ray_cam, cent.cam[rows]])[order]
+    uv = np.concatenate([hyp.ray_uv, cent.uv[rows]])[order]
+    return Hypotheses(hyp.frame, hyp.X, hyp.rms_px, ptr, gid, cam, uv)
+
+
+def gather_rays(hyp: Hypotheses, cent: Centroids, P, n_cameras, radius_px, grid=None,
+                cameras=None):
+    """Back-project hypotheses and find, per camera, the nearest free centroid within a radius.
+
+    A hypothesis is projected into every camera that may see it (the visibility grid's cameras
+    of its voxel, or all cameras) except those that already hold one of its rays, restricted to
+    `cameras` when given (the tree's 3D+2D: only the other child's cameras).
+
+    Parameters
+    ----------
+    hyp : Hypotheses
+    cent : Centroids, the free centroids
+    P : (C, 3, 4) ndarray, projection matrices (ideal pixels)
+    n_cameras : int, C
+    radius_px : float, largest distance between projection and centroid, pixels
+    grid : VisibilityGrid or None
+    cameras : (C,) bool mask of cameras to search, or None for all
+
+    Returns
+    -------
+    owner : (Q,) int64, hypothesis index
+    rows : (Q,) int64, row of `cent` of the centroid found
+    dist_px : (Q,) float64
+    """
+    C = int(n_cameras)
+    none = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
+    if len(hyp) == 0 or len(cent) == 0:
+        return none
+    if grid is not None:
+        hq, cq = grid.cameras_of(hyp.X)
+    else:
+        hq = np.repeat(np.arange(len(hyp), dtype=np.int64), C)
+        cq = np.tile(np.arange(C, dtype=np.int32), len(hyp))
+    if cameras is not None:
+        keep = np.asarray(cameras, dtype=bool)[cq]
+        hq, cq = hq[keep], cq[keep]
+    # skip cameras that already hold a ray of the hypothesis
+    held = hyp.ray_owner * C + hyp.ray_cam
+    fresh = ~np.isin(hq * C + cq, held)
+    hq, cq = hq[fresh], cq[fresh]
+    if len(hq) == 0:
+        return none
+    Pq = P[cq]
+    Xq = hyp.X[hq]
+    h = np.einsum("nij,nj->ni", Pq[:, :, :3], Xq) + Pq[:, :, 3]
+    front = h[:, 2] > 0
+    hq, cq, h = hq[front], cq[front], h[front]
+    uv = h[:, :2] / h[:, 2:3]
+    frames, (cslot, hslot) = frame_slots(cent.frame, hyp.frame[hq])
+    B = len(frames)
+    vcam = cslot * C + cent.cam
+    order = np.lexsort((cent.uv[:, 0], vcam))
+    counts = np.bincount(vcam, minlength=B * C)
+    start = np.zeros(B * C, np.int64)
+    np.cumsum(counts[:-1], out=start[1:])
+    hslot = np.minimum(hslot, B - 1)
+    row, dist = _nearest_centroid(uv[:, 0].copy(), uv[:, 1].copy(), hslot * C + cq,
+                                  cent.uv[order, 0], cent.uv[order, 1], order.astype(np.int64),
+                                  start, counts, float(radius_px))
+    ok = row >= 0
+    # a hypothesis frame the centroids do not hold maps onto a neighbouring slot: reject
+    ok[ok] &= cent.frame[row[ok]] == hyp.frame[hq[ok]]
+    return hq[ok], row[ok].astype(np.int64), dist[ok]
+
+
+def _worst_ray(residual, owner, n_hyp):
+    """Per hypothesis: index of its largest-residual ray and that residual (-inf if none)."""
+    r = np.where(np.isfinite(residual), residual, np.inf)
+    order = np.lexsort((-r, owner))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = owner[order][1:] != owner[order][:-1]
+    idx = np.full(n_hyp, -1, np.int64)
+    worst = np.full(n_hyp, -np.inf)
+    idx[owner[order[first]]] = order[first]
+    worst[owner[order[first]]] = r[order[first]]
+    return idx, worst
+
+
+def drop_rays(hyp: Hypotheses, drop) -> Hypotheses:
+    """Hypotheses without the rays flagged in `drop` (R,) bool (positions not re-triangulated)."""
+    drop = np.asarray(drop, dtype=bool)
+    if not drop.any():
+        return hyp
+    keep = ~drop
+    counts = np.bincount(hyp.ray_owner[keep], minlength=len(hyp))
+    ptr = np.zeros(len(hyp) + 1, np.int64)
+    np.cumsum(counts, out=ptr[1:])
+    return Hypotheses(hyp.frame, hyp.X, hyp.rms_px, ptr, hyp.ray_gid[keep], hyp.ray_cam[keep],
+                      hyp.ray_uv[keep])
+
+
+def refine(hyp: Hypotheses, P, outlier_px, max_drop=2, refine_passes=1):
+    """Re-triangulate every hypothesis from all its rays, dropping outlier rays.
+
+    While a hypothesis has more than two rays and its worst ray's reprojection error exceeds
+    `outlier_px`, that ray is dropped and the point re-triangulated (at most `max_drop` times).
+    Hypotheses that cannot be triangulated are removed.
+
+    Returns
+    -------
+    Hypotheses with updated X and rms_px
+    """
+    if len(hyp) == 0:
+        return hyp
+    X, res = triangulate(P, hyp.ray_ptr, hyp.ray_cam, hyp.ray_uv, refine=refine_passes)
+    for _ in range(max_drop):
+        idx, worst = _worst_ray(res, hyp.ray_owner, len(hyp))
+        bad = (worst > outlier_px) & (hyp.n_rays > 2)
+        if not bad.any():
+            break
+        drop = np.zeros(len(hyp.ray_gid), dtype=bool)
+        drop[idx[bad]] = True
+        hyp = drop_rays(hyp, drop)
+        X, res = triangulate(P, hyp.ray_ptr, hyp.ray_cam, hyp.ray_uv, refine=refine_passes)
+    rms = rms_residual(res, hyp.ray_ptr)
+    out = Hypotheses(hyp.frame, X, rms, hyp.ray_ptr, hyp.ray_gid, hyp.ray_cam, hyp.ray_uv)
+    ok = np.all(np.isfinite(X), axis=1)
+    return out if ok.all() else out.take(ok)
+
+
+def score_order(hyp: Hypotheses) -> np.ndarray:
+    """Indices of hypotheses best first: more rays, then smaller RMS residual (thesis C.2)."""
+    rms = np.where(np.isfinite(hyp.rms_px), hyp.rms_px, np.inf)
+    return np.lexsort((rms, -hyp.n_rays))
+
+
+def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, outlier_px=np.inf,
+            max_passes=64, refine_passes=1):
+    """Give every centroid to at most one hypothesis, best score first (thesis function C.2).
+
+    Hypotheses are taken best score first. One whose rays are all free is accepted and claims
+    them. One that lost rays to an accepted hypothesis (or to `claimed_gids`) drops those rays,
+    is re-triangulated and re-queued with its new score; below `min_rays` rays it leaves the
+    queue (returned as *demoted* when it still has two rays, deleted below two).
+
+    The sequential rule is evaluated in vectorized passes: in each pass every hypothesis that is
+    the best-ranked among all queued hypotheses sharing any of its rays is accepted at once
+    (exactly the hypotheses the sequential scan would accept next); then losers are trimmed.
+
+    Parameters
+    ----------
+    hyp : Hypotheses
+    P : (C, 3, 4) projection matrices (for re-triangulation)
+    min_rays : int, fewest rays an accepted hypothesis may have
+    claimed_gids : (G,) int64 array of centroid gids already taken, or None
+
+    Returns
+    -------
+    accepted : Hypotheses
+    demoted : Hypotheses (2 <= rays < min_rays after trimming)
+    claimed : (G',) int64 sorted gids claimed, including `claimed_gids`
+    """
+    claimed = np.unique(np.asarray(claimed_gids if claimed_gids is not None else [], np.int64))
+    accepted, demoted = [], []
+    queue = hyp
+    for _ in range(max_passes + 1):
+        if len(queue) == 0:
+            break
+        # trim rays already claimed; re-triangulate what changed
+        lost = np.isin(queue.ray_gid, claimed)
+        if lost.any():
+            changed = np.zeros(len(queue), dtype=bool)
+            changed[queue.ray_owner[lost]] = True
+            queue = drop_rays(queue, lost)
+            nr = queue.n_rays
+            gone = changed & (nr < min_rays)
+            if gone.any():
+                dem = queue.take(gone & (nr >= 2))
+                if len(dem):
+                    demoted.append(refine(dem, P, outlier_px, max_drop=0,
+                                          refine_passes=refine_passes))
+                queue = queue.take(~gone)
+                changed = changed[~gone]
+            if changed.any():
+                idx = np.flatnonzero(changed)
+                redone = refine(queue.take(idx), P, outlier_px, max_drop=0,
+                                refine_passes=refine_passes)
+                # refine removes untriangulable ones; rebuild the queue from both parts
+                queue = concat_hypotheses([queue.take(~changed), redone])
+            if len(queue) == 0:
+                break
+        order = score_order(queue)
+        rank = np.empty(len(queue), np.int64)
+        rank[order] = np.arange(len(queue))
+        owner = queue.ray_owner
+        ugid, local = np.unique(queue.ray_gid, return_inverse=True)
+        best = np.full(len(ugid), np.iinfo(np.int64).max)
+        np.minimum.at(best, local, rank[owner])
+        mine = best[local] == rank[owner]
+        loses = np.zeros(len(queue), dtype=bool)
+        loses[owner[~mine]] = True
+        win = ~loses
+        if _ == max_passes:
+            win[:] = False
+            win[order[0]] = True  # guaranteed progress, sequential fallback
+        accepted.append(queue.take(win))
+        claimed = np.union1d(claimed, queue.ray_gid[win[owner]])
+        queue = queue.take(~win)
+    return concat_hypotheses(accepted), concat_hypotheses(demoted), claimed
+
+
+def merge_close(hyp: Hypotheses, P, radius_m, side=None, max_residual_px=np.inf,
+                refine_passes=1):
+    """Merge hypotheses of one frame closer than `radius_m` (3D + 3D), re-triangulating.
+
+    Clusters are connected components of the "closer than radius" graph (restricted to pairs
+    from different sides when `side` is given: the tree's two children). A cluster's rays are
+    united (a centroid counted once; where two rays come from one camera, the one closer to the
+    merged point stays) and the point re-triangulated from all of them. A cluster whose merged
+    point leaves any ray with a reprojection error above `max_residual_px` is not one marker:
+    its members stay as they were.
+
+    Parameters
+    ----------
+    hyp : Hypotheses
+    P : (C, 3, 4) projection matrices
+    radius_m : float
+    side : (H,) int or None
+    max_residual_px : float, consistency limit of a merge, pixels
+
+    Returns
+    -------
+    merged : Hypotheses (clusters of one are returned unchanged)
+    n_merged : int, number of hypotheses that were merged away
+    """
+    H = len(hyp)
+    if H <= 1:
+        return hyp, 0
+    tree = cKDTree(_frame_offset_points(hyp.X, hyp.frame))
+    ij = tree.query_pairs(radius_m, output_type="ndarray")
+    if side is not None and len(ij):
+        side = np.asarray(side)
+        ij = ij[side[ij[:, 0]] != side[ij[:, 1]]]
+    if len(ij) == 0:
+        return hyp, 0
+    graph = coo_matrix((np.ones(len(ij), dtype=np.int8), (ij[:, 0], ij[:, 1])), shape=(H, H))
+    n_comp, label = connected_components(graph, directed=False)
+    sizes = np.bincount(label, minlength=n_comp)
+    multi = sizes[label] > 1
+    single_idx = np.flatnonzero(~multi)
+    multi_idx = np.flatnonzero(multi)
+    # rays of all members of multi clusters, regrouped by cluster
+    sub = hyp.take(multi_idx)
+    cl = label[multi_idx]
+    ucl, cl_local = np.unique(cl, return_inverse=True)
+    ray_cl = cl_local[sub.ray_owner]
+    # one ray per centroid
+    order = np.lexsort((sub.ray_gid, ray_cl))
+    g = sub.ray_gid[order]
+    c_sorted = ray_cl[order]
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = (g[1:] != g[:-1]) | (c_sorted[1:] != c_sorted[:-1])
+    order = order[first]
+    ray_cl = ray_cl[order]
+    counts = np.bincount(ray_cl, minlength=len(ucl))
+    ptr = np.zeros(len(ucl) + 1, np.int64)
+    np.cumsum(counts, out=ptr[1:])
+    frame = np.zeros(len(ucl), np.int64)
+    frame[cl_local] = sub.frame
+    merged = Hypotheses(frame, np.zeros((len(ucl), 3)), np.zeros(len(ucl)), ptr,
+                        sub.ray_gid[order], sub.ray_cam[order], sub.ray_uv[order])
+    merged = _one_ray_per_camera(merged, P, refine_passes)
+    X, res = triangulate(P, merged.ray_ptr, merged.ray_cam, merged.ray_uv, refine=refine_passes)
+    _, worst = _worst_ray(res, merged.ray_owner, len(merged))
+    ok = np.all(np.isfinite(X), axis=1) & (worst <= max_residual_px)
+    merged = Hypotheses(merged.frame, X, rms_residual(res, merged.ray_ptr), merged.ray_ptr,
+                        merged.ray_gid, merged.ray_cam, merged.ray_uv).take(ok)
+    kept = np.sort(np.concatenate([single_idx, multi_idx[~ok[cl_local]]]))
+    out = concat_hypotheses([hyp.take(kept), merged])
+    return out, H - len(out)
+
+
+def _one_ray_per_camera(hyp: Hypotheses, P, refine_passes=1) -> Hypotheses:
+    """Where a hypothesis holds two rays of one camera, keep the one closer to its point."""
+    owner = hyp.ray_owner
+    key = owner * (int(hyp.ray_cam.max(initial=0)) + 1) + hyp.ray_cam
+    if len(np.unique(key)) == len(key):
+        return hyp
+    X, res = triangulate(P, hyp.ray_ptr, hyp.ray_cam, hyp.ray_uv, refine=refine_passes)
+    r = np.where(np.isfinite(res), res, np.inf)
+    order = np.lexsort((r, key))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = key[order][1:] != key[order][:-1]
+    drop = np.ones(len(key), dtype=bool)
+    drop[order[first]] = False
+    return drop_rays(hyp, drop)
