@@ -37,7 +37,7 @@ from ..geometry.epipolar import fundamental_matrices
 from ..plan.volume import CaptureVolume, VisibilityGrid, visibility_grid
 from .frame import Centroids, Hypotheses, concat_hypotheses
 from .kernels import (add_rays, dedupe_close, gather_rays, match_pairs, merge_close,
-                      pair_hypotheses, refine, resolve)
+                      pair_hypotheses, refine, resolve, score_order)
 from .params import ReconstructionParams
 
 GATHER_PASSES = 2
@@ -172,19 +172,23 @@ class CentralizedReconstructor:
             n_rounds += 1
             live = np.flatnonzero(alive)
             sub = cent.take(live)
-            ia, ib, _, err = match_pairs(sub, self.F[sel], self.pairs[sel], p.sampson, C)
+            ia, ib, _, _ = match_pairs(sub, self.F[sel], self.pairs[sel], p.sampson, C)
             n_pairs_tried += end - sel.start
             if len(ia) == 0:
                 continue
             n_candidates += len(ia)
-            hyp, kept = pair_hypotheses(sub, ia, ib, self.P)
-            err = err[kept]
-            keep = dedupe_close(hyp, p.distance3d, err)
-            hyp = hyp.take(keep)
-            for _ in range(GATHER_PASSES):
+            hyp, _ = pair_hypotheses(sub, ia, ib, self.P)
+            # back-project every candidate once; then one representative per cluster of
+            # candidates that describe the same point (most rays, then smallest residual)
+            # back-projects again from its now better position
+            for gather_pass in range(GATHER_PASSES):
                 owner, rows, _ = gather_rays(hyp, sub, self.P, C, p.distance2d3d, self.grid)
                 hyp = add_rays(hyp, owner, sub, rows)
                 hyp = refine(hyp, self.P, p.distance2d3d, max_drop=p.max_outlier_drops)
+                if gather_pass == 0:
+                    rank = np.empty(len(hyp))
+                    rank[score_order(hyp)] = np.arange(len(hyp))
+                    hyp = hyp.take(dedupe_close(hyp, p.distance3d, rank))
             big = hyp.n_rays >= p.min_rays
             acc, demoted, claimed = resolve(hyp.take(big), self.P, p.min_rays, claimed,
                                             outlier_px=p.distance2d3d)

@@ -405,6 +405,15 @@ def refine(hyp: Hypotheses, P, outlier_px, max_drop=2, refine_passes=1):
     return out if ok.all() else out.take(ok)
 
 
+def _refine_kept(hyp: Hypotheses, P, refine_passes=1):
+    """Re-triangulate without dropping rays; also return which hypotheses survived."""
+    X, res = triangulate(P, hyp.ray_ptr, hyp.ray_cam, hyp.ray_uv, refine=refine_passes)
+    out = Hypotheses(hyp.frame, X, rms_residual(res, hyp.ray_ptr), hyp.ray_ptr, hyp.ray_gid,
+                     hyp.ray_cam, hyp.ray_uv)
+    kept = np.flatnonzero(np.all(np.isfinite(X), axis=1))
+    return (out if len(kept) == len(hyp) else out.take(kept)), kept
+
+
 def score_order(hyp: Hypotheses) -> np.ndarray:
     """Indices of hypotheses best first: more rays, then smaller RMS residual (thesis C.2)."""
     rms = np.where(np.isfinite(hyp.rms_px), hyp.rms_px, np.inf)
@@ -439,10 +448,14 @@ def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, outlier_px=np.inf,
     """
     claimed = np.unique(np.asarray(claimed_gids if claimed_gids is not None else [], np.int64))
     accepted, demoted = [], []
+    short = hyp.n_rays < min_rays
+    if short.any():
+        demoted.append(hyp.take(short & (hyp.n_rays >= 2)))
+        hyp = hyp.take(~short)
     queue = hyp
-    for _ in range(max_passes + 1):
-        if len(queue) == 0:
-            break
+    qid = np.arange(len(hyp))  # original position: ties go to the earlier hypothesis
+    npass = 0
+    while len(queue):
         # trim rays already claimed; re-triangulate what changed
         lost = np.isin(queue.ray_gid, claimed)
         if lost.any():
@@ -456,46 +469,44 @@ def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, outlier_px=np.inf,
                 if len(dem):
                     demoted.append(refine(dem, P, outlier_px, max_drop=0,
                                           refine_passes=refine_passes))
-                queue = queue.take(~gone)
-                changed = changed[~gone]
+                queue, qid, changed = queue.take(~gone), qid[~gone], changed[~gone]
             if changed.any():
-                idx = np.flatnonzero(changed)
-                redone = refine(queue.take(idx), P, outlier_px, max_drop=0,
-                                refine_passes=refine_passes)
-                # refine removes untriangulable ones; rebuild the queue from both parts
+                redone, kept = _refine_kept(queue.take(changed), P, refine_passes)
                 queue = concat_hypotheses([queue.take(~changed), redone])
+                qid = np.concatenate([qid[~changed], qid[changed][kept]])
             if len(queue) == 0:
                 break
-        order = score_order(queue)
+        rms = np.where(np.isfinite(queue.rms_px), queue.rms_px, np.inf)
+        order = np.lexsort((qid, rms, -queue.n_rays))
         rank = np.empty(len(queue), np.int64)
         rank[order] = np.arange(len(queue))
         owner = queue.ray_owner
         ugid, local = np.unique(queue.ray_gid, return_inverse=True)
         best = np.full(len(ugid), np.iinfo(np.int64).max)
         np.minimum.at(best, local, rank[owner])
-        mine = best[local] == rank[owner]
         loses = np.zeros(len(queue), dtype=bool)
-        loses[owner[~mine]] = True
+        loses[owner[best[local] != rank[owner]]] = True
         win = ~loses
-        if _ == max_passes:
+        if npass >= max_passes:  # bound the vectorized passes: then one at a time
             win[:] = False
-            win[order[0]] = True  # guaranteed progress, sequential fallback
+            win[order[0]] = True
+        npass += 1
         accepted.append(queue.take(win))
         claimed = np.union1d(claimed, queue.ray_gid[win[owner]])
-        queue = queue.take(~win)
+        queue, qid = queue.take(~win), qid[~win]
     return concat_hypotheses(accepted), concat_hypotheses(demoted), claimed
 
 
 def merge_close(hyp: Hypotheses, P, radius_m, side=None, max_residual_px=np.inf,
-                refine_passes=1):
+                refine_passes=1, max_rounds=4, neighbours=8):
     """Merge hypotheses of one frame closer than `radius_m` (3D + 3D), re-triangulating.
 
-    Clusters are connected components of the "closer than radius" graph (restricted to pairs
-    from different sides when `side` is given: the tree's two children). A cluster's rays are
-    united (a centroid counted once; where two rays come from one camera, the one closer to the
-    merged point stays) and the point re-triangulated from all of them. A cluster whose merged
-    point leaves any ray with a reprojection error above `max_residual_px` is not one marker:
-    its members stay as they were.
+    Two hypotheses merge when each is the other's nearest neighbour within the radius (from the
+    other side when `side` is given: the tree's two children) and their united rays agree with
+    one point: re-triangulated from the union (a centroid counted once; where both hold a ray
+    of one camera, the one closer to the merged point stays), no ray's reprojection error may
+    exceed `max_residual_px`. Merging repeats (up to `max_rounds`) so that a marker split in
+    three comes together; across sides one round is made.
 
     Parameters
     ----------
@@ -507,54 +518,66 @@ def merge_close(hyp: Hypotheses, P, radius_m, side=None, max_residual_px=np.inf,
 
     Returns
     -------
-    merged : Hypotheses (clusters of one are returned unchanged)
+    merged : Hypotheses, unmerged hypotheses first (in their order), then the merged ones
     n_merged : int, number of hypotheses that were merged away
     """
-    H = len(hyp)
-    if H <= 1:
-        return hyp, 0
-    tree = cKDTree(_frame_offset_points(hyp.X, hyp.frame))
-    ij = tree.query_pairs(radius_m, output_type="ndarray")
-    if side is not None and len(ij):
-        side = np.asarray(side)
-        ij = ij[side[ij[:, 0]] != side[ij[:, 1]]]
-    if len(ij) == 0:
-        return hyp, 0
-    graph = coo_matrix((np.ones(len(ij), dtype=np.int8), (ij[:, 0], ij[:, 1])), shape=(H, H))
-    n_comp, label = connected_components(graph, directed=False)
-    sizes = np.bincount(label, minlength=n_comp)
-    multi = sizes[label] > 1
-    single_idx = np.flatnonzero(~multi)
-    multi_idx = np.flatnonzero(multi)
-    # rays of all members of multi clusters, regrouped by cluster
-    sub = hyp.take(multi_idx)
-    cl = label[multi_idx]
-    ucl, cl_local = np.unique(cl, return_inverse=True)
-    ray_cl = cl_local[sub.ray_owner]
-    # one ray per centroid
-    order = np.lexsort((sub.ray_gid, ray_cl))
-    g = sub.ray_gid[order]
-    c_sorted = ray_cl[order]
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = (g[1:] != g[:-1]) | (c_sorted[1:] != c_sorted[:-1])
-    order = order[first]
-    ray_cl = ray_cl[order]
-    counts = np.bincount(ray_cl, minlength=len(ucl))
-    ptr = np.zeros(len(ucl) + 1, np.int64)
-    np.cumsum(counts, out=ptr[1:])
-    frame = np.zeros(len(ucl), np.int64)
-    frame[cl_local] = sub.frame
-    merged = Hypotheses(frame, np.zeros((len(ucl), 3)), np.zeros(len(ucl)), ptr,
-                        sub.ray_gid[order], sub.ray_cam[order], sub.ray_uv[order])
-    merged = _one_ray_per_camera(merged, P, refine_passes)
-    X, res = triangulate(P, merged.ray_ptr, merged.ray_cam, merged.ray_uv, refine=refine_passes)
-    _, worst = _worst_ray(res, merged.ray_owner, len(merged))
-    ok = np.all(np.isfinite(X), axis=1) & (worst <= max_residual_px)
-    merged = Hypotheses(merged.frame, X, rms_residual(res, merged.ray_ptr), merged.ray_ptr,
-                        merged.ray_gid, merged.ray_cam, merged.ray_uv).take(ok)
-    kept = np.sort(np.concatenate([single_idx, multi_idx[~ok[cl_local]]]))
-    out = concat_hypotheses([hyp.take(kept), merged])
-    return out, H - len(out)
+    H0 = len(hyp)
+    side = None if side is None else np.asarray(side)
+    rounds = 1 if side is not None else max_rounds
+    for _ in range(rounds):
+        H = len(hyp)
+        if H <= 1:
+            break
+        pts = _frame_offset_points(hyp.X, hyp.frame)
+        k = min(H, neighbours + 1)
+        d, j = cKDTree(pts).query(pts, k=k, distance_upper_bound=radius_m)
+        valid = np.isfinite(d) & (j != np.arange(H)[:, None])
+        if side is not None:
+            jj = np.where(valid, j, 0)
+            valid &= side[jj] != side[:, None]
+        has = valid.any(axis=1)
+        first = np.argmax(valid, axis=1)
+        nn = np.where(has, j[np.arange(H), first], -1)
+        i = np.flatnonzero(has)
+        mutual = i[(nn[nn[i]] == i) & (i < nn[i])]
+        if len(mutual) == 0:
+            break
+        a, b = mutual, nn[mutual]
+        pair = hyp.take(np.stack([a, b], axis=1).ravel())
+        # regroup the two members' rays into one hypothesis per pair
+        owner = pair.ray_owner // 2
+        order = np.argsort(owner, kind="stable")
+        ptr = np.zeros(len(a) + 1, np.int64)
+        np.cumsum(np.bincount(owner, minlength=len(a)), out=ptr[1:])
+        union = Hypotheses(hyp.frame[a], 0.5 * (hyp.X[a] + hyp.X[b]), np.zeros(len(a)), ptr,
+                           pair.ray_gid[order], pair.ray_cam[order], pair.ray_uv[order])
+        union = _unique_rays(union)
+        union = _one_ray_per_camera(union, P, refine_passes)
+        X, res = triangulate(P, union.ray_ptr, union.ray_cam, union.ray_uv, refine=refine_passes)
+        _, worst = _worst_ray(res, union.ray_owner, len(union))
+        ok = np.all(np.isfinite(X), axis=1) & (worst <= max_residual_px)
+        if not ok.any():
+            break
+        merged = Hypotheses(union.frame, X, rms_residual(res, union.ray_ptr), union.ray_ptr,
+                            union.ray_gid, union.ray_cam, union.ray_uv).take(ok)
+        gone = np.zeros(H, dtype=bool)
+        gone[a[ok]] = gone[b[ok]] = True
+        if side is not None:
+            side = np.concatenate([side[~gone], np.full(int(ok.sum()), -1)])
+        hyp = concat_hypotheses([hyp.take(~gone), merged])
+    return hyp, H0 - len(hyp)
+
+
+def _unique_rays(hyp: Hypotheses) -> Hypotheses:
+    """Drop repeated rays (same centroid gid) within each hypothesis."""
+    owner = hyp.ray_owner
+    order = np.lexsort((hyp.ray_gid, owner))
+    dup = np.zeros(len(order), dtype=bool)
+    dup[1:] = (owner[order][1:] == owner[order][:-1]) & \
+        (hyp.ray_gid[order][1:] == hyp.ray_gid[order][:-1])
+    drop = np.zeros(len(order), dtype=bool)
+    drop[order[dup]] = True
+    return drop_rays(hyp, drop)
 
 
 def _one_ray_per_camera(hyp: Hypotheses, P, refine_passes=1) -> Hypotheses:

@@ -1,0 +1,54 @@
+"""Shared fixtures: a seeded generator and small hand-built rigs."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from distmocap.geometry.camera import Rig, look_at
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(20110314)
+
+
+def make_rig(positions, targets, focal_px=1000.0, size=(2048, 2048), dist=None, d_min=None,
+             d_max=None, prefix="cam"):
+    """A rig of pinhole cameras at `positions` looking at `targets` (both (C, 3))."""
+    positions = np.asarray(positions, float)
+    targets = np.asarray(targets, float)
+    C = len(positions)
+    R, t = look_at(positions, targets)
+    K = np.array([[focal_px, 0.0, size[0] / 2], [0.0, focal_px, size[1] / 2], [0.0, 0.0, 1.0]])
+    return Rig(tuple(f"{prefix}_{i:03d}" for i in range(C)), np.tile(size, (C, 1)),
+               np.tile(K, (C, 1, 1)), np.zeros((C, 5)) if dist is None else np.tile(dist, (C, 1)),
+               R, t, d_min, d_max)
+
+
+def ring_rig(n=8, radius=4.0, height=2.5, target=(0.0, 0.0, 1.0), **kw):
+    """`n` cameras on a horizontal ring around the origin, all looking at `target`."""
+    a = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    pos = np.stack([radius * np.cos(a), radius * np.sin(a), np.full(n, height)], axis=1)
+    return make_rig(pos, np.tile(target, (n, 1)), **kw)
+
+
+def observe(rig, X, sigma_px=0.0, rng=None):
+    """Centroids (distorted pixels) of points X in every camera that sees them in its image.
+
+    Returns cam (K,), uv (K, 2), marker (K,) and the number of views of each point (M,).
+    """
+    uv, depth = rig.project(X)
+    w, h = rig.size[:, 0][:, None], rig.size[:, 1][:, None]
+    vis = (depth > 0) & (uv[..., 0] >= 0) & (uv[..., 0] < w) & (uv[..., 1] >= 0) & \
+        (uv[..., 1] < h)
+    cam, marker = np.nonzero(vis)
+    obs = uv[cam, marker]
+    if sigma_px:
+        obs = obs + rng.normal(0.0, sigma_px, obs.shape)
+    return cam.astype(np.int32), obs, marker, vis.sum(axis=0)
+
+
+@pytest.fixture
+def small_rig():
+    return ring_rig(8)

@@ -1,0 +1,332 @@
+"""Centralized reconstructor (thesis C.1 + C.2) and the kernels it shares with the tree."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial import cKDTree
+
+from distmocap.geometry.epipolar import fundamental_matrices, sampson_px
+from distmocap.reconstruct.centralized import (CentralizedReconstructor, centroids_from_frame,
+                                               pair_order)
+from distmocap.reconstruct.frame import Centroids, Hypotheses, concat_hypotheses
+from distmocap.reconstruct.kernels import (gather_rays, match_pairs, merge_close, refine,
+                                           resolve, score_order)
+from distmocap.reconstruct.params import ReconstructionParams
+
+from conftest import make_rig, observe, ring_rig
+
+
+def spread_points(rng, n, lo, hi, min_sep=0.03):
+    """n points uniform in a box, no two closer than min_sep (metres)."""
+    pts = []
+    while len(pts) < n:
+        p = rng.uniform(lo, hi)
+        if all(np.linalg.norm(p - q) >= min_sep for q in pts):
+            pts.append(p)
+    return np.array(pts)
+
+
+def score(points, X, n_views, tol=0.015, min_rays=3):
+    """found, missed (reconstructable), ghosts, one-to-one by nearest within tol."""
+    if len(points) == 0:
+        return 0, int((n_views >= min_rays).sum()), 0
+    d, j = cKDTree(X).query(points)
+    match = {}
+    ghosts = 0
+    for i in np.argsort(d):
+        if d[i] < tol and j[i] not in match:
+            match[j[i]] = i
+        else:
+            ghosts += 1
+    found = np.zeros(len(X), bool)
+    found[list(match)] = True
+    return int(found.sum()), int(((n_views >= min_rays) & ~found).sum()), ghosts
+
+
+def run_centralized(rig, cam, uv, **params):
+    rec = CentralizedReconstructor(rig, ReconstructionParams(**params))
+    return rec.reconstruct(centroids_from_frame(0, cam, uv, rig))
+
+
+def test_noise_free_exact_recovery(rng):
+    rig = ring_rig(8)
+    X = spread_points(rng, 60, [-1, -1, 0.2], [1, 1, 1.8])
+    cam, uv, marker, n_views = observe(rig, X)
+    res = run_centralized(rig, cam, uv, camera_error_px=0.05)
+    pts = res.points
+    assert len(pts) == len(X)
+    d, j = cKDTree(X).query(pts.X)
+    assert d.max() < 1e-6
+    assert len(np.unique(j)) == len(X)
+    # every ray of a point is a centroid of that marker, and every view was used
+    assert np.all(marker[pts.ray_gid] == np.repeat(j, pts.n_rays))
+    assert np.array_equal(np.sort(pts.n_rays), np.sort(n_views))
+    assert np.all(pts.rms_px < 1e-6)
+
+
+def test_noisy_recovery_no_ghosts(rng):
+    rig = ring_rig(10)
+    X = spread_points(rng, 80, [-1, -1, 0.2], [1, 1, 1.8], min_sep=0.05)
+    cam, uv, marker, n_views = observe(rig, X, sigma_px=0.5, rng=rng)
+    res = run_centralized(rig, cam, uv, camera_error_px=0.5)
+    found, missed, ghosts = score(res.points.X, X, n_views)
+    assert (missed, ghosts) == (0, 0)
+    assert res.points.rms_px.max() < 3 * 0.5
+
+
+def test_markers_on_common_epipolar_plane_give_no_ghosts(rng):
+    # cameras A and B lie in the plane y = 0; so do all the markers (none on the baseline z = 2.5):
+    # in A and B every marker is
+    # on the same epipolar line and every centroid pair of A x B passes the Sampson test
+    # (M^2 candidates for M markers). Cameras C and D, off the plane, must sort them out.
+    pos = np.array([[-3.0, 0.0, 2.5], [3.0, 0.0, 2.5], [0.5, -3.5, 2.5], [-0.5, 3.5, 2.8]])
+    rig = make_rig(pos, np.zeros((4, 3)) + [0, 0, 1.0])
+    xs = np.linspace(-0.8, 0.8, 5)
+    zs = np.array([0.5, 1.0, 1.6])
+    X = np.array([[x, 0.0, z] for x in xs for z in zs])
+    cam, uv, marker, n_views = observe(rig, X)
+    assert np.all(n_views == 4)
+    # the trap is real: all A-B pairs are epipolar-consistent
+    F = fundamental_matrices(rig, np.array([[0, 1]]))[0]
+    ua = rig.undistort(cam[cam == 0], uv[cam == 0])
+    ub = rig.undistort(cam[cam == 1], uv[cam == 1])
+    assert (sampson_px(F, ua, ub) < 0.1).all()
+    res = run_centralized(rig, cam, uv, camera_error_px=0.1)
+    found, missed, ghosts = score(res.points.X, X, n_views)
+    assert (found, missed, ghosts) == (len(X), 0, 0)
+    assert np.all(res.points.n_rays == 4)
+
+
+def test_two_cameras_cannot_make_big_points(rng):
+    rig = ring_rig(2)
+    X = spread_points(rng, 10, [-0.5, -0.5, 0.5], [0.5, 0.5, 1.5])
+    cam, uv, _, _ = observe(rig, X)
+    assert len(run_centralized(rig, cam, uv, camera_error_px=0.1).points) == 0
+    res = run_centralized(rig, cam, uv, camera_error_px=0.1, min_rays_out=2)
+    # with two-ray output allowed, C.2 keeps at most one point per centroid
+    assert len(np.unique(res.points.ray_gid)) == len(res.points.ray_gid)
+
+
+def test_empty_and_single_camera_frames():
+    rig = ring_rig(4)
+    empty = centroids_from_frame(5, np.zeros(0, int), np.zeros((0, 2)), rig)
+    rec = CentralizedReconstructor(rig, ReconstructionParams())
+    assert len(rec.reconstruct(empty).points) == 0
+    one = centroids_from_frame(5, np.zeros(3, int), np.full((3, 2), 1000.0), rig)
+    assert len(rec.reconstruct(one).points) == 0
+
+
+def test_pair_order_is_layered_and_skips_disjoint_pairs():
+    # two rooms far apart: cameras of different rooms share no volume
+    a = ring_rig(4)
+    pos = np.concatenate([a.centers, a.centers + [100.0, 0, 0]])
+    tgt = np.concatenate([np.tile([0, 0, 1.0], (4, 1)), np.tile([100.0, 0, 1.0], (4, 1))])
+    rig = make_rig(pos, tgt, d_max=np.full(8, 10.0))
+    rec = CentralizedReconstructor(rig, ReconstructionParams(volume=[-6, -6, 0, 106, 6, 3]))
+    pairs = rec.pairs
+    assert not np.any((pairs[:, 0] < 4) != (pairs[:, 1] < 4))
+    # first layer: every camera exactly once
+    first = pairs[:4].ravel()
+    assert sorted(first) == list(range(8))
+    assert len(pairs) == 12
+
+
+# ---- kernels -----------------------------------------------------------------------------
+
+
+def test_match_pairs_equals_brute_force_sampson(rng):
+    rig = ring_rig(5)
+    X = rng.uniform([-1, -1, 0], [1, 1, 2], (40, 3))
+    cam, uv, _, _ = observe(rig, X, sigma_px=1.0, rng=rng)
+    cent = centroids_from_frame(0, cam, uv, rig)
+    pairs = np.array([[0, 1], [1, 3], [2, 4]])
+    F = fundamental_matrices(rig, pairs)
+    ia, ib, pair, err = match_pairs(cent, F, pairs, 2.0, len(rig))
+    got = set(zip(ia.tolist(), ib.tolist()))
+    want = set()
+    for p, (a, b) in enumerate(pairs):
+        ra, rb = np.flatnonzero(cent.cam == a), np.flatnonzero(cent.cam == b)
+        d = sampson_px(F[p], cent.uv[ra], cent.uv[rb])
+        for i, j in zip(*np.nonzero(d < 2.0)):
+            want.add((ra[i], rb[j]))
+    assert got == want and len(got) > 40
+    np.testing.assert_allclose(
+        err, [sampson_px(F[p], cent.uv[[i]], cent.uv[[j]])[0, 0] for i, j, p in zip(ia, ib, pair)])
+
+
+def test_match_pairs_never_crosses_frames(rng):
+    rig = ring_rig(3)
+    X = rng.uniform([-1, -1, 0], [1, 1, 2], (10, 3))
+    cam, uv, _, _ = observe(rig, X)
+    f0 = centroids_from_frame(0, cam, uv, rig)
+    f1 = centroids_from_frame(1, cam, uv, rig, gid_offset=len(cam))
+    batch = Centroids(np.r_[f0.frame, f1.frame], np.r_[f0.cam, f1.cam], np.r_[f0.uv, f1.uv],
+                      np.r_[f0.gid, f1.gid])
+    pairs = np.array([[0, 1]])
+    ia, ib, _, _ = match_pairs(batch, fundamental_matrices(rig, pairs), pairs, 0.5, 3)
+    assert np.all(batch.frame[ia] == batch.frame[ib])
+    single = match_pairs(f0, fundamental_matrices(rig, pairs), pairs, 0.5, 3)[0]
+    assert len(ia) == 2 * len(single)
+
+
+def hyp_from(rig, X_list, ray_sets, cent):
+    """Hypotheses with rays = rows of `cent` per hypothesis, triangulated (X_list is ignored
+    unless a hypothesis cannot be triangulated)."""
+    ptr = np.r_[0, np.cumsum([len(r) for r in ray_sets])]
+    rows = np.concatenate([np.asarray(r, int) for r in ray_sets])
+    h = Hypotheses(np.zeros(len(X_list), np.int64), np.asarray(X_list, float),
+                   np.zeros(len(X_list)), ptr, cent.gid[rows], cent.cam[rows], cent.uv[rows])
+    return refine(h, rig.P, np.inf, max_drop=0)
+
+
+def test_gather_rays_takes_nearest_free_centroid_within_radius():
+    rig = ring_rig(4)
+    X = np.array([[0.0, 0.0, 1.0]])
+    cam, uv, _, _ = observe(rig, X)
+    cent = centroids_from_frame(0, cam, uv, rig)
+    # a decoy 3 px away in camera 2 and a far one in camera 3
+    decoy = Centroids(np.zeros(2, np.int64), np.array([2, 3], np.int32),
+                      cent.uv[[2, 3]] + [[3.0, 0.0], [50.0, 0.0]], np.array([10, 11]))
+    table = Centroids(np.r_[cent.frame, decoy.frame], np.r_[cent.cam, decoy.cam],
+                      np.r_[cent.uv, decoy.uv], np.r_[cent.gid, decoy.gid])
+    hyp = hyp_from(rig, X, [[0, 1]], table)
+    owner, rows, dist = gather_rays(hyp, table, rig.P, 4, radius_px=1.0)
+    assert sorted(table.gid[rows]) == [2, 3]
+    assert dist.max() < 1e-6
+    # centroid of camera 2 already taken: the decoy is too far at radius 1 px, near enough at 4
+    free = table.take(np.array([0, 1, 3, 4, 5]))
+    owner, rows, _ = gather_rays(hyp, free, rig.P, 4, radius_px=1.0)
+    assert sorted(free.gid[rows]) == [3]
+    owner, rows, _ = gather_rays(hyp, free, rig.P, 4, radius_px=4.0)
+    assert sorted(free.gid[rows]) == [3, 10]
+    # restricted to other cameras
+    owner, rows, _ = gather_rays(hyp, table, rig.P, 4, 1.0, cameras=np.array([0, 0, 0, 1], bool))
+    assert sorted(table.gid[rows]) == [3]
+
+
+def reference_resolve(rig, cent, hyps, min_rays):
+    """Sequential C.2, one hypothesis at a time: best (rays, RMS residual, index) first; a
+    hypothesis that lost rays is re-triangulated from the rest and re-queued."""
+    from distmocap.geometry.triangulate import rms_residual, triangulate
+
+    def rms(rows):
+        rows = np.asarray(sorted(rows))
+        _, res = triangulate(rig.P, np.array([0, len(rows)]), cent.cam[rows], cent.uv[rows])
+        return float(rms_residual(res, np.array([0, len(rows)]))[0])
+
+    queue = [(set(r), rms(r), i) for i, r in enumerate(hyps) if len(r) >= min_rays]
+    claimed, accepted = set(), []
+    while queue:
+        queue = [(r - claimed, e if not (r & claimed) else None, i) for r, e, i in queue]
+        queue = [(r, rms(r) if e is None else e, i) for r, e, i in queue if len(r) >= min_rays]
+        if not queue:
+            break
+        queue.sort(key=lambda q: (-len(q[0]), q[1], q[2]))
+        r, _, i = queue.pop(0)
+        accepted.append(frozenset(r))
+        claimed |= r
+    return accepted
+
+
+def test_resolve_follows_c2_rules(rng):
+    rig = ring_rig(6)
+    X = spread_points(rng, 3, [-0.5, -0.5, 0.5], [0.5, 0.5, 1.5], min_sep=0.3)
+    cam, uv, marker, _ = observe(rig, X)
+    cent = centroids_from_frame(0, cam, uv, rig)
+    m0, m1, m2 = (np.flatnonzero(marker == k) for k in range(3))
+    # h0: BIG with all of marker 0 (6 rays); h1: marker 1 with one stolen ray of marker 0;
+    # h2: marker 2 with two of marker 1's rays: after h1 takes them h2 drops to its own rays
+    h = hyp_from(rig, [X[0], X[1], X[2]],
+                 [m0, np.r_[m1[:4], m0[:1]], np.r_[m2[:2], m1[:2]]], cent)
+    acc, dem, claimed = resolve(h, rig.P, min_rays=3)
+    sets = [set(acc.ray_gid[acc.ray_ptr[i]:acc.ray_ptr[i + 1]]) for i in range(len(acc))]
+    assert set(cent.gid[m0]) in sets                 # BIG accepted as it was
+    assert set(cent.gid[m1[:4]]) in sets             # lost the stolen ray, re-triangulated
+    assert len(acc) == 2                             # h2 fell below 3 rays
+    assert len(dem) == 1 and set(dem.ray_gid) == set(cent.gid[m2[:2]])
+    # re-triangulated position of h1 is exact again without the wrong ray
+    i1 = [k for k, s in enumerate(sets) if s == set(cent.gid[m1[:4]])][0]
+    np.testing.assert_allclose(acc.X[i1], X[1], atol=1e-6)
+    # with two-ray points allowed h2 is accepted too; below two rays a point is deleted
+    acc2, _, _ = resolve(h, rig.P, min_rays=2)
+    assert len(acc2) == 3
+    all_gids = acc2.ray_gid
+    assert len(np.unique(all_gids)) == len(all_gids)
+    h_one = hyp_from(rig, [X[1], X[1]], [m1, np.r_[m1[:5], m2[:1]]], cent)
+    acc3, dem3, _ = resolve(h_one, rig.P, min_rays=2)
+    assert len(acc3) == 1 and len(dem3) == 0
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_resolve_matches_sequential_reference(seed):
+    rng = np.random.default_rng(seed)
+    rig = ring_rig(8)
+    X = spread_points(rng, 12, [-1, -1, 0.3], [1, 1, 1.7], min_sep=0.1)
+    cam, uv, marker, _ = observe(rig, X, sigma_px=0.3, rng=rng)
+    cent = centroids_from_frame(0, cam, uv, rig)
+    # random hypotheses over random ray subsets of one marker each
+    hyps, pts = [], []
+    for _ in range(25):
+        m = rng.integers(len(X))
+        rows = np.flatnonzero(marker == m)
+        k = rng.integers(2, len(rows) + 1)
+        hyps.append(np.sort(rng.choice(rows, k, replace=False)))
+        pts.append(X[m])
+    h = hyp_from(rig, pts, hyps, cent)
+    acc, _, _ = resolve(h, rig.P, min_rays=3)
+    got = {frozenset(acc.ray_gid[acc.ray_ptr[i]:acc.ray_ptr[i + 1]].tolist())
+           for i in range(len(acc))}
+    want = {frozenset(cent.gid[sorted(r)].tolist()) for r in reference_resolve(rig, cent, hyps, 3)}
+    assert got == want
+
+
+def test_merge_close_merges_split_marker_and_keeps_neighbours(rng):
+    rig = ring_rig(8)
+    X = np.array([[0.0, 0.0, 1.0], [0.008, 0.0, 1.0], [0.3, 0.0, 1.0]])
+    cam, uv, marker, _ = observe(rig, X)
+    cent = centroids_from_frame(0, cam, uv, rig)
+    m0 = np.flatnonzero(marker == 0)
+    m1 = np.flatnonzero(marker == 1)
+    m2 = np.flatnonzero(marker == 2)
+    # marker 0 split in two halves; marker 1 is 8 mm away (closer than the 1 cm radius)
+    h = hyp_from(rig, [X[0], X[0], X[1], X[2]], [m0[:4], m0[4:], m1, m2], cent)
+    merged, n = merge_close(h, rig.P, 0.01, max_residual_px=0.5)
+    assert n == 1
+    assert len(merged) == 3
+    counts = sorted(merged.n_rays.tolist())
+    assert counts == [8, 8, 8]
+    i0 = np.argmin(np.linalg.norm(merged.X - X[0], axis=1))
+    assert set(merged.ray_gid[merged.ray_ptr[i0]:merged.ray_ptr[i0 + 1]]) == set(cent.gid[m0])
+    # without the consistency check the two markers would merge into one
+    merged_blind, n_blind = merge_close(h, rig.P, 0.01)
+    assert n_blind == 2
+
+
+def test_merge_close_sides_only_across():
+    rig = ring_rig(8)
+    X = np.array([[0.0, 0.0, 1.0]])
+    cam, uv, _, _ = observe(rig, X)
+    cent = centroids_from_frame(0, cam, uv, rig)
+    h = hyp_from(rig, [X[0]] * 3, [[0, 1], [2, 3], [4, 5]], cent)
+    merged, n = merge_close(h, rig.P, 0.01, side=np.array([0, 0, 0]))
+    assert n == 0
+    merged, n = merge_close(h, rig.P, 0.01, side=np.array([0, 0, 1]))
+    # one-to-one across the sides: one left hypothesis takes the right one, the other stays
+    assert n == 1 and sorted(merged.n_rays.tolist()) == [2, 4]
+
+
+def test_score_order_rays_then_residual():
+    h = Hypotheses(np.zeros(3, np.int64), np.zeros((3, 3)), np.array([0.5, 0.1, 0.2]),
+                   np.array([0, 3, 6, 10]), np.arange(10), np.arange(10, dtype=np.int32) % 4,
+                   np.zeros((10, 2)))
+    assert score_order(h).tolist() == [2, 1, 0]
+
+
+def test_concat_and_take_keep_rays_with_their_points():
+    h = Hypotheses(np.array([1, 1, 2]), np.eye(3), np.zeros(3), np.array([0, 2, 5, 6]),
+                   np.arange(6), np.arange(6, dtype=np.int32), np.arange(12.0).reshape(6, 2))
+    t = h.take(np.array([2, 0]))
+    assert t.ray_gid.tolist() == [5, 0, 1] and t.ray_ptr.tolist() == [0, 1, 3]
+    c = concat_hypotheses([t, h])
+    assert c.ray_ptr.tolist() == [0, 1, 3, 5, 8, 9] and len(c) == 5
