@@ -100,7 +100,6 @@ def generate(config_path, out_dir, frames, noise_px, seed, quiet, as_json):
     markers seen by at least 3 cameras).
     """
     from .jobs import load_scene_for_generate
-
     from .scene.scenarios import write_scene
 
     cfg = load_scene_for_generate(_existing_file(config_path, "scene config"),
@@ -134,18 +133,86 @@ def evaluate(truth_path, recon_path, tolerance_mm, min_rays, as_json, per_frame)
     ghosts = reconstructed points left unmatched.
     """
     from .evaluate import evaluate as run_evaluation
-    from .io.recon import open_recon
     from .io.truth import iter_truth
+    from .pipeline import open_recon
 
     truth = iter_truth(_existing_file(truth_path, "truth"))
     recon = open_recon(_existing_file(recon_path, "reconstruction"))
-    result = run_evaluation(truth, recon, tolerance_m=tolerance_mm / 1000.0, min_rays=min_rays)
+    result = run_evaluation(truth, recon, tolerance_m=tolerance_mm / 1000.0, min_rays=min_rays,
+                            truth_name=str(truth_path), recon_name=str(recon_path))
     if per_frame:
         result.write_per_frame_csv(per_frame)
     if as_json:
         click.echo(json.dumps(result.to_dict()))
     else:
         click.echo(result.summary_table())
+
+
+@main.command()
+@click.option("--calibration", "calibration_path", required=True, metavar="CAL.toml",
+              help="Camera calibration (anipose-compatible TOML).")
+@click.option("--centroids", "centroids_path", required=True, metavar="CENTROIDS.csv",
+              help="2D centroids: CSV (frame,camera,x,y) or the .dmcb binary stream.")
+@click.option("--out", "out_path", required=True, metavar="OUT.csv|OUT.c3d",
+              help="Reconstructed points; the extension chooses CSV or C3D. A frame log "
+                   "OUT.frames.csv is written beside it.")
+@click.option("--mode", type=click.Choice(["centralized", "tree", "distributed"]),
+              default="centralized", show_default=True, help="Reconstruction algorithm/runtime.")
+@click.option("--plan", "plan_path", default=None, metavar="PLAN.json",
+              help="Affinity plan (tree and distributed modes).")
+@click.option("--config", "config_path", default=None, metavar="RECON.toml",
+              help="Reconstruction parameters: the [reconstruction] table of this file.")
+@click.option("--rate-hz", type=click.FloatRange(min=0, min_open=True), default=100.0,
+              show_default=True, help="Frame rate written into C3D output.")
+@click.option("--quiet", is_flag=True, help="No progress bar and no summary.")
+@click.option("--json", "as_json", is_flag=True, help="Print the run summary as JSON.")
+@_report_errors
+def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, config_path,
+                rate_hz, quiet, as_json):
+    """Reconstruct 3D markers from calibrated 2D centroids, frame by frame.
+
+    Every frame is accounted for in OUT.frames.csv: ok, empty (no centroids in the input) or
+    lost (with the reason).
+    """
+    from .io.calibration import read_calibration
+    from .pipeline import reconstruct_file
+    from .reconstruct.params import load_reconstruction_params
+
+    rig = read_calibration(_existing_file(calibration_path, "calibration"))
+    params = load_reconstruction_params(
+        _existing_file(config_path, "reconstruction config") if config_path else None)
+    _existing_file(centroids_path, "centroids")
+    reconstructor = _make_reconstructor(mode, rig, params, plan_path)
+    summary = reconstruct_file(rig, centroids_path, out_path, reconstructor, rate_hz=rate_hz,
+                               progress=not quiet and not as_json)
+    if as_json:
+        click.echo(json.dumps(summary.to_dict()))
+    elif not quiet:
+        click.echo(summary.format())
+        click.echo(f"wrote {out_path}")
+
+
+def _make_reconstructor(mode, rig, params, plan_path):
+    from .jobs import _reconstructor
+    return _reconstructor(mode, rig, params)
+
+
+@main.command()
+@click.option("--config", "config_path", required=True, metavar="RUN.toml",
+              help="The job: a scene (or a [capture] table) plus [run], [reconstruction] and "
+                   "[evaluation] tables. Try configs/demo.toml.")
+@click.option("--quiet", is_flag=True, help="No progress bars.")
+@_report_errors
+def run(config_path, quiet):
+    """Run the whole job one config describes: generate (or read) -> reconstruct -> evaluate.
+
+    Results go to the [run] out_dir (default distmocap-out/<config name>/): calibration,
+    centroids and truth (when generated), recon.csv, its frame log, evaluation.csv and
+    summary.json.
+    """
+    from .jobs import run_job
+
+    run_job(_existing_file(config_path, "run config"), echo=click.echo, progress=not quiet)
 
 
 def run_main():  # pragma: no cover - console entry point alias

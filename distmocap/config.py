@@ -73,7 +73,7 @@ def _walk(model: type[BaseModel], loc: tuple):
         holder = next((m for m in current if part in m.model_fields), None)
         if holder is None:
             tagged = [m for m in current if _tag_of(m) == part]
-            if tagged and i < len(loc) - 1:
+            if tagged:
                 current = tagged  # a discriminated-union tag, not a key
                 continue
             parts.append(part)

@@ -191,17 +191,17 @@ def test_gather_rays_takes_nearest_free_centroid_within_radius():
     table = Centroids(np.r_[cent.frame, decoy.frame], np.r_[cent.cam, decoy.cam],
                       np.r_[cent.uv, decoy.uv], np.r_[cent.gid, decoy.gid])
     hyp = hyp_from(rig, X, [[0, 1]], table)
-    owner, rows, dist = gather_rays(hyp, table, rig.P, 4, radius_px=1.0)
+    owner, rows, dist = gather_rays(hyp, table, rig, radius_px=1.0)
     assert sorted(table.gid[rows]) == [2, 3]
     assert dist.max() < 1e-6
     # centroid of camera 2 already taken: the decoy is too far at radius 1 px, near enough at 4
     free = table.take(np.array([0, 1, 3, 4, 5]))
-    owner, rows, _ = gather_rays(hyp, free, rig.P, 4, radius_px=1.0)
+    owner, rows, _ = gather_rays(hyp, free, rig, radius_px=1.0)
     assert sorted(free.gid[rows]) == [3]
-    owner, rows, _ = gather_rays(hyp, free, rig.P, 4, radius_px=4.0)
+    owner, rows, _ = gather_rays(hyp, free, rig, radius_px=4.0)
     assert sorted(free.gid[rows]) == [3, 10]
     # restricted to other cameras
-    owner, rows, _ = gather_rays(hyp, table, rig.P, 4, 1.0, cameras=np.array([0, 0, 0, 1], bool))
+    owner, rows, _ = gather_rays(hyp, table, rig, 1.0, cameras=np.array([0, 0, 0, 1], bool))
     assert sorted(table.gid[rows]) == [3]
 
 
@@ -298,9 +298,27 @@ def test_merge_close_merges_split_marker_and_keeps_neighbours(rng):
     assert counts == [8, 8, 8]
     i0 = np.argmin(np.linalg.norm(merged.X - X[0], axis=1))
     assert set(merged.ray_gid[merged.ray_ptr[i0]:merged.ray_ptr[i0 + 1]]) == set(cent.gid[m0])
-    # without the consistency check the two markers would merge into one
+    # even without a residual limit markers 0 and 1 stay apart: they hold different centroids
+    # of the same cameras, which one marker cannot
     merged_blind, n_blind = merge_close(h, rig.P, 0.01)
-    assert n_blind == 2
+    assert n_blind == 1 and len(merged_blind) == 3
+
+
+def test_merge_close_chi2_rejects_distinct_markers_with_disjoint_cameras():
+    rig = ring_rig(8)
+    X = np.array([[0.0, 0.0, 1.0], [0.006, 0.0, 1.0]])
+    cam, uv, marker, _ = observe(rig, X)
+    cent = centroids_from_frame(0, cam, uv, rig)
+    m0 = np.flatnonzero(marker == 0)
+    m1 = np.flatnonzero(marker == 1)
+    # marker 0 seen by the first four cameras only, marker 1 by the last four: no camera
+    # conflict; 6 mm apart at ~4 m is about 1.5 px, within a 3 px residual limit
+    h = hyp_from(rig, [X[0], X[1]], [m0[:4], m1[4:]], cent)
+    _, n_loose = merge_close(h, rig.P, 0.02, max_residual_px=3.0)
+    assert n_loose == 1
+    # the chi-square test with the true centroid error (0.1 px) sees two points
+    _, n = merge_close(h, rig.P, 0.02, max_residual_px=3.0, sigma_px=0.1)
+    assert n == 0
 
 
 def test_merge_close_sides_only_across():

@@ -37,10 +37,16 @@ from ..geometry.epipolar import fundamental_matrices
 from ..plan.volume import CaptureVolume, VisibilityGrid, visibility_grid
 from .frame import Centroids, Hypotheses, concat_hypotheses
 from .kernels import (add_rays, dedupe_close, gather_rays, match_pairs, merge_close,
-                      pair_hypotheses, refine, resolve, score_order)
+                      pair_hypotheses, absorb, reassociate, refine, resolve, score_order)
 from .params import ReconstructionParams
 
 GATHER_PASSES = 2
+RECOVERY_PASSES = 1
+DEDUPE_RADIUS_M = 0.01
+ABSORB = True
+"""C.1 passes over the centroids that settling set free."""
+FIRST_GATHER_FACTOR = 1.5
+MERGE_RADIUS_FACTOR = 3.0
 """Back-projection passes per round: the second uses the point re-triangulated from the first."""
 
 __all__ = ["centroids_from_frame", "CentralizedReconstructor", "FrameResult", "pair_order"]
@@ -48,6 +54,10 @@ __all__ = ["centroids_from_frame", "CentralizedReconstructor", "FrameResult", "p
 
 def centroids_from_frame(frame: int, cam, uv_distorted, rig: Rig, gid_offset: int = 0) -> Centroids:
     """The centroid table of one frame as it enters the reconstructor (undistorted once).
+
+    A centroid that cannot be undistorted (non-finite, or where the lens model folds over) is
+    left out; the others keep their row as global id, so ``len(result) < len(cam)`` tells how many
+    were dropped.
 
     Parameters
     ----------
@@ -58,11 +68,13 @@ def centroids_from_frame(frame: int, cam, uv_distorted, rig: Rig, gid_offset: in
     gid_offset : int, first global id (ids are ``gid_offset + row``)
     """
     cam = np.asarray(cam, dtype=np.int32)
-    uv = rig.undistort(cam, np.asarray(uv_distorted, dtype=float)) if len(cam) else \
-        np.zeros((0, 2))
     K = len(cam)
-    return Centroids(np.full(K, frame, np.int64), cam, uv,
-                     np.arange(gid_offset, gid_offset + K, dtype=np.int64))
+    uv = rig.undistort(cam, np.asarray(uv_distorted, dtype=float)) if K else np.zeros((0, 2))
+    gid = np.arange(gid_offset, gid_offset + K, dtype=np.int64)
+    ok = np.all(np.isfinite(uv), axis=1)
+    if not ok.all():
+        cam, uv, gid = cam[ok], uv[ok], gid[ok]
+    return Centroids(np.full(len(cam), frame, np.int64), cam, uv, gid)
 
 
 def pair_order(grid: VisibilityGrid, cameras=None) -> np.ndarray:
@@ -144,23 +156,52 @@ class CentralizedReconstructor:
         self.P = rig.P
 
     def reconstruct(self, cent: Centroids) -> FrameResult:
-        """Reconstruct one frame (a centroid table whose gids are its rows)."""
+        """Reconstruct one frame (a centroid table; gids unique)."""
         t0 = time.perf_counter()
         p = self.params
-        C = len(self.rig)
         K = len(cent)
         frame = int(cent.frame[0]) if K else -1
-        alive = np.ones(K, dtype=bool)
-        claimed = np.zeros(0, np.int64)
-        gid_to_row = {}  # not needed when gids are rows; see below
-        rows_are_gids = K == 0 or (cent.gid[0] == 0 and np.array_equal(cent.gid, np.arange(K)))
-        if not rows_are_gids:
-            order = np.argsort(cent.gid)
-            gid_to_row = (cent.gid[order], order)
+        stats = {"rounds": 0, "pairs_tried": 0, "candidates": 0, "merged": 0}
+        row_of_gid = _row_lookup(cent.gid)
+        # C.1 over all camera pairs, then settle the claims, then C.1 again over what the
+        # settling set free (centroids a wrong early claim had hidden), and settle once more
+        points, small = self._c1(cent, np.ones(K, dtype=bool), stats)
+        points = self._settle(points, cent, stats)
+        for _ in range(RECOVERY_PASSES):
+            free = np.ones(K, dtype=bool)
+            free[row_of_gid(points.ray_gid)] = False
+            if free.sum() < 2:
+                break
+            more, small_more = self._c1(cent, free, stats)
+            small += small_more
+            if len(more) == 0:
+                break
+            points = self._settle(concat_hypotheses([points, more]), cent, stats)
+        if p.rays_out < p.min_rays and small:
+            extra, _, _ = resolve(concat_hypotheses(small), self.P, p.rays_out, points.ray_gid,
+                                  outlier_px=p.distance2d3d)
+            points = concat_hypotheses([points, extra])
+        points = points.take(points.n_rays >= p.rays_out)
+        free = np.ones(K, dtype=bool)
+        free[row_of_gid(points.ray_gid)] = False
+        stats.update(points=len(points), free_centroids=int(free.sum()),
+                     compute_s=time.perf_counter() - t0)
+        return FrameResult(frame, points, K, stats)
+
+    def _c1(self, cent: Centroids, alive, stats):
+        """Thesis function C.1 in rounds of camera pairs over the centroids flagged `alive`.
+
+        Returns the BIG points accepted (claims resolved) and, when two-ray output is wanted,
+        the smaller ones for C.2.
+        """
+        p = self.params
+        C = len(self.rig)
+        alive = alive.copy()
+        row_of_gid = _row_lookup(cent.gid)
+        claimed = cent.gid[~alive]
         accepted, small = [], []
-        n_rounds = n_candidates = n_pairs_tried = 0
         start = 0
-        cam_counts = np.bincount(cent.cam, minlength=C)
+        cam_counts = np.bincount(cent.cam[alive], minlength=C)
         while start < len(self.pairs):
             combos = cam_counts[self.pairs[start:, 0]] * cam_counts[self.pairs[start:, 1]]
             csum = np.cumsum(combos)
@@ -168,27 +209,27 @@ class CentralizedReconstructor:
                 break
             end = start + max(1, int(np.searchsorted(csum, p.pair_budget, side="right")))
             sel = slice(start, end)
+            stats["pairs_tried"] += end - start
             start = end
-            n_rounds += 1
-            live = np.flatnonzero(alive)
-            sub = cent.take(live)
+            stats["rounds"] += 1
+            sub = cent.take(np.flatnonzero(alive))
             ia, ib, _, _ = match_pairs(sub, self.F[sel], self.pairs[sel], p.sampson, C)
-            n_pairs_tried += end - sel.start
             if len(ia) == 0:
                 continue
-            n_candidates += len(ia)
+            stats["candidates"] += len(ia)
             hyp, _ = pair_hypotheses(sub, ia, ib, self.P)
             # back-project every candidate once; then one representative per cluster of
             # candidates that describe the same point (most rays, then smallest residual)
             # back-projects again from its now better position
             for gather_pass in range(GATHER_PASSES):
-                owner, rows, _ = gather_rays(hyp, sub, self.P, C, p.distance2d3d, self.grid)
+                radius = p.distance2d3d * (FIRST_GATHER_FACTOR if gather_pass == 0 else 1.0)
+                owner, rows, _ = gather_rays(hyp, sub, self.rig, radius, self.grid)
                 hyp = add_rays(hyp, owner, sub, rows)
                 hyp = refine(hyp, self.P, p.distance2d3d, max_drop=p.max_outlier_drops)
                 if gather_pass == 0:
                     rank = np.empty(len(hyp))
                     rank[score_order(hyp)] = np.arange(len(hyp))
-                    hyp = hyp.take(dedupe_close(hyp, p.distance3d, rank))
+                    hyp = hyp.take(dedupe_close(hyp, min(p.distance3d, DEDUPE_RADIUS_M), rank))
             big = hyp.n_rays >= p.min_rays
             acc, demoted, claimed = resolve(hyp.take(big), self.P, p.min_rays, claimed,
                                             outlier_px=p.distance2d3d)
@@ -197,30 +238,29 @@ class CentralizedReconstructor:
                 small.append(hyp.take(~big))
                 small.append(demoted)
             if len(acc):
-                if rows_are_gids:
-                    taken = acc.ray_gid
-                else:
-                    g, o = gid_to_row
-                    taken = o[np.searchsorted(g, acc.ray_gid)]
-                alive[taken] = False
+                alive[row_of_gid(acc.ray_gid)] = False
                 cam_counts = np.bincount(cent.cam[alive], minlength=C)
-        points = concat_hypotheses(accepted)
-        n_merged = 0
-        if p.merge_duplicates and len(points) > 1:
-            points, n_merged = merge_close(points, self.P, p.distance3d,
-                                           max_residual_px=p.distance2d3d)
-        if p.rays_out < p.min_rays and small:
-            extra, _, claimed = resolve(concat_hypotheses(small), self.P, p.rays_out, claimed,
-                                        outlier_px=p.distance2d3d)
-            points = concat_hypotheses([points, extra])
-        points = points.take(points.n_rays >= p.rays_out)
-        stats = {
-            "rounds": n_rounds,
-            "pairs_tried": n_pairs_tried,
-            "candidates": n_candidates,
-            "merged": n_merged,
-            "points": len(points),
-            "free_centroids": int(alive.sum()),
-            "compute_s": time.perf_counter() - t0,
-        }
-        return FrameResult(frame, points, K, stats)
+        return concat_hypotheses(accepted), small
+
+    def _settle(self, points: Hypotheses, cent: Centroids, stats) -> Hypotheses:
+        """Merge split markers, let strong points absorb, then assign centroids one-to-one."""
+        p = self.params
+        if p.merge_duplicates:
+            points, n = merge_close(points, self.P, MERGE_RADIUS_FACTOR * p.distance3d,
+                                    max_residual_px=p.distance2d3d, sigma_px=p.camera_error_px)
+            stats["merged"] += n
+        if ABSORB:
+            points = absorb(points, cent, self.rig, p.distance2d3d, p.min_rays, self.grid,
+                            p.max_outlier_drops)
+        return reassociate(points, cent, self.rig, p.distance2d3d, p.min_rays, self.grid,
+                           p.max_outlier_drops)
+
+
+def _row_lookup(gid):
+    """A function mapping centroid gids to their rows in a table with these `gid` (K,)."""
+    K = len(gid)
+    if K == 0 or (gid[0] == 0 and gid[-1] == K - 1 and np.array_equal(gid, np.arange(K))):
+        return lambda g: np.asarray(g, dtype=np.int64)
+    order = np.argsort(gid)
+    sorted_gid = gid[order]
+    return lambda g: order[np.searchsorted(sorted_gid, g)]

@@ -27,6 +27,7 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 from ..geometry.triangulate import rms_residual, triangulate, triangulate_pairs
+from ..assignment import sparse_assignment
 from .frame import Centroids, Hypotheses, concat_hypotheses
 
 __all__ = [
@@ -36,12 +37,17 @@ __all__ = [
     "dedupe_close",
     "gather_rays",
     "add_rays",
+    "absorb",
+    "reassociate",
     "refine",
     "resolve",
     "merge_close",
     "drop_rays",
     "score_order",
 ]
+
+MERGE_CHI2_3DOF = 16.27
+"""99.9 % quantile of the chi-square distribution with 3 degrees of freedom."""
 
 FRAME_SEPARATION_M = 1.0e6
 """Offset between frames of a batch in 3D KD-trees (far beyond any capture volume)."""
@@ -132,6 +138,41 @@ def _nearest_centroid(qu, qv, qcam, u_sorted, v_sorted, row_sorted, start, count
             best_row[q] = br
             best_d[q] = np.sqrt(bd)
     return best_row, best_d
+
+
+@njit(cache=True, nogil=True)
+def _centroids_within(qu, qv, qcam, u_sorted, v_sorted, row_sorted, start, counts,
+                      radius):  # pragma: no cover
+    """Every centroid of virtual camera qcam within radius of each query (see
+    `_nearest_centroid` for the layout). Returns query index, row and squared distance."""
+    r2 = radius * radius
+    cap = 4 * len(qu) + 16
+    out_q = np.empty(cap, np.int64)
+    out_r = np.empty(cap, np.int64)
+    out_d = np.empty(cap, np.float64)
+    n = 0
+    for q in range(len(qu)):
+        c = qcam[q]
+        s, m = start[c], counts[c]
+        if m == 0:
+            continue
+        k = s + np.searchsorted(u_sorted[s:s + m], qu[q] - radius)
+        while k < s + m and u_sorted[k] <= qu[q] + radius:
+            du = u_sorted[k] - qu[q]
+            dv = v_sorted[k] - qv[q]
+            d2 = du * du + dv * dv
+            if d2 <= r2:
+                if n == cap:
+                    cap *= 2
+                    out_q = np.concatenate((out_q, np.empty(cap - n, np.int64)))
+                    out_r = np.concatenate((out_r, np.empty(cap - n, np.int64)))
+                    out_d = np.concatenate((out_d, np.empty(cap - n, np.float64)))
+                out_q[n] = q
+                out_r[n] = row_sorted[k]
+                out_d[n] = d2
+                n += 1
+            k += 1
+    return out_q[:n], out_r[:n], out_d[:n]
 
 
 def frame_slots(*frame_arrays):
@@ -285,23 +326,89 @@ def add_rays(hyp: Hypotheses, owner, cent: Centroids, rows) -> Hypotheses:
     return Hypotheses(hyp.frame, hyp.X, hyp.rms_px, ptr, gid, cam, uv)
 
 
-def gather_rays(hyp: Hypotheses, cent: Centroids, P, n_cameras, radius_px, grid=None,
-                cameras=None):
-    """Back-project hypotheses and find, per camera, the nearest free centroid within a radius.
+def absorb(hyp: Hypotheses, cent: Centroids, rig, radius_px, min_rays, grid=None,
+           max_outlier_drops=2, refine_passes=1):
+    """Let the strongest points take back every centroid near their projections (C.2 again).
 
-    A hypothesis is projected into every camera that may see it (the visibility grid's cameras
-    of its voxel, or all cameras) except those that already hold one of its rays, restricted to
-    `cameras` when given (the tree's 3D+2D: only the other child's cameras).
+    Every point proposes, in every camera that may see it (its own cameras included), the
+    nearest centroid within `radius_px`, held by another point or not; proposals are resolved
+    best score first (`resolve`): a point with more rays keeps a contested centroid, the other
+    loses it, is re-triangulated and disappears below `min_rays`. Fragments of a marker split
+    into two points are absorbed by the larger one; a few-ray ghost loses its rays to the markers
+    they belong to.
+    """
+    if len(hyp) == 0:
+        return hyp
+    owner, rows, _ = gather_rays(hyp, cent, rig, radius_px, grid, skip_held=False)
+    hyp = add_rays(hyp, owner, cent, rows)
+    hyp = _unique_rays(hyp)
+    hyp = _one_ray_per_camera(hyp, rig.P, refine_passes)
+    hyp = refine(hyp, rig.P, radius_px, max_drop=max_outlier_drops, refine_passes=refine_passes)
+    points, _, _ = resolve(hyp, rig.P, min_rays, outlier_px=radius_px, refine_passes=refine_passes)
+    return points
+
+
+def reassociate(hyp: Hypotheses, cent: Centroids, rig, radius_px, min_rays, grid=None,
+                max_outlier_drops=2, refine_passes=1):
+    """Re-associate finished points with all centroids, each centroid to at most one point.
+
+    Every point is back-projected into every camera that may see it, its own cameras included.
+    All (point, camera) projections and all centroids within `radius_px` of them form a
+    bipartite graph, and each camera's centroids are assigned to the projections one-to-one:
+    as many pairs as possible, then the smallest summed squared distance
+    (`distmocap.assignment.sparse_assignment`). A point takes the centroids assigned to it,
+    is re-triangulated (dropping outlier rays) and disappears below `min_rays` rays.
+
+    This undoes the greedy claims of the rounds: a centroid goes to the point that explains it
+    best, so a point made from rays of several markers (a ghost) loses them to the real markers,
+    a marker split into two points comes back together, and a point projected into a camera that
+    does not see its marker (occlusion) does not keep a neighbour's centroid there.
+
+    Parameters
+    ----------
+    hyp : Hypotheses, accepted points
+    cent : Centroids, the whole centroid table of the frame(s)
+    rig : Rig
+
+    Returns
+    -------
+    points : Hypotheses
+    """
+    if len(hyp) == 0:
+        return hyp
+    owner, rows, dist = gather_rays(hyp, cent, rig, radius_px, grid, skip_held=False,
+                                    nearest=False)
+    node = owner * len(rig) + cent.cam[rows]
+    unode, node_idx = np.unique(node, return_inverse=True)
+    chosen = sparse_assignment(node_idx, rows, dist ** 2, len(unode), len(cent))
+    empty = Hypotheses(hyp.frame, hyp.X, hyp.rms_px, np.zeros(len(hyp) + 1, np.int64),
+                       np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros((0, 2)))
+    hyp = add_rays(empty, owner[chosen], cent, rows[chosen])
+    hyp = refine(hyp.take(hyp.n_rays >= 2), rig.P, radius_px, max_drop=max_outlier_drops,
+                 refine_passes=refine_passes)
+    return hyp.take(hyp.n_rays >= min_rays)
+
+
+def gather_rays(hyp: Hypotheses, cent: Centroids, rig, radius_px, grid=None, cameras=None,
+                skip_held=True, nearest=True):
+    """Back-project hypotheses and find, per camera, the free centroids within a radius.
+
+    A hypothesis is projected into every camera that may see it: the visibility grid's cameras
+    of its voxel (or all cameras), where it lies in front and within the camera's visibility
+    range ``d_min..d_max``; except those that already hold one of its rays (`skip_held`), and
+    restricted to `cameras` when given (the tree's 3D+2D: only the other child's cameras).
 
     Parameters
     ----------
     hyp : Hypotheses
-    cent : Centroids, the free centroids
-    P : (C, 3, 4) ndarray, projection matrices (ideal pixels)
-    n_cameras : int, C
+    cent : Centroids, the centroids to search
+    rig : Rig (projection matrices, camera centres and visibility ranges)
     radius_px : float, largest distance between projection and centroid, pixels
     grid : VisibilityGrid or None
     cameras : (C,) bool mask of cameras to search, or None for all
+    skip_held : bool, skip the cameras that already hold a ray of the hypothesis (False:
+        search them too, e.g. to find a better centroid than the one it holds)
+    nearest : bool, only the nearest centroid per (hypothesis, camera); False: all within radius
 
     Returns
     -------
@@ -309,7 +416,7 @@ def gather_rays(hyp: Hypotheses, cent: Centroids, P, n_cameras, radius_px, grid=
     rows : (Q,) int64, row of `cent` of the centroid found
     dist_px : (Q,) float64
     """
-    C = int(n_cameras)
+    C = len(rig)
     none = (np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
     if len(hyp) == 0 or len(cent) == 0:
         return none
@@ -321,17 +428,18 @@ def gather_rays(hyp: Hypotheses, cent: Centroids, P, n_cameras, radius_px, grid=
     if cameras is not None:
         keep = np.asarray(cameras, dtype=bool)[cq]
         hq, cq = hq[keep], cq[keep]
-    # skip cameras that already hold a ray of the hypothesis
-    held = hyp.ray_owner * C + hyp.ray_cam
-    fresh = ~np.isin(hq * C + cq, held)
-    hq, cq = hq[fresh], cq[fresh]
+    if skip_held:
+        held = hyp.ray_owner * C + hyp.ray_cam
+        fresh = ~np.isin(hq * C + cq, held)
+        hq, cq = hq[fresh], cq[fresh]
     if len(hq) == 0:
         return none
-    Pq = P[cq]
     Xq = hyp.X[hq]
+    rng = np.linalg.norm(Xq - rig.centers[cq], axis=1)
+    Pq = rig.P[cq]
     h = np.einsum("nij,nj->ni", Pq[:, :, :3], Xq) + Pq[:, :, 3]
-    front = h[:, 2] > 0
-    hq, cq, h = hq[front], cq[front], h[front]
+    ok = (h[:, 2] > 0) & (rng >= rig.d_min[cq]) & (rng <= rig.d_max[cq])
+    hq, cq, h = hq[ok], cq[ok], h[ok]
     uv = h[:, :2] / h[:, 2:3]
     frames, (cslot, hslot) = frame_slots(cent.frame, hyp.frame[hq])
     B = len(frames)
@@ -341,13 +449,18 @@ def gather_rays(hyp: Hypotheses, cent: Centroids, P, n_cameras, radius_px, grid=
     start = np.zeros(B * C, np.int64)
     np.cumsum(counts[:-1], out=start[1:])
     hslot = np.minimum(hslot, B - 1)
-    row, dist = _nearest_centroid(uv[:, 0].copy(), uv[:, 1].copy(), hslot * C + cq,
-                                  cent.uv[order, 0], cent.uv[order, 1], order.astype(np.int64),
-                                  start, counts, float(radius_px))
-    ok = row >= 0
+    args = (uv[:, 0].copy(), uv[:, 1].copy(), hslot * C + cq, cent.uv[order, 0],
+            cent.uv[order, 1], order.astype(np.int64), start, counts, float(radius_px))
+    if nearest:
+        row, dist = _nearest_centroid(*args)
+        q = np.flatnonzero(row >= 0)
+        row, dist = row[q], dist[q]
+    else:
+        q, row, d2 = _centroids_within(*args)
+        dist = np.sqrt(d2)
     # a hypothesis frame the centroids do not hold maps onto a neighbouring slot: reject
-    ok[ok] &= cent.frame[row[ok]] == hyp.frame[hq[ok]]
-    return hq[ok], row[ok].astype(np.int64), dist[ok]
+    same = cent.frame[row] == hyp.frame[hq[q]]
+    return hq[q[same]], row[same], dist[same]
 
 
 def _worst_ray(residual, owner, n_hyp):
@@ -498,15 +611,21 @@ def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, outlier_px=np.inf,
 
 
 def merge_close(hyp: Hypotheses, P, radius_m, side=None, max_residual_px=np.inf,
-                refine_passes=1, max_rounds=4, neighbours=8):
+                refine_passes=1, max_rounds=4, neighbours=8, sigma_px=None,
+                chi2_max=MERGE_CHI2_3DOF):
     """Merge hypotheses of one frame closer than `radius_m` (3D + 3D), re-triangulating.
 
     Two hypotheses merge when each is the other's nearest neighbour within the radius (from the
     other side when `side` is given: the tree's two children) and their united rays agree with
-    one point: re-triangulated from the union (a centroid counted once; where both hold a ray
-    of one camera, the one closer to the merged point stays), no ray's reprojection error may
-    exceed `max_residual_px`. Merging repeats (up to `max_rounds`) so that a marker split in
-    three comes together; across sides one round is made.
+    one point: no camera holds two different centroids of the union (a marker makes one centroid
+    per camera), and re-triangulated from the union no ray's reprojection error may exceed
+    `max_residual_px`, and, when `sigma_px` (the centroid error) is given, the fit may not
+    get worse than one point explains: the increase of the sum of squared residuals from the two
+    separate fits to the united one, in units of ``sigma_px**2``, is chi-square with 3 degrees of
+    freedom for one marker and must stay below `chi2_max` (default: its 99.9 % quantile). Two
+    distinct markers a few centimetres apart fail that test even where every ray stays within
+    `max_residual_px`. Merging repeats (up to `max_rounds`) so that a marker split in three comes
+    together; across sides one round is made.
 
     Parameters
     ----------
@@ -552,10 +671,19 @@ def merge_close(hyp: Hypotheses, P, radius_m, side=None, max_residual_px=np.inf,
         union = Hypotheses(hyp.frame[a], 0.5 * (hyp.X[a] + hyp.X[b]), np.zeros(len(a)), ptr,
                            pair.ray_gid[order], pair.ray_cam[order], pair.ray_uv[order])
         union = _unique_rays(union)
+        n_union = union.n_rays
         union = _one_ray_per_camera(union, P, refine_passes)
         X, res = triangulate(P, union.ray_ptr, union.ray_cam, union.ray_uv, refine=refine_passes)
         _, worst = _worst_ray(res, union.ray_owner, len(union))
-        ok = np.all(np.isfinite(X), axis=1) & (worst <= max_residual_px)
+        # one marker leaves one centroid per camera: two points with different centroids in
+        # one camera are two markers (the tree's children never share cameras)
+        ok = np.all(np.isfinite(X), axis=1) & (worst <= max_residual_px) & \
+            (union.n_rays == n_union)
+        if sigma_px is not None:
+            sse_parts = hyp.rms_px[a] ** 2 * hyp.n_rays[a] + hyp.rms_px[b] ** 2 * hyp.n_rays[b]
+            rms_union = rms_residual(res, union.ray_ptr)
+            d_sse = rms_union ** 2 * union.n_rays - sse_parts
+            ok &= d_sse <= chi2_max * sigma_px ** 2
         if not ok.any():
             break
         merged = Hypotheses(union.frame, X, rms_residual(res, union.ray_ptr), union.ray_ptr,

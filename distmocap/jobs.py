@@ -1,0 +1,192 @@
+"""The main job: one config file describes a whole run (``distmocap run --config RUN.toml``).
+
+A run config is a scene config (docs/scenarios.md: room, rigs, subjects, detection, ...) with job
+tables beside it, or job tables with a ``[capture]`` table naming recorded files instead of a
+scene. Job tables:
+
+- ``[run]``: mode (centralized, tree, distributed), output folder, output format;
+- ``[capture]``: calibration, centroids and optional truth files of a recorded capture (relative
+  to the config file), used instead of generating a scene;
+- ``[reconstruction]``: reconstruction parameters (docs/reconstruction.md);
+- ``[evaluation]``: tolerance and min_rays of the evaluation against truth.
+
+The job runs generate (or read) -> reconstruct -> evaluate (when truth exists) -> summary, and
+writes everything into the output folder. `generate` accepts a run config too (it uses the scene
+part).
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Literal, Optional
+
+from pydantic import Field
+
+from .config import StrictModel, parse_model
+from .errors import ConfigError
+from .reconstruct.params import ReconstructionParams
+
+__all__ = ["JOB_TABLES", "RunTable", "CaptureTable", "EvaluationTable", "JobConfig",
+           "load_job", "load_scene_for_generate", "run_job"]
+
+JOB_TABLES = ("run", "capture", "reconstruction", "evaluation")
+
+
+class RunTable(StrictModel):
+    """``[run]``: what to run and where the results go."""
+
+    mode: Literal["centralized", "tree", "distributed"] = Field(
+        "centralized", description="Reconstruction algorithm and runtime.")
+    out_dir: Optional[str] = Field(
+        None, description="Output folder (relative to the current directory). Default "
+        "distmocap-out/<config name>.")
+    output_format: Literal["csv", "c3d"] = Field(
+        "csv", description="Reconstruction file: recon.csv or recon.c3d.")
+
+
+class CaptureTable(StrictModel):
+    """``[capture]``: recorded files to reconstruct instead of a generated scene."""
+
+    calibration: str = Field(description="Calibration TOML (relative to the config file).")
+    centroids: str = Field(description="Centroid CSV or .dmcb stream (relative to the config).")
+    truth: Optional[str] = Field(None, description="Ground truth CSV, if any (relative to the "
+                                 "config file).")
+    rate_hz: float = Field(100.0, gt=0, description="Frame rate of the capture (C3D output).")
+
+
+class EvaluationTable(StrictModel):
+    """``[evaluation]``: scoring against truth."""
+
+    tolerance_mm: float = Field(15.0, gt=0, description="Largest distance of a match, mm.")
+    min_rays: int = Field(3, ge=1, description="A truth marker seen by at least this many "
+                          "cameras is reconstructable.")
+
+
+class JobConfig(StrictModel):
+    """The job tables of a run config."""
+
+    run: RunTable = Field(default_factory=RunTable, description="What to run, where to write.")
+    capture: Optional[CaptureTable] = Field(None, description="Recorded files (instead of a "
+                                            "scene).")
+    reconstruction: ReconstructionParams = Field(default_factory=ReconstructionParams,
+                                                 description="Reconstruction parameters.")
+    evaluation: EvaluationTable = Field(default_factory=EvaluationTable,
+                                        description="Evaluation against truth.")
+
+
+def _split(path: Path):
+    """The merged document of a config file (``base`` chains resolved), split into scene keys
+    and job keys."""
+    from .scene.scenarios import _load_with_base
+    doc = _load_with_base(path, ())
+    job = {k: doc.pop(k) for k in JOB_TABLES if k in doc}
+    return doc, job
+
+
+def load_job(path):
+    """Read a run config: returns (scene config or None, JobConfig)."""
+    from .scene.scenarios import parse_scene_config
+    path = Path(path)
+    scene_doc, job_doc = _split(path)
+    job = parse_model(job_doc, JobConfig, source=str(path))
+    if job.capture is not None:
+        if scene_doc:
+            extra = ", ".join(sorted(scene_doc))
+            raise ConfigError(f"{path}: a config with [capture] describes no scene; "
+                              f"remove: {extra}")
+        return None, job
+    if not scene_doc:
+        raise ConfigError(f"{path}: no scene (room, rigs, subjects, ...) and no [capture] table")
+    return parse_scene_config(scene_doc, source=str(path)), job
+
+
+def load_scene_for_generate(path, frames=None, noise_px=None, seed=None):
+    """The scene of a scene or run config, with command-line overrides applied."""
+    from .scene.scenarios import _merge, parse_scene_config
+    path = Path(path)
+    scene_doc, job_doc = _split(path)
+    parse_model(job_doc, JobConfig, source=str(path))  # job tables must be valid too
+    if not scene_doc:
+        raise ConfigError(f"{path}: no scene to generate (a [capture] config names recorded "
+                          "files)")
+    over = {}
+    if frames is not None:
+        over["frames"] = frames
+    if seed is not None:
+        over["seed"] = seed
+    if noise_px is not None:
+        over["detection"] = {"noise_px": noise_px}
+    return parse_scene_config(_merge(scene_doc, over), source=str(path))
+
+
+def _reconstructor(mode, rig, params):
+    if mode == "centralized":
+        from .reconstruct.centralized import CentralizedReconstructor
+        return CentralizedReconstructor(rig, params)
+    raise ConfigError(f"run.mode = {mode!r} is not available yet in this version "
+                      "(centralized is)")
+
+
+def run_job(path, echo=print, progress=True) -> dict:
+    """Run the job a config describes; returns the summary (also written as summary.json)."""
+    from .evaluate import evaluate
+    from .io.calibration import read_calibration
+    from .io.truth import iter_truth
+    from .pipeline import open_recon, reconstruct_file
+
+    path = Path(path)
+    scene, job = load_job(path)
+    out_dir = Path(job.run.out_dir) if job.run.out_dir else Path("distmocap-out") / path.stem
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = {"config": str(path), "mode": job.run.mode, "out_dir": str(out_dir)}
+    t0 = time.perf_counter()
+    if scene is not None:
+        from .scene.scenarios import write_scene
+        echo(f"[1/3] generate: {path.name} -> {out_dir}")
+        stats = write_scene(scene, out_dir, progress=progress)
+        echo("      " + stats.format().replace("\n", "\n      "))
+        summary["scene"] = stats.to_dict()
+        calibration = out_dir / "calibration.toml"
+        centroids = next(p for p in (out_dir / "centroids.csv", out_dir / "centroids.dmcb")
+                         if p.exists())
+        truth = out_dir / "truth.csv"
+        rate_hz = scene.rate_hz
+    else:
+        cap = job.capture
+        base = path.parent
+        calibration = base / cap.calibration
+        centroids = base / cap.centroids
+        truth = base / cap.truth if cap.truth else None
+        rate_hz = cap.rate_hz
+        for what, p in (("calibration", calibration), ("centroids", centroids),
+                        ("truth", truth)):
+            if p is not None and not p.exists():
+                raise ConfigError(f"{path}: capture.{what}: file not found: {p}")
+        echo(f"[1/3] capture: {centroids}")
+    rig = read_calibration(calibration)
+    recon_path = out_dir / f"recon.{job.run.output_format}"
+    echo(f"[2/3] reconstruct ({job.run.mode}, {len(rig)} cameras) -> {recon_path}")
+    t_setup = time.perf_counter()
+    reconstructor = _reconstructor(job.run.mode, rig, job.reconstruction)
+    summary["setup_s"] = time.perf_counter() - t_setup
+    run = reconstruct_file(rig, centroids, recon_path, reconstructor, rate_hz=rate_hz,
+                           progress=progress)
+    echo("      " + run.format().replace("\n", "\n      "))
+    summary["reconstruction"] = run.to_dict()
+    if truth is not None and Path(truth).exists():
+        echo("[3/3] evaluate against truth")
+        result = evaluate(iter_truth(truth), open_recon(recon_path),
+                          tolerance_m=job.evaluation.tolerance_mm / 1000.0,
+                          min_rays=job.evaluation.min_rays, truth_name=str(truth),
+                          recon_name=str(recon_path))
+        result.write_per_frame_csv(out_dir / "evaluation.csv")
+        echo("      " + result.summary_table().replace("\n", "\n      "))
+        summary["evaluation"] = result.to_dict()
+    else:
+        echo("[3/3] evaluate: no truth, skipped")
+    summary["wall_s"] = time.perf_counter() - t0
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    echo(f"wrote {out_dir}/ (recon, frame log, evaluation, summary.json)")
+    return summary

@@ -1,0 +1,233 @@
+"""Streaming a capture through a reconstructor: files in, files out, every frame accounted for.
+
+`reconstruct_file` reads a centroid file frame by frame, hands each frame to a reconstructor
+(any object with ``reconstruct(Centroids) -> FrameResult``), writes the points (CSV or C3D by the
+output's extension) and a *frame log* beside the output (``OUT.frames.csv``: one row per frame,
+``frame,status,n_centroids,n_points,compute_ms,reason``). A frame is ``ok`` (reconstructed, maybe
+with zero points), ``empty`` (a frame number between the first and the last that the input does
+not hold: no camera reported anything) or ``lost`` (the reconstructor failed on it; the reason
+says why). Nothing is dropped silently.
+
+Outputs are written atomically: on an error or Ctrl-C no file carries the final name.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import DistmocapError
+from .geometry.camera import Rig
+from .io.centroids import count_frames, iter_centroids
+from .io.recon import ReconFrame, ReconWriter
+from .reconstruct.centralized import FrameResult, centroids_from_frame
+from .reconstruct.frame import Hypotheses
+
+log = logging.getLogger(__name__)
+
+__all__ = ["open_recon_writer", "open_recon", "FrameLog", "RunSummary", "reconstruct_file", "recon_frame",
+           "frame_log_path"]
+
+FRAME_LOG_COLUMNS = ("frame", "status", "n_centroids", "n_points", "compute_ms", "reason")
+
+
+def frame_log_path(out) -> Path:
+    """``OUT.frames.csv`` beside the output ``OUT.csv`` / ``OUT.c3d``."""
+    out = Path(out)
+    return out.with_name(out.stem + ".frames.csv")
+
+
+def open_recon_writer(path, rig: Rig, rate_hz: float = 100.0):
+    """A reconstruction writer chosen by the extension.
+
+    ``.c3d``: C3D in mm; for rigs of more than 7 cameras (beyond the C3D camera mask) the
+    contributing cameras also go to the sidecar ``OUT.cameras.csv``. Anything else: the
+    reconstruction CSV with the ``cameras`` column.
+    """
+    path = Path(path)
+    if path.suffix.lower() == ".c3d":
+        from .io.c3d import MAX_MASK_CAMERAS, C3DReconWriter
+        c3d = C3DReconWriter(path, rig.names, rate_hz=rate_hz)
+        if len(rig) <= MAX_MASK_CAMERAS:
+            return c3d
+        try:
+            side = ReconWriter(path.with_name(path.stem + ".cameras.csv"), with_cameras=True)
+        except BaseException:
+            c3d.abort()
+            raise
+        return _Tee(c3d, side)
+    return ReconWriter(path, with_cameras=True)
+
+
+class _Tee:
+    """Writes every frame to several writers; closes or aborts them all."""
+
+    def __init__(self, *writers):
+        self.writers = writers
+
+    def write(self, frame):
+        for w in self.writers:
+            w.write(frame)
+
+    def close(self):
+        for w in self.writers:
+            w.close()
+
+    def abort(self):
+        for w in self.writers:
+            w.abort()
+
+
+def open_recon(path):
+    """Frames of a reconstruction file (C3D by its extension, else the CSV), as `ReconFrame`."""
+    if Path(path).suffix.lower() == ".c3d":
+        from .io.c3d import iter_recon_c3d
+        return iter_recon_c3d(path)
+    from .io.recon import iter_recon
+    return iter_recon(path)
+
+
+def recon_frame(frame: int, points: Hypotheses, rig: Rig) -> ReconFrame:
+    """The output record of a frame's points (positions, ray counts, residuals, camera names)."""
+    cams = tuple(points.cameras_of(h, rig.names) for h in range(len(points)))
+    rms = np.where(np.isfinite(points.rms_px), points.rms_px, 0.0)
+    return ReconFrame(frame, points.X, points.n_rays.astype(np.int64), rms, cams)
+
+
+class FrameLog:
+    """The per-frame status file (CSV, written atomically beside the output)."""
+
+    def __init__(self, path):
+        from .io._tables import _AtomicFile
+        self.path = Path(path)
+        self._out = _AtomicFile(self.path)
+        self._out.write((",".join(FRAME_LOG_COLUMNS) + "\n").encode())
+        self.counts = {"ok": 0, "empty": 0, "lost": 0}
+
+    def write(self, frame: int, status: str, n_centroids: int = 0, n_points: int = 0,
+              compute_ms: float = 0.0, reason: str = ""):
+        reason = reason.replace(",", ";").replace("\n", " ")
+        self._out.write(f"{frame},{status},{n_centroids},{n_points},{compute_ms:.3f},{reason}\n"
+                        .encode())
+        self.counts[status] = self.counts.get(status, 0) + 1
+
+    def close(self):
+        self._out.commit()
+
+    def abort(self):
+        self._out.abort()
+
+
+@dataclass
+class RunSummary:
+    """What a reconstruction run did."""
+
+    frames: int = 0
+    ok: int = 0
+    empty: int = 0
+    lost: int = 0
+    points: int = 0
+    centroids: int = 0
+    dropped_centroids: int = 0
+    compute_s: float = 0.0
+    wall_s: float = 0.0
+    lost_frames: list = field(default_factory=list)
+
+    def to_dict(self) -> dict:
+        d = dict(self.__dict__)
+        d["ms_per_frame"] = 1000.0 * self.compute_s / max(self.ok, 1)
+        d["lost_frames"] = self.lost_frames[:100]
+        return d
+
+    def format(self) -> str:
+        per = 1000.0 * self.compute_s / max(self.ok, 1)
+        lines = [f"frames: {self.frames} (ok {self.ok}, empty {self.empty}, lost {self.lost})",
+                 f"points: {self.points} ({self.points / max(self.ok, 1):.1f} per frame)",
+                 f"compute: {per:.1f} ms per frame, wall {self.wall_s:.1f} s"]
+        if self.dropped_centroids:
+            lines.append(f"dropped centroids (not undistortable): {self.dropped_centroids}")
+        if self.lost_frames:
+            lines.append("lost: " + ", ".join(f"{f} ({r})" for f, r in self.lost_frames[:5]) +
+                         (" ..." if len(self.lost_frames) > 5 else ""))
+        return "\n".join(lines)
+
+
+def reconstruct_file(rig: Rig, centroids_path, out_path, reconstructor, rate_hz: float = 100.0,
+                     progress: bool = True) -> RunSummary:
+    """Reconstruct every frame of a centroid file and write the points and the frame log.
+
+    Parameters
+    ----------
+    rig : Rig
+    centroids_path : centroid CSV or binary stream
+    out_path : ``.csv`` or ``.c3d``
+    reconstructor : object with ``reconstruct(Centroids) -> FrameResult``
+    progress : show a progress bar (only on a terminal)
+    """
+    t_start = time.perf_counter()
+    out_path = Path(out_path)
+    summary = RunSummary()
+    total = count_frames(centroids_path) if progress else None
+    writer = open_recon_writer(out_path, rig, rate_hz)
+    flog = FrameLog(frame_log_path(out_path))
+    try:
+        frames = iter_centroids(centroids_path, rig)
+        bar = None
+        if progress:
+            from tqdm import tqdm
+            bar = tqdm(total=total, unit="frame", disable=None, leave=False)
+        last = None
+        for cf in frames:
+            if last is not None and cf.frame > last + 1:
+                for f in range(last + 1, cf.frame):
+                    _write_empty(writer, flog, rig, f, summary)
+            last = cf.frame if last is None else max(last, cf.frame)
+            _reconstruct_one(rig, cf, reconstructor, writer, flog, summary)
+            if bar is not None:
+                bar.update(1)
+        if bar is not None:
+            bar.close()
+        writer.close()
+        flog.close()
+    except BaseException:
+        writer.abort()
+        flog.abort()
+        raise
+    summary.wall_s = time.perf_counter() - t_start
+    return summary
+
+
+def _write_empty(writer, flog, rig, frame, summary):
+    writer.write(recon_frame(frame, Hypotheses.empty(), rig))
+    flog.write(frame, "empty", reason="no centroids in input")
+    summary.frames += 1
+    summary.empty += 1
+
+
+def _reconstruct_one(rig, cf, reconstructor, writer, flog, summary):
+    cent = centroids_from_frame(cf.frame, cf.cam, cf.uv, rig)
+    summary.frames += 1
+    summary.centroids += len(cf.cam)
+    summary.dropped_centroids += len(cf.cam) - len(cent)
+    try:
+        result: FrameResult = reconstructor.reconstruct(cent)
+    except DistmocapError:
+        raise
+    except (ValueError, FloatingPointError, MemoryError, IndexError) as exc:
+        reason = f"{type(exc).__name__}: {exc}".splitlines()[0]
+        log.warning("frame %d lost: %s", cf.frame, reason)
+        writer.write(recon_frame(cf.frame, Hypotheses.empty(), rig))
+        flog.write(cf.frame, "lost", len(cf.cam), 0, 0.0, reason)
+        summary.lost += 1
+        summary.lost_frames.append((cf.frame, reason))
+        return
+    compute_s = result.stats.get("compute_s", 0.0)
+    writer.write(recon_frame(cf.frame, result.points, rig))
+    flog.write(cf.frame, "ok", len(cf.cam), len(result.points), 1000.0 * compute_s)
+    summary.ok += 1
+    summary.points += len(result.points)
+    summary.compute_s += compute_s
