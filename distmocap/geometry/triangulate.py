@@ -13,7 +13,8 @@ squares solution solves, per point, the 3x3 normal equations::
 
     sum_i w_i (I - d_i d_i^T) X = sum_i w_i (I - d_i d_i^T) c_i
 
-built for all points at once with `numpy.bincount` and solved in closed form. The first pass
+accumulated and solved in closed form per point by one compiled (numba) loop over the rays
+(`_triangulate_csr`; about 3x the vectorized numpy version it replaced). The first pass
 uses ``w_i = 1``; each of the ``refine`` passes that follow sets ``w_i = (f_i / z_i)**2`` with
 ``z_i`` the depth of the current estimate in camera ``i`` and ``f_i`` its focal length in pixels,
 i.e. divides each ray's equations by its depth, so that the cost approximates the sum of squared
@@ -30,6 +31,7 @@ Shape letters: C cameras, H points (hypotheses), R rays, N point pairs.
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 
 __all__ = ["triangulate", "triangulate_pairs", "rms_residual"]
 
@@ -85,44 +87,125 @@ def _camera_table(P):
     return table
 
 
-def _segment_sum(values, point, H, blocked):
-    """Sum ``values (k, R)`` over each point's rays -> (k, H); points without rays sum to 0.
+@njit(cache=True, nogil=True)
+def _triangulate_csr(table, ray_ptr, ray_cam, ray_uv, refine, rcond):  # pragma: no cover
+    """Compiled core of `triangulate`: the same conditioned DLT, one point at a time.
 
-    `point` (R,) is the point index of each ray. ``blocked`` marks the two-ray layout of
-    `triangulate_pairs` (rays ``0:H`` are the first rays, ``H:2H`` the second ones). Both paths
-    add a point's rays in ray order starting from 0, so they give identical results.
+    `table` is `_camera_table(P)` (28, C). Semantics as `_triangulate_rays` (reference point =
+    the centre of the point's first ray; validity, refinement and front tests identical).
     """
-    if blocked:
-        return values[:, :H] + values[:, H:]
-    out = np.empty((values.shape[0], H))
-    for k, row in enumerate(values):
-        out[k] = np.bincount(point, weights=row, minlength=H)
-    return out
+    H = len(ray_ptr) - 1
+    R = len(ray_cam)
+    X = np.full((H, 3), np.nan)
+    res = np.full(R, np.nan)
+    d = np.empty((R, 3))
+    cen = np.empty((R, 3))
+    ok = np.empty(R, np.bool_)
+    for r in range(R):
+        c = ray_cam[r]
+        u, v = ray_uv[r, 0], ray_uv[r, 1]
+        dx = table[0, c] * u + table[1, c] * v + table[2, c]
+        dy = table[3, c] * u + table[4, c] * v + table[5, c]
+        dz = table[6, c] * u + table[7, c] * v + table[8, c]
+        n = np.sqrt(dx * dx + dy * dy + dz * dz)
+        dx, dy, dz = dx / n, dy / n, dz / n
+        good = np.isfinite(dx + dy + dz + table[9, c] + table[10, c] + table[11, c] + table[15, c])
+        ok[r] = good
+        if good:
+            d[r, 0], d[r, 1], d[r, 2] = dx, dy, dz
+            cen[r, 0], cen[r, 1], cen[r, 2] = table[9, c], table[10, c], table[11, c]
+        else:
+            d[r, 0] = d[r, 1] = d[r, 2] = 0.0
+            cen[r, 0] = cen[r, 1] = cen[r, 2] = 0.0
+    for h in range(H):
+        s, e = ray_ptr[h], ray_ptr[h + 1]
+        if e - s < 2:
+            continue
+        rx, ry, rz = cen[s, 0], cen[s, 1], cen[s, 2]
+        a00 = a01 = a02 = a11 = a12 = a22 = b0 = b1 = b2 = 0.0
+        bad = False
+        for r in range(s, e):
+            if not ok[r]:
+                bad = True
+            dx, dy, dz = d[r, 0], d[r, 1], d[r, 2]
+            ox, oy, oz = cen[r, 0] - rx, cen[r, 1] - ry, cen[r, 2] - rz
+            m00, m01, m02 = 1.0 - dx * dx, -dx * dy, -dx * dz
+            m11, m12, m22 = 1.0 - dy * dy, -dy * dz, 1.0 - dz * dz
+            a00 += m00
+            a01 += m01
+            a02 += m02
+            a11 += m11
+            a12 += m12
+            a22 += m22
+            b0 += m00 * ox + m01 * oy + m02 * oz
+            b1 += m01 * ox + m11 * oy + m12 * oz
+            b2 += m02 * ox + m12 * oy + m22 * oz
+        if bad:
+            continue
+        # extreme eigenvalues (closed form), conditioning test
+        q = (a00 + a11 + a22) / 3.0
+        p1 = a01 * a01 + a02 * a02 + a12 * a12
+        c00, c11, c22 = a00 - q, a11 - q, a22 - q
+        p = np.sqrt((c00 * c00 + c11 * c11 + c22 * c22 + 2.0 * p1) / 6.0)
+        if p > 0:
+            detb = (c00 * (c11 * c22 - a12 * a12) - a01 * (a01 * c22 - a12 * a02)
+                    + a02 * (a01 * a12 - c11 * a02))
+            rr = detb / (2.0 * p ** 3)
+            rr = min(1.0, max(-1.0, rr))
+        else:
+            rr = 0.0
+        phi = np.arccos(rr) / 3.0
+        lam_max = q + 2.0 * p * np.cos(phi)
+        lam_min = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+        if not (lam_min > rcond * lam_max):
+            continue
+        x0, x1, x2 = _solve3(a00, a01, a02, a11, a12, a22, b0, b1, b2)
+        for _ in range(refine):
+            a00 = a01 = a02 = a11 = a12 = a22 = b0 = b1 = b2 = 0.0
+            for r in range(s, e):
+                c = ray_cam[r]
+                ox, oy, oz = cen[r, 0] - rx, cen[r, 1] - ry, cen[r, 2] - rz
+                depth = ((x0 - ox) * table[12, c] + (x1 - oy) * table[13, c]
+                         + (x2 - oz) * table[14, c])
+                w = (table[15, c] / depth) ** 2 if depth > 0 else 0.0
+                dx, dy, dz = d[r, 0], d[r, 1], d[r, 2]
+                m00, m01, m02 = 1.0 - dx * dx, -dx * dy, -dx * dz
+                m11, m12, m22 = 1.0 - dy * dy, -dy * dz, 1.0 - dz * dz
+                a00 += w * m00
+                a01 += w * m01
+                a02 += w * m02
+                a11 += w * m11
+                a12 += w * m12
+                a22 += w * m22
+                b0 += w * (m00 * ox + m01 * oy + m02 * oz)
+                b1 += w * (m01 * ox + m11 * oy + m12 * oz)
+                b2 += w * (m02 * ox + m12 * oy + m22 * oz)
+            y0, y1, y2 = _solve3(a00, a01, a02, a11, a12, a22, b0, b1, b2)
+            if np.isfinite(y0) and np.isfinite(y1) and np.isfinite(y2):
+                x0, x1, x2 = y0, y1, y2
+        x0, x1, x2 = x0 + rx, x1 + ry, x2 + rz
+        front = True
+        for r in range(s, e):
+            c = ray_cam[r]
+            depth = ((x0 - cen[r, 0]) * table[12, c] + (x1 - cen[r, 1]) * table[13, c]
+                     + (x2 - cen[r, 2]) * table[14, c])
+            if not depth > 0:
+                front = False
+        if not front:
+            continue
+        X[h, 0], X[h, 1], X[h, 2] = x0, x1, x2
+        for r in range(s, e):
+            c = ray_cam[r]
+            hx = table[16, c] * x0 + table[17, c] * x1 + table[18, c] * x2 + table[19, c]
+            hy = table[20, c] * x0 + table[21, c] * x1 + table[22, c] * x2 + table[23, c]
+            hw = table[24, c] * x0 + table[25, c] * x1 + table[26, c] * x2 + table[27, c]
+            res[r] = np.hypot(hx / hw - ray_uv[r, 0], hy / hw - ray_uv[r, 1])
+    return X, res
 
 
-def _sym_eig_extremes(a00, a01, a02, a11, a12, a22):
-    """Largest and smallest eigenvalues of symmetric 3x3 matrices (closed form, trigonometric)."""
-    q = (a00 + a11 + a22) / 3.0
-    p1 = a01 * a01 + a02 * a02 + a12 * a12
-    b00, b11, b22 = a00 - q, a11 - q, a22 - q
-    p2 = b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * p1
-    p = np.sqrt(p2 / 6.0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        detb = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02)
-                + a02 * (a01 * a12 - b11 * a02))
-        r = np.where(p > 0, detb / (2.0 * p ** 3), 0.0)
-    phi = np.arccos(np.clip(r, -1.0, 1.0)) / 3.0
-    lam_max = q + 2.0 * p * np.cos(phi)
-    lam_min = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
-    return lam_max, lam_min
-
-
-def _solve_sym(S):
-    """Solve the symmetric 3x3 systems packed in ``S (9+, H)`` = (a00 a01 a02 a11 a12 a22 b0 b1 b2).
-
-    Closed form (adjugate / determinant); singular systems give non-finite values. Returns (3, H).
-    """
-    a00, a01, a02, a11, a12, a22, b0, b1, b2 = S[:9]
+@njit(cache=True, nogil=True)
+def _solve3(a00, a01, a02, a11, a12, a22, b0, b1, b2):  # pragma: no cover
+    """Solve a symmetric 3x3 system by its adjugate (non-finite when singular)."""
     c00 = a11 * a22 - a12 * a12
     c01 = a02 * a12 - a01 * a22
     c02 = a01 * a12 - a02 * a11
@@ -130,111 +213,10 @@ def _solve_sym(S):
     c12 = a01 * a02 - a00 * a12
     c22 = a00 * a11 - a01 * a01
     det = a00 * c00 + a01 * c01 + a02 * c02
-    X = np.empty((3, S.shape[1]))
-    with np.errstate(divide="ignore", invalid="ignore"):
-        np.divide(c00 * b0 + c01 * b1 + c02 * b2, det, out=X[0])
-        np.divide(c01 * b0 + c11 * b1 + c12 * b2, det, out=X[1])
-        np.divide(c02 * b0 + c12 * b1 + c22 * b2, det, out=X[2])
-    return X
-
-
-def _normal_terms(d, offset, w=None, flag=None):
-    """Packed per-ray terms ``w (I - d d^T)``, ``w (I - d d^T) offset`` and `flag`.
-
-    Parameters
-    ----------
-    d, offset : (3, R) ndarray, unit ray directions and ray origins relative to the point's
-        reference
-    w : (R,) ndarray or None, weights
-    flag : (R,) ndarray or None, summed unweighted into row 9
-
-    Returns
-    -------
-    terms : (10, R) ndarray
-    """
-    out = np.empty((10, d.shape[1]))
-    dx, dy, dz = d
-    np.multiply(dx, dx, out=out[0])
-    np.multiply(dx, dy, out=out[1])
-    np.multiply(dx, dz, out=out[2])
-    np.multiply(dy, dy, out=out[3])
-    np.multiply(dy, dz, out=out[4])
-    np.multiply(dz, dz, out=out[5])
-    np.negative(out[:6], out=out[:6])
-    out[[0, 3, 5]] += 1.0
-    # (I - d d^T) offset = offset - d (d . offset)
-    proj = dx * offset[0] + dy * offset[1] + dz * offset[2]
-    np.multiply(d, proj, out=out[6:9])
-    np.subtract(offset, out[6:9], out=out[6:9])
-    if w is not None:
-        out[:9] *= w
-    out[9] = 0.0 if flag is None else flag
-    return out
-
-
-def _triangulate_rays(G, ray_uv, point, first, counts, blocked, refine, min_angle_deg):
-    """Core shared by `triangulate` and `triangulate_pairs`.
-
-    Parameters
-    ----------
-    G : (28, R) ndarray, camera table (`_camera_table`) of each ray's camera
-    ray_uv : (R, 2) ndarray, ideal pixels
-    point : (R,) int ndarray, point index of each ray
-    first : (H,) int ndarray, index of a ray of each point (any valid index for rayless points)
-    counts : (H,) int ndarray, rays per point
-    blocked : bool, the two-ray layout of `triangulate_pairs` (see `_segment_sum`)
-    """
-    R = len(ray_uv)
-    H = len(counts)
-    if H == 0:
-        return np.zeros((0, 3)), np.full(R, np.nan)
-    u, v = ray_uv[:, 0], ray_uv[:, 1]
-    d = G[0:9:3] * u + G[1:9:3] * v + G[2:9:3]
-    with np.errstate(invalid="ignore", divide="ignore"):
-        d /= np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
-    axis, focal = G[12:15], G[15]
-    ray_ok = np.isfinite(d.sum(axis=0) + G[9:12].sum(axis=0) + focal)
-    d[:, ~ray_ok] = 0.0
-    c = np.where(ray_ok, G[9:12], 0.0)
-    # reference point per point (centre of its first ray) keeps the right-hand side small
-    ref = np.take(c, first, axis=1) if R else np.zeros((3, H))
-    offset = c - np.take(ref, point, axis=1)
-
-    S = _segment_sum(_normal_terms(d, offset, flag=~ray_ok), point, H, blocked)
-    valid = (counts >= 2) & (S[9] == 0)
-    lam_max, lam_min = _sym_eig_extremes(*S[:6])
-    rcond = np.sin(np.radians(min_angle_deg) / 2.0) ** 2
-    with np.errstate(invalid="ignore"):
-        valid &= lam_min > rcond * lam_max
-    identity = np.array([1.0, 0.0, 0.0, 1.0, 0.0, 1.0])[:, None]
-    S[:6, ~valid] = identity
-    X = _solve_sym(S)
-    for _ in range(refine):
-        Xp = np.take(X, point, axis=1) - offset
-        depth = (Xp * axis).sum(axis=0)
-        front = ray_ok & (depth > 0)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            w = np.where(front, (focal / np.where(front, depth, 1.0)) ** 2, 0.0)
-        Sw = _segment_sum(_normal_terms(d, offset, w=w), point, H, blocked)
-        Sw[:6, ~valid] = identity
-        X_new = _solve_sym(Sw)
-        # a point some of whose rays are behind (weight 0) keeps its estimate (rejected below)
-        X = np.where(np.isfinite(X_new), X_new, X)
-    X += ref
-    X[:, ~valid] = np.nan
-
-    Xr = np.take(X, point, axis=1)
-    Pr = G[16:28]
-    h = [Pr[4 * k] * Xr[0] + Pr[4 * k + 1] * Xr[1] + Pr[4 * k + 2] * Xr[2] + Pr[4 * k + 3]
-         for k in range(3)]
-    depth = ((Xr - c) * axis).sum(axis=0)
-    behind = (~(depth > 0)).astype(float)[None]
-    front = _segment_sum(behind, point, H, blocked)[0] == 0
-    X[:, ~front] = np.nan
-    with np.errstate(invalid="ignore", divide="ignore"):
-        residual = np.hypot(h[0] / h[2] - u, h[1] / h[2] - v)
-    residual[~np.take(front, point)] = np.nan
-    return np.ascontiguousarray(X.T), residual
+    if det == 0.0:
+        return np.nan, np.nan, np.nan
+    return ((c00 * b0 + c01 * b1 + c02 * b2) / det, (c01 * b0 + c11 * b1 + c12 * b2) / det,
+            (c02 * b0 + c12 * b1 + c22 * b2) / det)
 
 
 def triangulate(P, ray_ptr, ray_cam, ray_uv, refine=1, min_angle_deg=MIN_ANGLE_DEG):
@@ -271,11 +253,14 @@ def triangulate(P, ray_ptr, ray_cam, ray_uv, refine=1, min_angle_deg=MIN_ANGLE_D
         raise ValueError(f"ray_cam must index cameras 0..{len(P) - 1}, "
                          f"got {ray_cam.min()}..{ray_cam.max()}")
     refine = _check_refine(refine)
-    counts = np.diff(ray_ptr)
-    G = np.take(_camera_table(P), ray_cam, axis=1)
-    point = np.repeat(np.arange(len(counts)), counts)
-    first = np.minimum(ray_ptr[:-1], max(R - 1, 0))
-    return _triangulate_rays(G, ray_uv, point, first, counts, False, refine, min_angle_deg)
+    return _triangulate_csr(_camera_table(P), ray_ptr.astype(np.int64),
+                            ray_cam.astype(np.int64), np.ascontiguousarray(ray_uv), refine,
+                            _rcond(min_angle_deg))
+
+
+def _rcond(min_angle_deg):
+    """Smallest eigenvalue ratio of the normal matrix for rays at least `min_angle_deg` apart."""
+    return float(np.sin(np.radians(min_angle_deg) / 2.0) ** 2)
 
 
 def _check_refine(refine):
@@ -310,11 +295,14 @@ def triangulate_pairs(P_a, uv_a, P_b, uv_b, refine=1, min_angle_deg=MIN_ANGLE_DE
     if uv_b.shape != (N, 2):
         raise ValueError(f"uv_b must be ({N}, 2), got {uv_b.shape}")
     refine = _check_refine(refine)
-    G = _camera_table(np.concatenate([P_a, P_b]))
-    uv = np.concatenate([uv_a, uv_b])
-    index = np.arange(N)
-    X, _ = _triangulate_rays(G, uv, np.concatenate([index, index]), index, np.full(N, 2), True,
-                             refine, min_angle_deg)
+    table = _camera_table(np.concatenate([P_a, P_b]))
+    uv = np.empty((2 * N, 2))
+    uv[0::2], uv[1::2] = uv_a, uv_b
+    cams = np.empty(2 * N, np.int64)
+    cams[0::2] = np.arange(N)
+    cams[1::2] = np.arange(N, 2 * N)
+    X, _ = _triangulate_csr(table, np.arange(0, 2 * N + 1, 2, dtype=np.int64), cams, uv, refine,
+                            _rcond(min_angle_deg))
     return X
 
 

@@ -20,8 +20,9 @@ from functools import cached_property
 
 import numpy as np
 import scipy.sparse as sp
+from numba import njit
 
-from ..geometry.camera import Rig, distort_normalized
+from ..geometry.camera import Rig
 
 __all__ = ["CaptureVolume", "VisibilityGrid", "default_volume", "visibility_grid"]
 
@@ -117,6 +118,65 @@ class VisibilityGrid:
         return point, self.sees.indices[pos].astype(np.int32)
 
 
+@njit(cache=True, nogil=True)
+def _visible_voxels(lo, voxel_m, shape, R, t, centers, K, dist, size, d_min,
+                    d_max):  # pragma: no cover
+    """Compiled body of `visibility_grid`: (voxel, camera) pairs where the camera may see the
+    voxel. Each camera tests only the voxels of the box its range reaches."""
+    half_diag = 0.5 * np.sqrt(3.0) * voxel_m
+    cap = 1 << 16
+    rows = np.empty(cap, np.int64)
+    cols = np.empty(cap, np.int32)
+    n = 0
+    for c in range(len(R)):
+        reach = d_max[c] + half_diag
+        a = np.zeros(3, np.int64)
+        b = shape.copy()
+        if np.isfinite(reach):
+            for i in range(3):
+                a[i] = min(max(int(np.floor((centers[c, i] - reach - lo[i]) / voxel_m)), 0),
+                           shape[i])
+                b[i] = min(max(int(np.ceil((centers[c, i] + reach - lo[i]) / voxel_m)), 0),
+                           shape[i])
+        k1, k2, p1, p2, k3 = dist[c, 0], dist[c, 1], dist[c, 2], dist[c, 3], dist[c, 4]
+        focal = 0.5 * (K[c, 0, 0] + K[c, 1, 1])
+        for ix in range(a[0], b[0]):
+            x = lo[0] + (ix + 0.5) * voxel_m
+            for iy in range(a[1], b[1]):
+                y = lo[1] + (iy + 0.5) * voxel_m
+                for iz in range(a[2], b[2]):
+                    z = lo[2] + (iz + 0.5) * voxel_m
+                    xc = R[c, 0, 0] * x + R[c, 0, 1] * y + R[c, 0, 2] * z + t[c, 0]
+                    yc = R[c, 1, 0] * x + R[c, 1, 1] * y + R[c, 1, 2] * z + t[c, 1]
+                    zc = R[c, 2, 0] * x + R[c, 2, 1] * y + R[c, 2, 2] * z + t[c, 2]
+                    rng = np.sqrt(xc * xc + yc * yc + zc * zc)
+                    if zc <= -half_diag or rng < d_min[c] - half_diag or \
+                            rng > d_max[c] + half_diag:
+                        continue
+                    if rng >= half_diag:
+                        # in the image, with a margin of the voxel's half diagonal
+                        zz = max(zc, 1e-3)
+                        xn, yn = xc / zz, yc / zz
+                        r2 = xn * xn + yn * yn
+                        radial = 1.0 + r2 * (k1 + r2 * (k2 + r2 * k3))
+                        xd = xn * radial + 2.0 * p1 * xn * yn + p2 * (r2 + 2.0 * xn * xn)
+                        yd = yn * radial + p1 * (r2 + 2.0 * yn * yn) + 2.0 * p2 * xn * yn
+                        u = K[c, 0, 0] * xd + K[c, 0, 1] * yd + K[c, 0, 2]
+                        v = K[c, 1, 1] * yd + K[c, 1, 2]
+                        margin = focal * half_diag / zz
+                        if not (u > -margin and u < size[c, 0] + margin and v > -margin
+                                and v < size[c, 1] + margin):
+                            continue
+                    if n == cap:
+                        cap *= 2
+                        rows = np.concatenate((rows, np.empty(cap - n, np.int64)))
+                        cols = np.concatenate((cols, np.empty(cap - n, np.int32)))
+                    rows[n] = (ix * shape[1] + iy) * shape[2] + iz
+                    cols[n] = c
+                    n += 1
+    return rows[:n], cols[:n]
+
+
 def visibility_grid(rig: Rig, volume: CaptureVolume | None = None, voxel_m: float = 0.5,
                     max_voxels: int = 4_000_000) -> VisibilityGrid:
     """Voxelize the capture volume and test every voxel against every camera.
@@ -142,32 +202,9 @@ def visibility_grid(rig: Rig, volume: CaptureVolume | None = None, voxel_m: floa
     if n_vox > max_voxels:
         raise ValueError(f"capture volume of {n_vox} voxels of {voxel_m} m is too large "
                          f"(limit {max_voxels}); use larger voxels")
-    axes = [lo[i] + (np.arange(shape[i]) + 0.5) * voxel_m for i in range(3)]
-    gx, gy, gz = np.meshgrid(*axes, indexing="ij")
-    centres = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1)
-    half_diag = 0.5 * np.sqrt(3.0) * voxel_m
-    rows, cols = [], []
-    for c in range(len(rig)):
-        Xc = centres @ rig.R[c].T + rig.t[c]
-        depth = Xc[:, 2]
-        dist = np.linalg.norm(Xc, axis=1)
-        ok = (depth > -half_diag) & (dist >= rig.d_min[c] - half_diag) & \
-             (dist <= rig.d_max[c] + half_diag)
-        idx = np.flatnonzero(ok)
-        z = np.maximum(depth[idx], 1e-3)
-        xn = distort_normalized(Xc[idx, :2] / z[:, None], rig.dist[c])
-        u = rig.K[c, 0, 0] * xn[:, 0] + rig.K[c, 0, 1] * xn[:, 1] + rig.K[c, 0, 2]
-        v = rig.K[c, 1, 1] * xn[:, 1] + rig.K[c, 1, 2]
-        margin = rig.focal_px[c] * half_diag / z
-        w, h = rig.size[c]
-        inside = (u > -margin) & (u < w + margin) & (v > -margin) & (v < h + margin)
-        # points right next to the camera centre: any direction may be in view
-        inside |= dist[idx] < half_diag
-        sel = idx[inside]
-        rows.append(sel)
-        cols.append(np.full(len(sel), c, dtype=np.int32))
-    rows = np.concatenate(rows) if rows else np.zeros(0, np.int64)
-    cols = np.concatenate(cols) if cols else np.zeros(0, np.int32)
+    rows, cols = _visible_voxels(lo, float(voxel_m), shape.astype(np.int64), rig.R, rig.t,
+                                 rig.centers, rig.K, rig.dist, rig.size.astype(np.float64),
+                                 rig.d_min, rig.d_max)
     sees = sp.csr_matrix((np.ones(len(rows), dtype=bool), (rows, cols)),
                          shape=(n_vox, len(rig)))
     sees.sort_indices()

@@ -105,74 +105,91 @@ def _epipolar_candidates(uv, order, start, counts, va, vb, vpair, F, max_err):  
 
 
 @njit(cache=True, nogil=True)
-def _nearest_centroid(qu, qv, qcam, u_sorted, v_sorted, row_sorted, start, counts,
-                      radius):  # pragma: no cover
-    """Compiled body of `gather_rays`: nearest centroid of virtual camera qcam within radius.
+def _project_search(X, hq, cq, hslot, P, centers, d_min, d_max, n_cameras, u_sorted, v_sorted,
+                    row_sorted, start, counts, radius, nearest):  # pragma: no cover
+    """Compiled body of `gather_rays`: project hypothesis ``hq[i]`` into camera ``cq[i]``; if it
+    is in front and within the camera's range, search that camera's centroids (frame slot
+    ``hslot[hq[i]]``) within `radius` — the nearest one, or all (`nearest` False).
 
-    The centroids of each virtual camera are sorted by u (``u_sorted`` etc., segments
-    ``start:start + counts``); a binary search finds the window ``|u - qu| <= radius``.
-    Returns the row (-1 if none) and the distance of each query.
+    Returns query index, centroid row and distance (pixels) of every hit.
     """
-    Q = len(qu)
-    best_row = np.full(Q, -1, np.int64)
-    best_d = np.full(Q, np.inf)
-    r2 = radius * radius
-    for q in range(Q):
-        c = qcam[q]
-        s, n = start[c], counts[c]
-        if n == 0:
-            continue
-        lo = s + np.searchsorted(u_sorted[s:s + n], qu[q] - radius)
-        bd = r2
-        br = -1
-        k = lo
-        while k < s + n and u_sorted[k] <= qu[q] + radius:
-            du = u_sorted[k] - qu[q]
-            dv = v_sorted[k] - qv[q]
-            d2 = du * du + dv * dv
-            if d2 <= bd:
-                bd = d2
-                br = row_sorted[k]
-            k += 1
-        if br >= 0:
-            best_row[q] = br
-            best_d[q] = np.sqrt(bd)
-    return best_row, best_d
-
-
-@njit(cache=True, nogil=True)
-def _centroids_within(qu, qv, qcam, u_sorted, v_sorted, row_sorted, start, counts,
-                      radius):  # pragma: no cover
-    """Every centroid of virtual camera qcam within radius of each query (see
-    `_nearest_centroid` for the layout). Returns query index, row and squared distance."""
-    r2 = radius * radius
-    cap = 4 * len(qu) + 16
+    Q = len(hq)
+    cap = (Q if nearest else 4 * Q) + 16
     out_q = np.empty(cap, np.int64)
     out_r = np.empty(cap, np.int64)
     out_d = np.empty(cap, np.float64)
     n = 0
-    for q in range(len(qu)):
-        c = qcam[q]
-        s, m = start[c], counts[c]
+    r2 = radius * radius
+    for i in range(Q):
+        h = hq[i]
+        c = cq[i]
+        x, y, z = X[h, 0], X[h, 1], X[h, 2]
+        dx, dy, dz = x - centers[c, 0], y - centers[c, 1], z - centers[c, 2]
+        rng = np.sqrt(dx * dx + dy * dy + dz * dz)
+        if rng < d_min[c] or rng > d_max[c]:
+            continue
+        w = P[c, 2, 0] * x + P[c, 2, 1] * y + P[c, 2, 2] * z + P[c, 2, 3]
+        if not w > 0:
+            continue
+        u = (P[c, 0, 0] * x + P[c, 0, 1] * y + P[c, 0, 2] * z + P[c, 0, 3]) / w
+        v = (P[c, 1, 0] * x + P[c, 1, 1] * y + P[c, 1, 2] * z + P[c, 1, 3]) / w
+        vc = hslot[h] * n_cameras + c
+        s, m = start[vc], counts[vc]
         if m == 0:
             continue
-        k = s + np.searchsorted(u_sorted[s:s + m], qu[q] - radius)
-        while k < s + m and u_sorted[k] <= qu[q] + radius:
-            du = u_sorted[k] - qu[q]
-            dv = v_sorted[k] - qv[q]
+        lo, hi = s, s + m  # first centroid with u >= u - radius (binary search)
+        while lo < hi:
+            mid = (lo + hi) // 2
+            if u_sorted[mid] < u - radius:
+                lo = mid + 1
+            else:
+                hi = mid
+        k = lo
+        best_d = r2
+        best_r = -1
+        while k < s + m and u_sorted[k] <= u + radius:
+            du = u_sorted[k] - u
+            dv = v_sorted[k] - v
             d2 = du * du + dv * dv
             if d2 <= r2:
-                if n == cap:
-                    cap *= 2
-                    out_q = np.concatenate((out_q, np.empty(cap - n, np.int64)))
-                    out_r = np.concatenate((out_r, np.empty(cap - n, np.int64)))
-                    out_d = np.concatenate((out_d, np.empty(cap - n, np.float64)))
-                out_q[n] = q
-                out_r[n] = row_sorted[k]
-                out_d[n] = d2
-                n += 1
+                if nearest:
+                    if d2 <= best_d:
+                        best_d = d2
+                        best_r = row_sorted[k]
+                else:
+                    if n == cap:
+                        cap *= 2
+                        out_q = np.concatenate((out_q, np.empty(cap - n, np.int64)))
+                        out_r = np.concatenate((out_r, np.empty(cap - n, np.int64)))
+                        out_d = np.concatenate((out_d, np.empty(cap - n, np.float64)))
+                    out_q[n] = i
+                    out_r[n] = row_sorted[k]
+                    out_d[n] = np.sqrt(d2)
+                    n += 1
             k += 1
+        if nearest and best_r >= 0:
+            out_q[n] = i
+            out_r[n] = best_r
+            out_d[n] = np.sqrt(best_d)
+            n += 1
     return out_q[:n], out_r[:n], out_d[:n]
+
+
+class CentroidIndex:
+    """Centroids sorted by (frame slot, camera, u) for the back-projection search; build once per
+    table and pass to `gather_rays` for every search in it."""
+
+    def __init__(self, cent: Centroids, n_cameras: int):
+        self.frames, (slot,) = frame_slots(cent.frame)
+        C = int(n_cameras)
+        vcam = slot * C + cent.cam
+        self.order = np.lexsort((cent.uv[:, 0], vcam)).astype(np.int64)
+        B = max(len(self.frames), 1)
+        self.counts = np.bincount(vcam, minlength=B * C).astype(np.int64)
+        self.start = np.zeros(B * C, np.int64)
+        np.cumsum(self.counts[:-1], out=self.start[1:])
+        self.u = np.ascontiguousarray(cent.uv[self.order, 0])
+        self.v = np.ascontiguousarray(cent.uv[self.order, 1])
 
 
 def frame_slots(*frame_arrays):
@@ -390,7 +407,7 @@ def reassociate(hyp: Hypotheses, cent: Centroids, rig, radius_px, min_rays, grid
 
 
 def gather_rays(hyp: Hypotheses, cent: Centroids, rig, radius_px, grid=None, cameras=None,
-                skip_held=True, nearest=True):
+                skip_held=True, nearest=True, index=None):
     """Back-project hypotheses and find, per camera, the free centroids within a radius.
 
     A hypothesis is projected into every camera that may see it: the visibility grid's cameras
@@ -409,6 +426,7 @@ def gather_rays(hyp: Hypotheses, cent: Centroids, rig, radius_px, grid=None, cam
     skip_held : bool, skip the cameras that already hold a ray of the hypothesis (False:
         search them too, e.g. to find a better centroid than the one it holds)
     nearest : bool, only the nearest centroid per (hypothesis, camera); False: all within radius
+    index : CentroidIndex of `cent`, or None to build it here
 
     Returns
     -------
@@ -429,50 +447,37 @@ def gather_rays(hyp: Hypotheses, cent: Centroids, rig, radius_px, grid=None, cam
         keep = np.asarray(cameras, dtype=bool)[cq]
         hq, cq = hq[keep], cq[keep]
     if skip_held:
-        held = hyp.ray_owner * C + hyp.ray_cam
-        fresh = ~np.isin(hq * C + cq, held)
+        held = np.zeros((len(hyp), C), dtype=bool)
+        held[hyp.ray_owner, hyp.ray_cam] = True
+        fresh = ~held[hq, cq]
         hq, cq = hq[fresh], cq[fresh]
     if len(hq) == 0:
         return none
-    Xq = hyp.X[hq]
-    rng = np.linalg.norm(Xq - rig.centers[cq], axis=1)
-    Pq = rig.P[cq]
-    h = np.einsum("nij,nj->ni", Pq[:, :, :3], Xq) + Pq[:, :, 3]
-    ok = (h[:, 2] > 0) & (rng >= rig.d_min[cq]) & (rng <= rig.d_max[cq])
-    hq, cq, h = hq[ok], cq[ok], h[ok]
-    uv = h[:, :2] / h[:, 2:3]
-    frames, (cslot, hslot) = frame_slots(cent.frame, hyp.frame[hq])
-    B = len(frames)
-    vcam = cslot * C + cent.cam
-    order = np.lexsort((cent.uv[:, 0], vcam))
-    counts = np.bincount(vcam, minlength=B * C)
-    start = np.zeros(B * C, np.int64)
-    np.cumsum(counts[:-1], out=start[1:])
-    hslot = np.minimum(hslot, B - 1)
-    args = (uv[:, 0].copy(), uv[:, 1].copy(), hslot * C + cq, cent.uv[order, 0],
-            cent.uv[order, 1], order.astype(np.int64), start, counts, float(radius_px))
-    if nearest:
-        row, dist = _nearest_centroid(*args)
-        q = np.flatnonzero(row >= 0)
-        row, dist = row[q], dist[q]
-    else:
-        q, row, d2 = _centroids_within(*args)
-        dist = np.sqrt(d2)
+    index = index if index is not None else CentroidIndex(cent, C)
+    hslot = np.searchsorted(index.frames, hyp.frame)
+    hslot = np.minimum(hslot, max(len(index.frames) - 1, 0))
+    q, row, dist = _project_search(hyp.X, hq.astype(np.int64), cq.astype(np.int64), hslot,
+                                   rig.P, rig.centers, rig.d_min, rig.d_max, C, index.u,
+                                   index.v, index.order, index.start, index.counts,
+                                   float(radius_px), bool(nearest))
     # a hypothesis frame the centroids do not hold maps onto a neighbouring slot: reject
     same = cent.frame[row] == hyp.frame[hq[q]]
     return hq[q[same]], row[same], dist[same]
 
 
-def _worst_ray(residual, owner, n_hyp):
-    """Per hypothesis: index of its largest-residual ray and that residual (-inf if none)."""
-    r = np.where(np.isfinite(residual), residual, np.inf)
-    order = np.lexsort((-r, owner))
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = owner[order][1:] != owner[order][:-1]
-    idx = np.full(n_hyp, -1, np.int64)
-    worst = np.full(n_hyp, -np.inf)
-    idx[owner[order[first]]] = order[first]
-    worst[owner[order[first]]] = r[order[first]]
+@njit(cache=True, nogil=True)
+def _worst_ray(residual, ray_ptr):  # pragma: no cover
+    """Per hypothesis (CSR `ray_ptr`): index of its largest-residual ray (a non-finite residual
+    counts as the largest) and that residual; -1 and -inf for a hypothesis without rays."""
+    H = len(ray_ptr) - 1
+    idx = np.full(H, -1, np.int64)
+    worst = np.full(H, -np.inf)
+    for h in range(H):
+        for r in range(ray_ptr[h], ray_ptr[h + 1]):
+            v = residual[r] if np.isfinite(residual[r]) else np.inf
+            if idx[h] < 0 or v > worst[h]:
+                worst[h] = v
+                idx[h] = r
     return idx, worst
 
 
@@ -504,14 +509,20 @@ def refine(hyp: Hypotheses, P, outlier_px, max_drop=2, refine_passes=1):
         return hyp
     X, res = triangulate(P, hyp.ray_ptr, hyp.ray_cam, hyp.ray_uv, refine=refine_passes)
     for _ in range(max_drop):
-        idx, worst = _worst_ray(res, hyp.ray_owner, len(hyp))
+        idx, worst = _worst_ray(res, hyp.ray_ptr)
         bad = (worst > outlier_px) & (hyp.n_rays > 2)
         if not bad.any():
             break
-        drop = np.zeros(len(hyp.ray_gid), dtype=bool)
-        drop[idx[bad]] = True
-        hyp = drop_rays(hyp, drop)
-        X, res = triangulate(P, hyp.ray_ptr, hyp.ray_cam, hyp.ray_uv, refine=refine_passes)
+        keep_ray = np.ones(len(hyp.ray_gid), dtype=bool)
+        keep_ray[idx[bad]] = False
+        hyp = drop_rays(hyp, ~keep_ray)
+        res = res[keep_ray]
+        # re-triangulate only the hypotheses that lost a ray
+        sub = hyp.take(np.flatnonzero(bad))
+        Xs, rs = triangulate(P, sub.ray_ptr, sub.ray_cam, sub.ray_uv, refine=refine_passes)
+        X = X.copy()
+        X[bad] = Xs
+        res[np.repeat(bad, hyp.n_rays)] = rs
     rms = rms_residual(res, hyp.ray_ptr)
     out = Hypotheses(hyp.frame, X, rms, hyp.ray_ptr, hyp.ray_gid, hyp.ray_cam, hyp.ray_uv)
     ok = np.all(np.isfinite(X), axis=1)
@@ -559,7 +570,13 @@ def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, outlier_px=np.inf,
     demoted : Hypotheses (2 <= rays < min_rays after trimming)
     claimed : (G',) int64 sorted gids claimed, including `claimed_gids`
     """
-    claimed = np.unique(np.asarray(claimed_gids if claimed_gids is not None else [], np.int64))
+    claimed_in = np.asarray(claimed_gids if claimed_gids is not None else [], np.int64)
+    # one compact id space for every gid involved: masks instead of set operations per pass
+    all_gids, local = np.unique(np.concatenate([hyp.ray_gid, claimed_in]), return_inverse=True)
+    taken = np.zeros(len(all_gids), dtype=bool)
+    taken[local[len(hyp.ray_gid):]] = True
+    hyp = Hypotheses(hyp.frame, hyp.X, hyp.rms_px, hyp.ray_ptr, local[:len(hyp.ray_gid)],
+                     hyp.ray_cam, hyp.ray_uv)
     accepted, demoted = [], []
     short = hyp.n_rays < min_rays
     if short.any():
@@ -567,10 +584,11 @@ def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, outlier_px=np.inf,
         hyp = hyp.take(~short)
     queue = hyp
     qid = np.arange(len(hyp))  # original position: ties go to the earlier hypothesis
+    best = np.empty(len(all_gids), np.int64)
     npass = 0
     while len(queue):
         # trim rays already claimed; re-triangulate what changed
-        lost = np.isin(queue.ray_gid, claimed)
+        lost = taken[queue.ray_gid]
         if lost.any():
             changed = np.zeros(len(queue), dtype=bool)
             changed[queue.ray_owner[lost]] = True
@@ -594,20 +612,27 @@ def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, outlier_px=np.inf,
         rank = np.empty(len(queue), np.int64)
         rank[order] = np.arange(len(queue))
         owner = queue.ray_owner
-        ugid, local = np.unique(queue.ray_gid, return_inverse=True)
-        best = np.full(len(ugid), np.iinfo(np.int64).max)
-        np.minimum.at(best, local, rank[owner])
+        ray_rank = rank[owner]
+        best[queue.ray_gid] = np.iinfo(np.int64).max
+        np.minimum.at(best, queue.ray_gid, ray_rank)
         loses = np.zeros(len(queue), dtype=bool)
-        loses[owner[best[local] != rank[owner]]] = True
+        loses[owner[best[queue.ray_gid] != ray_rank]] = True
         win = ~loses
         if npass >= max_passes:  # bound the vectorized passes: then one at a time
             win[:] = False
             win[order[0]] = True
         npass += 1
         accepted.append(queue.take(win))
-        claimed = np.union1d(claimed, queue.ray_gid[win[owner]])
+        taken[queue.ray_gid[win[owner]]] = True
         queue, qid = queue.take(~win), qid[~win]
-    return concat_hypotheses(accepted), concat_hypotheses(demoted), claimed
+    acc = concat_hypotheses(accepted)
+    dem = concat_hypotheses(demoted)
+    # back to the callers' gids
+    acc = Hypotheses(acc.frame, acc.X, acc.rms_px, acc.ray_ptr, all_gids[acc.ray_gid],
+                     acc.ray_cam, acc.ray_uv)
+    dem = Hypotheses(dem.frame, dem.X, dem.rms_px, dem.ray_ptr, all_gids[dem.ray_gid],
+                     dem.ray_cam, dem.ray_uv)
+    return acc, dem, all_gids[taken]
 
 
 def merge_close(hyp: Hypotheses, P, radius_m, side=None, max_residual_px=np.inf,
@@ -674,7 +699,7 @@ def merge_close(hyp: Hypotheses, P, radius_m, side=None, max_residual_px=np.inf,
         n_union = union.n_rays
         union = _one_ray_per_camera(union, P, refine_passes)
         X, res = triangulate(P, union.ray_ptr, union.ray_cam, union.ray_uv, refine=refine_passes)
-        _, worst = _worst_ray(res, union.ray_owner, len(union))
+        _, worst = _worst_ray(res, union.ray_ptr)
         # one marker leaves one centroid per camera: two points with different centroids in
         # one camera are two markers (the tree's children never share cameras)
         ok = np.all(np.isfinite(X), axis=1) & (worst <= max_residual_px) & \

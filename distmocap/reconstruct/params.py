@@ -43,7 +43,7 @@ class ReconstructionParams(StrictModel):
         200_000, ge=1, description="Centroid combinations tested per round of camera pairs "
         "(centralized): larger rounds mean fewer passes, smaller ones earlier claims.")
     voxel_m: float = Field(
-        0.5, gt=0, description="Voxel edge of the visibility grid that orders camera pairs and "
+        0.25, gt=0, description="Voxel edge of the visibility grid that orders camera pairs and "
         "selects the cameras a hypothesis is back-projected into, metres.")
     volume: list[float] | None = Field(
         None, min_length=6, max_length=6, description="Capture volume [xmin, ymin, zmin, xmax, "
