@@ -47,6 +47,9 @@ ABSORB = True
 """C.1 passes over the centroids that settling set free."""
 FIRST_GATHER_FACTOR = 1.5
 MERGE_RADIUS_FACTOR = 3.0
+MERGE_RESIDUAL_FACTOR = 2.0
+"""A merge may leave no ray further than this times distance2d3d_px (the chi-square test on the
+whole fit decides first)."""
 """Back-projection passes per round: the second uses the point re-triangulated from the first."""
 
 __all__ = ["centroids_from_frame", "CentralizedReconstructor", "FrameResult", "pair_order"]
@@ -247,13 +250,21 @@ class CentralizedReconstructor:
         p = self.params
         if p.merge_duplicates:
             points, n = merge_close(points, self.P, MERGE_RADIUS_FACTOR * p.distance3d,
-                                    max_residual_px=p.distance2d3d, sigma_px=p.camera_error_px)
+                                    max_residual_px=MERGE_RESIDUAL_FACTOR * p.distance2d3d,
+                                    sigma_px=p.camera_error_px)
             stats["merged"] += n
         if ABSORB:
             points = absorb(points, cent, self.rig, p.distance2d3d, p.min_rays, self.grid,
                             p.max_outlier_drops)
-        return reassociate(points, cent, self.rig, p.distance2d3d, p.min_rays, self.grid,
-                           p.max_outlier_drops)
+        points = reassociate(points, cent, self.rig, p.distance2d3d, p.min_rays, self.grid,
+                             p.max_outlier_drops)
+        if p.merge_duplicates:
+            # one-to-one assignment can split a marker between two points close together
+            points, n = merge_close(points, self.P, MERGE_RADIUS_FACTOR * p.distance3d,
+                                    max_residual_px=MERGE_RESIDUAL_FACTOR * p.distance2d3d,
+                                    sigma_px=p.camera_error_px)
+            stats["merged"] += n
+        return points
 
 
 def _row_lookup(gid):

@@ -46,8 +46,10 @@ __all__ = [
     "score_order",
 ]
 
-MERGE_CHI2_3DOF = 16.27
-"""99.9 % quantile of the chi-square distribution with 3 degrees of freedom."""
+MERGE_CHI2_3DOF = 25.9
+"""99.999 % quantile of the chi-square distribution with 3 degrees of freedom: keeping two
+fragments of one marker apart is a certain ghost, so the test rejects a true merge only once in
+100,000."""
 
 FRAME_SEPARATION_M = 1.0e6
 """Offset between frames of a batch in 3D KD-trees (far beyond any capture volume)."""
@@ -637,17 +639,18 @@ def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, outlier_px=np.inf,
 
 def merge_close(hyp: Hypotheses, P, radius_m, side=None, max_residual_px=np.inf,
                 refine_passes=1, max_rounds=4, neighbours=8, sigma_px=None,
-                chi2_max=MERGE_CHI2_3DOF):
+                chi2_max=MERGE_CHI2_3DOF, max_conflicts=1):
     """Merge hypotheses of one frame closer than `radius_m` (3D + 3D), re-triangulating.
 
     Two hypotheses merge when each is the other's nearest neighbour within the radius (from the
     other side when `side` is given: the tree's two children) and their united rays agree with
-    one point: no camera holds two different centroids of the union (a marker makes one centroid
-    per camera), and re-triangulated from the union no ray's reprojection error may exceed
-    `max_residual_px`, and, when `sigma_px` (the centroid error) is given, the fit may not
+    one point: at most `max_conflicts` cameras hold two different centroids of the union (a marker
+    makes one centroid per camera; one conflict is a ray a fragment took from a neighbour, and the
+    ray nearer the merged point stays), and re-triangulated from the union no ray's reprojection
+    error may exceed `max_residual_px`, and, when `sigma_px` (the centroid error) is given, the fit may not
     get worse than one point explains: the increase of the sum of squared residuals from the two
     separate fits to the united one, in units of ``sigma_px**2``, is chi-square with 3 degrees of
-    freedom for one marker and must stay below `chi2_max` (default: its 99.9 % quantile). Two
+    freedom for one marker and must stay below `chi2_max` (default: its 99.999 % quantile). Two
     distinct markers a few centimetres apart fail that test even where every ray stays within
     `max_residual_px`. Merging repeats (up to `max_rounds`) so that a marker split in three comes
     together; across sides one round is made.
@@ -701,9 +704,9 @@ def merge_close(hyp: Hypotheses, P, radius_m, side=None, max_residual_px=np.inf,
         X, res = triangulate(P, union.ray_ptr, union.ray_cam, union.ray_uv, refine=refine_passes)
         _, worst = _worst_ray(res, union.ray_ptr)
         # one marker leaves one centroid per camera: two points with different centroids in
-        # one camera are two markers (the tree's children never share cameras)
+        # several cameras are two markers (the tree's children never share cameras)
         ok = np.all(np.isfinite(X), axis=1) & (worst <= max_residual_px) & \
-            (union.n_rays == n_union)
+            (n_union - union.n_rays <= max_conflicts)
         if sigma_px is not None:
             sse_parts = hyp.rms_px[a] ** 2 * hyp.n_rays[a] + hyp.rms_px[b] ** 2 * hyp.n_rays[b]
             rms_union = rms_residual(res, union.ray_ptr)
