@@ -17,6 +17,7 @@ import click
 
 from . import __version__
 from .errors import DistmocapError
+from .interrupt import Interrupted, install as install_signal_handlers
 
 log = logging.getLogger("distmocap")
 
@@ -39,12 +40,21 @@ def _report_errors(fn):
                 raise
             click.echo(f"distmocap {ctx.info_name}: error: {exc}", err=True)
             ctx.exit(EXIT_USER_ERROR)
+        except Interrupted as exc:
+            click.echo(f"distmocap {ctx.info_name}: interrupted ({exc}); no output written",
+                       err=True)
+            ctx.exit(exc.exit_code)
         except KeyboardInterrupt:
-            click.echo(f"distmocap {ctx.info_name}: interrupted", err=True)
+            click.echo(f"distmocap {ctx.info_name}: interrupted; no output written", err=True)
             ctx.exit(EXIT_INTERRUPTED)
         except (click.exceptions.Exit, click.ClickException, click.Abort):
             raise
         except Exception as exc:  # noqa: BLE001 - the promise is: never a traceback
+            if isinstance(exc.__context__, (KeyboardInterrupt, Interrupted)):
+                # a signal landed inside a compiled kernel (numba wraps it in SystemError)
+                click.echo(f"distmocap {ctx.info_name}: interrupted; no output written",
+                           err=True)
+                ctx.exit(getattr(exc.__context__, "exit_code", EXIT_INTERRUPTED))
             if debug:
                 raise
             msg = str(exc).splitlines()[0] if str(exc) else ""
@@ -64,6 +74,14 @@ def _existing_file(path: str, what: str) -> Path:
     return p
 
 
+def _writable_parent(path) -> Path:
+    p = Path(path)
+    parent = p.parent if str(p.parent) else Path(".")
+    if not parent.is_dir():
+        raise DistmocapError(f"{p}: cannot write: folder {parent} does not exist")
+    return p
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(__version__, prog_name="distmocap")
 @click.option("--debug", is_flag=True, help="Show Python tracebacks for errors.")
@@ -75,6 +93,7 @@ def main(debug, verbose):
     in-process tree, or distributed over one OS process per tree node) and evaluate against
     ground truth. File formats: docs/formats.md.
     """
+    install_signal_handlers()
     level = logging.WARNING - 10 * verbose
     logging.basicConfig(level=max(level, logging.DEBUG), stream=sys.stderr,
                         format="%(levelname)s %(name)s: %(message)s")
@@ -136,6 +155,8 @@ def evaluate(truth_path, recon_path, tolerance_mm, min_rays, as_json, per_frame)
     from .io.truth import iter_truth
     from .pipeline import open_recon
 
+    if per_frame:
+        _writable_parent(per_frame)
     truth = iter_truth(_existing_file(truth_path, "truth"))
     recon = open_recon(_existing_file(recon_path, "reconstruction"))
     result = run_evaluation(truth, recon, tolerance_m=tolerance_mm / 1000.0, min_rays=min_rays,
@@ -193,7 +214,13 @@ def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, con
 
 
 def _make_reconstructor(mode, rig, params, plan_path):
-    from .jobs import _reconstructor
+    from .jobs import AVAILABLE_MODES, _reconstructor
+    if mode not in AVAILABLE_MODES:
+        raise DistmocapError(f"--mode {mode!r} is not available yet in this version "
+                             f"(available: {', '.join(AVAILABLE_MODES)})")
+    if plan_path is not None and mode == "centralized":
+        raise DistmocapError("--plan is used by the tree and distributed modes, not by "
+                             "--mode centralized")
     return _reconstructor(mode, rig, params)
 
 

@@ -92,14 +92,15 @@ def _tag_of(model: type[BaseModel]):
     return args[0] if len(args) == 1 else None
 
 
-def _format_error(err: dict, model: type[BaseModel], prefix: str) -> str:
+def _format_error(err: dict, model: type[BaseModel], prefix: str, extra_keys=()) -> str:
     loc = tuple(p for p in err["loc"] if not (isinstance(p, str) and p.startswith("function-")))
     parts, holder = _walk(model, loc)
     path = prefix + "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in parts).lstrip(".")
     if err["type"] == "extra_forbidden":
         hint = ""
         if holder is not None and parts:
-            close = difflib.get_close_matches(str(parts[-1]), list(holder.model_fields), n=1)
+            names = list(holder.model_fields) + (list(extra_keys) if len(parts) == 1 else [])
+            close = difflib.get_close_matches(str(parts[-1]), names, n=1)
             if close:
                 hint = f" (did you mean {close[0]!r}?)"
         return f"unknown key {path!r}{hint}"
@@ -108,7 +109,8 @@ def _format_error(err: dict, model: type[BaseModel], prefix: str) -> str:
     return f"{path}: {err['msg']}{shown}"
 
 
-def parse_model(data: dict, model: type[M], *, source: str = "config", prefix: str = "") -> M:
+def parse_model(data: dict, model: type[M], *, source: str = "config", prefix: str = "",
+                extra_keys=()) -> M:
     """Validate a dict against `model`; errors become one ConfigError naming `source` and the key.
 
     Parameters
@@ -117,12 +119,16 @@ def parse_model(data: dict, model: type[M], *, source: str = "config", prefix: s
     model : StrictModel subclass
     source : str, what to name in the message (usually the file path)
     prefix : str, key path of `data` inside the file (e.g. "reconstruction.")
+    extra_keys : names that are valid elsewhere in the same file (suggested for a misspelled
+        top-level key)
     """
     try:
         return model.model_validate(data)
     except ValidationError as exc:
         errors = exc.errors()
-        first = _format_error(errors[0], model, prefix)
+        # an unknown key first: a typo in a required key also reports that key as missing
+        errors.sort(key=lambda e: e["type"] != "extra_forbidden")
+        first = _format_error(errors[0], model, prefix, extra_keys)
         more = f" (and {len(errors) - 1} more)" if len(errors) > 1 else ""
         raise ConfigError(f"{source}: {first}{more}") from None
 

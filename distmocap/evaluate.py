@@ -21,6 +21,7 @@ Definitions (per frame; totals are sums over frames):
 from __future__ import annotations
 
 import csv
+import io
 import logging
 import math
 from dataclasses import dataclass, field
@@ -281,12 +282,20 @@ class Evaluation:
     def write_per_frame_csv(self, path) -> None:
         """Write one CSV row per frame (header: frame,truth,reconstructable,found,
         found_reconstructable,missed,ghosts,rms_mm,max_error_mm; empty rms/max without matches)."""
-        with open(Path(path), "w", newline="") as f:
-            w = csv.writer(f)
+        from distmocap.io._tables import _AtomicFile
+        out = _AtomicFile(Path(path))
+        try:
+            text = io.StringIO()
+            w = csv.writer(text, lineterminator="\n")
             w.writerow(_CSV_HEADER)
             for r in self.rows:
                 w.writerow([*r[:7], "" if math.isnan(r.rms_mm) else f"{r.rms_mm:.6f}",
                             "" if math.isnan(r.max_error_mm) else f"{r.max_error_mm:.6f}"])
+            out.write(text.getvalue().encode())
+            out.commit()
+        except BaseException:
+            out.abort()
+            raise
 
 
 def _ordered(frames: Iterable, name: str) -> Iterator:

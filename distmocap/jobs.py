@@ -32,6 +32,8 @@ __all__ = ["JOB_TABLES", "RunTable", "CaptureTable", "EvaluationTable", "JobConf
            "load_job", "load_scene_for_generate", "run_job"]
 
 JOB_TABLES = ("run", "capture", "reconstruction", "evaluation")
+AVAILABLE_MODES = ("centralized",)
+"""Modes this version runs; tree and distributed come with the affinity plan and the runtime."""
 
 
 class RunTable(StrictModel):
@@ -78,10 +80,18 @@ class JobConfig(StrictModel):
 
 def _split(path: Path):
     """The merged document of a config file (``base`` chains resolved), split into scene keys
-    and job keys."""
-    from .scene.scenarios import _load_with_base
+    and job keys. A top-level key that is neither is an error, with a suggestion from both."""
+    import difflib
+
+    from .scene.scenarios import SceneConfig, _load_with_base
     doc = _load_with_base(path, ())
     job = {k: doc.pop(k) for k in JOB_TABLES if k in doc}
+    known = list(SceneConfig.model_fields) + list(JOB_TABLES)
+    for key in doc:
+        if key not in SceneConfig.model_fields:
+            close = difflib.get_close_matches(str(key), known, n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise ConfigError(f"{path}: unknown key {key!r}{hint}")
     return doc, job
 
 
@@ -91,6 +101,9 @@ def load_job(path):
     path = Path(path)
     scene_doc, job_doc = _split(path)
     job = parse_model(job_doc, JobConfig, source=str(path))
+    if job.run.mode not in AVAILABLE_MODES:
+        raise ConfigError(f"{path}: run.mode: {job.run.mode!r} is not available yet in this "
+                          f"version (available: {', '.join(AVAILABLE_MODES)})")
     if job.capture is not None:
         if scene_doc:
             extra = ", ".join(sorted(scene_doc))
@@ -122,11 +135,11 @@ def load_scene_for_generate(path, frames=None, noise_px=None, seed=None):
 
 
 def _reconstructor(mode, rig, params):
+    """The reconstructor of a mode (one of `AVAILABLE_MODES`)."""
     if mode == "centralized":
         from .reconstruct.centralized import CentralizedReconstructor
         return CentralizedReconstructor(rig, params)
-    raise ConfigError(f"run.mode = {mode!r} is not available yet in this version "
-                      "(centralized is)")
+    raise ValueError(f"unknown mode {mode!r}")
 
 
 def run_job(path, echo=print, progress=True) -> dict:
@@ -139,7 +152,17 @@ def run_job(path, echo=print, progress=True) -> dict:
     path = Path(path)
     scene, job = load_job(path)
     out_dir = Path(job.run.out_dir) if job.run.out_dir else Path("distmocap-out") / path.stem
-    out_dir.mkdir(parents=True, exist_ok=True)
+    if job.capture is not None:
+        for what in ("calibration", "centroids", "truth"):
+            name = getattr(job.capture, what)
+            if name is not None and not (path.parent / name).is_file():
+                raise ConfigError(f"{path}: capture.{what}: file not found: "
+                                  f"{path.parent / name}")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise ConfigError(f"{path}: run.out_dir: cannot create {out_dir}: "
+                          f"{exc.strerror or exc}") from None
     summary = {"config": str(path), "mode": job.run.mode, "out_dir": str(out_dir)}
     t0 = time.perf_counter()
     if scene is not None:
@@ -160,10 +183,6 @@ def run_job(path, echo=print, progress=True) -> dict:
         centroids = base / cap.centroids
         truth = base / cap.truth if cap.truth else None
         rate_hz = cap.rate_hz
-        for what, p in (("calibration", calibration), ("centroids", centroids),
-                        ("truth", truth)):
-            if p is not None and not p.exists():
-                raise ConfigError(f"{path}: capture.{what}: file not found: {p}")
         echo(f"[1/3] capture: {centroids}")
     rig = read_calibration(calibration)
     recon_path = out_dir / f"recon.{job.run.output_format}"
@@ -187,6 +206,9 @@ def run_job(path, echo=print, progress=True) -> dict:
     else:
         echo("[3/3] evaluate: no truth, skipped")
     summary["wall_s"] = time.perf_counter() - t0
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=float) + "\n")
+    from .io._tables import _AtomicFile
+    out = _AtomicFile(out_dir / "summary.json")
+    out.write((json.dumps(summary, indent=2, default=float) + "\n").encode())
+    out.commit()
     echo(f"wrote {out_dir}/ (recon, frame log, evaluation, summary.json)")
     return summary

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import interrupt
 from .errors import DistmocapError
 from .geometry.camera import Rig
 from .io.centroids import count_frames, iter_centroids
@@ -171,24 +172,30 @@ def reconstruct_file(rig: Rig, centroids_path, out_path, reconstructor, rate_hz:
     t_start = time.perf_counter()
     out_path = Path(out_path)
     summary = RunSummary()
+    frames = iter_centroids(centroids_path, rig)  # checks the header before anything is written
     total = count_frames(centroids_path) if progress else None
     writer = open_recon_writer(out_path, rig, rate_hz)
-    flog = FrameLog(frame_log_path(out_path))
     try:
-        frames = iter_centroids(centroids_path, rig)
+        flog = FrameLog(frame_log_path(out_path))
+    except BaseException:
+        writer.abort()
+        raise
+    try:
         bar = None
         if progress:
             from tqdm import tqdm
             bar = tqdm(total=total, unit="frame", disable=None, leave=False)
         last = None
-        for cf in frames:
-            if last is not None and cf.frame > last + 1:
-                for f in range(last + 1, cf.frame):
-                    _write_empty(writer, flog, rig, f, summary)
-            last = cf.frame if last is None else max(last, cf.frame)
-            _reconstruct_one(rig, cf, reconstructor, writer, flog, summary)
-            if bar is not None:
-                bar.update(1)
+        with interrupt.deferred():
+            for cf in frames:
+                interrupt.check()
+                if last is not None and cf.frame > last + 1:
+                    for f in range(last + 1, cf.frame):
+                        _write_empty(writer, flog, rig, f, summary)
+                last = cf.frame if last is None else max(last, cf.frame)
+                _reconstruct_one(rig, cf, reconstructor, writer, flog, summary)
+                if bar is not None:
+                    bar.update(1)
         if bar is not None:
             bar.close()
         writer.close()

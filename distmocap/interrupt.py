@@ -1,0 +1,63 @@
+"""Ctrl-C and SIGTERM handled as a user would expect: stop cleanly, leave no half-written file.
+
+`install` routes SIGINT and SIGTERM to `Interrupted` (exit codes 130 and 143 in the CLI). Inside
+`deferred()` — the frame loops, which spend their time in compiled kernels where an exception
+cannot land safely — a signal only sets a flag; the loop calls `check()` between frames and stops
+there. A second signal while one is pending raises at once.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import signal
+
+__all__ = ["Interrupted", "install", "deferred", "check"]
+
+_pending: int | None = None
+_deferring = 0
+
+
+class Interrupted(BaseException):
+    """The run was interrupted by a signal (`signum`)."""
+
+    def __init__(self, signum: int):
+        self.signum = int(signum)
+        super().__init__(signal.Signals(self.signum).name)
+
+    @property
+    def exit_code(self) -> int:
+        return 128 + self.signum
+
+
+def _handler(signum, frame):
+    global _pending
+    if _deferring and _pending is None:
+        _pending = signum
+        return
+    raise Interrupted(signum)
+
+
+def install():
+    """Route SIGINT and SIGTERM to `Interrupted` (main thread only)."""
+    signal.signal(signal.SIGINT, _handler)
+    signal.signal(signal.SIGTERM, _handler)
+
+
+@contextlib.contextmanager
+def deferred():
+    """Within the block a signal is only noted; `check()` raises it at a safe point."""
+    global _deferring
+    _deferring += 1
+    try:
+        yield
+    finally:
+        _deferring -= 1
+    check()
+
+
+def check():
+    """Raise `Interrupted` if a signal arrived while deferred."""
+    global _pending
+    if _pending is not None:
+        signum, _pending = _pending, None
+        raise Interrupted(signum)
