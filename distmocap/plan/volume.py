@@ -109,13 +109,35 @@ class VisibilityGrid:
         point : (Q,) int64, index of the point
         cam : (Q,) int32, a camera that may see it
         """
-        vox = self.voxel_of(X)
-        ptr = self.sees.indptr
-        counts = ptr[vox + 1] - ptr[vox]
-        point = np.repeat(np.arange(len(vox), dtype=np.int64), counts)
-        starts = np.repeat(ptr[vox] - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
-        pos = np.arange(int(counts.sum()), dtype=np.int64) + starts
-        return point, self.sees.indices[pos].astype(np.int32)
+        X = np.ascontiguousarray(X, dtype=float)
+        return _cameras_of_points(X, self.lo, float(self.voxel_m),
+                                  np.asarray(self.shape, np.int64), self.sees.indptr,
+                                  self.sees.indices)
+
+
+@njit(cache=True, nogil=True)
+def _cameras_of_points(X, lo, voxel_m, shape, indptr, indices):  # pragma: no cover
+    """Compiled body of `VisibilityGrid.cameras_of`: expand each point's voxel row."""
+    N = len(X)
+    vox = np.empty(N, np.int64)
+    total = 0
+    for n in range(N):
+        v = 0
+        for i in range(3):
+            k = int(np.floor((X[n, i] - lo[i]) / voxel_m)) if np.isfinite(X[n, i]) else 0
+            k = min(max(k, 0), shape[i] - 1)
+            v = v * shape[i] + k
+        vox[n] = v
+        total += indptr[v + 1] - indptr[v]
+    point = np.empty(total, np.int64)
+    cam = np.empty(total, np.int32)
+    q = 0
+    for n in range(N):
+        for j in range(indptr[vox[n]], indptr[vox[n] + 1]):
+            point[q] = n
+            cam[q] = indices[j]
+            q += 1
+    return point, cam
 
 
 @njit(cache=True, nogil=True)

@@ -36,14 +36,14 @@ from ..geometry.camera import Rig
 from ..geometry.epipolar import fundamental_matrices
 from ..plan.volume import CaptureVolume, VisibilityGrid, visibility_grid
 from .frame import Centroids, Hypotheses, concat_hypotheses
-from .kernels import (add_rays, dedupe_close, gather_rays, match_pairs, merge_close,
+from .kernels import (CentroidIndex, add_rays, dedupe_close, gather_rays, match_pairs, merge_close,
                       pair_hypotheses, absorb, reassociate, refine, resolve, score_order)
 from .params import ReconstructionParams
 
 GATHER_PASSES = 2
 RECOVERY_PASSES = 1
+FIT_TEST = True
 DEDUPE_RADIUS_M = 0.01
-ABSORB = True
 """C.1 passes over the centroids that settling set free."""
 FIRST_GATHER_FACTOR = 1.5
 MERGE_RADIUS_FACTOR = 3.0
@@ -221,12 +221,14 @@ class CentralizedReconstructor:
                 continue
             stats["candidates"] += len(ia)
             hyp, _ = pair_hypotheses(sub, ia, ib, self.P)
+            index = CentroidIndex(sub, C)
             # back-project every candidate once; then one representative per cluster of
             # candidates that describe the same point (most rays, then smallest residual)
             # back-projects again from its now better position
             for gather_pass in range(GATHER_PASSES):
                 radius = p.distance2d3d * (FIRST_GATHER_FACTOR if gather_pass == 0 else 1.0)
-                owner, rows, _ = gather_rays(hyp, sub, self.rig, radius, self.grid)
+                owner, rows, _ = gather_rays(hyp, sub, self.rig, radius, self.grid,
+                                             index=index)
                 hyp = add_rays(hyp, owner, sub, rows)
                 hyp = refine(hyp, self.P, p.distance2d3d, max_drop=p.max_outlier_drops)
                 if gather_pass == 0:
@@ -253,11 +255,12 @@ class CentralizedReconstructor:
                                     max_residual_px=MERGE_RESIDUAL_FACTOR * p.distance2d3d,
                                     sigma_px=p.camera_error_px)
             stats["merged"] += n
-        if ABSORB:
-            points = absorb(points, cent, self.rig, p.distance2d3d, p.min_rays, self.grid,
-                            p.max_outlier_drops)
+        index = CentroidIndex(cent, len(self.rig))
+        points = absorb(points, cent, self.rig, p.distance2d3d, p.min_rays, self.grid,
+                        p.max_outlier_drops, index=index)
         points = reassociate(points, cent, self.rig, p.distance2d3d, p.min_rays, self.grid,
-                             p.max_outlier_drops)
+                             p.max_outlier_drops, index=index,
+                             sigma_px=p.camera_error_px if FIT_TEST else None)
         if p.merge_duplicates:
             # one-to-one assignment can split a marker between two points close together
             points, n = merge_close(points, self.P, MERGE_RADIUS_FACTOR * p.distance3d,

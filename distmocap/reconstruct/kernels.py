@@ -25,6 +25,7 @@ from numba import njit
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
+from scipy.stats import chi2
 
 from ..geometry.triangulate import rms_residual, triangulate, triangulate_pairs
 from ..assignment import sparse_assignment
@@ -37,6 +38,7 @@ __all__ = [
     "dedupe_close",
     "gather_rays",
     "add_rays",
+    "CentroidIndex",
     "absorb",
     "reassociate",
     "refine",
@@ -45,6 +47,9 @@ __all__ = [
     "drop_rays",
     "score_order",
 ]
+
+FIT_QUANTILE = 0.999
+"""Quantile of the chi-square test on a point's whole fit (see `refine`)."""
 
 MERGE_CHI2_3DOF = 25.9
 """99.999 % quantile of the chi-square distribution with 3 degrees of freedom: keeping two
@@ -346,7 +351,7 @@ def add_rays(hyp: Hypotheses, owner, cent: Centroids, rows) -> Hypotheses:
 
 
 def absorb(hyp: Hypotheses, cent: Centroids, rig, radius_px, min_rays, grid=None,
-           max_outlier_drops=2, refine_passes=1):
+           max_outlier_drops=2, refine_passes=1, index=None):
     """Let the strongest points take back every centroid near their projections (C.2 again).
 
     Every point proposes, in every camera that may see it (its own cameras included), the
@@ -358,7 +363,7 @@ def absorb(hyp: Hypotheses, cent: Centroids, rig, radius_px, min_rays, grid=None
     """
     if len(hyp) == 0:
         return hyp
-    owner, rows, _ = gather_rays(hyp, cent, rig, radius_px, grid, skip_held=False)
+    owner, rows, _ = gather_rays(hyp, cent, rig, radius_px, grid, skip_held=False, index=index)
     hyp = add_rays(hyp, owner, cent, rows)
     hyp = _unique_rays(hyp)
     hyp = _one_ray_per_camera(hyp, rig.P, refine_passes)
@@ -368,7 +373,7 @@ def absorb(hyp: Hypotheses, cent: Centroids, rig, radius_px, min_rays, grid=None
 
 
 def reassociate(hyp: Hypotheses, cent: Centroids, rig, radius_px, min_rays, grid=None,
-                max_outlier_drops=2, refine_passes=1):
+                max_outlier_drops=2, refine_passes=1, index=None, sigma_px=None):
     """Re-associate finished points with all centroids, each centroid to at most one point.
 
     Every point is back-projected into every camera that may see it, its own cameras included.
@@ -396,7 +401,7 @@ def reassociate(hyp: Hypotheses, cent: Centroids, rig, radius_px, min_rays, grid
     if len(hyp) == 0:
         return hyp
     owner, rows, dist = gather_rays(hyp, cent, rig, radius_px, grid, skip_held=False,
-                                    nearest=False)
+                                    nearest=False, index=index)
     node = owner * len(rig) + cent.cam[rows]
     unode, node_idx = np.unique(node, return_inverse=True)
     chosen = sparse_assignment(node_idx, rows, dist ** 2, len(unode), len(cent))
@@ -404,7 +409,7 @@ def reassociate(hyp: Hypotheses, cent: Centroids, rig, radius_px, min_rays, grid
                        np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros((0, 2)))
     hyp = add_rays(empty, owner[chosen], cent, rows[chosen])
     hyp = refine(hyp.take(hyp.n_rays >= 2), rig.P, radius_px, max_drop=max_outlier_drops,
-                 refine_passes=refine_passes)
+                 refine_passes=refine_passes, sigma_px=sigma_px)
     return hyp.take(hyp.n_rays >= min_rays)
 
 
@@ -496,11 +501,16 @@ def drop_rays(hyp: Hypotheses, drop) -> Hypotheses:
                       hyp.ray_uv[keep])
 
 
-def refine(hyp: Hypotheses, P, outlier_px, max_drop=2, refine_passes=1):
+def refine(hyp: Hypotheses, P, outlier_px, max_drop=2, refine_passes=1, sigma_px=None,
+           fit_quantile=FIT_QUANTILE):
     """Re-triangulate every hypothesis from all its rays, dropping outlier rays.
 
     While a hypothesis has more than two rays and its worst ray's reprojection error exceeds
     `outlier_px`, that ray is dropped and the point re-triangulated (at most `max_drop` times).
+    When `sigma_px` (the centroid error) is given, the whole fit is tested too: a point whose
+    sum of squared residuals exceeds the `fit_quantile` quantile of sigma_px**2 times a
+    chi-square with 2n - 3 degrees of freedom (n rays) is not one marker seen n times; it drops
+    its worst ray the same way (a neighbour's centroid taken within the radius, typically).
     Hypotheses that cannot be triangulated are removed.
 
     Returns
@@ -513,6 +523,11 @@ def refine(hyp: Hypotheses, P, outlier_px, max_drop=2, refine_passes=1):
     for _ in range(max_drop):
         idx, worst = _worst_ray(res, hyp.ray_ptr)
         bad = (worst > outlier_px) & (hyp.n_rays > 2)
+        if sigma_px is not None:
+            n = hyp.n_rays
+            sse = rms_residual(res, hyp.ray_ptr) ** 2 * n
+            limit = sigma_px ** 2 * chi2.ppf(fit_quantile, np.maximum(2 * n - 3, 1))
+            bad |= (sse > limit) & (n > 3)
         if not bad.any():
             break
         keep_ray = np.ones(len(hyp.ray_gid), dtype=bool)
