@@ -14,13 +14,25 @@ from __future__ import annotations
 import difflib
 import tomllib
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Annotated, TypeVar
 
-from pydantic import BaseModel, ConfigDict, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic_core import PydanticCustomError
 
 from .errors import ConfigError
 
-__all__ = ["StrictModel", "load_toml", "parse_model", "load_model"]
+__all__ = ["StrictModel", "load_toml", "parse_model", "load_model", "invalid", "PositiveFloat",
+           "PositiveInt", "Vec2", "Vec3"]
+
+PositiveFloat = Annotated[float, Field(gt=0)]
+PositiveInt = Annotated[int, Field(gt=0)]
+Vec2 = Annotated[list[float], Field(min_length=2, max_length=2)]
+Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+
+
+def invalid(message: str) -> PydanticCustomError:
+    """A validation error whose message is shown as is (no "Value error, " prefix)."""
+    return PydanticCustomError("invalid", message.replace("{", "(").replace("}", ")"))
 
 M = TypeVar("M", bound=BaseModel)
 

@@ -7,8 +7,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from distmocap.geometry.epipolar import fundamental_matrices, sampson_px
-from distmocap.reconstruct.centralized import (CentralizedReconstructor, centroids_from_frame,
-                                               pair_order)
+from distmocap.reconstruct.centralized import (CentralizedReconstructor, centroids_from_frame)
 from distmocap.reconstruct.frame import Centroids, Hypotheses, concat_hypotheses
 from distmocap.reconstruct.kernels import (gather_rays, match_pairs, merge_close, refine,
                                            resolve, score_order)

@@ -59,6 +59,12 @@ def _open_read(path):
         raise FormatError(path, f"cannot read: {e.strerror}") from None
 
 
+def _read_bytes(path) -> bytes:
+    """The whole content of a (small) file; failures as in `_open_read`."""
+    with _open_read(path) as f:
+        return f.read()
+
+
 def _show(raw: bytes) -> str:
     """A field's text for an error message: quoted, escaped, at most 40 characters."""
     text = raw.decode("utf-8", "replace").strip()

@@ -12,14 +12,13 @@ from __future__ import annotations
 import logging
 import re
 import tomllib
-from pathlib import Path
 
 import numpy as np
 import tomli_w
 
 from distmocap.errors import FormatError
 from distmocap.geometry.camera import Rig
-from distmocap.io._tables import _AtomicFile, _name_problem
+from distmocap.io._tables import _AtomicFile, _name_problem, _read_bytes
 
 __all__ = ["read_calibration", "write_calibration"]
 
@@ -211,14 +210,7 @@ def read_calibration(path) -> Rig:
         invalid intrinsics (fx, fy <= 0, bottom row not 0 0 1, singular), bad distortion count,
         bad size, d_min >= d_max or negative, duplicate camera names, no cameras.
     """
-    try:
-        data = Path(path).read_bytes()
-    except FileNotFoundError:
-        raise FormatError(path, "file not found") from None
-    except IsADirectoryError:
-        raise FormatError(path, "is a directory, not a file") from None
-    except OSError as e:
-        raise FormatError(path, f"cannot read: {e.strerror}") from None
+    data = _read_bytes(path)
     try:
         text = data.decode("utf-8")
     except UnicodeDecodeError as e:

@@ -30,9 +30,9 @@ from typing import Annotated, Literal, Optional, Union
 
 import numpy as np
 from pydantic import Field, model_validator
-from pydantic_core import PydanticCustomError
 
-from ..config import StrictModel
+from ..config import PositiveFloat, PositiveInt, StrictModel, Vec2, Vec3
+from ..config import invalid as _invalid
 from ..errors import ConfigError
 from ..geometry.camera import rotation_matrices
 from .rigs import capture_box, grid_shape
@@ -60,14 +60,6 @@ __all__ = [
 log = logging.getLogger(__name__)
 
 
-def _invalid(message: str) -> PydanticCustomError:
-    """A validation error whose message is shown as is (no "Value error, " prefix)."""
-    return PydanticCustomError("invalid", message.replace("{", "(").replace("}", ")"))
-
-PositiveFloat = Annotated[float, Field(gt=0)]
-PositiveInt = Annotated[int, Field(gt=0)]
-Vec2 = Annotated[list[float], Field(min_length=2, max_length=2)]
-Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
 Range = Annotated[list[PositiveFloat], Field(min_length=2, max_length=2)]
 Name = Annotated[str, Field(pattern=r"^[A-Za-z0-9_.]+$", max_length=40)]
 
