@@ -347,3 +347,22 @@ def test_concat_and_take_keep_rays_with_their_points():
     assert t.ray_gid.tolist() == [5, 0, 1] and t.ray_ptr.tolist() == [0, 1, 3]
     c = concat_hypotheses([t, h])
     assert c.ray_ptr.tolist() == [0, 1, 3, 5, 8, 9] and len(c) == 5
+
+
+def test_refine_fit_test_drops_a_wrong_ray_inside_the_residual_gate(rng):
+    rig = ring_rig(10)
+    X = np.array([[0.0, 0.0, 1.0], [0.02, 0.01, 1.0]])
+    cam, uv, marker, _ = observe(rig, X, sigma_px=0.2, rng=rng)
+    cent = centroids_from_frame(0, cam, uv, rig)
+    m0 = np.flatnonzero(marker == 0)
+    m1 = np.flatnonzero(marker == 1)
+    # marker 0 with its own rays but one camera's centroid taken from marker 1 (~4 px away)
+    rows = np.r_[m0[:-1], m1[-1:]]
+    h = Hypotheses(np.zeros(1, np.int64), X[:1], np.zeros(1), np.array([0, len(rows)]),
+                   cent.gid[rows], cent.cam[rows], cent.uv[rows])
+    loose = refine(h, rig.P, outlier_px=10.0)
+    assert loose.n_rays[0] == len(rows)          # every residual is inside a 10 px gate
+    tested = refine(h, rig.P, outlier_px=10.0, sigma_px=0.2)
+    assert tested.n_rays[0] == len(rows) - 1     # the fit is not one marker: the stolen ray goes
+    assert set(tested.ray_gid) == set(cent.gid[m0[:-1]])
+    assert np.linalg.norm(tested.X[0] - X[0]) < np.linalg.norm(loose.X[0] - X[0])

@@ -50,7 +50,7 @@ class ReconstructionParams(StrictModel):
         "ymax, zmax] in metres. Default: the horizontal extent of the cameras, floor to the "
         "highest camera.")
     max_outlier_drops: int = Field(
-        2, ge=0, description="Most outlier rays dropped from one hypothesis when re-triangulating.")
+        4, ge=0, description="Most outlier rays dropped from one hypothesis when re-triangulating.")
     merge_duplicates: bool = Field(
         True, description="Merge final points closer than distance3d_m whose rays agree "
         "(one marker split into two hypotheses).")
