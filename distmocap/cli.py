@@ -10,6 +10,7 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import os
 import sys
 from pathlib import Path
 
@@ -49,6 +50,10 @@ def _report_errors(fn):
             ctx.exit(EXIT_INTERRUPTED)
         except (click.exceptions.Exit, click.ClickException, click.Abort):
             raise
+        except BrokenPipeError:
+            # the reader of our output went away (e.g. `| head`): nothing more to say
+            sys.stderr = open(os.devnull, "w")
+            ctx.exit(0)
         except Exception as exc:  # noqa: BLE001 - the promise is: never a traceback
             if isinstance(exc.__context__, (KeyboardInterrupt, Interrupted)):
                 # a signal landed inside a compiled kernel (numba wraps it in SystemError)
@@ -129,6 +134,48 @@ def generate(config_path, out_dir, frames, noise_px, seed, quiet, as_json):
     elif not quiet:
         click.echo(stats.format())
         click.echo(f"wrote {out_dir}")
+
+
+@main.command()
+@click.option("--calibration", "calibration_path", required=True, metavar="CAL.toml",
+              help="Camera calibration (anipose-compatible TOML).")
+@click.option("--out", "out_path", required=True, metavar="PLAN.json",
+              help="The plan file to write (JSON, see docs/plan.md).")
+@click.option("--strategy", type=click.Choice(["affinity", "random"]), default="affinity",
+              show_default=True, help="Pair cameras by affinity (thesis ch. 4) or at random.")
+@click.option("--seed", type=click.IntRange(min=0), default=None,
+              help="Seed of the random strategy (default: a fresh one, recorded in the plan).")
+@click.option("--voxel-m", type=click.FloatRange(min=0, min_open=True), default=0.25,
+              show_default=True, help="Voxel edge of the shared-volume grid, metres.")
+@click.option("--angle-weight", type=click.FloatRange(min=0), default=0.25, show_default=True,
+              help="Weight of the angle cost.")
+@click.option("--volume-weight", type=click.FloatRange(min=0), default=0.75, show_default=True,
+              help="Weight of the shared-volume cost.")
+@click.option("--show", is_flag=True, help="Also print the tree, level by level.")
+@_report_errors
+def plan(calibration_path, out_path, strategy, seed, voxel_m, angle_weight, volume_weight, show):
+    """Plan the reconstruction tree: which cameras meet in which node.
+
+    Level 1 pairs the cameras with the best affinity (shared volume and the angle between their
+    optical axes); each higher level pairs the groups of the level below, up to the root. An odd
+    group out at a level goes up unchanged. Prints a summary (and the tree with --show).
+    """
+    import time
+
+    from .io.calibration import read_calibration
+    from .plan.affinity import make_plan
+
+    rig = read_calibration(_existing_file(calibration_path, "calibration"))
+    _writable_parent(out_path)
+    t0 = time.perf_counter()
+    result = make_plan(rig, strategy, seed=seed, angle_weight=angle_weight,
+                       volume_weight=volume_weight, voxel_m=voxel_m)
+    elapsed = time.perf_counter() - t0
+    result.write(out_path)
+    if show:
+        click.echo(result.show())
+    click.echo(result.summary(elapsed))
+    click.echo(f"wrote {out_path}")
 
 
 @main.command()

@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import logging
 import secrets
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -36,9 +37,9 @@ from ..geometry.camera import Rig
 from .tree import STRATEGIES, Plan, PlanNode
 from .volume import CaptureVolume, VisibilityGrid, visibility_grid
 
-__all__ = ["ANGLE_WEIGHT", "VOLUME_WEIGHT", "VOXEL_M", "Affinity", "angle_cost",
-           "angle_matrix", "volume_matrix", "affinity", "greedy_pairs", "random_pairs",
-           "group_matrix", "build_tree", "plan_affinity", "plan_random", "make_plan"]
+__all__ = ["ANGLE_WEIGHT", "VOLUME_WEIGHT", "VOXEL_M", "Affinity", "affinity", "angle_cost",
+           "angle_matrix", "build_tree", "greedy_pairs", "group_matrix", "make_plan",
+           "plan_affinity", "plan_random", "random_pairs", "volume_matrix"]
 
 logger = logging.getLogger(__name__)
 
@@ -110,6 +111,7 @@ def volume_matrix(shared):
     return off / top if top > 0 else np.zeros_like(off)
 
 
+@dataclass(frozen=True, eq=False)
 class Affinity:
     """The pair costs of a rig.
 
@@ -123,14 +125,13 @@ class Affinity:
     angle_weight, volume_weight : float
     """
 
-    def __init__(self, angle, volume, shared, total, grid, angle_weight, volume_weight):
-        self.angle = angle
-        self.volume = volume
-        self.shared = shared
-        self.total = total
-        self.grid = grid
-        self.angle_weight = angle_weight
-        self.volume_weight = volume_weight
+    angle: np.ndarray
+    volume: np.ndarray
+    shared: np.ndarray
+    total: np.ndarray
+    grid: VisibilityGrid
+    angle_weight: float
+    volume_weight: float
 
 
 def _check_weights(angle_weight, volume_weight):
@@ -236,7 +237,7 @@ def random_pairs(n_groups: int, rng: np.random.Generator):
     return pairs, int(perm[-1]) if n_groups % 2 else -1
 
 
-def group_matrix(matrix, groups, n_cameras=None):
+def group_matrix(matrix, groups):
     """Group-to-group sums of a camera pair matrix (thesis eq. 4.6).
 
     ``out[g, h] = sum over cameras i of g and j of h of matrix[i, j]``, computed as
@@ -245,8 +246,8 @@ def group_matrix(matrix, groups, n_cameras=None):
     Parameters
     ----------
     matrix : (C, C) ndarray
-    groups : (C,) int ndarray, group of each camera (0..G-1), or a list of G index lists
-    n_cameras : unused when `groups` is an array; C when it is a list
+    groups : (C,) int ndarray, group of each camera (0..G-1, -1 for none), or a list of G
+        lists of camera indices
 
     Returns
     -------
@@ -343,27 +344,31 @@ def _parameters(aff: Affinity) -> dict:
 
 
 def _costs(nodes, between) -> dict:
+    """Per level: the summed node costs and the pairings whose children share no voxel.
+
+    (The sum over all levels is the same for every tree: each camera pair meets in exactly one
+    node, so only its split over the levels tells plans apart.)
+    """
     n_levels = nodes[-1].level
     per_level = [0.0] * n_levels
-    for n in nodes:
+    blind = [0] * n_levels
+    for n, b in zip(nodes, between):
         per_level[n.level - 1] += n.cost
-    two = [i for i, n in enumerate(nodes) if len(n.children) == 2]
+        if len(n.children) == 2 and b <= 0:
+            blind[n.level - 1] += 1
     return {
-        "total": float(sum(n.cost for n in nodes)),
         "per_level": per_level,
-        "pairings_without_shared_volume": int(sum(1 for i in two if between[i] <= 0)),
-        "node_shared_voxels": [int(round(v)) for v in between],
+        "pairings_without_shared_volume": blind,
+        "node_shared_voxels": [round(v) for v in between],
     }
 
 
 def _plan(rig, strategy, seed, aff, pair) -> Plan:
     nodes, between = build_tree(len(rig), pair, aff.total, aff.shared)
-    params = _parameters(aff)
     costs = _costs(nodes, between)
-    if costs["pairings_without_shared_volume"]:
-        logger.warning("%s plan: %d pairings share no volume", strategy,
-                       costs["pairings_without_shared_volume"])
-    return Plan(tuple(rig.names), nodes, strategy, seed, params, costs)
+    logger.info("%s plan of %d cameras: pairings without shared volume per level: %s",
+                strategy, len(rig), costs["pairings_without_shared_volume"])
+    return Plan(tuple(rig.names), nodes, strategy, seed, _parameters(aff), costs)
 
 
 def plan_affinity(rig: Rig, angle_weight: float = ANGLE_WEIGHT,

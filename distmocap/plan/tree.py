@@ -22,7 +22,7 @@ from ..errors import FormatError
 from ..geometry.camera import Rig
 from ..io._tables import _AtomicFile
 
-__all__ = ["FORMAT", "VERSION", "STRATEGIES", "PlanNode", "Plan"]
+__all__ = ["FORMAT", "STRATEGIES", "VERSION", "Plan", "PlanNode"]
 
 logger = logging.getLogger(__name__)
 
@@ -161,7 +161,7 @@ class Plan:
         }
 
     @classmethod
-    def from_dict(cls, d, source="plan") -> "Plan":
+    def from_dict(cls, d, source="plan") -> Plan:
         """Validate a plan document and build the Plan.
 
         Raises
@@ -329,7 +329,7 @@ class Plan:
             f.abort()
 
     @classmethod
-    def read(cls, path) -> "Plan":
+    def read(cls, path) -> Plan:
         """Read and validate a plan file (FormatError naming the file on any problem)."""
         try:
             data = Path(path).read_bytes()
@@ -416,11 +416,14 @@ class Plan:
         text += f", an odd group carried up at {odd} level{'s' if odd != 1 else ''})" if odd \
             else ")"
         costs = self.costs or {}
-        if "total" in costs:
-            text += f"; total cost {costs['total']:.4f}"
-        if costs.get("pairings_without_shared_volume"):
-            text += (f"; {costs['pairings_without_shared_volume']} pairings share no volume "
-                     "(nothing better was left)")
+        per_level = costs.get("per_level")
+        if isinstance(per_level, list) and per_level and isinstance(per_level[0], (int, float)):
+            pairs = max(first, 1)
+            text += f"; level-1 cost {per_level[0]:.4f} ({per_level[0] / pairs:.4f} per pair)"
+        blind = costs.get("pairings_without_shared_volume")
+        if isinstance(blind, list) and any(blind):
+            where = ", ".join(f"{b} at level {i}" for i, b in enumerate(blind, start=1) if b)
+            text += f"; pairings whose children share no volume: {where}"
         if self.seed is not None:
             text += f"; seed {self.seed}"
         if elapsed_s is not None:
