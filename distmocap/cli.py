@@ -232,11 +232,13 @@ def evaluate(truth_path, recon_path, tolerance_mm, min_rays, as_json, per_frame)
               help="Reconstruction parameters: the [reconstruction] table of this file.")
 @click.option("--rate-hz", type=click.FloatRange(min=0, min_open=True), default=100.0,
               show_default=True, help="Frame rate written into C3D output.")
+@click.option("--stats", "stats_path", default=None, metavar="STATS.json",
+              help="Tree mode: also write the per-level statistics (thesis Table 5.2) here.")
 @click.option("--quiet", is_flag=True, help="No progress bar and no summary.")
 @click.option("--json", "as_json", is_flag=True, help="Print the run summary as JSON.")
 @_report_errors
 def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, config_path,
-                rate_hz, quiet, as_json):
+                rate_hz, stats_path, quiet, as_json):
     """Reconstruct 3D markers from calibrated 2D centroids, frame by frame.
 
     Every frame is accounted for in OUT.frames.csv: ok, empty (no centroids in the input) or
@@ -250,25 +252,47 @@ def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, con
     params = load_reconstruction_params(
         _existing_file(config_path, "reconstruction config") if config_path else None)
     _existing_file(centroids_path, "centroids")
+    if stats_path is not None:
+        if mode != "tree":
+            raise DistmocapError("--stats holds the tree's per-level statistics: use it with "
+                                 "--mode tree")
+        _writable_parent(stats_path)
     reconstructor = _make_reconstructor(mode, rig, params, plan_path)
+    levels = None
+    if mode == "tree":
+        from .jobs import LevelStats
+        levels = LevelStats()
     summary = reconstruct_file(rig, centroids_path, out_path, reconstructor, rate_hz=rate_hz,
-                               progress=not quiet and not as_json)
+                               progress=not quiet and not as_json, on_result=levels)
+    if stats_path is not None:
+        from .io._tables import _AtomicFile
+        out = _AtomicFile(Path(stats_path))
+        out.write((json.dumps(levels.to_dict(), indent=1) + "\n").encode())
+        out.commit()
     if as_json:
-        click.echo(json.dumps(summary.to_dict()))
+        d = summary.to_dict()
+        if levels is not None:
+            d["eq31_s_mean"] = levels.to_dict()["eq31_s_mean"]
+        click.echo(json.dumps(d))
     elif not quiet:
         click.echo(summary.format())
+        if levels is not None:
+            click.echo(levels.table())
         click.echo(f"wrote {out_path}")
 
 
 def _make_reconstructor(mode, rig, params, plan_path):
-    from .jobs import AVAILABLE_MODES, _reconstructor
+    from .jobs import AVAILABLE_MODES, _reconstructor, plan_for
     if mode not in AVAILABLE_MODES:
         raise DistmocapError(f"--mode {mode!r} is not available yet in this version "
                              f"(available: {', '.join(AVAILABLE_MODES)})")
     if plan_path is not None and mode == "centralized":
         raise DistmocapError("--plan is used by the tree and distributed modes, not by "
                              "--mode centralized")
-    return _reconstructor(mode, rig, params)
+    plan = None
+    if mode == "tree":
+        plan = plan_for(rig, _existing_file(plan_path, "plan") if plan_path else None)
+    return _reconstructor(mode, rig, params, plan)
 
 
 @main.command()

@@ -28,12 +28,12 @@ from .config import StrictModel, parse_model
 from .errors import ConfigError
 from .reconstruct.params import ReconstructionParams
 
-__all__ = ["JOB_TABLES", "RunTable", "CaptureTable", "EvaluationTable", "JobConfig",
-           "load_job", "load_scene_for_generate", "run_job"]
+__all__ = ["JOB_TABLES", "AVAILABLE_MODES", "RunTable", "CaptureTable", "EvaluationTable",
+           "JobConfig", "LevelStats", "load_job", "load_scene_for_generate", "plan_for", "run_job"]
 
 JOB_TABLES = ("run", "capture", "reconstruction", "evaluation")
-AVAILABLE_MODES = ("centralized",)
-"""Modes this version runs; tree and distributed come with the affinity plan and the runtime."""
+AVAILABLE_MODES = ("centralized", "tree")
+"""Modes this version runs; distributed comes with the process runtime."""
 
 
 class RunTable(StrictModel):
@@ -46,6 +46,14 @@ class RunTable(StrictModel):
         "distmocap-out/<config name>.")
     output_format: Literal["csv", "c3d"] = Field(
         "csv", description="Reconstruction file: recon.csv or recon.c3d.")
+    plan: Optional[str] = Field(
+        None, description="Plan file for the tree mode (relative to the config file). Default: "
+        "made from the calibration with plan_strategy and written to the output folder.")
+    plan_strategy: Literal["affinity", "random"] = Field(
+        "affinity", description="How the tree mode's plan pairs cameras when no plan file is "
+        "given.")
+    plan_seed: Optional[int] = Field(
+        None, ge=0, description="Seed of the random plan strategy.")
 
 
 class CaptureTable(StrictModel):
@@ -134,12 +142,50 @@ def load_scene_for_generate(path, frames=None, noise_px=None, seed=None):
     return parse_scene_config(_merge(scene_doc, over), source=str(path))
 
 
-def _reconstructor(mode, rig, params):
-    """The reconstructor of a mode (one of `AVAILABLE_MODES`)."""
+def _reconstructor(mode, rig, params, plan=None):
+    """The reconstructor of a mode (one of `AVAILABLE_MODES`); the tree mode runs `plan` (a
+    Plan, checked against the rig)."""
     if mode == "centralized":
         from .reconstruct.centralized import CentralizedReconstructor
         return CentralizedReconstructor(rig, params)
+    if mode == "tree":
+        from .reconstruct.tree import TreeReconstructor
+        return TreeReconstructor(rig, plan, params)
     raise ValueError(f"unknown mode {mode!r}")
+
+
+def plan_for(rig, plan_path=None, strategy="affinity", seed=None):
+    """The plan of a tree run: read (and checked against the rig) or made."""
+    from .plan.tree import Plan
+    if plan_path is not None:
+        plan = Plan.read(plan_path)
+        plan.check_against(rig)
+        return plan
+    from .plan.affinity import make_plan
+    return make_plan(rig, strategy=strategy, seed=seed)
+
+
+class LevelStats:
+    """Collects the tree mode's per-frame statistics (`on_result` of `reconstruct_file`)."""
+
+    def __init__(self):
+        self.frames = []
+
+    def __call__(self, result):
+        st = result.stats
+        self.frames.append({"frame": result.frame, "levels": st["levels"],
+                            "eq31_s": st["eq31_s"], "nodes_s": st["nodes_s"]})
+
+    def table(self) -> str:
+        from .reconstruct.tree import level_table
+        return level_table(self.frames) if self.frames else "(no frame reconstructed)"
+
+    def to_dict(self) -> dict:
+        import numpy as np
+        eq31 = [f["eq31_s"] for f in self.frames]
+        return {"frames": self.frames,
+                "eq31_s_mean": float(np.mean(eq31)) if eq31 else None,
+                "table": self.table()}
 
 
 def run_job(path, echo=print, progress=True) -> dict:
@@ -188,12 +234,25 @@ def run_job(path, echo=print, progress=True) -> dict:
     recon_path = out_dir / f"recon.{job.run.output_format}"
     echo(f"[2/3] reconstruct ({job.run.mode}, {len(rig)} cameras) -> {recon_path}")
     t_setup = time.perf_counter()
-    reconstructor = _reconstructor(job.run.mode, rig, job.reconstruction)
+    plan = None
+    levels = None
+    if job.run.mode == "tree":
+        plan = plan_for(rig, path.parent / job.run.plan if job.run.plan else None,
+                        job.run.plan_strategy, job.run.plan_seed)
+        if job.run.plan is None:
+            plan.write(out_dir / "plan.json")
+        echo(f"      plan: {plan.strategy}, {plan.n_levels} levels, {len(plan.nodes)} nodes")
+        levels = LevelStats()
+    reconstructor = _reconstructor(job.run.mode, rig, job.reconstruction, plan)
     summary["setup_s"] = time.perf_counter() - t_setup
     run = reconstruct_file(rig, centroids, recon_path, reconstructor, rate_hz=rate_hz,
-                           progress=progress)
+                           progress=progress, on_result=levels)
     echo("      " + run.format().replace("\n", "\n      "))
     summary["reconstruction"] = run.to_dict()
+    if levels is not None:
+        echo("      per level (thesis Table 5.2):")
+        echo("      " + levels.table().replace("\n", "\n      "))
+        summary["levels"] = levels.to_dict()
     if truth is not None and Path(truth).exists():
         echo("[3/3] evaluate against truth")
         result = evaluate(iter_truth(truth), open_recon(recon_path),

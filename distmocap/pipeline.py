@@ -30,7 +30,8 @@ from .reconstruct.frame import Hypotheses
 
 log = logging.getLogger(__name__)
 
-__all__ = ["open_recon_writer", "open_recon", "FrameLog", "RunSummary", "reconstruct_file", "recon_frame",
+__all__ = ["open_recon_writer", "open_recon", "FrameLog", "RunSummary", "reconstruct_file",
+           "recon_frame",
            "frame_log_path"]
 
 FRAME_LOG_COLUMNS = ("frame", "status", "n_centroids", "n_points", "compute_ms", "reason")
@@ -158,7 +159,7 @@ class RunSummary:
 
 
 def reconstruct_file(rig: Rig, centroids_path, out_path, reconstructor, rate_hz: float = 100.0,
-                     progress: bool = True) -> RunSummary:
+                     progress: bool = True, on_result=None) -> RunSummary:
     """Reconstruct every frame of a centroid file and write the points and the frame log.
 
     Parameters
@@ -168,6 +169,8 @@ def reconstruct_file(rig: Rig, centroids_path, out_path, reconstructor, rate_hz:
     out_path : ``.csv`` or ``.c3d``
     reconstructor : object with ``reconstruct(Centroids) -> FrameResult``
     progress : show a progress bar (only on a terminal)
+    on_result : callable(FrameResult) or None, called for every reconstructed frame (e.g. to
+        collect the tree's per-level statistics)
     """
     t_start = time.perf_counter()
     out_path = Path(out_path)
@@ -193,7 +196,9 @@ def reconstruct_file(rig: Rig, centroids_path, out_path, reconstructor, rate_hz:
                     for f in range(last + 1, cf.frame):
                         _write_empty(writer, flog, rig, f, summary)
                 last = cf.frame if last is None else max(last, cf.frame)
-                _reconstruct_one(rig, cf, reconstructor, writer, flog, summary)
+                result = _reconstruct_one(rig, cf, reconstructor, writer, flog, summary)
+                if result is not None and on_result is not None:
+                    on_result(result)
                 if bar is not None:
                     bar.update(1)
         if bar is not None:
@@ -231,10 +236,11 @@ def _reconstruct_one(rig, cf, reconstructor, writer, flog, summary):
         flog.write(cf.frame, "lost", len(cf.cam), 0, 0.0, reason)
         summary.lost += 1
         summary.lost_frames.append((cf.frame, reason))
-        return
+        return None
     compute_s = result.stats.get("compute_s", 0.0)
     writer.write(recon_frame(cf.frame, result.points, rig))
     flog.write(cf.frame, "ok", len(cf.cam), len(result.points), 1000.0 * compute_s)
     summary.ok += 1
     summary.points += len(result.points)
     summary.compute_s += compute_s
+    return result

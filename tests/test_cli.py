@@ -891,7 +891,7 @@ def test_evaluate_per_frame_output_folder_missing(tiny, recon, tmp_path):
 # --------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("mode", ["tree", "distributed"])
+@pytest.mark.parametrize("mode", ["distributed"])
 def test_reconstruct_unavailable_mode_is_one_clear_line(mode, tiny, tmp_path):
     out = tmp_path / "out.csv"
     assert_user_error(invoke(*reconstruct_args(tiny, out, "--mode", mode)), "reconstruct",
@@ -899,7 +899,7 @@ def test_reconstruct_unavailable_mode_is_one_clear_line(mode, tiny, tmp_path):
     assert list(tmp_path.iterdir()) == []
 
 
-@pytest.mark.parametrize("mode", ["tree", "distributed"])
+@pytest.mark.parametrize("mode", ["distributed"])
 def test_run_unavailable_mode_names_the_config(mode, tmp_path):
     cfg = write_config(tmp_path / "job.toml", extra=f'\n[run]\nmode = "{mode}"\n'
                        f'out_dir = "{(tmp_path / "out").as_posix()}"\n')
@@ -1074,3 +1074,59 @@ def test_sigterm_exit_143_and_no_output(long_capture, tmp_path):
     assert p.returncode == 128 + signal.SIGTERM, (p.returncode, p.stderr)
     assert "Traceback" not in p.stderr
     assert list(out.parent.iterdir()) == [], "SIGTERM left files behind"
+
+
+# --------------------------------------------------------------------------------------------
+# tree mode
+# --------------------------------------------------------------------------------------------
+
+
+def test_reconstruct_tree_mode_with_plan_and_stats(tiny, tmp_path):
+    plan = tmp_path / "plan.json"
+    assert_ok(invoke("plan", "--calibration", str(tiny.calibration), "--out",
+                     str(plan)))
+    out = tmp_path / "tree.csv"
+    stats = tmp_path / "stats.json"
+    assert_ok(invoke(*reconstruct_args(tiny, out, "--mode", "tree", "--plan", str(plan),
+                                       "--stats", str(stats))))
+    data = json.loads(stats.read_text())
+    assert "eq. 3.1" in data["table"] and "2D deleted" in data["table"]
+    assert data["frames"] and data["eq31_s_mean"] > 0
+    assert all("levels" in f for f in data["frames"])
+    ev = json.loads(assert_ok(invoke("evaluate", "--truth", str(tiny.truth), "--recon",
+                                     str(out), "--json")).stdout)
+    assert ev["missed"] == 0 and ev["ghosts"] == 0
+
+
+def test_reconstruct_tree_mode_plans_itself_and_rejects_a_foreign_plan(tiny, tmp_path):
+    out = tmp_path / "tree.csv"
+    assert_ok(invoke(*reconstruct_args(tiny, out, "--mode", "tree")))
+    assert out.exists()
+    foreign = tmp_path / "foreign.json"
+    foreign.write_text(json.dumps({"format": "distmocap-plan", "version": 1,
+                                   "camera_names": ["x", "y"], "strategy": "affinity",
+                                   "seed": None, "parameters": {}, "costs": None,
+                                   "nodes": [{"id": 0, "level": 1,
+                                              "children": [["camera", "x"], ["camera", "y"]],
+                                              "cost": 0.0}]}))
+    result = invoke(*reconstruct_args(tiny, tmp_path / "t2.csv", "--mode", "tree", "--plan",
+                                      str(foreign)))
+    assert result.exit_code == 1
+    assert len(stderr_lines(result.stderr)) == 1 and "foreign.json" in result.stderr
+
+
+def test_stats_needs_tree_mode(tiny, tmp_path):
+    result = invoke(*reconstruct_args(tiny, tmp_path / "o.csv", "--stats",
+                                      str(tmp_path / "s.json")))
+    assert result.exit_code == 1 and "--mode tree" in result.stderr
+
+
+def test_run_tree_mode_writes_plan_and_level_table(tmp_path):
+    cfg = write_config(tmp_path / "job.toml", extra=f'\n[run]\nmode = "tree"\n'
+                       f'out_dir = "{(tmp_path / "out").as_posix()}"\n')
+    result = assert_ok(invoke("run", "--config", cfg))
+    assert "per level" in result.stdout
+    assert (tmp_path / "out" / "plan.json").exists()
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["levels"]["eq31_s_mean"] > 0
+    assert summary["evaluation"]["ghosts"] == 0

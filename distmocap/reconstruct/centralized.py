@@ -36,21 +36,9 @@ from ..geometry.camera import Rig
 from ..geometry.epipolar import fundamental_matrices
 from ..plan.volume import CaptureVolume, VisibilityGrid, visibility_grid
 from .frame import Centroids, Hypotheses, concat_hypotheses
-from .kernels import (CentroidIndex, add_rays, dedupe_close, gather_rays, match_pairs, merge_close,
-                      pair_hypotheses, absorb, reassociate, refine, resolve, score_order)
+from .kernels import resolve
 from .params import ReconstructionParams
-
-GATHER_PASSES = 2
-RECOVERY_PASSES = 1
-FIT_TEST = True
-DEDUPE_RADIUS_M = 0.01
-"""C.1 passes over the centroids that settling set free."""
-FIRST_GATHER_FACTOR = 1.5
-MERGE_RADIUS_FACTOR = 3.0
-MERGE_RESIDUAL_FACTOR = 2.0
-"""A merge may leave no ray further than this times distance2d3d_px (the chi-square test on the
-whole fit decides first)."""
-"""Back-projection passes per round: the second uses the point re-triangulated from the first."""
+from .stages import RECOVERY_PASSES, round_candidates, settle
 
 __all__ = ["centroids_from_frame", "CentralizedReconstructor", "FrameResult", "pair_order"]
 
@@ -216,25 +204,11 @@ class CentralizedReconstructor:
             start = end
             stats["rounds"] += 1
             sub = cent.take(np.flatnonzero(alive))
-            ia, ib, _, _ = match_pairs(sub, self.F[sel], self.pairs[sel], p.sampson, C)
-            if len(ia) == 0:
+            hyp, n_candidates = round_candidates(sub, self.rig, p, self.pairs[sel], self.F[sel],
+                                                 self.grid)
+            stats["candidates"] += n_candidates
+            if len(hyp) == 0:
                 continue
-            stats["candidates"] += len(ia)
-            hyp, _ = pair_hypotheses(sub, ia, ib, self.P)
-            index = CentroidIndex(sub, C)
-            # back-project every candidate once; then one representative per cluster of
-            # candidates that describe the same point (most rays, then smallest residual)
-            # back-projects again from its now better position
-            for gather_pass in range(GATHER_PASSES):
-                radius = p.distance2d3d * (FIRST_GATHER_FACTOR if gather_pass == 0 else 1.0)
-                owner, rows, _ = gather_rays(hyp, sub, self.rig, radius, self.grid,
-                                             index=index)
-                hyp = add_rays(hyp, owner, sub, rows)
-                hyp = refine(hyp, self.P, p.distance2d3d, max_drop=p.max_outlier_drops)
-                if gather_pass == 0:
-                    rank = np.empty(len(hyp))
-                    rank[score_order(hyp)] = np.arange(len(hyp))
-                    hyp = hyp.take(dedupe_close(hyp, min(p.distance3d, DEDUPE_RADIUS_M), rank))
             big = hyp.n_rays >= p.min_rays
             acc, demoted, claimed = resolve(hyp.take(big), self.P, p.min_rays, claimed,
                                             outlier_px=p.distance2d3d)
@@ -248,25 +222,8 @@ class CentralizedReconstructor:
         return concat_hypotheses(accepted), small
 
     def _settle(self, points: Hypotheses, cent: Centroids, stats) -> Hypotheses:
-        """Merge split markers, let strong points absorb, then assign centroids one-to-one."""
-        p = self.params
-        if p.merge_duplicates:
-            points, n = merge_close(points, self.P, MERGE_RADIUS_FACTOR * p.distance3d,
-                                    max_residual_px=MERGE_RESIDUAL_FACTOR * p.distance2d3d,
-                                    sigma_px=p.camera_error_px)
-            stats["merged"] += n
-        index = CentroidIndex(cent, len(self.rig))
-        points = absorb(points, cent, self.rig, p.distance2d3d, p.min_rays, self.grid,
-                        p.max_outlier_drops, index=index)
-        points = reassociate(points, cent, self.rig, p.distance2d3d, p.min_rays, self.grid,
-                             p.max_outlier_drops, index=index,
-                             sigma_px=p.camera_error_px if FIT_TEST else None)
-        if p.merge_duplicates:
-            # one-to-one assignment can split a marker between two points close together
-            points, n = merge_close(points, self.P, MERGE_RADIUS_FACTOR * p.distance3d,
-                                    max_residual_px=MERGE_RESIDUAL_FACTOR * p.distance2d3d,
-                                    sigma_px=p.camera_error_px)
-            stats["merged"] += n
+        points, n = settle(points, cent, self.rig, self.params, self.grid)
+        stats["merged"] += n
         return points
 
 

@@ -108,6 +108,18 @@ class Hypotheses:
         return len(self.X)
 
     @classmethod
+    def _raw(cls, frame, X, rms_px, ray_ptr, ray_gid, ray_cam, ray_uv) -> "Hypotheses":
+        """Build without the shape checks, for kernels whose arrays are consistent by
+        construction (dtypes are still enforced; the checks cost ~10x the work of small sets)."""
+        obj = object.__new__(cls)
+        for name, value, dtype in (("frame", frame, np.int64), ("X", X, np.float64),
+                                   ("rms_px", rms_px, np.float64), ("ray_ptr", ray_ptr, np.int64),
+                                   ("ray_gid", ray_gid, np.int64), ("ray_cam", ray_cam, np.int32),
+                                   ("ray_uv", ray_uv, np.float64)):
+            object.__setattr__(obj, name, np.asarray(value, dtype=dtype))
+        return obj
+
+    @classmethod
     def empty(cls):
         return cls(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros(1, np.int64),
                    np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros((0, 2)))
@@ -130,8 +142,8 @@ class Hypotheses:
         ptr = np.zeros(len(index) + 1, np.int64)
         np.cumsum(counts, out=ptr[1:])
         rays = _csr_rows(self.ray_ptr, index, counts)
-        return Hypotheses(self.frame[index], self.X[index], self.rms_px[index], ptr,
-                          self.ray_gid[rays], self.ray_cam[rays], self.ray_uv[rays])
+        return Hypotheses._raw(self.frame[index], self.X[index], self.rms_px[index], ptr,
+                               self.ray_gid[rays], self.ray_cam[rays], self.ray_uv[rays])
 
     def cameras_of(self, h: int, names) -> tuple:
         """Camera names of hypothesis `h`'s rays (for output files)."""
@@ -163,7 +175,7 @@ def concat_hypotheses(parts) -> Hypotheses:
     for p in parts[1:]:
         ptrs.append(p.ray_ptr[1:] + shift)
         shift += p.ray_ptr[-1]
-    return Hypotheses(np.concatenate([p.frame for p in parts]),
+    return Hypotheses._raw(np.concatenate([p.frame for p in parts]),
                       np.concatenate([p.X for p in parts]),
                       np.concatenate([p.rms_px for p in parts]),
                       np.concatenate(ptrs),

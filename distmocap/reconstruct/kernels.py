@@ -291,7 +291,7 @@ def pair_hypotheses(cent: Centroids, ia, ib, P, refine_passes=1):
     ia, ib, X = ia[kept], ib[kept], X[kept]
     H = len(ia)
     rows = np.stack([ia, ib], axis=1).ravel()
-    hyp = Hypotheses(cent.frame[ia], X, np.zeros(H), np.arange(0, 2 * H + 1, 2),
+    hyp = Hypotheses._raw(cent.frame[ia], X, np.zeros(H), np.arange(0, 2 * H + 1, 2),
                      cent.gid[rows], cent.cam[rows], cent.uv[rows])
     return hyp, kept
 
@@ -347,7 +347,7 @@ def add_rays(hyp: Hypotheses, owner, cent: Centroids, rows) -> Hypotheses:
     gid = np.concatenate([hyp.ray_gid, cent.gid[rows]])[order]
     cam = np.concatenate([hyp.ray_cam, cent.cam[rows]])[order]
     uv = np.concatenate([hyp.ray_uv, cent.uv[rows]])[order]
-    return Hypotheses(hyp.frame, hyp.X, hyp.rms_px, ptr, gid, cam, uv)
+    return Hypotheses._raw(hyp.frame, hyp.X, hyp.rms_px, ptr, gid, cam, uv)
 
 
 def absorb(hyp: Hypotheses, cent: Centroids, rig, radius_px, min_rays, grid=None,
@@ -405,7 +405,7 @@ def reassociate(hyp: Hypotheses, cent: Centroids, rig, radius_px, min_rays, grid
     node = owner * len(rig) + cent.cam[rows]
     unode, node_idx = np.unique(node, return_inverse=True)
     chosen = sparse_assignment(node_idx, rows, dist ** 2, len(unode), len(cent))
-    empty = Hypotheses(hyp.frame, hyp.X, hyp.rms_px, np.zeros(len(hyp) + 1, np.int64),
+    empty = Hypotheses._raw(hyp.frame, hyp.X, hyp.rms_px, np.zeros(len(hyp) + 1, np.int64),
                        np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros((0, 2)))
     hyp = add_rays(empty, owner[chosen], cent, rows[chosen])
     hyp = refine(hyp.take(hyp.n_rays >= 2), rig.P, radius_px, max_drop=max_outlier_drops,
@@ -497,7 +497,7 @@ def drop_rays(hyp: Hypotheses, drop) -> Hypotheses:
     counts = np.bincount(hyp.ray_owner[keep], minlength=len(hyp))
     ptr = np.zeros(len(hyp) + 1, np.int64)
     np.cumsum(counts, out=ptr[1:])
-    return Hypotheses(hyp.frame, hyp.X, hyp.rms_px, ptr, hyp.ray_gid[keep], hyp.ray_cam[keep],
+    return Hypotheses._raw(hyp.frame, hyp.X, hyp.rms_px, ptr, hyp.ray_gid[keep], hyp.ray_cam[keep],
                       hyp.ray_uv[keep])
 
 
@@ -541,7 +541,7 @@ def refine(hyp: Hypotheses, P, outlier_px, max_drop=2, refine_passes=1, sigma_px
         X[bad] = Xs
         res[np.repeat(bad, hyp.n_rays)] = rs
     rms = rms_residual(res, hyp.ray_ptr)
-    out = Hypotheses(hyp.frame, X, rms, hyp.ray_ptr, hyp.ray_gid, hyp.ray_cam, hyp.ray_uv)
+    out = Hypotheses._raw(hyp.frame, X, rms, hyp.ray_ptr, hyp.ray_gid, hyp.ray_cam, hyp.ray_uv)
     ok = np.all(np.isfinite(X), axis=1)
     return out if ok.all() else out.take(ok)
 
@@ -549,7 +549,7 @@ def refine(hyp: Hypotheses, P, outlier_px, max_drop=2, refine_passes=1, sigma_px
 def _refine_kept(hyp: Hypotheses, P, refine_passes=1):
     """Re-triangulate without dropping rays; also return which hypotheses survived."""
     X, res = triangulate(P, hyp.ray_ptr, hyp.ray_cam, hyp.ray_uv, refine=refine_passes)
-    out = Hypotheses(hyp.frame, X, rms_residual(res, hyp.ray_ptr), hyp.ray_ptr, hyp.ray_gid,
+    out = Hypotheses._raw(hyp.frame, X, rms_residual(res, hyp.ray_ptr), hyp.ray_ptr, hyp.ray_gid,
                      hyp.ray_cam, hyp.ray_uv)
     kept = np.flatnonzero(np.all(np.isfinite(X), axis=1))
     return (out if len(kept) == len(hyp) else out.take(kept)), kept
@@ -592,7 +592,7 @@ def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, outlier_px=np.inf,
     all_gids, local = np.unique(np.concatenate([hyp.ray_gid, claimed_in]), return_inverse=True)
     taken = np.zeros(len(all_gids), dtype=bool)
     taken[local[len(hyp.ray_gid):]] = True
-    hyp = Hypotheses(hyp.frame, hyp.X, hyp.rms_px, hyp.ray_ptr, local[:len(hyp.ray_gid)],
+    hyp = Hypotheses._raw(hyp.frame, hyp.X, hyp.rms_px, hyp.ray_ptr, local[:len(hyp.ray_gid)],
                      hyp.ray_cam, hyp.ray_uv)
     accepted, demoted = [], []
     short = hyp.n_rays < min_rays
@@ -645,9 +645,9 @@ def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, outlier_px=np.inf,
     acc = concat_hypotheses(accepted)
     dem = concat_hypotheses(demoted)
     # back to the callers' gids
-    acc = Hypotheses(acc.frame, acc.X, acc.rms_px, acc.ray_ptr, all_gids[acc.ray_gid],
+    acc = Hypotheses._raw(acc.frame, acc.X, acc.rms_px, acc.ray_ptr, all_gids[acc.ray_gid],
                      acc.ray_cam, acc.ray_uv)
-    dem = Hypotheses(dem.frame, dem.X, dem.rms_px, dem.ray_ptr, all_gids[dem.ray_gid],
+    dem = Hypotheses._raw(dem.frame, dem.X, dem.rms_px, dem.ray_ptr, all_gids[dem.ray_gid],
                      dem.ray_cam, dem.ray_uv)
     return acc, dem, all_gids[taken]
 
@@ -662,7 +662,8 @@ def merge_close(hyp: Hypotheses, P, radius_m, side=None, max_residual_px=np.inf,
     one point: at most `max_conflicts` cameras hold two different centroids of the union (a marker
     makes one centroid per camera; one conflict is a ray a fragment took from a neighbour, and the
     ray nearer the merged point stays), and re-triangulated from the union no ray's reprojection
-    error may exceed `max_residual_px`, and, when `sigma_px` (the centroid error) is given, the fit may not
+    error may exceed `max_residual_px`, and, when `sigma_px` (the centroid error) is given, the
+    fit may not
     get worse than one point explains: the increase of the sum of squared residuals from the two
     separate fits to the united one, in units of ``sigma_px**2``, is chi-square with 3 degrees of
     freedom for one marker and must stay below `chi2_max` (default: its 99.999 % quantile). Two
@@ -711,7 +712,7 @@ def merge_close(hyp: Hypotheses, P, radius_m, side=None, max_residual_px=np.inf,
         order = np.argsort(owner, kind="stable")
         ptr = np.zeros(len(a) + 1, np.int64)
         np.cumsum(np.bincount(owner, minlength=len(a)), out=ptr[1:])
-        union = Hypotheses(hyp.frame[a], 0.5 * (hyp.X[a] + hyp.X[b]), np.zeros(len(a)), ptr,
+        union = Hypotheses._raw(hyp.frame[a], 0.5 * (hyp.X[a] + hyp.X[b]), np.zeros(len(a)), ptr,
                            pair.ray_gid[order], pair.ray_cam[order], pair.ray_uv[order])
         union = _unique_rays(union)
         n_union = union.n_rays
@@ -729,7 +730,7 @@ def merge_close(hyp: Hypotheses, P, radius_m, side=None, max_residual_px=np.inf,
             ok &= d_sse <= chi2_max * sigma_px ** 2
         if not ok.any():
             break
-        merged = Hypotheses(union.frame, X, rms_residual(res, union.ray_ptr), union.ray_ptr,
+        merged = Hypotheses._raw(union.frame, X, rms_residual(res, union.ray_ptr), union.ray_ptr,
                             union.ray_gid, union.ray_cam, union.ray_uv).take(ok)
         gone = np.zeros(H, dtype=bool)
         gone[a[ok]] = gone[b[ok]] = True

@@ -449,7 +449,8 @@ def write_scene(config: SceneConfig, out_dir, progress: bool = False) -> SceneSt
     if progress:
         from tqdm import tqdm
 
-        frames = tqdm(frames, total=scene.n_frames, unit="frame", desc="generate", disable=None, leave=False)
+        frames = tqdm(frames, total=scene.n_frames, unit="frame", desc="generate",
+                      disable=None, leave=False)
     with CentroidWriter(out / f"centroids.{suffix}", scene.rig.names) as cw, \
             TruthWriter(out / "truth.csv") as tw:
         for fr in frames:

@@ -1,0 +1,433 @@
+"""One node of the reconstruction tree: two children's centroids and hypotheses in, one out.
+
+A node of the plan joins two children (thesis ch. 3.2, Figure 3.4): cameras at the bottom, nodes
+above. What a child hands up is a `NodeOutput`: the centroids it left *alive* (not claimed by a
+BIG hypothesis) and its hypotheses, BIG and SMALL. A camera is a child with its frame's centroids
+and no hypotheses. `node_step` runs the thesis's three functions in the thesis's order, so that
+BIG points claim centroids as early as possible and later phases see fewer of them:
+
+1. **3D+3D** (§3.2.1) — hypotheses of the two sides closer than ``distance3d_m`` merge
+  (`merge_close` with ``side=``: each with its nearest neighbour of the other side, through a
+  KD-tree, not the thesis's quadratic scan), re-triangulated from the union of their rays, if
+  the united fit passes the chi-square test at ``camera_error_px`` and leaves no ray further than
+  twice ``distance2d3d_px``. A merged BIG point claims its rays at once.
+2. **3D+2D** (§3.2.2) — every unmerged hypothesis is projected into the *other* side's cameras
+  (a merged one into every camera of the node it holds no ray of) and takes the nearest alive
+  centroid within ``FIRST_GATHER_FACTOR * distance2d3d_px`` (`gather_rays`, a sorted index per
+  camera: the radius a fresh two-ray candidate gets, since a point made from a few cameras of
+  one side is no better placed); hypotheses that gained rays are re-triangulated (`refine`,
+  dropping rays whose residual stays above ``distance2d3d_px``: the thesis could not
+  re-triangulate, every node here knows every calibration). Then the claims: `resolve` gives every centroid to at most one BIG hypothesis,
+  best score first, and the claimed centroids leave the alive table.
+3. **2D+2D** (§3.2.3) — epipolar matching (`match_pairs`) between every camera of one child and
+  every camera of the other that shares volume with it, over the centroids still alive; each
+  two-ray candidate is back-projected into the node's cameras, re-triangulated, and candidates
+  that describe the same point reduced to one, exactly as one round of the centralized C.1.
+  The new BIG points claim their centroids (`resolve`, after the claims of phase 2).
+
+What goes up: the alive centroids (a BIG hypothesis's centroids are deleted, thesis §3.2
+"Consideration about the deletion"), the BIG hypotheses, and the SMALL ones (two rays, or fewer
+than ``min_rays``), which may still merge or gain rays higher up. SMALL hypotheses are made
+one-to-one too (best residual first), so no centroid is in two hypotheses of any node's output;
+their centroids stay alive. A ray a hypothesis drops (an outlier after re-triangulation) goes
+back to the alive table: every centroid that enters a node leaves it, either alive or as a ray
+of exactly one BIG hypothesis. So the root holds the whole frame's centroids.
+
+The root then ends as the centralized reconstructor ends a frame: `settle` (merge split markers,
+let strong points absorb, one-to-one re-association over the whole frame, merge again), a
+recovery pass (C.1 over every camera pair for the centroids the settling set free, then settle
+again), C.2 for the SMALL hypotheses when two-ray output is wanted; it outputs the points with at
+least ``min_rays_out`` rays.
+
+Everything a node needs that does not depend on the frame (its cameras, its camera pairs across
+the children and their fundamental matrices; at the root every camera pair for the recovery) is
+computed once per plan in a `NodeSetup`.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import NamedTuple
+
+import numpy as np
+
+from ..geometry.camera import Rig
+from ..geometry.epipolar import fundamental_matrices
+from .frame import Centroids, Hypotheses, concat_centroids, concat_hypotheses
+from .kernels import (CentroidIndex, add_rays, gather_rays,
+                      merge_close, refine, resolve)
+from .params import ReconstructionParams
+from .stages import (FIRST_GATHER_FACTOR, MERGE_RESIDUAL_FACTOR, RECOVERY_PASSES, round_candidates,
+                     settle)
+
+__all__ = ["NodeOutput", "NodeSetup", "NodeStats", "camera_pairs", "cross_pairs", "node_setups",
+           "node_step"]
+
+class NodeOutput(NamedTuple):
+    """What a node (or a camera) hands up: alive centroids and hypotheses (one frame or a batch).
+
+    Attributes
+    ----------
+    cent : Centroids, the centroids no BIG hypothesis holds (SMALL hypotheses' included)
+    hyp : Hypotheses, BIG and SMALL; no centroid gid is a ray of two of them
+    """
+
+    cent: Centroids
+    hyp: Hypotheses
+
+    @classmethod
+    def leaf(cls, cent: Centroids) -> NodeOutput:
+        """A camera's input: its centroids, no hypotheses."""
+        return cls(cent, Hypotheses.empty())
+
+    @classmethod
+    def empty(cls) -> NodeOutput:
+        return cls(Centroids.empty(), Hypotheses.empty())
+
+
+@dataclass(eq=False)
+class NodeStats:
+    """What one node did with one frame (or batch): the thesis's per-node table columns.
+
+    Attributes
+    ----------
+    node, level : int, plan node id and level (-1, 0 outside a plan)
+    compute_s : float, wall time of `node_step`, seconds
+    n2d_in : int, alive centroids in (both children)
+    n2d_deleted : int, of those, claimed here by BIG hypotheses (deleted before the output)
+    n2d_out : int, alive centroids out
+    n3d_in : int, hypotheses in (both children)
+    n3d_big, n3d_small : int, hypotheses out with at least / fewer than ``min_rays`` rays
+    merged : int, 3D+3D merges
+    associated : int, rays that joined a hypothesis in 3D+2D
+    candidates : int, 2D+2D epipolar candidates
+    claimed_gids : (G,) int64, sorted gids of the centroids claimed here (newly deleted)
+    big_ray_ptr : (B+1,) int64, CSR of the BIG output hypotheses' rays ...
+    big_ray_gid : (R,) int64, ... by centroid gid (for "markers first reconstructed per level")
+    """
+
+    node: int
+    level: int
+    compute_s: float
+    n2d_in: int
+    n2d_deleted: int
+    n2d_out: int
+    n3d_in: int
+    n3d_big: int
+    n3d_small: int
+    merged: int
+    associated: int
+    candidates: int
+    claimed_gids: np.ndarray
+    big_ray_ptr: np.ndarray
+    big_ray_gid: np.ndarray
+
+    NUMBERS = ("node", "level", "compute_s", "n2d_in", "n2d_deleted", "n2d_out", "n3d_in",
+               "n3d_big", "n3d_small", "merged", "associated", "candidates")
+
+    def to_dict(self) -> dict:
+        """The numeric fields (JSON-ready)."""
+        return {k: getattr(self, k) for k in self.NUMBERS}
+
+
+def cross_pairs(rig: Rig, cameras_left, cameras_right, grid=None):
+    """The camera pairs a node's 2D+2D tries: one camera of each child, sharing volume.
+
+    Parameters
+    ----------
+    rig : Rig
+    cameras_left, cameras_right : (C_l,), (C_r,) int, the cameras under each child
+    grid : VisibilityGrid or None (None: every pair across the children)
+
+    Returns
+    -------
+    pairs : (P, 2) int64, ``(left camera, right camera)``, most shared voxels first
+    F : (P, 3, 3) fundamental matrices of the pairs (ideal pixels)
+    """
+    a = np.asarray(cameras_left, dtype=np.int64).ravel()
+    b = np.asarray(cameras_right, dtype=np.int64).ravel()
+    A, B = np.meshgrid(a, b, indexing="ij")
+    A, B = A.ravel(), B.ravel()
+    if grid is not None and len(A):
+        shared = grid.shared[A, B]
+        keep = shared > 0
+        A, B, shared = A[keep], B[keep], shared[keep]
+        order = np.lexsort((B, A, -shared))
+        A, B = A[order], B[order]
+    pairs = np.stack([A, B], axis=1).astype(np.int64)
+    F = fundamental_matrices(rig, pairs) if len(pairs) else np.zeros((0, 3, 3))
+    return pairs, F
+
+
+def camera_pairs(rig: Rig, cameras, grid=None):
+    """Every pair of `cameras` that shares volume (the root's recovery pass: C.1 over them all).
+
+    Returns
+    -------
+    pairs : (P, 2) int64, ``a < b``, most shared voxels first
+    F : (P, 3, 3) fundamental matrices
+    """
+    cams = np.sort(np.asarray(cameras, dtype=np.int64).ravel())
+    i, j = np.triu_indices(len(cams), 1)
+    A, B = cams[i], cams[j]
+    if grid is not None and len(A):
+        shared = grid.shared[A, B]
+        keep = shared > 0
+        A, B, shared = A[keep], B[keep], shared[keep]
+        order = np.lexsort((B, A, -shared))
+        A, B = A[order], B[order]
+    pairs = np.stack([A, B], axis=1).astype(np.int64)
+    F = fundamental_matrices(rig, pairs) if len(pairs) else np.zeros((0, 3, 3))
+    return pairs, F
+
+
+@dataclass(frozen=True, eq=False)
+class NodeSetup:
+    """Per-plan precomputation of one node: run `step` for every frame.
+
+    Attributes
+    ----------
+    node, level : int, plan node id and level
+    children : tuple, the plan node's children (``("camera", c)`` or ``("node", id)``)
+    is_root : bool
+    cameras_left, cameras_right : (C,) bool, cameras under the first / second child (the second
+        is all False for a node with one child)
+    pairs : (P, 2) int64, camera pairs across the children that share volume
+    F : (P, 3, 3) their fundamental matrices
+    recovery : (pairs (P', 2), F (P', 3, 3)) or None, at the root every camera pair that shares
+        volume (its recovery pass)
+    """
+
+    node: int
+    level: int
+    children: tuple
+    is_root: bool
+    cameras_left: np.ndarray
+    cameras_right: np.ndarray
+    pairs: np.ndarray
+    F: np.ndarray
+    recovery: tuple | None = None
+
+    def step(self, left: NodeOutput, right: NodeOutput, rig: Rig, params: ReconstructionParams,
+             grid=None):
+        """`node_step` of this node. Returns (NodeOutput, NodeStats)."""
+        out, stats = node_step(left, right, rig, params, self.cameras_left, self.cameras_right,
+                               (self.pairs, self.F), grid, self.is_root, self.recovery)
+        stats.node, stats.level = self.node, self.level
+        return out, stats
+
+
+def node_setups(plan, rig: Rig, grid=None) -> tuple:
+    """A `NodeSetup` for every node of `plan` (index = node id).
+
+    Parameters
+    ----------
+    plan : distmocap.plan.tree.Plan (nodes in topological order, the last the root)
+    rig : Rig, the plan's cameras
+    grid : VisibilityGrid or None, selects the camera pairs that share volume
+    """
+    C = len(rig)
+    setups = []
+    for n in plan.nodes:
+        groups = []
+        for kind, ref in n.children:
+            groups.append(np.array([ref] if kind == "camera" else plan.node(ref).cameras,
+                                   dtype=np.int64))
+        while len(groups) < 2:
+            groups.append(np.zeros(0, np.int64))
+        masks = []
+        for g in groups:
+            m = np.zeros(C, dtype=bool)
+            m[g] = True
+            masks.append(m)
+        pairs, F = cross_pairs(rig, groups[0], groups[1], grid)
+        is_root = n.id == plan.root.id
+        recovery = camera_pairs(rig, n.cameras, grid) if is_root else None
+        setups.append(NodeSetup(n.id, n.level, tuple(n.children), is_root, masks[0], masks[1],
+                                pairs, F, recovery))
+    return tuple(setups)
+
+
+def node_step(left: NodeOutput, right: NodeOutput, rig: Rig, params: ReconstructionParams,
+              node_cameras_left, node_cameras_right, pair_data, grid=None, is_root=False,
+              recovery_data=None):
+    """One node of the tree: 3D+3D, 3D+2D, 2D+2D, claims (thesis §3.2); the root also settles.
+
+    Parameters
+    ----------
+    left, right : NodeOutput of the two children (``NodeOutput.empty()`` for a missing second
+        child); the children's cameras are disjoint
+    rig : Rig
+    params : ReconstructionParams
+    node_cameras_left, node_cameras_right : (C,) bool masks (or index arrays) of the cameras
+        under each child
+    pair_data : (pairs (P, 2), F (P, 3, 3)), the camera pairs across the children (`cross_pairs`)
+    grid : VisibilityGrid or None, the cameras that may see a point
+    is_root : bool, end with the centralized reconstructor's final pass (`settle`, recovery,
+        C.2)
+    recovery_data : (pairs, F) of every camera pair under the root that shares volume
+        (`camera_pairs`), for the root's recovery pass; None: every pair of the node's cameras
+
+    Returns
+    -------
+    out : NodeOutput; at the root ``out.hyp`` are the output points (at least
+        ``params.rays_out`` rays) and ``out.cent`` the centroids none of them holds
+    stats : NodeStats
+    """
+    t0 = time.perf_counter()
+    p = params
+    P = rig.P
+    C = len(rig)
+    mask_l = _camera_mask(node_cameras_left, C, "node_cameras_left")
+    mask_r = _camera_mask(node_cameras_right, C, "node_cameras_right")
+    pairs, F = pair_data
+    alive_in = concat_centroids([left.cent, right.cent])
+    hyp = concat_hypotheses([left.hyp, right.hyp])
+    pool = _pool(alive_in, hyp)  # every centroid the node holds, alive or a ray
+    n3d_in = len(hyp)
+
+    # 3D+3D: merge across the two sides; a merged BIG point claims its rays
+    side = np.concatenate([np.zeros(len(left.hyp), np.int64), np.ones(len(right.hyp), np.int64)])
+    merged_n = 0
+    if len(left.hyp) and len(right.hyp):
+        hyp, merged_n = merge_close(hyp, P, p.distance3d, side=side,
+                                    max_residual_px=MERGE_RESIDUAL_FACTOR * p.distance2d3d,
+                                    sigma_px=p.camera_error_px)
+    H = len(hyp)
+    is_merged = np.arange(H) >= H - merged_n
+    merged_big = is_merged & (hyp.n_rays >= p.min_rays)
+    alive = _without(alive_in, hyp.ray_gid[np.repeat(merged_big, hyp.n_rays)])
+
+    # 3D+2D: unmerged hypotheses into the other side's cameras, merged ones into the node's
+    associated = 0
+    if H and len(alive):
+        on_right = mask_r[hyp.ray_cam[hyp.ray_ptr[:-1]]]  # a side holds only its own cameras
+        index = CentroidIndex(alive, C)
+        owners, rows = [], []
+        for sel, cams in ((~is_merged & ~on_right, mask_r), (~is_merged & on_right, mask_l),
+                          (is_merged, mask_l | mask_r)):
+            idx = np.flatnonzero(sel)
+            if len(idx) == 0 or not cams.any():
+                continue
+            o, r, _ = gather_rays(hyp.take(idx), alive, rig,
+                                  FIRST_GATHER_FACTOR * p.distance2d3d, grid,
+                                  cameras=cams, index=index)
+            owners.append(idx[o])
+            rows.append(r)
+        if owners:
+            owner, row = np.concatenate(owners), np.concatenate(rows)
+            associated = len(owner)
+            hyp = add_rays(hyp, owner, alive, row)
+            changed = np.zeros(H, dtype=bool)
+            changed[owner] = True
+            changed |= is_merged
+            hyp = concat_hypotheses([hyp.take(~changed),
+                                     refine(hyp.take(changed), P, p.distance2d3d,
+                                            max_drop=p.max_outlier_drops)])
+    # claims: every centroid to at most one BIG hypothesis, best first
+    big1, small, claimed = _resolve(hyp, P, p.min_rays, None, p.distance2d3d)
+    alive = _without(alive_in, claimed)
+
+    # 2D+2D: epipolar pairs across the children over the centroids still alive
+    cand, n_candidates = round_candidates(alive, rig, p, pairs, F, grid)
+    big2, small, claimed = _resolve(concat_hypotheses([cand, small]), P, p.min_rays, claimed,
+                                    p.distance2d3d)
+    # SMALL hypotheses lose the rays BIG ones claimed and are made one-to-one too (best residual
+    # first); their centroids stay alive
+    small, _, _ = _resolve(small, P, 2, claimed, p.distance2d3d)
+    big = concat_hypotheses([big1, big2])
+
+    if is_root:
+        if recovery_data is None:
+            recovery_data = camera_pairs(rig, np.flatnonzero(mask_l | mask_r), grid)
+        big, small = _finish(big, small, pool, rig, p, grid, recovery_data)
+        points = big.take(big.n_rays >= p.rays_out)
+        strong = points.n_rays >= p.min_rays
+        out_hyp = points
+        held = np.unique(points.ray_gid)
+        n_big, n_small = int(strong.sum()), int((~strong).sum())
+        big_out = points.take(strong)
+    else:
+        out_hyp = concat_hypotheses([big, small])
+        held = np.unique(big.ray_gid)
+        n_big, n_small = len(big), len(small)
+        big_out = big
+    alive_out = _without(pool, held)
+    new = np.isin(alive_in.gid, held)
+    stats = NodeStats(
+        node=-1, level=0, compute_s=0.0, n2d_in=len(alive_in), n2d_deleted=int(new.sum()),
+        n2d_out=len(alive_out), n3d_in=n3d_in, n3d_big=n_big, n3d_small=n_small,
+        merged=int(merged_n), associated=int(associated), candidates=int(n_candidates),
+        claimed_gids=np.sort(alive_in.gid[new]), big_ray_ptr=big_out.ray_ptr,
+        big_ray_gid=big_out.ray_gid)
+    stats.compute_s = time.perf_counter() - t0
+    return NodeOutput(alive_out, out_hyp), stats
+
+
+def _finish(big, small, pool, rig, p, grid, recovery_data):
+    """The root's final pass, as the centralized reconstructor ends a frame.
+
+    Settle the BIG points over the whole frame (`settle`); then C.1 over every camera pair
+    (`recovery_data`) for the centroids the settling set free (a wrong claim below may have hidden
+    a marker whose every centroid is now free), and settle again; then C.2 for the SMALL ones when
+    two-ray output is wanted. Returns (points, small).
+    """
+    big, _ = settle(big, pool, rig, p, grid)
+    smalls = [small]
+    for _ in range(RECOVERY_PASSES):
+        free = _without(pool, big.ray_gid)
+        if len(free) < 2:
+            break
+        more, _ = round_candidates(free, rig, p, recovery_data[0], recovery_data[1], grid)
+        strong = more.n_rays >= p.min_rays
+        acc, demoted, _ = _resolve(more.take(strong), rig.P, p.min_rays, big.ray_gid,
+                                   p.distance2d3d)
+        smalls += [more.take(~strong), demoted]
+        if len(acc) == 0:
+            break
+        big, _ = settle(concat_hypotheses([big, acc]), pool, rig, p, grid)
+    small = concat_hypotheses(smalls)
+    if p.rays_out < p.min_rays and len(small):
+        extra, _, _ = resolve(small, rig.P, p.rays_out, big.ray_gid, outlier_px=p.distance2d3d)
+        big = concat_hypotheses([big, extra])
+    return big, small
+
+
+# ---------------------------------------------------------------------------------------------
+
+
+def _camera_mask(cameras, n_cameras, name):
+    cams = np.asarray(cameras)
+    if cams.dtype == bool:
+        if cams.shape != (n_cameras,):
+            raise ValueError(f"{name} must be ({n_cameras},) bool, got {cams.shape}")
+        return cams
+    mask = np.zeros(n_cameras, dtype=bool)
+    mask[cams.astype(np.int64).ravel()] = True
+    return mask
+
+
+def _resolve(hyp, P, min_rays, claimed, outlier_px):
+    """`resolve`, without its set-up cost for no hypotheses (most level-1 nodes)."""
+    if len(hyp) == 0:
+        done = np.unique(np.asarray(claimed if claimed is not None else [], np.int64))
+        return hyp, hyp, done
+    return resolve(hyp, P, min_rays, claimed, outlier_px=outlier_px)
+
+
+def _pool(alive: Centroids, hyp: Hypotheses) -> Centroids:
+    """Every centroid a node holds: the alive ones and its hypotheses' rays, once per gid."""
+    rays = Centroids(hyp.frame[hyp.ray_owner], hyp.ray_cam, hyp.ray_uv, hyp.ray_gid)
+    both = concat_centroids([alive, rays])
+    _, first = np.unique(both.gid, return_index=True)
+    return both if len(first) == len(both) and len(rays) == 0 else both.take(np.sort(first))
+
+
+def _without(cent: Centroids, gids) -> Centroids:
+    """The rows of `cent` whose gid is not in `gids`."""
+    if len(gids) == 0 or len(cent) == 0:
+        return cent
+    return cent.take(~np.isin(cent.gid, gids))
+
+
