@@ -28,7 +28,7 @@ the other child's cameras), in units of distance2d3d_px. Measured on thesis-256 
 with 1.5, 9."""
 DEDUPE_RADIUS_M = 0.01
 """Largest radius within which candidates of one round are reduced to one."""
-RECOVERY_PASSES = 1
+RECOVERY_PASSES = 2
 """Passes of the root's recovery: C.1 over the centroids that settling set free, then settle."""
 MERGE_RADIUS_FACTOR = 3.0
 """Radius of the final merge of split markers, in units of distance3d_m."""
