@@ -1,0 +1,1 @@
+"""The distributed runtime: tree nodes as processes that exchange wire messages (`wire`)."""
