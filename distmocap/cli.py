@@ -234,11 +234,14 @@ def evaluate(truth_path, recon_path, tolerance_mm, min_rays, as_json, per_frame)
               show_default=True, help="Frame rate written into C3D output.")
 @click.option("--stats", "stats_path", default=None, metavar="STATS.json",
               help="Tree mode: also write the per-level statistics (thesis Table 5.2) here.")
+@click.option("--metrics", "metrics_path", default=None, metavar="METRICS.json",
+              help="Distributed mode: also write the runtime's measurements here (compute, "
+                   "communication, bytes, latency, throughput, memory).")
 @click.option("--quiet", is_flag=True, help="No progress bar and no summary.")
 @click.option("--json", "as_json", is_flag=True, help="Print the run summary as JSON.")
 @_report_errors
 def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, config_path,
-                rate_hz, stats_path, quiet, as_json):
+                rate_hz, stats_path, metrics_path, quiet, as_json):
     """Reconstruct 3D markers from calibrated 2D centroids, frame by frame.
 
     Every frame is accounted for in OUT.frames.csv: ok, empty (no centroids in the input) or
@@ -257,6 +260,14 @@ def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, con
             raise DistmocapError("--stats holds the tree's per-level statistics: use it with "
                                  "--mode tree")
         _writable_parent(stats_path)
+    if metrics_path is not None:
+        if mode != "distributed":
+            raise DistmocapError("--metrics holds the process runtime's measurements: use it "
+                                 "with --mode distributed")
+        _writable_parent(metrics_path)
+    if mode == "distributed":
+        return _reconstruct_distributed(rig, params, centroids_path, out_path, plan_path,
+                                        config_path, rate_hz, metrics_path, quiet, as_json)
     reconstructor = _make_reconstructor(mode, rig, params, plan_path)
     levels = None
     if mode == "tree":
@@ -278,6 +289,35 @@ def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, con
         click.echo(summary.format())
         if levels is not None:
             click.echo(levels.table())
+        click.echo(f"wrote {out_path}")
+
+
+def _reconstruct_distributed(rig, params, centroids_path, out_path, plan_path, config_path,
+                             rate_hz, metrics_path, quiet, as_json):
+    from .config import load_toml, parse_model
+    from .io._tables import _AtomicFile
+    from .jobs import plan_for
+    from .pipeline import reconstruct_file_distributed
+    from .runtime.topology import RuntimeConfig
+
+    runtime = RuntimeConfig()
+    if config_path:
+        doc = load_toml(config_path)
+        runtime = parse_model(doc.get("runtime", {}), RuntimeConfig, source=str(config_path),
+                              prefix="runtime.")
+    plan = plan_for(rig, _existing_file(plan_path, "plan") if plan_path else None)
+    summary, metrics = reconstruct_file_distributed(rig, centroids_path, out_path, plan, params,
+                                                    runtime, rate_hz=rate_hz,
+                                                    progress=not quiet and not as_json)
+    if metrics_path is not None:
+        out = _AtomicFile(Path(metrics_path))
+        out.write((json.dumps(metrics.to_dict(), indent=1, default=float) + "\n").encode())
+        out.commit()
+    if as_json:
+        click.echo(json.dumps(summary.to_dict()))
+    elif not quiet:
+        click.echo(summary.format())
+        click.echo(metrics.summary_table())
         click.echo(f"wrote {out_path}")
 
 

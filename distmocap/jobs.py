@@ -27,13 +27,14 @@ from pydantic import Field
 from .config import StrictModel, parse_model
 from .errors import ConfigError
 from .reconstruct.params import ReconstructionParams
+from .runtime.topology import RuntimeConfig
 
 __all__ = ["JOB_TABLES", "AVAILABLE_MODES", "RunTable", "CaptureTable", "EvaluationTable",
            "JobConfig", "LevelStats", "load_job", "load_scene_for_generate", "plan_for", "run_job"]
 
-JOB_TABLES = ("run", "capture", "reconstruction", "evaluation")
-AVAILABLE_MODES = ("centralized", "tree")
-"""Modes this version runs; distributed comes with the process runtime."""
+JOB_TABLES = ("run", "capture", "reconstruction", "evaluation", "runtime")
+AVAILABLE_MODES = ("centralized", "tree", "distributed")
+"""Modes this version runs."""
 
 
 class RunTable(StrictModel):
@@ -84,6 +85,9 @@ class JobConfig(StrictModel):
                                                  description="Reconstruction parameters.")
     evaluation: EvaluationTable = Field(default_factory=EvaluationTable,
                                         description="Evaluation against truth.")
+    runtime: RuntimeConfig = Field(default_factory=RuntimeConfig,
+                                   description="The process runtime of the distributed mode "
+                                   "(docs/runtime.md).")
 
 
 def _split(path: Path):
@@ -236,19 +240,35 @@ def run_job(path, echo=print, progress=True) -> dict:
     t_setup = time.perf_counter()
     plan = None
     levels = None
-    if job.run.mode == "tree":
+    if job.run.mode in ("tree", "distributed"):
         plan = plan_for(rig, path.parent / job.run.plan if job.run.plan else None,
                         job.run.plan_strategy, job.run.plan_seed)
         if job.run.plan is None:
             plan.write(out_dir / "plan.json")
         echo(f"      plan: {plan.strategy}, {plan.n_levels} levels, {len(plan.nodes)} nodes")
+    if job.run.mode == "tree":
         levels = LevelStats()
-    reconstructor = _reconstructor(job.run.mode, rig, job.reconstruction, plan)
-    summary["setup_s"] = time.perf_counter() - t_setup
-    run = reconstruct_file(rig, centroids, recon_path, reconstructor, rate_hz=rate_hz,
-                           progress=progress, on_result=levels)
-    echo("      " + run.format().replace("\n", "\n      "))
-    summary["reconstruction"] = run.to_dict()
+    if job.run.mode == "distributed":
+        from .pipeline import reconstruct_file_distributed
+        run, metrics = reconstruct_file_distributed(rig, centroids, recon_path, plan,
+                                                    job.reconstruction, job.runtime,
+                                                    rate_hz=rate_hz, progress=progress)
+        summary["setup_s"] = time.perf_counter() - t_setup
+        echo("      " + run.format().replace("\n", "\n      "))
+        echo("      " + metrics.summary_table().replace("\n", "\n      "))
+        metrics_doc = metrics.to_dict()
+        from .io._tables import _AtomicFile
+        out = _AtomicFile(out_dir / "metrics.json")
+        out.write((json.dumps(metrics_doc, indent=1, default=float) + "\n").encode())
+        out.commit()
+        summary["reconstruction"] = run.to_dict()
+    else:
+        reconstructor = _reconstructor(job.run.mode, rig, job.reconstruction, plan)
+        summary["setup_s"] = time.perf_counter() - t_setup
+        run = reconstruct_file(rig, centroids, recon_path, reconstructor, rate_hz=rate_hz,
+                               progress=progress, on_result=levels)
+        echo("      " + run.format().replace("\n", "\n      "))
+        summary["reconstruction"] = run.to_dict()
     if levels is not None:
         echo("      per level (thesis Table 5.2):")
         echo("      " + levels.table().replace("\n", "\n      "))

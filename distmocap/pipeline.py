@@ -31,8 +31,7 @@ from .reconstruct.frame import Hypotheses
 log = logging.getLogger(__name__)
 
 __all__ = ["open_recon_writer", "open_recon", "FrameLog", "RunSummary", "reconstruct_file",
-           "recon_frame",
-           "frame_log_path"]
+           "reconstruct_file_distributed", "recon_frame", "frame_log_path"]
 
 FRAME_LOG_COLUMNS = ("frame", "status", "n_centroids", "n_points", "compute_ms", "reason")
 
@@ -244,3 +243,98 @@ def _reconstruct_one(rig, cf, reconstructor, writer, flog, summary):
     summary.points += len(result.points)
     summary.compute_s += compute_s
     return result
+
+
+def reconstruct_file_distributed(rig: Rig, centroids_path, out_path, plan, params,
+                                 runtime=None, rate_hz: float = 100.0, progress: bool = True,
+                                 on_outcome=None):
+    """Stream a centroid file through the process tree (one OS process per plan node).
+
+    The same outputs and frame log as `reconstruct_file`; the points of every frame are exactly
+    those of the in-process tree mode for the same plan and frames. A frame the runtime could
+    not finish (a node died with it in flight, the latency policy dropped it) is written empty
+    and logged ``lost`` with the runtime's reason.
+
+    Parameters
+    ----------
+    plan : Plan (checked against the rig)
+    params : ReconstructionParams
+    runtime : RuntimeConfig or None for the defaults
+
+    Returns
+    -------
+    summary : RunSummary
+    metrics : RunMetrics of the run (compute, communication, bytes, latency, memory)
+    """
+    from .runtime.coordinator import Coordinator
+
+    t_start = time.perf_counter()
+    out_path = Path(out_path)
+    summary = RunSummary()
+    frames = iter_centroids(centroids_path, rig)
+    total = count_frames(centroids_path) if progress else None
+    n_in = {}
+
+    def source():
+        for cf in frames:
+            cent = centroids_from_frame(cf.frame, cf.cam, cf.uv, rig)
+            n_in[cf.frame] = (len(cf.cam), len(cf.cam) - len(cent))
+            yield cf.frame, cent
+
+    program = ("distmocap.runtime.node:ReconstructProgram",
+               {"params": params.model_dump(mode="json")})
+    writer = open_recon_writer(out_path, rig, rate_hz)
+    try:
+        flog = FrameLog(frame_log_path(out_path))
+    except BaseException:
+        writer.abort()
+        raise
+    try:
+        bar = None
+        if progress:
+            from tqdm import tqdm
+            bar = tqdm(total=total, unit="frame", disable=None, leave=False)
+        last = None
+        with Coordinator(rig, plan, program, runtime) as coord:
+            with interrupt.deferred():
+                for outcome in coord.run(source()):
+                    interrupt.check()
+                    f = outcome.frame
+                    if last is not None and f > last + 1:
+                        for g in range(last + 1, f):
+                            _write_empty(writer, flog, rig, g, summary)
+                    last = f if last is None else max(last, f)
+                    k, dropped = n_in.pop(f, (0, 0))
+                    summary.frames += 1
+                    summary.centroids += k
+                    summary.dropped_centroids += dropped
+                    if outcome.ok:
+                        points = outcome.hypotheses
+                        points = points.take(points.n_rays >= params.rays_out)
+                        writer.write(recon_frame(f, points, rig))
+                        ms = 1000.0 * (outcome.latency_s or 0.0)
+                        flog.write(f, "ok", k, len(points), ms)
+                        summary.ok += 1
+                        summary.points += len(points)
+                    else:
+                        reason = (outcome.reason or "lost").splitlines()[0]
+                        writer.write(recon_frame(f, Hypotheses.empty(), rig))
+                        flog.write(f, "lost", k, 0, 0.0, reason)
+                        summary.lost += 1
+                        summary.lost_frames.append((f, reason))
+                    if on_outcome is not None:
+                        on_outcome(outcome)
+                    if bar is not None:
+                        bar.update(1)
+        metrics = coord.metrics
+        if bar is not None:
+            bar.close()
+        writer.close()
+        flog.close()
+    except BaseException:
+        writer.abort()
+        flog.abort()
+        raise
+    summary.wall_s = time.perf_counter() - t_start
+    summary.compute_s = summary.wall_s
+    return summary, metrics

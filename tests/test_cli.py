@@ -891,23 +891,6 @@ def test_evaluate_per_frame_output_folder_missing(tiny, recon, tmp_path):
 # --------------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("mode", ["distributed"])
-def test_reconstruct_unavailable_mode_is_one_clear_line(mode, tiny, tmp_path):
-    out = tmp_path / "out.csv"
-    assert_user_error(invoke(*reconstruct_args(tiny, out, "--mode", mode)), "reconstruct",
-                      repr(mode), "not available")
-    assert list(tmp_path.iterdir()) == []
-
-
-@pytest.mark.parametrize("mode", ["distributed"])
-def test_run_unavailable_mode_names_the_config(mode, tmp_path):
-    cfg = write_config(tmp_path / "job.toml", extra=f'\n[run]\nmode = "{mode}"\n'
-                       f'out_dir = "{(tmp_path / "out").as_posix()}"\n')
-    assert_user_error(invoke("run", "--config", cfg), "run", str(cfg), "run.mode", repr(mode))
-    # checked before any work: no scene generated for a job that cannot run
-    assert not (tmp_path / "out" / "centroids.csv").exists()
-
-
 def test_internal_error_is_one_line_exit_3(tiny, tmp_path, monkeypatch):
     import distmocap.pipeline
 
@@ -1130,3 +1113,19 @@ def test_run_tree_mode_writes_plan_and_level_table(tmp_path):
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["levels"]["eq31_s_mean"] > 0
     assert summary["evaluation"]["ghosts"] == 0
+
+
+def test_reconstruct_distributed_equals_tree_and_writes_metrics(tiny, tmp_path):
+    plan = tmp_path / "plan.json"
+    assert_ok(invoke("plan", "--calibration", str(tiny.calibration), "--out", str(plan)))
+    tree = tmp_path / "tree.csv"
+    dist = tmp_path / "dist.csv"
+    metrics = tmp_path / "metrics.json"
+    assert_ok(invoke(*reconstruct_args(tiny, tree, "--mode", "tree", "--plan", str(plan))))
+    assert_ok(invoke(*reconstruct_args(tiny, dist, "--mode", "distributed", "--plan", str(plan),
+                                       "--metrics", str(metrics))))
+    assert dist.read_bytes() == tree.read_bytes()
+    log = (tmp_path / "dist.frames.csv").read_text().splitlines()
+    assert len(log) == 1 + tiny.stats["frames"] and all(",ok," in row for row in log[1:])
+    data = json.loads(metrics.read_text())
+    assert data and "frames" in data

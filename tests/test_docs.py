@@ -32,7 +32,7 @@ README = ROOT / "README.md"
 CLI_MD = ROOT / "docs" / "cli.md"
 CI_SCRIPT = ROOT / ".ci" / "run"
 TEST_COMMAND = "python -m pytest -q"
-KEY_DOCS = [ROOT / "docs" / name for name in ("scenarios.md", "cli.md", "reconstruction.md")]
+KEY_DOCS = [ROOT / "docs" / name for name in ("scenarios.md", "cli.md", "reconstruction.md", "runtime.md")]
 
 needs_readme = pytest.mark.skipif(not README.exists(),
                                   reason="README.md does not exist yet (the lead writes it)")

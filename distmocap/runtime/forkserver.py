@@ -1,0 +1,478 @@
+"""A fork server: one process, started once per run with everything preloaded, that forks nodes.
+
+Starting a Python process that imports numpy, zmq, msgpack and distmocap (and loads the compiled
+numba kernels) costs about a second; forking a process that already holds them costs about a
+millisecond. So the coordinator starts *one* server (``python -m distmocap.runtime.forkserver``,
+a fresh interpreter that holds no zmq context and no threads), hands it the run's rig, plan and
+program once (`ForkServer.setup`), and asks it for one fork per node (`ForkServer.spawn`). A
+forked node opens its own `zmq.Context` after the fork (never before: the server never creates
+one) and gets nothing else but its `NodeSpec` and what the server preloaded.
+
+Nobody outlives the coordinator:
+
+- the server runs in its own process group (so that a Ctrl-C in the terminal reaches only the
+  coordinator, which stops the nodes in order) and every node is in that group, so one
+  ``killpg`` ends them all;
+- on Linux the server asks for SIGKILL when its parent (the coordinator) dies, and every node
+  asks for SIGKILL when the server dies (``prctl(PR_SET_PDEATHSIG)``);
+- everywhere, the server exits (killing its nodes) when its command pipe closes, and every node
+  watches a parent-alive pipe whose write end only the server holds: it reads end-of-file the
+  moment the server is gone;
+- and a node that hears nothing from its coordinator for ``coordinator_timeout_s`` exits.
+
+Protocol (JSON lines; the command pipe is the server's stdin, notices come on its stdout):
+``{"op": "setup", "rig": path.npz, "plan": path.json, "program": {...}}`` -> ``{"setup": ...}``;
+``{"op": "spawn", "spec": {...}}`` -> ``{"spawned": node, "pid": pid}``; whenever a node exits:
+``{"exit": node, "pid": pid, "returncode": rc}`` (negative: killed by signal -rc); on end-of-file
+the server kills what is left and says ``{"bye": pid, "cpu_s": ...}``.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import gc
+import json
+import logging
+import os
+import select
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import traceback
+
+import numpy as np
+
+from ..errors import NodeFailed
+
+__all__ = [
+    "ForkServer",
+    "rig_from_npz",
+    "rig_to_npz",
+    "set_parent_death_signal",
+    "warm_kernels",
+]
+
+logger = logging.getLogger(__name__)
+
+_PR_SET_PDEATHSIG = 1
+THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS",
+              "VECLIB_MAXIMUM_THREADS")
+"""Thread pools limited to one thread in the server (hundreds of node processes share the
+cores: more threads per process only contend)."""
+
+
+def set_parent_death_signal(sig: int = signal.SIGKILL) -> bool:
+    """Ask the kernel to send `sig` to this process when its parent dies (Linux only).
+
+    Returns True when it was set.
+    """
+    if not sys.platform.startswith("linux"):
+        return False
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(_PR_SET_PDEATHSIG, int(sig), 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def rig_to_npz(rig, path) -> None:
+    """Save a Rig's arrays (no pickle) for the server."""
+    np.savez(path, names=np.array(rig.names, dtype=str), size=rig.size, K=rig.K, dist=rig.dist,
+             R=rig.R, t=rig.t, d_min=rig.d_min, d_max=rig.d_max)
+
+
+def rig_from_npz(path):
+    """The Rig saved by `rig_to_npz`."""
+    from ..geometry.camera import Rig
+
+    with np.load(path, allow_pickle=False) as z:
+        return Rig(tuple(str(n) for n in z["names"]), z["size"], z["K"], z["dist"], z["R"],
+                   z["t"], z["d_min"], z["d_max"])
+
+
+def warm_kernels() -> float:
+    """Import the reconstruction kernels and run them once on a tiny scene (numba compiles or
+    loads its cache now, once, instead of in every node). Returns the seconds it took."""
+    t0 = time.perf_counter()
+    from ..geometry.camera import Rig, look_at
+    from ..geometry.triangulate import triangulate
+    from ..reconstruct import kernels  # noqa: F401  (compiled kernels)
+    from ..reconstruct.centralized import CentralizedReconstructor, centroids_from_frame
+
+    try:  # the tree node operations, when this version has them
+        from ..reconstruct import node as _node  # noqa: F401
+    except ImportError as exc:
+        logger.debug("reconstruct.node not preloaded: %s", exc)
+    a = np.linspace(0.0, 2.0 * np.pi, 4, endpoint=False)
+    pos = np.stack([4.0 * np.cos(a), 4.0 * np.sin(a), np.full(4, 2.5)], axis=1)
+    R, t = look_at(pos, np.tile([0.0, 0.0, 1.0], (4, 1)))
+    K = np.array([[1000.0, 0.0, 1024.0], [0.0, 1000.0, 1024.0], [0.0, 0.0, 1.0]])
+    rig = Rig(tuple(f"warm{i}" for i in range(4)), np.tile([2048, 2048], (4, 1)),
+              np.tile(K, (4, 1, 1)), np.zeros((4, 5)), R, t)
+    X = np.array([[0.0, 0.0, 1.0], [0.3, 0.2, 1.2], [-0.2, 0.1, 0.8]])
+    uv, _ = rig.project(X)
+    cam = np.repeat(np.arange(4), len(X))
+    triangulate(rig.P, np.array([0, 4]), np.arange(4), uv[:, 0])
+    CentralizedReconstructor(rig).reconstruct(centroids_from_frame(0, cam, uv.reshape(-1, 2), rig))
+    return time.perf_counter() - t0
+
+
+# ------------------------------------------------------------------------------------------------
+# the server process
+
+class _Server:
+    def __init__(self, parent_pid: int, preload_kernels: bool):
+        self.parent_pid = parent_pid
+        self.preload_kernels = preload_kernels
+        self.children: dict = {}
+        self.program = None
+        self.rig = None
+        self.plan = None
+
+    def write(self, obj):
+        data = (json.dumps(obj) + "\n").encode()
+        while data:
+            try:
+                n = os.write(self.out_fd, data)
+            except BlockingIOError:
+                select.select([], [self.out_fd], [], 1.0)
+                continue
+            except OSError:  # the coordinator is gone
+                raise SystemExit(0) from None
+            data = data[n:]
+
+    def serve(self) -> int:
+        set_parent_death_signal(signal.SIGKILL)
+        if os.getppid() != self.parent_pid:
+            return 0  # the coordinator died before the death signal was armed
+        self.cmd_fd = os.dup(0)
+        self.out_fd = os.dup(1)
+        devnull = os.open(os.devnull, os.O_RDWR)
+        os.dup2(devnull, 0)
+        os.dup2(devnull, 1)
+        os.close(devnull)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        signal.signal(signal.SIGTERM, _raise_exit)
+        t0 = time.perf_counter()
+        import zmq  # noqa: F401  (preloaded for the nodes; no context here)
+
+        from . import node as _node  # noqa: F401
+        from . import wire
+
+        warm_s = warm_kernels() if self.preload_kernels else 0.0
+        self.alive_r, self.alive_w = os.pipe()
+        self.wake_r, self.wake_w = os.pipe()
+        os.set_blocking(self.wake_r, False)
+        os.set_blocking(self.wake_w, False)
+        signal.set_wakeup_fd(self.wake_w)
+        signal.signal(signal.SIGCHLD, lambda signum, frame: None)
+        self.write({"hello": os.getpid(), "preload_s": time.perf_counter() - t0,
+                    "warm_s": warm_s, "protocol": wire.PROTOCOL.decode("ascii", "replace")})
+        buf = b""
+        try:
+            while True:
+                ready, _, _ = select.select([self.cmd_fd, self.wake_r], [], [], 1.0)
+                if self.wake_r in ready:
+                    try:
+                        while os.read(self.wake_r, 4096):
+                            pass
+                    except BlockingIOError:
+                        pass
+                self._reap()
+                if self.cmd_fd in ready:
+                    data = os.read(self.cmd_fd, 1 << 16)
+                    if not data:
+                        break
+                    buf += data
+                    while b"\n" in buf:
+                        line, buf = buf.split(b"\n", 1)
+                        if line.strip():
+                            self._command(json.loads(line))
+        finally:
+            self._kill_all()
+        ru = _rusage()
+        self.write({"bye": os.getpid(), **ru})
+        return 0
+
+    def _command(self, cmd):
+        op = cmd.get("op")
+        if op == "setup":
+            try:
+                self._setup(cmd)
+            except Exception as exc:  # reported to the coordinator, which names it
+                self.write({"setup": False, "error": f"{type(exc).__name__}: {exc}"})
+                return
+            self.write({"setup": True})
+        elif op == "spawn":
+            self._spawn(cmd["spec"])
+        else:
+            self.write({"error": f"unknown command {op!r}"})
+
+    def _setup(self, cmd):
+        from ..plan.tree import Plan
+        from .node import ProgramRef
+
+        self.rig = rig_from_npz(cmd["rig"]) if cmd.get("rig") else None
+        self.plan = Plan.read(cmd["plan"]) if cmd.get("plan") else None
+        ref = cmd["program"]
+        self.program = ProgramRef(ref["target"], ref.get("params", {})).build()
+        prepare = getattr(self.program, "prepare", None)
+        if prepare is not None:
+            prepare(self.rig, self.plan)
+        gc.collect()
+        gc.freeze()  # what the server holds now is shared by the nodes: keep GC off its pages
+
+    def _spawn(self, spec_dict):
+        from .node import NodeProcess, NodeSpec
+
+        node = spec_dict["place"]["id"]
+        if self.program is None:
+            self.write({"exit": node, "pid": 0, "returncode": 1,
+                        "error": "spawn before setup"})
+            return
+        server_pid = os.getpid()
+        pid = os.fork()
+        if pid == 0:  # the node
+            code = 1
+            try:
+                for fd in (self.cmd_fd, self.out_fd, self.wake_r, self.wake_w, self.alive_w):
+                    os.close(fd)
+                signal.set_wakeup_fd(-1)
+                for sig in (signal.SIGCHLD, signal.SIGTERM, signal.SIGINT):
+                    signal.signal(sig, signal.SIG_DFL)
+                set_parent_death_signal(signal.SIGKILL)
+                if os.getppid() != server_pid:
+                    os._exit(3)
+                spec = NodeSpec.from_dict(spec_dict, self.rig, self.plan)
+                if spec.config.node_nice:
+                    os.nice(spec.config.node_nice)
+                code = NodeProcess(spec, self.program, self.alive_r).run()
+            except BaseException:
+                traceback.print_exc()
+            finally:
+                os._exit(code)
+        self.children[pid] = node
+        self.write({"spawned": node, "pid": pid, "attempt": spec_dict.get("attempt", 0)})
+
+    def _reap(self):
+        while self.children:
+            try:
+                pid, status = os.waitpid(-1, os.WNOHANG)
+            except ChildProcessError:
+                return
+            if pid == 0:
+                return
+            node = self.children.pop(pid, None)
+            if node is not None:
+                self.write({"exit": node, "pid": pid,
+                            "returncode": os.waitstatus_to_exitcode(status)})
+
+    def _kill_all(self):
+        for pid in list(self.children):
+            try:
+                os.kill(pid, signal.SIGKILL)
+            except ProcessLookupError:
+                pass
+        deadline = time.monotonic() + 5.0
+        while self.children and time.monotonic() < deadline:
+            try:
+                pid, status = os.waitpid(-1, 0)
+            except ChildProcessError:
+                break
+            node = self.children.pop(pid, None)
+            if node is not None:
+                try:
+                    self.write({"exit": node, "pid": pid,
+                                "returncode": os.waitstatus_to_exitcode(status)})
+                except SystemExit:
+                    pass
+
+
+def _raise_exit(signum, frame):
+    raise SystemExit(0)
+
+
+def _rusage() -> dict:
+    import resource
+
+    ru = resource.getrusage(resource.RUSAGE_SELF)
+    return {"cpu_user_s": ru.ru_utime, "cpu_sys_s": ru.ru_stime, "maxrss_kb": ru.ru_maxrss}
+
+
+# ------------------------------------------------------------------------------------------------
+# the client (in the coordinator)
+
+class ForkServer:
+    """Handle on a fork server process (see the module docstring).
+
+    Parameters
+    ----------
+    preload_kernels : bool, import and warm the compiled reconstruction kernels
+    start_timeout_s : float, time for the server to start and to answer setup
+    """
+
+    def __init__(self, preload_kernels: bool = True, start_timeout_s: float = 60.0):
+        self.preload_kernels = preload_kernels
+        self.start_timeout_s = start_timeout_s
+        self.proc = None
+        self.pid = None
+        self.hello: dict = {}
+        self.bye: dict = {}
+        self._buf = b""
+        self._queue: list = []
+
+    # -- process -----------------------------------------------------------------------------
+
+    def start(self) -> ForkServer:
+        env = dict(os.environ)
+        for name in THREAD_ENV:
+            env[name] = "1"
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "distmocap.runtime.forkserver", str(os.getpid()),
+             "1" if self.preload_kernels else "0"],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, env=env, close_fds=True,
+            process_group=0)
+        self.pid = self.proc.pid
+        os.set_blocking(self.proc.stdout.fileno(), False)
+        self.hello = self._wait_for("hello", self.start_timeout_s)
+        return self
+
+    @property
+    def pgid(self) -> int:
+        return self.pid
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def fileno(self) -> int:
+        """Readable when notices are waiting (for a poller)."""
+        return self.proc.stdout.fileno()
+
+    # -- commands ----------------------------------------------------------------------------
+
+    def _send(self, obj):
+        data = (json.dumps(obj) + "\n").encode()
+        fd = self.proc.stdin.fileno()
+        while data:
+            _, writable, _ = select.select([], [fd], [], 1.0)
+            self._read()  # never both ends blocked on full pipes
+            if not writable:
+                if not self.alive():
+                    raise NodeFailed(f"the fork server (pid {self.pid}) died "
+                                     f"(exit status {self.proc.returncode})")
+                continue
+            try:
+                n = os.write(fd, data[:1 << 15])
+            except BrokenPipeError:
+                raise NodeFailed(f"the fork server (pid {self.pid}) died "
+                                 f"(exit status {self.proc.poll()})") from None
+            data = data[n:]
+
+    def setup(self, rig, plan, program) -> None:
+        """Hand the run's rig, plan and program (a ProgramRef) to the server."""
+        with tempfile.TemporaryDirectory(prefix="dmc-setup-") as tmp:
+            rig_path = plan_path = None
+            if rig is not None:
+                rig_path = os.path.join(tmp, "rig.npz")
+                rig_to_npz(rig, rig_path)
+            if plan is not None:
+                plan_path = os.path.join(tmp, "plan.json")
+                plan.write(plan_path)
+            self._send({"op": "setup", "rig": rig_path, "plan": plan_path,
+                        "program": program.to_dict()})
+            reply = self._wait_for("setup", self.start_timeout_s)
+        if not reply["setup"]:
+            raise NodeFailed(f"the fork server cannot build program {program.target}: "
+                             f"{reply.get('error')}")
+
+    def spawn(self, spec) -> None:
+        """Ask for one node process (its pid comes as a ``spawned`` notice)."""
+        self._send({"op": "spawn", "spec": spec.to_dict()})
+
+    # -- notices -----------------------------------------------------------------------------
+
+    def _read(self):
+        if self.proc is None or self.proc.stdout.closed:
+            return
+        while True:
+            try:
+                data = os.read(self.proc.stdout.fileno(), 1 << 16)
+            except BlockingIOError:
+                break
+            if not data:
+                break
+            self._buf += data
+        while b"\n" in self._buf:
+            line, self._buf = self._buf.split(b"\n", 1)
+            if line.strip():
+                note = json.loads(line)
+                if "bye" in note:
+                    self.bye = note
+                self._queue.append(note)
+
+    def notices(self) -> list:
+        """Notices received so far (spawned, exit, ...), oldest first; clears the queue."""
+        self._read()
+        out, self._queue = self._queue, []
+        return out
+
+    def _wait_for(self, key, timeout_s):
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self._read()
+            for i, note in enumerate(self._queue):
+                if key in note:
+                    return self._queue.pop(i)
+            if not self.alive():
+                raise NodeFailed(f"the fork server (pid {self.pid}) exited with status "
+                                 f"{self.proc.returncode} before it answered {key!r}")
+            left = deadline - time.monotonic()
+            if left <= 0:
+                raise NodeFailed(f"the fork server (pid {self.pid}) did not answer {key!r} "
+                                 f"within {timeout_s:g} s")
+            select.select([self.fileno()], [], [], min(left, 0.5))
+
+    # -- end ---------------------------------------------------------------------------------
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """Close the command pipe (the server kills what is left and exits), wait, and kill the
+        whole process group if anything remains."""
+        if self.proc is None:
+            return
+        try:
+            self.proc.stdin.close()
+        except OSError:
+            pass
+        deadline = time.monotonic() + timeout_s
+        while self.proc.poll() is None and time.monotonic() < deadline:
+            self._read()
+            time.sleep(0.01)
+        self._read()
+        if self.proc.poll() is None:
+            logger.warning("fork server (pid %d) did not exit within %.1f s: killing its group",
+                           self.pid, timeout_s)
+            _killpg(self.pgid)
+            self.proc.wait(5.0)
+        # stragglers of the group (a node that escaped its death signal): the group id cannot be
+        # reused while any member lives, so this reaches only them
+        _killpg(self.pgid)
+        self.proc.stdout.close()
+        self.proc = None
+
+    def kill(self) -> None:
+        """Kill the server and every node at once (the process group)."""
+        if self.proc is not None and self.proc.poll() is None:
+            _killpg(self.pgid)
+
+
+def _killpg(pgid):
+    try:
+        os.killpg(pgid, signal.SIGKILL)
+    except (ProcessLookupError, PermissionError):
+        pass
+
+
+if __name__ == "__main__":
+    sys.exit(_Server(int(sys.argv[1]), sys.argv[2] == "1").serve())

@@ -1,0 +1,1054 @@
+"""One tree node as a process: join the two children's messages, run the program, push up.
+
+The node's computation is a pluggable *program* (`NodeProgram`): ``setup(spec) -> state`` runs
+once in the node process after the fork, ``step(state, left, right) -> (output, stats)`` once per
+batch of frames, where `left`, `right` and `output` are ``(Centroids, Hypotheses)`` pairs (a camera
+child gives its centroids and no hypotheses; a node with one child gets an empty `right`). A
+program is named by an importable dotted name and JSON-able parameters (`ProgramRef`), so that a
+fork-server child builds it without pickling code.
+
+The node loop (`NodeProcess.run`)::
+
+    bind / connect (own zmq.Context, made after the fork) -> program.setup -> READY
+    wait for START (heartbeats go on)
+    loop: poll data PULL, control DEALER, parent-alive pipe
+          data: decode (a bad message is counted with its sender, never fatal)
+                -> Joiner (by batch: first frame number; any arrival order, duplicates
+                   dropped, bounded; a full buffer loses its oldest batch as a gap)
+                -> program.step -> encode -> PUSH to the parent (non-blocking, polled, so that
+                   heartbeats and STOP are served while the parent applies back-pressure)
+          control: STOP (send stats, exit 0), lost (forget batches up to those frames),
+                   heartbeat (the coordinator is alive)
+          periodically: timing records as a stats message
+    meanwhile a heartbeat thread (own DEALER) reports "alive" and the loop's progress
+
+A ``lost`` message travels up the data edges like a result: a node that gets one (or whose step
+raised, or whose buffer overflowed) forwards ``lost`` for those frames, so the coordinator hears
+about every frame. An exception in step sends the node's last words (``error``: type, message,
+traceback, frames) to the coordinator; then the node goes on (``on_step_error = "lose_frames"``)
+or exits with status 1 (``"fail"``).
+
+Per batch the node records (`RECORD_COLUMNS`, nanoseconds on the host's monotonic clock):
+arrival of the first and the last input (their difference is the wait for the slower child),
+compute, encode and decode time, time blocked in send, bytes and transport latency (sender's
+``t_send_ns`` to receipt) of each input edge, bytes out.
+"""
+
+from __future__ import annotations
+
+import importlib
+import logging
+import os
+import resource
+import signal
+import socket
+import threading
+import time
+import traceback
+from collections import deque
+from dataclasses import dataclass, field
+from typing import Any, Protocol, runtime_checkable
+
+import numpy as np
+import zmq
+
+from ..reconstruct.frame import (
+    Centroids,
+    Hypotheses,
+    concat_centroids,
+    concat_hypotheses,
+)
+from . import wire
+from .topology import SOURCE, NodePlace, RuntimeConfig
+
+__all__ = [
+    "EXIT_COORDINATOR_GONE",
+    "EXIT_FAILED",
+    "EXIT_PARENT_GONE",
+    "EXIT_STOPPED",
+    "RECORD_COLUMNS",
+    "ConcatProgram",
+    "FaultProgram",
+    "JoinEvent",
+    "Joiner",
+    "NodeProcess",
+    "NodeProgram",
+    "NodeSpec",
+    "ProgramRef",
+    "ReconstructProgram",
+    "identity_of",
+    "limits_of",
+    "memory_kb",
+    "node_of_identity",
+]
+
+logger = logging.getLogger(__name__)
+
+EXIT_STOPPED = 0
+"""STOP received, stats sent."""
+EXIT_FAILED = 1
+"""Setup, bind or step failed (last words sent)."""
+EXIT_COORDINATOR_GONE = 2
+"""No message from the coordinator for ``coordinator_timeout_s``."""
+EXIT_PARENT_GONE = 3
+"""The fork server (the parent process) is gone: the parent-alive pipe closed."""
+
+RECORD_COLUMNS = ("key", "n_frames", "t_first_ns", "t_ready_ns", "t_start_ns", "compute_ns",
+                  "encode_ns", "send_ns", "decode_ns", "out_bytes", "in0_bytes",
+                  "in0_transport_ns", "in1_bytes", "in1_transport_ns", "lost")
+"""Columns of a node's per-batch timing table (int64; ``in1_*`` is -1 for a single input)."""
+
+_EMPTY_INPUT = None  # built lazily: (Centroids.empty(), Hypotheses.empty())
+
+
+def _empty_pair():
+    global _EMPTY_INPUT
+    if _EMPTY_INPUT is None:
+        _EMPTY_INPUT = (Centroids.empty(), Hypotheses.empty())
+    return _EMPTY_INPUT
+
+
+def limits_of(config: RuntimeConfig) -> wire.Limits:
+    """The decoder limits of a run (message and array bytes from ``max_message_bytes``)."""
+    size = config.max_message_bytes
+    return wire.Limits(max_message_bytes=size, max_array_bytes=size,
+                       max_elements=max(size // 8, 1), max_frames=max(config.batch_frames,
+                                                                      config.credit_window))
+
+
+HEARTBEAT_SUFFIX = ".hb"
+"""Routing id suffix of a node's heartbeat DEALER (its heartbeat thread's own socket)."""
+
+
+def identity_of(node_id: int, heartbeat: bool = False) -> bytes:
+    """Routing id of a node's control DEALER (or of its heartbeat DEALER)."""
+    return (str(int(node_id)) + (HEARTBEAT_SUFFIX if heartbeat else "")).encode("ascii")
+
+
+def node_of_identity(identity: bytes) -> tuple:
+    """(node id, is the heartbeat socket) of a routing id; (None, False) if it is not one."""
+    try:
+        text = identity.decode("ascii")
+    except UnicodeDecodeError:
+        return None, False
+    heartbeat = text.endswith(HEARTBEAT_SUFFIX)
+    if heartbeat:
+        text = text[:-len(HEARTBEAT_SUFFIX)]
+    if text.isdigit() and len(text) < 10:
+        return int(text), heartbeat
+    return None, False
+
+
+# ------------------------------------------------------------------------------------------------
+# programs
+
+@runtime_checkable
+class NodeProgram(Protocol):
+    """What a tree node computes.
+
+    ``setup(spec)`` runs in the node process after the fork and returns the node's state;
+    ``step(state, left, right)`` combines two children's ``(Centroids, Hypotheses)`` into the
+    node's output pair and returns ``(output, stats)``, stats a dict of name -> number (summed
+    over the run and reported per node).
+
+    Optionally ``prepare(rig, plan)`` runs once in the fork server before any node is forked:
+    what it computes (per-plan tables for every node) is then shared by all nodes for free.
+    """
+
+    def setup(self, spec: NodeSpec) -> Any: ...
+
+    def step(self, state: Any, left: tuple, right: tuple) -> tuple: ...
+
+
+@dataclass(frozen=True)
+class ProgramRef:
+    """A program by name: ``target`` is ``"package.module:attribute"``, called with ``**params``
+    to build the program (a class or a factory); params must be JSON-able."""
+
+    target: str
+    params: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        if not isinstance(self.target, str) or self.target.count(":") != 1:
+            raise ValueError(f"program target must be 'package.module:attribute', got "
+                             f"{self.target!r}")
+        object.__setattr__(self, "params", dict(self.params))
+
+    @classmethod
+    def coerce(cls, program) -> ProgramRef:
+        """A ProgramRef from a ProgramRef, a target string or a (target, params) pair."""
+        if isinstance(program, ProgramRef):
+            return program
+        if isinstance(program, str):
+            return cls(program)
+        if isinstance(program, (tuple, list)) and len(program) == 2:
+            return cls(program[0], program[1])
+        raise ValueError(f"a program is a ProgramRef, 'module:attribute' or (target, params), "
+                         f"got {program!r}")
+
+    def build(self) -> NodeProgram:
+        """Import the target and call it with the params."""
+        module_name, _, attr = self.target.partition(":")
+        module = importlib.import_module(module_name)
+        factory = module
+        for part in attr.split("."):
+            factory = getattr(factory, part)
+        program = factory(**self.params)
+        if not isinstance(program, NodeProgram):
+            raise TypeError(f"{self.target} built {type(program).__name__}, which has no "
+                            "setup(spec) and step(state, left, right)")
+        return program
+
+    def to_dict(self) -> dict:
+        return {"target": self.target, "params": self.params}
+
+
+@dataclass(frozen=True)
+class NodeSpec:
+    """Everything a node process is started with.
+
+    Attributes
+    ----------
+    place : NodePlace (id, level, children, cameras, parent, endpoint)
+    config : RuntimeConfig
+    control_endpoint : str, the coordinator's control ROUTER (as bound)
+    connect_endpoints : tuple of str, where the node's other data socket connects: its parent's
+        PULL or the coordinator's sink (``bind = "receiver"``), or the source and children
+        PUSH endpoints (``bind = "sender"``)
+    n_cameras : int, cameras of the rig
+    attempt : int, 0 for the first start, n for the n-th restart
+    rig, plan : the run's Rig and Plan (set in the fork server, not sent per node)
+    """
+
+    place: NodePlace
+    config: RuntimeConfig
+    control_endpoint: str
+    connect_endpoints: tuple
+    n_cameras: int
+    attempt: int = 0
+    rig: Any = None
+    plan: Any = None
+
+    @property
+    def node(self) -> int:
+        return self.place.id
+
+    def to_dict(self) -> dict:
+        """JSON-able form (without rig and plan)."""
+        p = self.place
+        return {"place": {"id": p.id, "level": p.level, "children": [list(c) for c in p.children],
+                          "cameras": list(p.cameras), "parent": p.parent, "endpoint": p.endpoint,
+                          "source_endpoint": p.source_endpoint, "host": p.host},
+                "config": self.config.model_dump(), "control_endpoint": self.control_endpoint,
+                "connect_endpoints": list(self.connect_endpoints), "n_cameras": self.n_cameras,
+                "attempt": self.attempt}
+
+    @classmethod
+    def from_dict(cls, d: dict, rig=None, plan=None) -> NodeSpec:
+        p = dict(d["place"])
+        p["children"] = tuple((str(k), int(r)) for k, r in p["children"])
+        p["cameras"] = tuple(p["cameras"])
+        return cls(NodePlace(**p), RuntimeConfig.model_validate(d["config"]),
+                   d["control_endpoint"], tuple(d["connect_endpoints"]), int(d["n_cameras"]),
+                   int(d.get("attempt", 0)), rig, plan)
+
+
+class ConcatProgram:
+    """A real, checkable program that reconstructs nothing: concatenate the children's centroids
+    and hypotheses and add one tag hypothesis per frame.
+
+    The tag of node n for frame f is a hypothesis without rays at ``X = (n, k, f)``, k the number
+    of centroids that reached the node for that frame. At the root, a frame's output holds
+    every centroid of the frame and one tag of every node: a test can check that each node
+    joined the right inputs exactly once.
+    """
+
+    def __init__(self, work_s: float = 0.0):
+        self.work_s = float(work_s)
+
+    def setup(self, spec: NodeSpec):
+        return spec.node
+
+    def step(self, state, left, right):
+        if self.work_s:
+            time.sleep(self.work_s)
+        cent = concat_centroids([left[0], right[0]])
+        frames = np.unique(np.concatenate([left[0].frame, right[0].frame, left[1].frame,
+                                           right[1].frame]))
+        counts = np.zeros(len(frames))
+        if len(cent):
+            np.add.at(counts, np.searchsorted(frames, cent.frame), 1.0)
+        tags = Hypotheses(frames, np.column_stack([np.full(len(frames), float(state)), counts,
+                                                   frames.astype(float)]),
+                          np.zeros(len(frames)), np.zeros(len(frames) + 1, np.int64),
+                          np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros((0, 2)))
+        hyp = concat_hypotheses([left[1], right[1], tags])
+        return (cent, hyp), {"centroids": len(cent), "tags": len(tags)}
+
+
+class ReconstructProgram:
+    """The tree reconstruction (`distmocap.reconstruct.node`) as a node program: every node runs
+    `node_step` on its children's outputs exactly as `TreeReconstructor` does in one process.
+
+    ``prepare`` (in the fork server) builds the visibility grid and every node's `NodeSetup`
+    (camera pairs, fundamental matrices) once; each node takes its own in ``setup``.
+
+    Parameters
+    ----------
+    params : dict, `ReconstructionParams` fields (validated)
+    """
+
+    def __init__(self, params: dict | None = None):
+        from ..reconstruct.params import ReconstructionParams
+
+        self.params = ReconstructionParams.model_validate(params or {})
+        self.rig = None
+        self.grid = None
+        self.setups = None
+
+    def prepare(self, rig, plan):
+        from ..plan.volume import CaptureVolume, visibility_grid
+        from ..reconstruct.node import node_setups
+
+        p = self.params
+        volume = CaptureVolume(tuple(p.volume[:3]), tuple(p.volume[3:])) if p.volume else None
+        self.rig = rig
+        self.grid = visibility_grid(rig, volume, p.voxel_m)
+        self.setups = node_setups(plan, rig, self.grid)
+
+    def setup(self, spec: NodeSpec):
+        if self.setups is None:
+            self.prepare(spec.rig, spec.plan)
+        return self.setups[spec.node]
+
+    def step(self, state, left, right):
+        from ..reconstruct.node import NodeOutput
+
+        out, stats = state.step(NodeOutput(*left), NodeOutput(*right), self.rig, self.params,
+                                self.grid)
+        numbers = {k: v for k, v in stats.to_dict().items() if k not in ("node", "level")}
+        return (out.cent, out.hyp), numbers
+
+
+FAULT_ACTIONS = ("raise", "sigkill", "sigstop", "exit", "sleep", "nan", "misframe")
+
+
+class FaultProgram:
+    """Fault injection around another program (tests): faults on one node, or on every node.
+
+    Parameters
+    ----------
+    inner : str, target of the wrapped program (default `ConcatProgram`)
+    inner_params : dict, its params
+    node : int or None, the node the faults apply to (None: every node)
+    at_frame : int or None, the frame whose step triggers `action`
+    action : one of "raise" (RuntimeError), "sigkill", "sigstop" (the node signals itself),
+        "exit" (``os._exit(exit_code)``), "sleep" (`sleep_s` once), "nan" (the output's
+        hypotheses get NaN coordinates), "misframe" (the output's hypotheses name a frame
+        outside the batch: the parent rejects the message)
+    sleep_s : float, duration of the "sleep" action
+    slow_s : float, extra time of every step (a slow node)
+    setup_delay_s : float, extra time of setup (a slow joiner)
+    setup_error : str or None, setup raises RuntimeError(setup_error)
+    protocol : str or None, the node speaks this protocol id (e.g. "DMC/2"): a version mismatch
+    exit_code : int, for the "exit" action
+    """
+
+    def __init__(self, inner: str = "distmocap.runtime.node:ConcatProgram",
+                 inner_params: dict | None = None, node: int | None = None,
+                 at_frame: int | None = None, action: str = "raise", sleep_s: float = 0.0,
+                 slow_s: float = 0.0, setup_delay_s: float = 0.0, setup_error: str | None = None,
+                 protocol: str | None = None, exit_code: int = 7):
+        if action not in FAULT_ACTIONS:
+            raise ValueError(f"action must be one of {', '.join(FAULT_ACTIONS)}, got {action!r}")
+        self.inner = ProgramRef(inner, inner_params or {}).build()
+        self.node = node
+        self.at_frame = at_frame
+        self.action = action
+        self.sleep_s = float(sleep_s)
+        self.slow_s = float(slow_s)
+        self.setup_delay_s = float(setup_delay_s)
+        self.setup_error = setup_error
+        self.protocol = protocol
+        self.exit_code = int(exit_code)
+
+    def prepare(self, rig, plan):
+        prepare = getattr(self.inner, "prepare", None)
+        if prepare is not None:
+            prepare(rig, plan)
+
+    def _mine(self, node) -> bool:
+        return self.node is None or node == self.node
+
+    def setup(self, spec: NodeSpec):
+        if self._mine(spec.node):
+            if self.setup_delay_s:
+                time.sleep(self.setup_delay_s)
+            if self.setup_error is not None:
+                raise RuntimeError(self.setup_error)
+            if self.protocol is not None:
+                wire.PROTOCOL = self.protocol.encode("ascii")  # this process only (forked)
+        return spec.node, self.inner.setup(spec)
+
+    def step(self, state, left, right):
+        node, inner = state
+        if self._mine(node):
+            if self.slow_s:
+                time.sleep(self.slow_s)
+            frames = np.concatenate([left[0].frame, right[0].frame, left[1].frame,
+                                     right[1].frame])
+            if self.at_frame is not None and np.any(frames == self.at_frame):
+                if self.action in ("nan", "misframe"):
+                    (cent, hyp), stats = self.inner.step(inner, left, right)
+                    bad = Hypotheses(hyp.frame + (10**6 if self.action == "misframe" else 0),
+                                     np.full_like(hyp.X, np.nan) if self.action == "nan"
+                                     else hyp.X, hyp.rms_px, hyp.ray_ptr, hyp.ray_gid,
+                                     hyp.ray_cam, hyp.ray_uv)
+                    return (cent, bad), stats
+                self._fire()
+        return self.inner.step(inner, left, right)
+
+    def _fire(self):
+        if self.action == "raise":
+            raise RuntimeError(f"injected fault at frame {self.at_frame}")
+        if self.action == "sigkill":
+            os.kill(os.getpid(), signal.SIGKILL)
+        elif self.action == "sigstop":
+            os.kill(os.getpid(), signal.SIGSTOP)
+        elif self.action == "exit":
+            os._exit(self.exit_code)
+        elif self.action == "sleep":
+            time.sleep(self.sleep_s)
+
+
+# ------------------------------------------------------------------------------------------------
+# joining children's messages by batch
+
+@dataclass
+class _Input:
+    """One child's message for a batch (decoded payload or a lost notice)."""
+
+    frames: tuple
+    payload: Any = None
+    lost: str | None = None
+    lost_node: int | None = None
+    nbytes: int = 0
+    transport_ns: int = -1
+    t_recv_ns: int = 0
+    decode_ns: int = 0
+
+
+@dataclass(frozen=True)
+class JoinEvent:
+    """What the joiner hands on: ``kind`` "ready" (every sender's input is in), "lost" (a
+    sender's input was a lost notice) or "gap" (dropped: the buffer was full and some sender
+    never delivered); ``inputs`` sender -> _Input of what arrived."""
+
+    kind: str
+    key: int
+    frames: tuple
+    inputs: dict
+    reason: str = ""
+    lost_node: int | None = None
+
+
+class Joiner:
+    """Join the messages of a node's senders by batch key (the batch's first frame).
+
+    Inputs may arrive in any order. A batch is complete when every sender delivered it. An input
+    for a batch already complete (or lost, or forgotten by `purge`) is a duplicate or stale and
+    is dropped and counted. At most `capacity` batches wait; when one more arrives the oldest is
+    dropped as a gap (reported with the senders that never delivered).
+
+    Parameters
+    ----------
+    senders : tuple of sender ids (the join slots)
+    capacity : int >= 1, batches held at most
+    """
+
+    def __init__(self, senders, capacity: int):
+        if not senders:
+            raise ValueError("a joiner needs at least one sender")
+        if capacity < 1:
+            raise ValueError(f"capacity must be >= 1, got {capacity}")
+        self.senders = tuple(senders)
+        self.capacity = int(capacity)
+        self.pending: dict = {}
+        self._done: set = set()
+        self._done_order: deque = deque()
+        self.floor: int | None = None
+        self.duplicates = 0
+        self.stale = 0
+        self.gaps = 0
+        self.mismatched = 0
+        self.max_pending = 0
+
+    def __len__(self):
+        return len(self.pending)
+
+    def _finish(self, key):
+        self.pending.pop(key, None)
+        self._done.add(key)
+        self._done_order.append(key)
+        while len(self._done_order) > 4 * self.capacity:
+            old = self._done_order.popleft()
+            self._done.discard(old)
+            self.floor = old if self.floor is None else max(self.floor, old)
+
+    def add(self, sender, key: int, item: _Input) -> list:
+        """Add one sender's input for batch `key`; returns the JoinEvents it completes."""
+        if sender not in self.senders:
+            raise ValueError(f"{sender!r} is not a sender of this joiner ({self.senders})")
+        slot = self.pending.get(key)
+        if slot is None:
+            if key in self._done:
+                self.duplicates += 1
+                return []
+            if self.floor is not None and key <= self.floor:
+                self.stale += 1
+                return []
+        elif sender in slot:
+            self.duplicates += 1
+            return []
+        if item.lost is not None:
+            got = dict(slot or {})
+            got[sender] = item
+            self._finish(key)
+            return [JoinEvent("lost", key, item.frames, got, item.lost, item.lost_node)]
+        if slot is None:
+            slot = self.pending[key] = {}
+        slot[sender] = item
+        first = next(iter(slot.values()))
+        if item.frames != first.frames:
+            self.mismatched += 1
+            self._finish(key)
+            return [JoinEvent("lost", key, first.frames, slot,
+                              f"children sent different frames for batch {key}: "
+                              f"{list(first.frames)} and {list(item.frames)}")]
+        events = []
+        if len(slot) == len(self.senders):
+            self._finish(key)
+            events.append(JoinEvent("ready", key, item.frames, slot))
+        while len(self.pending) > self.capacity:
+            events.append(self._gap(min(self.pending)))
+        self.max_pending = max(self.max_pending, len(self.pending))
+        return events
+
+    def _gap(self, key) -> JoinEvent:
+        slot = self.pending[key]
+        missing = [s for s in self.senders if s not in slot]
+        self.gaps += 1
+        self._finish(key)
+        frames = next(iter(slot.values())).frames
+        names = ", ".join("the source" if s == SOURCE else f"node {s}" for s in missing)
+        return JoinEvent("gap", key, frames, slot, f"no input from {names}")
+
+    def purge(self, upto: int) -> list:
+        """Forget every batch with key <= `upto` (their frames are lost); later inputs for them
+        are stale. Returns the keys dropped from the buffer."""
+        dropped = sorted(k for k in self.pending if k <= upto)
+        for k in dropped:
+            self.pending.pop(k)
+        self.floor = upto if self.floor is None else max(self.floor, upto)
+        return dropped
+
+    def drain(self) -> list:
+        """Gap events for everything still waiting (end of a run)."""
+        return [self._gap(k) for k in sorted(self.pending)]
+
+
+# ------------------------------------------------------------------------------------------------
+# the node process
+
+def memory_kb() -> dict:
+    """Memory of this process in KiB: peak RSS, and (Linux) current RSS, PSS and USS."""
+    out = {"maxrss_kb": int(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)}
+    try:
+        with open("/proc/self/smaps_rollup") as fh:
+            vals = {}
+            for line in fh:
+                parts = line.split()
+                if len(parts) >= 2 and parts[0].endswith(":") and parts[1].isdigit():
+                    vals[parts[0][:-1]] = int(parts[1])
+        out["rss_kb"] = vals.get("Rss", 0)
+        out["pss_kb"] = vals.get("Pss", 0)
+        out["uss_kb"] = vals.get("Private_Clean", 0) + vals.get("Private_Dirty", 0)
+    except OSError:
+        pass
+    return out
+
+
+class _Heartbeat(threading.Thread):
+    """The node's heartbeat: a thread with its own DEALER that says "alive" every interval and
+    how far the node loop got (``seq`` = loop iterations), so that the coordinator tells a
+    stopped or dead process (no heartbeat: `heartbeat_timeout_s`) from a long step (heartbeats,
+    ``seq`` still: `step_timeout_s`), even on saturated cores where a step's wall time grows."""
+
+    def __init__(self, node: NodeProcess):
+        super().__init__(name=f"heartbeat-{node.node}", daemon=True)
+        self.proc = node
+        self.stop = threading.Event()
+        self.sent = 0
+
+    def run(self):
+        p = self.proc
+        sock = p.ctx.socket(zmq.DEALER)
+        sock.linger = 0
+        sock.setsockopt(zmq.ROUTING_ID, identity_of(p.node, heartbeat=True))
+        sock.sndhwm = 16
+        sock.connect(p.spec.control_endpoint)
+        try:
+            interval = p.config.heartbeat_interval_s
+            while True:
+                try:
+                    sock.send_multipart(wire.encode_control("heartbeat", p.node, seq=p.progress),
+                                        flags=zmq.NOBLOCK)
+                    self.sent += 1
+                except zmq.Again:
+                    pass
+                if self.stop.wait(interval):
+                    return
+        finally:
+            sock.close(linger=0)
+
+
+class _Stop(Exception):
+    """Internal: leave the node loop with an exit status."""
+
+    def __init__(self, code: int):
+        self.code = code
+
+
+class NodeProcess:
+    """The loop of one tree node (see the module docstring). `run` returns the exit status.
+
+    Parameters
+    ----------
+    spec : NodeSpec
+    program : NodeProgram (built from a ProgramRef, usually in the fork server)
+    alive_fd : int or None, read end of the parent-alive pipe (readable = parent gone)
+    """
+
+    def __init__(self, spec: NodeSpec, program: NodeProgram, alive_fd: int | None = None):
+        self.spec = spec
+        self.program = program
+        self.alive_fd = alive_fd
+        self.config = spec.config
+        self.node = spec.node
+        self.place = spec.place
+        self.limits = limits_of(spec.config)
+        self.senders = spec.place.senders
+        self.joiner = Joiner(self.senders, spec.config.reorder_frames)
+        self.records: list = []
+        self.counters = {"batches": 0, "frames": 0, "lost_batches": 0, "bad_messages": 0,
+                         "step_errors": 0, "send_blocked": 0, "send_dropped": 0,
+                         "forwarded_lost": 0, "started": 0}
+        self.bad_from: dict = {}
+        self.program_stats: dict = {}
+        self.started = False
+        self.last_coordinator = time.monotonic()
+        self.next_stats = 0.0
+        self.progress = 0
+        self.poll_ms = int(max(spec.config.heartbeat_interval_s, 0.5) * 1000)
+        self.socks: list = []
+        self.ctx = None
+        self.heartbeat: _Heartbeat | None = None
+
+    # -- sockets -----------------------------------------------------------------------------
+
+    def _socket(self, kind, hwm=None):
+        s = self.ctx.socket(kind)
+        s.linger = self.config.linger_ms
+        if hwm is not None:
+            s.sndhwm = hwm
+            s.rcvhwm = hwm
+        self.socks.append(s)
+        return s
+
+    def _bind(self, sock, endpoint):
+        try:
+            sock.bind(endpoint)
+        except zmq.ZMQError as exc:
+            raise BindError(f"cannot bind {endpoint}: {exc.strerror}") from None
+
+    def _open(self):
+        c = self.config
+        self.ctx = zmq.Context(io_threads=1)
+        self.ctx.linger = c.linger_ms
+        self.ctrl = self._socket(zmq.DEALER)
+        self.ctrl.setsockopt(zmq.ROUTING_ID, identity_of(self.node))
+        self.ctrl.rcvhwm = 0
+        self.ctrl.sndhwm = 10000
+        self.ctrl.connect(self.spec.control_endpoint)
+        self.din = self._socket(zmq.PULL, c.hwm)
+        self.din.setsockopt(zmq.MAXMSGSIZE, c.max_message_bytes)
+        self.dout = self._socket(zmq.PUSH, c.hwm)
+        if c.bind == "receiver":
+            self._bind(self.din, self.place.endpoint)
+            for ep in self.spec.connect_endpoints:
+                self.dout.connect(ep)
+        else:
+            self._bind(self.dout, self.place.endpoint)
+            for ep in self.spec.connect_endpoints:
+                self.din.connect(ep)
+        self.poller = zmq.Poller()
+        self.poller.register(self.ctrl, zmq.POLLIN)
+        if self.alive_fd is not None:
+            self.poller.register(self.alive_fd, zmq.POLLIN)
+
+    def _close(self):
+        if self.heartbeat is not None:
+            self.heartbeat.stop.set()
+            self.heartbeat.join(2.0)
+        for s in self.socks:
+            try:
+                s.close(linger=self.config.linger_ms)
+            except zmq.ZMQError:
+                pass
+        if self.ctx is not None:
+            self.ctx.term()
+
+    # -- control -----------------------------------------------------------------------------
+
+    def _control(self, kind, **fields):
+        """Send a control message to the coordinator (dropped if its queue is full)."""
+        try:
+            self.ctrl.send_multipart(wire.encode_control(kind, self.node, **fields),
+                                     flags=zmq.NOBLOCK)
+        except zmq.Again:
+            logger.warning("node %d: control queue full, %s message dropped", self.node, kind)
+
+    def _last_words(self, exc: BaseException, frames=()):
+        limit = self.limits.max_text
+        self._control("error", frames=tuple(frames), exc_type=type(exc).__name__,
+                      reason=str(exc)[:limit] or type(exc).__name__,
+                      traceback="".join(traceback.format_exception(exc))[-limit:])
+
+    def _tick(self, now):
+        """Progress, stats and coordinator watchdog."""
+        self.progress += 1
+        if self.records and now >= self.next_stats:
+            self._send_stats(final=False)
+        if now - self.last_coordinator > self.config.coordinator_timeout_s:
+            logger.error("node %d: no message from the coordinator for %.1f s, exiting",
+                         self.node, now - self.last_coordinator)
+            raise _Stop(EXIT_COORDINATOR_GONE)
+
+    def _send_stats(self, final: bool):
+        self.next_stats = time.monotonic() + self.config.stats_interval_s
+        stats = dict(self.counters)
+        if self.heartbeat is not None:
+            stats["heartbeats"] = self.heartbeat.sent
+        stats.update(duplicates=self.joiner.duplicates, stale=self.joiner.stale,
+                     gaps=self.joiner.gaps, mismatched=self.joiner.mismatched,
+                     max_pending=self.joiner.max_pending, pending=len(self.joiner),
+                     attempt=self.spec.attempt, final=int(final))
+        for sender, n in self.bad_from.items():
+            stats["bad_from." + ("source" if sender == SOURCE else str(sender))] = n
+        for k, v in self.program_stats.items():
+            stats["program." + k] = v
+        if final:
+            ru = resource.getrusage(resource.RUSAGE_SELF)
+            stats.update(cpu_user_s=float(ru.ru_utime), cpu_sys_s=float(ru.ru_stime))
+            stats.update(memory_kb())
+        table = None
+        if self.records:
+            rec = np.asarray(self.records, dtype=np.int64)
+            table = {name: rec[:, i] for i, name in enumerate(RECORD_COLUMNS)}
+            self.records = []
+        # stats maps are bounded by the schema: keep the counters first
+        while len(stats) > self.limits.max_stats:
+            stats.popitem()
+        self._control("stats", stats=stats, table=table)
+
+    def _handle_control(self):
+        while True:
+            try:
+                parts = self.ctrl.recv_multipart(flags=zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            try:
+                msg = wire.decode(parts, self.limits)
+            except wire.WireError as exc:
+                self._bad(SOURCE, exc)
+                continue
+            if msg.node != SOURCE:
+                self._bad(msg.node, f"control message ({msg.kind}) not from the coordinator")
+                continue
+            self.last_coordinator = time.monotonic()
+            handler = self._control_handlers.get(msg.kind)
+            if handler is None:
+                self._bad(SOURCE, f"unexpected control message {msg.kind!r}")
+            else:
+                handler(msg)
+
+    def _on_start(self, msg):
+        self.started = True
+        self.counters["started"] += 1
+
+    def _on_stop(self, msg):
+        raise _Stop(EXIT_STOPPED)
+
+    def _on_lost(self, msg):
+        # the coordinator gave up these frames (a node failed): forget them everywhere
+        self.joiner.purge(max(msg.frames))
+
+    def _on_heartbeat(self, msg):
+        pass
+
+    @property
+    def _control_handlers(self):
+        return {"start": self._on_start, "stop": self._on_stop, "lost": self._on_lost,
+                "heartbeat": self._on_heartbeat}
+
+    def _bad(self, sender, reason):
+        self.counters["bad_messages"] += 1
+        key = sender if sender is not None else "unknown"
+        self.bad_from[key] = self.bad_from.get(key, 0) + 1
+        n = self.counters["bad_messages"]
+        if n <= 5 or n % 100 == 0:
+            logger.warning("node %d: bad message #%d from %s: %s", self.node, n,
+                           "unknown sender" if sender is None else
+                           ("the coordinator" if sender == SOURCE else f"node {sender}"), reason)
+
+    # -- data --------------------------------------------------------------------------------
+
+    def _handle_data(self, budget=64):
+        """Take what has arrived (at most `budget` messages, or half a heartbeat interval when
+        steps are slow, so that heartbeats and control are never starved)."""
+        until = time.monotonic() + self.config.heartbeat_interval_s / 2
+        for _ in range(budget):
+            if time.monotonic() > until:
+                return
+            try:
+                parts = self.din.recv_multipart(flags=zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            t_recv = time.monotonic_ns()
+            t0 = time.perf_counter_ns()
+            try:
+                msg = wire.decode(parts, self.limits)
+                item = self._input(msg, t_recv)
+            except wire.WireError as exc:
+                self._bad(getattr(exc, "node", None), exc)
+                continue
+            item.decode_ns = time.perf_counter_ns() - t0
+            for event in self.joiner.add(msg.node, msg.frames[0], item):
+                self._process(event)
+
+    def _input(self, msg, t_recv) -> _Input:
+        """Check a data message against this node's senders and turn it into a join input."""
+        sender = msg.node
+        if sender not in self.senders:
+            raise wire.RejectedMessage(f"node {self.node} has no child {sender}", sender,
+                                       msg.kind)
+        item = _Input(msg.frames, nbytes=msg.nbytes, transport_ns=t_recv - msg.t_send_ns,
+                      t_recv_ns=t_recv)
+        if msg.kind == "lost":
+            item.lost = msg.fields.get("reason", "lost")
+            item.lost_node = msg.fields.get("lost_node", sender)
+            return item
+        n = self.spec.n_cameras
+        if sender == SOURCE:
+            if msg.kind != "centroids":
+                raise wire.RejectedMessage(f"the source sends centroids, not {msg.kind}",
+                                           sender, msg.kind)
+            item.payload = (wire.message_centroids(msg, n), None)
+        else:
+            if msg.kind != "node_output":
+                raise wire.RejectedMessage(f"a child node sends node_output, not {msg.kind}",
+                                           sender, msg.kind)
+            item.payload = (wire.message_centroids(msg, n), wire.message_hypotheses(msg, n))
+        return item
+
+    def _sides(self, inputs) -> list:
+        """The (Centroids, Hypotheses) of each child, in plan order."""
+        sides = []
+        source = inputs.get(SOURCE)
+        for kind, ref in self.place.children:
+            if kind == "camera":
+                cent = source.payload[0]
+                sides.append((cent.take(cent.cam == ref), Hypotheses.empty()))
+            else:
+                sides.append(inputs[ref].payload)
+        if len(sides) == 1:
+            sides.append(_empty_pair())
+        return sides
+
+    def _process(self, event: JoinEvent):
+        if event.kind != "ready":
+            reason = event.reason
+            lost_node = event.lost_node if event.lost_node is not None else self.node
+            if event.kind == "gap":
+                reason = f"node {self.node}: {reason} (reorder buffer of " \
+                         f"{self.joiner.capacity} batches full)"
+            self.counters["lost_batches"] += 1
+            self.counters["forwarded_lost"] += 1
+            self._forward_lost(event.frames, reason, lost_node)
+            self._record(event, 0, 0, 0, 0, 0, lost=1)
+            return
+        left, right = self._sides(event.inputs)
+        t_start = time.monotonic_ns()
+        t0 = time.perf_counter_ns()
+        try:
+            (cent, hyp), stats = self.program.step(self.state, left, right)
+            _check_output(cent, hyp)
+        except Exception as exc:  # the program's bug or bad input: last words, frames lost
+            self.counters["step_errors"] += 1
+            self.counters["lost_batches"] += 1
+            logger.error("node %d: step failed on frames %s: %s: %s", self.node,
+                         list(event.frames), type(exc).__name__, exc)
+            self._last_words(exc, event.frames)
+            self._forward_lost(event.frames, f"node {self.node}: {type(exc).__name__}: {exc}",
+                               self.node)
+            self._record(event, t_start, time.perf_counter_ns() - t0, 0, 0, 0, lost=1)
+            if self.config.on_step_error == "fail":
+                raise _Stop(EXIT_FAILED) from None
+            return
+        compute_ns = time.perf_counter_ns() - t0
+        for k, v in (stats or {}).items():
+            if isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool):
+                self.program_stats[k] = self.program_stats.get(k, 0) + v
+        t1 = time.perf_counter_ns()
+        parts = wire.encode_node_output(cent, hyp, event.frames, self.node)
+        encode_ns = time.perf_counter_ns() - t1
+        size = wire.parts_nbytes(parts)
+        if size > self.config.max_message_bytes:  # the parent would drop it: say so instead
+            self.counters["lost_batches"] += 1
+            self._forward_lost(event.frames, f"node {self.node}: output of {size} bytes exceeds "
+                               f"runtime.max_message_bytes ({self.config.max_message_bytes})",
+                               self.node)
+            self._record(event, t_start, compute_ns, encode_ns, 0, 0, lost=1)
+            return
+        sent, send_ns = self._send(parts, event.frames)
+        self.counters["batches"] += 1
+        self.counters["frames"] += len(event.frames)
+        self._record(event, t_start, compute_ns, encode_ns, send_ns,
+                     wire.parts_nbytes(parts) if sent else 0, lost=0 if sent else 1)
+
+    def _record(self, event, t_start, compute_ns, encode_ns, send_ns, out_bytes, lost):
+        self.progress += 1
+        ins = [event.inputs.get(s) for s in self.senders] + [None]
+        got = [i for i in ins if i is not None]
+        t_first = min(i.t_recv_ns for i in got) if got else 0
+        t_ready = max(i.t_recv_ns for i in got) if got else 0
+        decode_ns = sum(i.decode_ns for i in got)
+        row = [event.key, len(event.frames), t_first, t_ready, t_start, compute_ns, encode_ns,
+               send_ns, decode_ns, out_bytes]
+        for i in ins[:2]:
+            row += [i.nbytes, i.transport_ns] if i is not None else [-1, -1]
+        row.append(lost)
+        self.records.append(row)
+
+    def _forward_lost(self, frames, reason, lost_node):
+        parts = wire.encode_control("lost", self.node, frames=frames,
+                                    reason=str(reason)[:self.limits.max_text],
+                                    lost_node=lost_node)
+        self._send(parts, frames)
+
+    def _send(self, parts, frames):
+        """Push to the parent without blocking the loop: while the parent applies back-pressure
+        the node keeps serving control and heartbeats. Returns (sent, ns spent)."""
+        t0 = time.perf_counter_ns()
+        try:
+            self.dout.send_multipart(parts, flags=zmq.NOBLOCK, copy=False)
+            return True, time.perf_counter_ns() - t0
+        except zmq.Again:
+            pass
+        self.counters["send_blocked"] += 1
+        deadline = time.monotonic() + self.config.send_timeout_s
+        warned = False
+        poller = zmq.Poller()
+        poller.register(self.dout, zmq.POLLOUT)
+        poller.register(self.ctrl, zmq.POLLIN)
+        if self.alive_fd is not None:
+            poller.register(self.alive_fd, zmq.POLLIN)
+        while True:
+            now = time.monotonic()
+            if now > deadline:
+                if self.config.policy == "latency":
+                    self.counters["send_dropped"] += 1
+                    return False, time.perf_counter_ns() - t0
+                if not warned:
+                    logger.warning("node %d: parent has not taken frames %s for %.1f s "
+                                   "(back-pressure)", self.node, list(frames),
+                                   self.config.send_timeout_s)
+                warned = True
+            events = dict(poller.poll(self.poll_ms))
+            self._check_alive(events)
+            if self.ctrl in events:
+                self._handle_control()
+            self._tick(time.monotonic())
+            try:
+                self.dout.send_multipart(parts, flags=zmq.NOBLOCK, copy=False)
+                return True, time.perf_counter_ns() - t0
+            except zmq.Again:
+                pass
+
+    def _check_alive(self, events):
+        if self.alive_fd is not None and self.alive_fd in events:
+            logger.error("node %d: the fork server is gone, exiting", self.node)
+            raise _Stop(EXIT_PARENT_GONE)
+
+    # -- main --------------------------------------------------------------------------------
+
+    def run(self) -> int:
+        """Run the node until STOP (0), a failure (1) or a lost coordinator (2, 3)."""
+        try:
+            return self._run()
+        finally:
+            self._close()
+
+    def _run(self) -> int:
+        try:
+            self._open()
+        except (BindError, zmq.ZMQError) as exc:
+            logger.error("node %d: %s", self.node, exc)
+            self._last_words(exc)
+            return EXIT_FAILED
+        try:
+            self.state = self.program.setup(self.spec)
+        except Exception as exc:
+            logger.error("node %d: setup failed: %s: %s", self.node, type(exc).__name__, exc)
+            self._last_words(exc)
+            return EXIT_FAILED
+        self._control("ready", pid=os.getpid(), host=socket.gethostname())
+        self.last_coordinator = time.monotonic()
+        self.heartbeat = _Heartbeat(self)
+        self.heartbeat.start()
+        try:
+            # before START only control is read: nothing is processed before every node is ready
+            while not self.started:
+                events = dict(self.poller.poll(self.poll_ms))
+                self._check_alive(events)
+                if self.ctrl in events:
+                    self._handle_control()
+                self._tick(time.monotonic())
+            self.poller.register(self.din, zmq.POLLIN)
+            while True:
+                events = dict(self.poller.poll(self.poll_ms))
+                self._check_alive(events)
+                if self.ctrl in events:
+                    self._handle_control()
+                if self.din in events:
+                    self._handle_data()
+                self._tick(time.monotonic())
+        except _Stop as stop:
+            if stop.code in (EXIT_STOPPED, EXIT_FAILED):
+                self._send_stats(final=True)
+            return stop.code
+
+
+def _check_output(cent, hyp):
+    """What the wire refuses to carry, caught where it was made (names the node's program)."""
+    if not isinstance(cent, Centroids) or not isinstance(hyp, Hypotheses):
+        raise TypeError(f"a program step must return ((Centroids, Hypotheses), stats), got "
+                        f"({type(cent).__name__}, {type(hyp).__name__})")
+    for name, a in (("centroid uv", cent.uv), ("hypothesis X", hyp.X),
+                    ("hypothesis rms_px", hyp.rms_px), ("ray uv", hyp.ray_uv)):
+        if not np.isfinite(a).all():
+            raise ValueError(f"program output holds non-finite {name}")
+
+
+class BindError(Exception):
+    """A node could not bind its endpoint (its last words name it)."""
