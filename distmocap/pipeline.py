@@ -13,6 +13,7 @@ Outputs are written atomically: on an error or Ctrl-C no file carries the final 
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import time
 from dataclasses import dataclass, field
@@ -176,30 +177,56 @@ def reconstruct_file(rig: Rig, centroids_path, out_path, reconstructor, rate_hz:
     summary = RunSummary()
     frames = iter_centroids(centroids_path, rig)  # checks the header before anything is written
     total = count_frames(centroids_path) if progress else None
+    with _outputs(out_path, rig, rate_hz, summary, total if progress else None) as out:
+        for cf in frames:
+            interrupt.check()
+            out.next_frame(cf.frame)
+            result = _reconstruct_one(rig, cf, reconstructor, out.writer, out.flog, summary)
+            if result is not None and on_result is not None:
+                on_result(result)
+            out.tick()
+    summary.wall_s = time.perf_counter() - t_start
+    return summary
+
+
+class _Outputs:
+    """The open outputs of a run: points writer, frame log, progress bar, frame gaps."""
+
+    def __init__(self, writer, flog, bar, rig, summary):
+        self.writer, self.flog, self.bar = writer, flog, bar
+        self.rig, self.summary = rig, summary
+        self.last = None
+
+    def next_frame(self, frame: int):
+        """Account for the frame numbers the input skipped before `frame` (logged empty)."""
+        if self.last is not None and frame > self.last + 1:
+            for f in range(self.last + 1, frame):
+                _write_empty(self.writer, self.flog, self.rig, f, self.summary)
+        self.last = frame if self.last is None else max(self.last, frame)
+
+    def tick(self):
+        if self.bar is not None:
+            self.bar.update(1)
+
+
+@contextlib.contextmanager
+def _outputs(out_path, rig, rate_hz, summary, total=None):
+    """Open the points writer and the frame log; commit both on success, abort both (no file
+    left with a final name) on any exception or interrupt. Signals are deferred to the frame
+    loop's `interrupt.check()` inside the block. `total` frames: a progress bar."""
     writer = open_recon_writer(out_path, rig, rate_hz)
     try:
         flog = FrameLog(frame_log_path(out_path))
     except BaseException:
         writer.abort()
         raise
+    bar = None
     try:
-        bar = None
-        if progress:
+        if total is not None:
             from tqdm import tqdm
             bar = tqdm(total=total, unit="frame", disable=None, leave=False)
-        last = None
         with interrupt.deferred():
-            for cf in frames:
-                interrupt.check()
-                if last is not None and cf.frame > last + 1:
-                    for f in range(last + 1, cf.frame):
-                        _write_empty(writer, flog, rig, f, summary)
-                last = cf.frame if last is None else max(last, cf.frame)
-                result = _reconstruct_one(rig, cf, reconstructor, writer, flog, summary)
-                if result is not None and on_result is not None:
-                    on_result(result)
-                if bar is not None:
-                    bar.update(1)
+            yield _Outputs(writer, flog, bar, rig, summary)
         if bar is not None:
             bar.close()
         writer.close()
@@ -208,8 +235,6 @@ def reconstruct_file(rig: Rig, centroids_path, out_path, reconstructor, rate_hz:
         writer.abort()
         flog.abort()
         raise
-    summary.wall_s = time.perf_counter() - t_start
-    return summary
 
 
 def _write_empty(writer, flog, rig, frame, summary):
@@ -283,58 +308,33 @@ def reconstruct_file_distributed(rig: Rig, centroids_path, out_path, plan, param
 
     program = ("distmocap.runtime.node:ReconstructProgram",
                {"params": params.model_dump(mode="json")})
-    writer = open_recon_writer(out_path, rig, rate_hz)
-    try:
-        flog = FrameLog(frame_log_path(out_path))
-    except BaseException:
-        writer.abort()
-        raise
-    try:
-        bar = None
-        if progress:
-            from tqdm import tqdm
-            bar = tqdm(total=total, unit="frame", disable=None, leave=False)
-        last = None
+    with _outputs(out_path, rig, rate_hz, summary, total if progress else None) as out:
         with Coordinator(rig, plan, program, runtime) as coord:
-            with interrupt.deferred():
-                for outcome in coord.run(source()):
-                    interrupt.check()
-                    f = outcome.frame
-                    if last is not None and f > last + 1:
-                        for g in range(last + 1, f):
-                            _write_empty(writer, flog, rig, g, summary)
-                    last = f if last is None else max(last, f)
-                    k, dropped = n_in.pop(f, (0, 0))
-                    summary.frames += 1
-                    summary.centroids += k
-                    summary.dropped_centroids += dropped
-                    if outcome.ok:
-                        points = outcome.hypotheses
-                        points = points.take(points.n_rays >= params.rays_out)
-                        writer.write(recon_frame(f, points, rig))
-                        ms = 1000.0 * (outcome.latency_s or 0.0)
-                        flog.write(f, "ok", k, len(points), ms)
-                        summary.ok += 1
-                        summary.points += len(points)
-                    else:
-                        reason = (outcome.reason or "lost").splitlines()[0]
-                        writer.write(recon_frame(f, Hypotheses.empty(), rig))
-                        flog.write(f, "lost", k, 0, 0.0, reason)
-                        summary.lost += 1
-                        summary.lost_frames.append((f, reason))
-                    if on_outcome is not None:
-                        on_outcome(outcome)
-                    if bar is not None:
-                        bar.update(1)
+            for outcome in coord.run(source()):
+                interrupt.check()
+                f = outcome.frame
+                out.next_frame(f)
+                k, dropped = n_in.pop(f, (0, 0))
+                summary.frames += 1
+                summary.centroids += k
+                summary.dropped_centroids += dropped
+                if outcome.ok:
+                    points = outcome.hypotheses
+                    points = points.take(points.n_rays >= params.rays_out)
+                    out.writer.write(recon_frame(f, points, rig))
+                    out.flog.write(f, "ok", k, len(points), 1000.0 * (outcome.latency_s or 0.0))
+                    summary.ok += 1
+                    summary.points += len(points)
+                else:
+                    reason = (outcome.reason or "lost").splitlines()[0]
+                    out.writer.write(recon_frame(f, Hypotheses.empty(), rig))
+                    out.flog.write(f, "lost", k, 0, 0.0, reason)
+                    summary.lost += 1
+                    summary.lost_frames.append((f, reason))
+                if on_outcome is not None:
+                    on_outcome(outcome)
+                out.tick()
         metrics = coord.metrics
-        if bar is not None:
-            bar.close()
-        writer.close()
-        flog.close()
-    except BaseException:
-        writer.abort()
-        flog.abort()
-        raise
     summary.wall_s = time.perf_counter() - t_start
     summary.compute_s = summary.wall_s
     return summary, metrics

@@ -16,7 +16,6 @@ import json
 import logging
 import math
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from ..errors import FormatError
 from ..geometry.camera import Rig
@@ -331,14 +330,8 @@ class Plan:
     @classmethod
     def read(cls, path) -> Plan:
         """Read and validate a plan file (FormatError naming the file on any problem)."""
-        try:
-            data = Path(path).read_bytes()
-        except FileNotFoundError:
-            raise FormatError(path, "file not found") from None
-        except IsADirectoryError:
-            raise FormatError(path, "is a directory, not a file") from None
-        except OSError as e:
-            raise FormatError(path, f"cannot read: {e.strerror}") from None
+        from ..io._tables import _read_bytes
+        data = _read_bytes(path)
         try:
             d = json.loads(data.decode("utf-8"))
         except UnicodeDecodeError as e:

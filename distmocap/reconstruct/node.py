@@ -148,16 +148,7 @@ def cross_pairs(rig: Rig, cameras_left, cameras_right, grid=None):
     a = np.asarray(cameras_left, dtype=np.int64).ravel()
     b = np.asarray(cameras_right, dtype=np.int64).ravel()
     A, B = np.meshgrid(a, b, indexing="ij")
-    A, B = A.ravel(), B.ravel()
-    if grid is not None and len(A):
-        shared = grid.shared[A, B]
-        keep = shared > 0
-        A, B, shared = A[keep], B[keep], shared[keep]
-        order = np.lexsort((B, A, -shared))
-        A, B = A[order], B[order]
-    pairs = np.stack([A, B], axis=1).astype(np.int64)
-    F = fundamental_matrices(rig, pairs) if len(pairs) else np.zeros((0, 3, 3))
-    return pairs, F
+    return _sharing_pairs(rig, A.ravel(), B.ravel(), grid)
 
 
 def camera_pairs(rig: Rig, cameras, grid=None):
@@ -170,7 +161,12 @@ def camera_pairs(rig: Rig, cameras, grid=None):
     """
     cams = np.sort(np.asarray(cameras, dtype=np.int64).ravel())
     i, j = np.triu_indices(len(cams), 1)
-    A, B = cams[i], cams[j]
+    return _sharing_pairs(rig, cams[i], cams[j], grid)
+
+
+def _sharing_pairs(rig: Rig, A, B, grid):
+    """Pairs (A[k], B[k]) that share volume (all when no grid), most shared voxels first, with
+    their fundamental matrices."""
     if grid is not None and len(A):
         shared = grid.shared[A, B]
         keep = shared > 0
