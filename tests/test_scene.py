@@ -60,7 +60,10 @@ def one_camera_rig(position=(0.0, 0.0, 5.0), target=(0.0, 0.0, 0.0), d_min=0.0,
 
 @pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.toml")), ids=lambda p: p.name)
 def test_every_config_loads(path):
-    cfg = load_scene_config(path)
+    # a named scenario may also carry job tables ([run], [runtime], ...): generate uses the
+    # scene part and checks the rest
+    from distmocap.jobs import load_scene_for_generate
+    cfg = load_scene_for_generate(path)
     assert cfg.frames >= 1 and len(cfg.rigs) >= 1 and len(cfg.subjects) >= 1
     text = path.read_text()
     assert text.startswith("#") and "Measured" in text and "filled in" not in text
