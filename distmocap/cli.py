@@ -276,10 +276,8 @@ def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, con
     summary = reconstruct_file(rig, centroids_path, out_path, reconstructor, rate_hz=rate_hz,
                                progress=not quiet and not as_json, on_result=levels)
     if stats_path is not None:
-        from .io._tables import _AtomicFile
-        out = _AtomicFile(Path(stats_path))
-        out.write((json.dumps(levels.to_dict(), indent=1) + "\n").encode())
-        out.commit()
+        from .io._tables import write_json
+        write_json(stats_path, levels.to_dict())
     if as_json:
         d = summary.to_dict()
         if levels is not None:
@@ -295,7 +293,7 @@ def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, con
 def _reconstruct_distributed(rig, params, centroids_path, out_path, plan_path, config_path,
                              rate_hz, metrics_path, quiet, as_json):
     from .config import load_toml, parse_model
-    from .io._tables import _AtomicFile
+    from .io._tables import write_json
     from .jobs import plan_for
     from .pipeline import reconstruct_file_distributed
     from .runtime.topology import RuntimeConfig
@@ -310,9 +308,7 @@ def _reconstruct_distributed(rig, params, centroids_path, out_path, plan_path, c
                                                     runtime, rate_hz=rate_hz,
                                                     progress=not quiet and not as_json)
     if metrics_path is not None:
-        out = _AtomicFile(Path(metrics_path))
-        out.write((json.dumps(metrics.to_dict(), indent=1, default=float) + "\n").encode())
-        out.commit()
+        write_json(metrics_path, metrics.to_dict())
     if as_json:
         click.echo(json.dumps(summary.to_dict()))
     elif not quiet:

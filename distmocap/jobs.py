@@ -17,7 +17,6 @@ part).
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
 from typing import Literal, Optional
@@ -26,6 +25,7 @@ from pydantic import Field
 
 from .config import StrictModel, parse_model
 from .errors import ConfigError
+from .io._tables import write_json
 from .reconstruct.params import ReconstructionParams
 from .runtime.topology import RuntimeConfig
 
@@ -256,11 +256,7 @@ def run_job(path, echo=print, progress=True) -> dict:
         summary["setup_s"] = time.perf_counter() - t_setup
         echo("      " + run.format().replace("\n", "\n      "))
         echo("      " + metrics.summary_table().replace("\n", "\n      "))
-        metrics_doc = metrics.to_dict()
-        from .io._tables import _AtomicFile
-        out = _AtomicFile(out_dir / "metrics.json")
-        out.write((json.dumps(metrics_doc, indent=1, default=float) + "\n").encode())
-        out.commit()
+        write_json(out_dir / "metrics.json", metrics.to_dict())
         summary["reconstruction"] = run.to_dict()
     else:
         reconstructor = _reconstructor(job.run.mode, rig, job.reconstruction, plan)
@@ -285,9 +281,6 @@ def run_job(path, echo=print, progress=True) -> dict:
     else:
         echo("[3/3] evaluate: no truth, skipped")
     summary["wall_s"] = time.perf_counter() - t0
-    from .io._tables import _AtomicFile
-    out = _AtomicFile(out_dir / "summary.json")
-    out.write((json.dumps(summary, indent=2, default=float) + "\n").encode())
-    out.commit()
+    write_json(out_dir / "summary.json", summary, indent=2)
     echo(f"wrote {out_dir}/ (recon, frame log, evaluation, summary.json)")
     return summary

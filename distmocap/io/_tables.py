@@ -533,3 +533,15 @@ def _csv_rows(columns) -> bytes:
 def _float_texts(values: np.ndarray) -> list:
     """Shortest text that reads back as the same float64 (Python's repr)."""
     return list(map(repr, np.asarray(values, dtype=np.float64).tolist()))
+
+
+def write_json(path, obj, indent=1) -> None:
+    """Write `obj` as JSON, atomically (no half file with the final name, ever)."""
+    import json
+    out = _AtomicFile(Path(path))
+    try:
+        out.write((json.dumps(obj, indent=indent, default=float) + "\n").encode())
+        out.commit()
+    except BaseException:
+        out.abort()
+        raise
