@@ -349,9 +349,5 @@ def run(config_path, quiet):
     run_job(_existing_file(config_path, "run config"), echo=click.echo, progress=not quiet)
 
 
-def run_main():  # pragma: no cover - console entry point alias
-    main()
-
-
 if __name__ == "__main__":  # pragma: no cover
     main()
