@@ -49,6 +49,16 @@ def observe(rig, X, sigma_px=0.0, rng=None):
     return cam.astype(np.int32), obs, marker, vis.sum(axis=0)
 
 
+def spread_points(rng, n, lo, hi, min_sep=0.03):
+    """n points uniform in a box, no two closer than min_sep (metres)."""
+    pts = []
+    while len(pts) < n:
+        p = rng.uniform(lo, hi)
+        if all(np.linalg.norm(p - q) >= min_sep for q in pts):
+            pts.append(p)
+    return np.array(pts)
+
+
 @pytest.fixture
 def small_rig():
     return ring_rig(8)

@@ -13,17 +13,7 @@ from distmocap.reconstruct.kernels import (gather_rays, match_pairs, merge_close
                                            resolve, score_order)
 from distmocap.reconstruct.params import ReconstructionParams
 
-from conftest import make_rig, observe, ring_rig
-
-
-def spread_points(rng, n, lo, hi, min_sep=0.03):
-    """n points uniform in a box, no two closer than min_sep (metres)."""
-    pts = []
-    while len(pts) < n:
-        p = rng.uniform(lo, hi)
-        if all(np.linalg.norm(p - q) >= min_sep for q in pts):
-            pts.append(p)
-    return np.array(pts)
+from conftest import make_rig, observe, ring_rig, spread_points
 
 
 def score(points, X, n_views, tol=0.015, min_rays=3):

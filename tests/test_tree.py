@@ -18,7 +18,7 @@ from distmocap.reconstruct.tree import (LEVEL_KEYS, TreeReconstructor, level_tab
                                         markers_by_level)
 from distmocap.scene.scenarios import generate_scene, parse_scene_config
 
-from conftest import observe, ring_rig
+from conftest import observe, ring_rig, spread_points
 
 
 # ------------------------------------------------------------------------------------------
@@ -54,15 +54,6 @@ def index_plan(n_cameras):
                 nxt.append(groups[-1])
         groups = nxt
     return plan_of(n_cameras, children)
-
-
-def spread_points(rng, n, lo, hi, min_sep=0.05):
-    pts = []
-    while len(pts) < n:
-        q = rng.uniform(lo, hi)
-        if all(np.linalg.norm(q - r) >= min_sep for r in pts):
-            pts.append(q)
-    return np.array(pts)
 
 
 def frame_of(rig, X, sigma_px=0.0, rng=None):
@@ -161,7 +152,7 @@ def test_3d2d_associates_the_missing_ray_and_improves_the_position(rng):
     # a node over cameras 0 and 1 (45 degrees apart: poor depth) joined with camera 3 (a camera
     # paired with a node); the left side's two-ray hypotheses gain camera 3's centroid
     rig = ring_rig(8)
-    X = spread_points(rng, 40, [-0.8, -0.8, 0.3], [0.8, 0.8, 1.7])
+    X = spread_points(rng, 40, [-0.8, -0.8, 0.3], [0.8, 0.8, 1.7], min_sep=0.05)
     cent, marker, _ = frame_of(rig, X, sigma_px=0.2, rng=rng)
     L, R = [0, 1], [3]
     # a two-ray point predicts the third ray to about 1 px at 0.2 px noise
