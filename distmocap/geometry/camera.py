@@ -399,7 +399,9 @@ class Rig:
     def P(self) -> np.ndarray:
         """(C, 3, 4) projection matrices ``K [R | t]`` for ideal pixels."""
         Rt = np.concatenate([self.R, self.t[:, :, None]], axis=2)
-        return np.einsum("cij,cjk->cik", self.K, Rt)
+        P = np.einsum("cij,cjk->cik", self.K, Rt)
+        P.setflags(write=False)
+        return P
 
     @cached_property
     def P_normalized(self) -> np.ndarray:

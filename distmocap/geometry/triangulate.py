@@ -30,6 +30,8 @@ Shape letters: C cameras, H points (hypotheses), R rays, N point pairs.
 
 from __future__ import annotations
 
+import weakref
+
 import numpy as np
 from numba import njit
 
@@ -53,6 +55,23 @@ def _check_P(P, name="P"):
     if P.ndim != 3 or P.shape[1:] != (3, 4):
         raise ValueError(f"{name} must be (C, 3, 4), got {P.shape}")
     return P
+
+
+_TABLES: dict = {}
+
+
+def _rig_table(P):
+    """`_camera_table` of a read-only P (a rig's), computed once per array and kept while the
+    array lives; a writable P is recomputed every call."""
+    if P.flags.writeable:
+        return _camera_table(P)
+    key = id(P)
+    hit = _TABLES.get(key)
+    if hit is not None and hit[0]() is P:
+        return hit[1]
+    table = _camera_table(P)
+    _TABLES[key] = (weakref.ref(P, lambda _, k=key: _TABLES.pop(k, None)), table)
+    return table
 
 
 def _camera_table(P):
@@ -253,7 +272,7 @@ def triangulate(P, ray_ptr, ray_cam, ray_uv, refine=1, min_angle_deg=MIN_ANGLE_D
         raise ValueError(f"ray_cam must index cameras 0..{len(P) - 1}, "
                          f"got {ray_cam.min()}..{ray_cam.max()}")
     refine = _check_refine(refine)
-    return _triangulate_csr(_camera_table(P), ray_ptr.astype(np.int64),
+    return _triangulate_csr(_rig_table(P), ray_ptr.astype(np.int64),
                             ray_cam.astype(np.int64), np.ascontiguousarray(ray_uv), refine,
                             _rcond(min_angle_deg))
 

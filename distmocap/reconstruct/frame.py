@@ -62,9 +62,20 @@ class Centroids:
         return cls(np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros((0, 2)),
                    np.zeros(0, np.int64))
 
+    @classmethod
+    def _raw(cls, frame, cam, uv, gid) -> "Centroids":
+        """Build without the shape checks, from arrays consistent by construction."""
+        obj = object.__new__(cls)
+        object.__setattr__(obj, "frame", np.asarray(frame, dtype=np.int64))
+        object.__setattr__(obj, "cam", np.asarray(cam, dtype=np.int32))
+        object.__setattr__(obj, "uv", np.asarray(uv, dtype=np.float64))
+        object.__setattr__(obj, "gid", np.asarray(gid, dtype=np.int64))
+        return obj
+
     def take(self, index) -> "Centroids":
         """Rows `index` (bool mask or integer indices)."""
-        return Centroids(self.frame[index], self.cam[index], self.uv[index], self.gid[index])
+        return Centroids._raw(self.frame[index], self.cam[index], self.uv[index],
+                              self.gid[index])
 
 
 @dataclass(frozen=True, eq=False)
@@ -136,9 +147,10 @@ class Hypotheses:
 
     def take(self, index) -> "Hypotheses":
         """Hypotheses `index` (bool mask or integer indices), rays carried along."""
-        index = np.arange(len(self))[index] if np.asarray(index).dtype == bool else \
-            np.asarray(index, dtype=np.int64)
-        counts = self.n_rays[index]
+        index = np.asarray(index)
+        index = np.flatnonzero(index) if index.dtype == bool else index.astype(np.int64,
+                                                                                copy=False)
+        counts = self.ray_ptr[index + 1] - self.ray_ptr[index]
         ptr = np.zeros(len(index) + 1, np.int64)
         np.cumsum(counts, out=ptr[1:])
         rays = _csr_rows(self.ray_ptr, index, counts)
@@ -191,5 +203,7 @@ def concat_centroids(parts) -> Centroids:
         return Centroids.empty()
     if len(parts) == 1:
         return parts[0]
-    return Centroids(np.concatenate([p.frame for p in parts]), np.concatenate([p.cam for p in parts]),
-                     np.concatenate([p.uv for p in parts]), np.concatenate([p.gid for p in parts]))
+    return Centroids._raw(np.concatenate([p.frame for p in parts]),
+                          np.concatenate([p.cam for p in parts]),
+                          np.concatenate([p.uv for p in parts]),
+                          np.concatenate([p.gid for p in parts]))
