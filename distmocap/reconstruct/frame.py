@@ -59,8 +59,8 @@ class Centroids:
 
     @classmethod
     def empty(cls):
-        return cls(np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros((0, 2)),
-                   np.zeros(0, np.int64))
+        return cls._raw(np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros((0, 2)),
+                        np.zeros(0, np.int64))
 
     @classmethod
     def _raw(cls, frame, cam, uv, gid) -> "Centroids":
@@ -132,8 +132,9 @@ class Hypotheses:
 
     @classmethod
     def empty(cls):
-        return cls(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros(1, np.int64),
-                   np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros((0, 2)))
+        return cls._raw(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0),
+                        np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int32),
+                        np.zeros((0, 2)))
 
     @property
     def n_rays(self) -> np.ndarray:

@@ -414,7 +414,7 @@ def _resolve(hyp, P, min_rays, claimed, outlier_px):
 
 def _pool(alive: Centroids, hyp: Hypotheses) -> Centroids:
     """Every centroid a node holds: the alive ones and its hypotheses' rays, once per gid."""
-    rays = Centroids(hyp.frame[hyp.ray_owner], hyp.ray_cam, hyp.ray_uv, hyp.ray_gid)
+    rays = Centroids._raw(hyp.frame[hyp.ray_owner], hyp.ray_cam, hyp.ray_uv, hyp.ray_gid)
     both = concat_centroids([alive, rays])
     _, first = np.unique(both.gid, return_index=True)
     return both if len(first) == len(both) and len(rays) == 0 else both.take(np.sort(first))
