@@ -9,6 +9,7 @@ a temporary name and rename it onto the final name only once it is complete.
 
 from __future__ import annotations
 
+import functools
 import operator
 import os
 import secrets
@@ -33,9 +34,16 @@ def _name_problem(name) -> str | None:
 
     Ids appear as bare CSV fields and in semicolon-separated lists, so they must be non-empty
     text without surrounding whitespace, commas, semicolons, double quotes or control characters.
+    Writers check every id of every row: the answer for a string is remembered (a capture has
+    few distinct ids).
     """
     if not isinstance(name, str):
         return f"must be a string, got {type(name).__name__}"
+    return _str_name_problem(name)
+
+
+@functools.lru_cache(maxsize=65536)
+def _str_name_problem(name: str) -> str | None:
     if not name:
         return "must not be empty"
     if name != name.strip():
