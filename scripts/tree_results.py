@@ -167,6 +167,19 @@ def _warm(reconstructors, scene):
         r.reconstruct(cent)
 
 
+def _both_modes(path, seed, scene, sigma, setups, warm):
+    """The centralized and the tree reconstructor of a scene (shared grid and plan), warmed
+    once; returns (centralized, tree, median focal length px)."""
+    rig = scene.rig
+    params = ReconstructionParams(camera_error_px=sigma)
+    grid, plan = setups.get((str(path), seed), rig, params)
+    central = CentralizedReconstructor(rig, params, grid=grid)
+    tree = _Keep(TreeReconstructor(rig, plan, params, grid=grid))
+    if warm:
+        _warm([central, tree], scene)
+    return central, tree, float(np.median(rig.focal_px))
+
+
 def _tree_fields(result) -> dict:
     """The JSON-able per-frame statistics of a tree result."""
     st = result.stats
@@ -182,14 +195,9 @@ def run_accuracy(path, seeds, sigmas, frames, setups):
         for sigma in sigmas:
             scene = _scene(path, seed, sigma, frames)
             rig = scene.rig
-            focal_px = float(np.median(rig.focal_px))
-            params = ReconstructionParams(camera_error_px=float(sigma))
-            grid, plan = setups.get((str(path), seed), rig, params)
-            central = CentralizedReconstructor(rig, params, grid=grid)
-            tree = _Keep(TreeReconstructor(rig, plan, params, grid=grid))
-            if not warmed:
-                _warm([central, tree], scene)
-                warmed = True
+            central, tree, focal_px = _both_modes(path, seed, scene, float(sigma), setups,
+                                                  warm=not warmed)
+            warmed = True
             for fr in scene.frames():
                 rc = accuracy.measure_frame(central, rig, fr, sigma, focal_px)
                 rc.update(mode="centralized", sigma=float(sigma), seed=int(seed))
@@ -284,14 +292,9 @@ def run_big40m(seeds, frames, setups):
             scene = _scene(path, seed, None, frames)
             rig = scene.rig
             sigma = float(load_scene_config(path, {"seed": int(seed)}).detection.noise_px)
-            focal_px = float(np.median(rig.focal_px))
-            params = ReconstructionParams(camera_error_px=sigma)
-            grid, plan = setups.get((str(path), seed), rig, params)
-            central = CentralizedReconstructor(rig, params, grid=grid)
-            tree = _Keep(TreeReconstructor(rig, plan, params, grid=grid))
-            if not warmed:
-                _warm([central, tree], scene)
-                warmed = True
+            central, tree, focal_px = _both_modes(path, seed, scene, sigma, setups,
+                                                  warm=not warmed)
+            warmed = True
             for fr in scene.frames():
                 rc = accuracy.measure_frame(central, rig, fr, sigma, focal_px)
                 rt = accuracy.measure_frame(tree, rig, fr, sigma, focal_px)
