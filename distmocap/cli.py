@@ -318,10 +318,7 @@ def _reconstruct_distributed(rig, params, centroids_path, out_path, plan_path, c
 
 
 def _make_reconstructor(mode, rig, params, plan_path):
-    from .jobs import AVAILABLE_MODES, _reconstructor, plan_for
-    if mode not in AVAILABLE_MODES:
-        raise DistmocapError(f"--mode {mode!r} is not available yet in this version "
-                             f"(available: {', '.join(AVAILABLE_MODES)})")
+    from .jobs import _reconstructor, plan_for
     if plan_path is not None and mode == "centralized":
         raise DistmocapError("--plan is used by the tree and distributed modes, not by "
                              "--mode centralized")

@@ -29,12 +29,10 @@ from .io._tables import write_json
 from .reconstruct.params import ReconstructionParams
 from .runtime.topology import RuntimeConfig
 
-__all__ = ["JOB_TABLES", "AVAILABLE_MODES", "RunTable", "CaptureTable", "EvaluationTable",
+__all__ = ["JOB_TABLES", "RunTable", "CaptureTable", "EvaluationTable",
            "JobConfig", "LevelStats", "load_job", "load_scene_for_generate", "plan_for", "run_job"]
 
 JOB_TABLES = ("run", "capture", "reconstruction", "evaluation", "runtime")
-AVAILABLE_MODES = ("centralized", "tree", "distributed")
-"""Modes this version runs."""
 
 
 class RunTable(StrictModel):
@@ -113,9 +111,6 @@ def load_job(path):
     path = Path(path)
     scene_doc, job_doc = _split(path)
     job = parse_model(job_doc, JobConfig, source=str(path))
-    if job.run.mode not in AVAILABLE_MODES:
-        raise ConfigError(f"{path}: run.mode: {job.run.mode!r} is not available yet in this "
-                          f"version (available: {', '.join(AVAILABLE_MODES)})")
     if job.capture is not None:
         if scene_doc:
             extra = ", ".join(sorted(scene_doc))
@@ -147,7 +142,7 @@ def load_scene_for_generate(path, frames=None, noise_px=None, seed=None):
 
 
 def _reconstructor(mode, rig, params, plan=None):
-    """The reconstructor of a mode (one of `AVAILABLE_MODES`); the tree mode runs `plan` (a
+    """The reconstructor of the centralized or tree mode; the tree mode runs `plan` (a
     Plan, checked against the rig)."""
     if mode == "centralized":
         from .reconstruct.centralized import CentralizedReconstructor

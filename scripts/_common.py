@@ -141,6 +141,18 @@ def provenance(command: str | None = None) -> str:
     ])
 
 
+def seeds_and_sigmas(ap, args, sigmas, quick_sigmas):
+    """The number of seeds and the noise levels of a run (argparse `--seeds`, `--sigmas`,
+    `--quick`), checked; a bad value ends the script with argparse's usage error."""
+    n_seeds = args.seeds if args.seeds is not None else (1 if args.quick else 3)
+    if n_seeds < 1:
+        ap.error("--seeds must be >= 1")
+    chosen = tuple(args.sigmas) if args.sigmas else (quick_sigmas if args.quick else sigmas)
+    if any(not (s > 0) for s in chosen):
+        ap.error("--sigmas must be > 0")
+    return n_seeds, chosen
+
+
 def scenario_path(name: str) -> Path:
     """A scenario given by name (``thesis-256`` -> configs/thesis-256.toml) or by path."""
     p = Path(name)

@@ -403,12 +403,7 @@ def main(argv=None):
 
     path = common.scenario_path(args.scenario)
     scenario = path.stem
-    n_seeds = args.seeds if args.seeds is not None else (1 if args.quick else 3)
-    if n_seeds < 1:
-        ap.error("--seeds must be >= 1")
-    sigmas = tuple(args.sigmas) if args.sigmas else (QUICK_SIGMAS if args.quick else SIGMAS)
-    if any(not (s > 0) for s in sigmas):
-        ap.error("--sigmas must be > 0")
+    n_seeds, sigmas = common.seeds_and_sigmas(ap, args, SIGMAS, QUICK_SIGMAS)
     first = args.first_seed if args.first_seed is not None else \
         load_scene_config(path).seed
     seeds = list(range(first, first + n_seeds))

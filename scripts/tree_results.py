@@ -668,12 +668,7 @@ def main(argv=None):
                          "docs/bench when --out is docs/results.md).")
     args = ap.parse_args(argv)
 
-    n_seeds = args.seeds if args.seeds is not None else (1 if args.quick else 3)
-    if n_seeds < 1:
-        ap.error("--seeds must be >= 1")
-    sigmas = tuple(args.sigmas) if args.sigmas else (QUICK_SIGMAS if args.quick else SIGMAS)
-    if any(not (s > 0) for s in sigmas):
-        ap.error("--sigmas must be > 0")
+    n_seeds, sigmas = common.seeds_and_sigmas(ap, args, SIGMAS, QUICK_SIGMAS)
     repeats = args.repeats if args.repeats is not None else \
         (QUICK_REPEATS if args.quick else REPEATS)
     if repeats < 1:
