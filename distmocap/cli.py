@@ -346,5 +346,40 @@ def run(config_path, quiet):
     run_job(_existing_file(config_path, "run config"), echo=click.echo, progress=not quiet)
 
 
+@main.command()
+@click.option("--listen", default="tcp://0.0.0.0:7100", show_default=True,
+              metavar="tcp://ADDR:PORT", help="Where coordinators reach this worker (the "
+              "address of a [[runtime.workers]] entry).")
+@click.option("--bind-host", default="*", show_default=True, metavar="ADDR",
+              help="Address the nodes here bind their data sockets to (* = every interface).")
+@click.option("--once", is_flag=True, help="Exit after one run.")
+@click.option("--clock-skew-ms", type=float, default=0.0, show_default=True,
+              help="Pretend this host's clock is off by this much (tests the coordinator's "
+                   "clock offset estimate).")
+@_report_errors
+def worker(listen, bind_host, once, clock_skew_ms):
+    """Host a share of a distributed run's tree nodes on this machine.
+
+    Waits for a coordinator (a run whose [runtime] lists this worker in [[runtime.workers]]),
+    forks the nodes it is given from a preloaded fork server, reports their exits, and ends the
+    run's processes when the coordinator says so or goes silent. One run at a time; it then
+    waits for the next (or exits with --once). SIGTERM or Ctrl-C stop it (exit 0).
+    """
+    import signal as _signal
+
+    from .runtime import wire
+    from .runtime.worker import Worker
+
+    if clock_skew_ms:
+        wire.set_host_clock_skew(int(clock_skew_ms * 1e6))
+    logging.getLogger("distmocap.runtime.worker").setLevel(logging.INFO)
+    w = Worker(listen, bind_host=bind_host, once=once)
+    for sig in (_signal.SIGTERM, _signal.SIGINT):
+        _signal.signal(sig, w.request_stop)
+    w.serve(ready=lambda ep: click.echo(f"distmocap worker: listening on {ep} (pid "
+                                        f"{os.getpid()})", err=True))
+    click.echo(f"distmocap worker: stopped after {w.runs} run(s)", err=True)
+
+
 if __name__ == "__main__":  # pragma: no cover
     main()

@@ -183,7 +183,7 @@ def test_topology_errors_name_the_key(tmp_path):
     deep.mkdir()
     with pytest.raises(ConfigError, match="runtime.ipc_dir"):
         Topology.from_plan(plan, config(tmp_path, ipc_dir=str(deep)))
-    with pytest.raises(ConfigError, match="local host"):
+    with pytest.raises(ConfigError, match="not one of the workers"):
         Topology.from_plan(plan, config(tmp_path), hosts={1: "worker-1"})
     with pytest.raises(ConfigError, match="port_base"):
         Topology.from_plan(plan, RuntimeConfig(transport="tcp", port_base=65534))

@@ -58,7 +58,16 @@ def one_camera_rig(position=(0.0, 0.0, 5.0), target=(0.0, 0.0, 0.0), d_min=0.0,
 # configs
 
 
-@pytest.mark.parametrize("path", sorted(CONFIGS.glob("*.toml")), ids=lambda p: p.name)
+def _scene_configs():
+    """configs/*.toml that describe a scene (a run config with a [capture] table reads recorded
+    files instead; test_docs loads those as run configs)."""
+    import tomllib
+
+    return [p for p in sorted(CONFIGS.glob("*.toml"))
+            if "capture" not in tomllib.loads(p.read_text())]
+
+
+@pytest.mark.parametrize("path", _scene_configs(), ids=lambda p: p.name)
 def test_every_config_loads(path):
     # a named scenario may also carry job tables ([run], [runtime], ...): generate uses the
     # scene part and checks the rest

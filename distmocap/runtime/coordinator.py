@@ -52,10 +52,11 @@ from .. import interrupt
 from ..errors import ConfigError, NodeFailed
 from ..reconstruct.frame import Centroids, Hypotheses, concat_centroids
 from . import wire
-from .forkserver import ForkServer
+from .forkserver import ForkServer, exit_text as _exit_text
 from .metrics import NodeFailure, RunMetrics
 from .node import NodeSpec, ProgramRef, identity_of, limits_of, node_of_identity
-from .topology import SINK, SOURCE, RuntimeConfig, Topology
+from .topology import LOCAL, SINK, SOURCE, RuntimeConfig, Topology
+from .worker import RemoteHost
 
 __all__ = ["Coordinator", "FrameOutcome"]
 
@@ -114,21 +115,6 @@ class _Frame:
     gid_offset: int = 0
 
 
-def _signal_name(returncode) -> str:
-    try:
-        return signal.Signals(-returncode).name
-    except ValueError:
-        return f"signal {-returncode}"
-
-
-def _exit_text(returncode) -> str:
-    if returncode is None:
-        return "is gone"
-    if returncode < 0:
-        return f"was killed by {_signal_name(returncode)}"
-    return f"exited with status {returncode}"
-
-
 class Coordinator:
     """Run a plan's tree as processes (see the module docstring).
 
@@ -153,6 +139,7 @@ class Coordinator:
         self.topology: Topology | None = None
         self.metrics: RunMetrics | None = None
         self.forkserver: ForkServer | None = None
+        self.spawners: dict = {}  # host name -> ForkServer ("local") or RemoteHost
         self.ctx = None
         self._socks: list = []
         self._nodes: dict = {}
@@ -209,12 +196,32 @@ class Coordinator:
             self.metrics = RunMetrics(self.topology)
             self._nodes = {p.id: _Node(p) for p in self.topology.nodes}
             self._open_sockets()
-            self.forkserver = ForkServer(self.config.preload_kernels,
-                                         max(self.config.ready_timeout_s, 10.0)).start()
-            self.metrics.forkserver.update(self.forkserver.hello)
-            self.poller.register(self.forkserver.fileno(), zmq.POLLIN)
+            remote = [h for h in self.topology.hosts if h != LOCAL]
+            workers = dict(zip(self.config.worker_names, self.config.workers))
+            for h in remote:  # say hello to every worker first: they answer in parallel
+                self.spawners[h] = RemoteHost(self.ctx, h, workers[h], self.config)
+                self.spawners[h].connect()
+            siblings = tuple(self.spawners.values())
+            for host in siblings:
+                host.siblings = siblings
+            if LOCAL in self.topology.hosts:
+                self.forkserver = ForkServer(self.config.preload_kernels,
+                                             max(self.config.ready_timeout_s, 10.0)).start()
+                self.metrics.forkserver.update(self.forkserver.hello)
+                self.spawners[LOCAL] = self.forkserver
+            for h in remote:
+                host = self.spawners[h]
+                host.wait_welcome()
+                host.measure_clock()
+                host.send_setup(self.rig, self.plan, self.program)
+            for spawner in self.spawners.values():
+                self.poller.register(spawner.pollable, zmq.POLLIN)
             t1 = time.monotonic()
-            self.forkserver.setup(self.rig, self.plan, self.program)
+            if self.forkserver is not None:
+                self.forkserver.setup(self.rig, self.plan, self.program)
+            for h in remote:
+                self.spawners[h].wait_setup()
+                self.metrics.hosts[h] = self._host_record(self.spawners[h])
             t2 = time.monotonic()
             for state in self._nodes.values():
                 self._spawn(state)
@@ -238,6 +245,13 @@ class Coordinator:
 
     # -- sockets -----------------------------------------------------------------------------
 
+    @staticmethod
+    def _host_record(host) -> dict:
+        return {"address": host.address, "pid": host.pid, "host": host.hello.get("host"),
+                "cpus": host.hello.get("cpus"), "clock_offset_ns": host.clock_offset_ns,
+                "clock_rtt_ns": host.clock_rtt_ns, "preload_s": host.hello.get("preload_s"),
+                "warm_s": host.hello.get("warm_s")}
+
     def _socket(self, kind):
         s = self.ctx.socket(kind)
         s.linger = self.config.linger_ms
@@ -251,7 +265,10 @@ class Coordinator:
             key = "runtime.coordinator_port" if endpoint.startswith("tcp") else "runtime.ipc_dir"
             raise ConfigError(f"{key}: cannot bind {endpoint} (coordinator {what}): "
                               f"{exc.strerror}") from None
-        return sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        bound = sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        if bound.startswith("tcp://"):  # what the nodes connect to: the advertised address
+            bound = f"tcp://{self.config.connect_host}:{bound.rsplit(':', 1)[1]}"
+        return bound
 
     def _open_sockets(self):
         c = self.config
@@ -300,7 +317,7 @@ class Coordinator:
             connect = ((self.source_endpoints[p.id],) if p.id in self.source_endpoints else ()) \
                 + tuple(self.topology.node(c).endpoint for c in p.node_children)
         return NodeSpec(p, self.config, self.control_endpoint, connect, self.topology.n_cameras,
-                        state.attempt)
+                        state.attempt, self.spawners[p.host].clock_offset_ns)
 
     def _spawn(self, state: _Node):
         state.phase = "spawning"
@@ -308,7 +325,7 @@ class Coordinator:
         state.returncode = None
         state.last_words = None
         state.t_spawn = time.monotonic()
-        self.forkserver.spawn(self._spec(state))
+        self.spawners[state.place.host].spawn(self._spec(state))
 
     def _to_node(self, node_id, parts):
         try:
@@ -326,7 +343,7 @@ class Coordinator:
             self._drain_control()
         if self.sink in events:
             self._drain_sink()
-        if self.forkserver is not None and self.forkserver.fileno() in events:
+        if self.spawners:
             self._drain_notices()
         now = time.monotonic()
         if now < self._next_liveness:
@@ -337,6 +354,8 @@ class Coordinator:
             for n, state in self._nodes.items():
                 if state.phase in ("ready", "running"):
                     self._to_node(n, hb)
+            for spawner in self.spawners.values():
+                spawner.beat()
             # nodes only need to know that their coordinator lives (coordinator_timeout_s)
             self._next_heartbeat = now + max(self.config.heartbeat_interval_s,
                                              self.config.coordinator_timeout_s / 4)
@@ -380,7 +399,7 @@ class Coordinator:
     def _die(self, state, message):
         """A node that cannot take part: at start-up the start fails, later the run ends."""
         failure = NodeFailure(state.place.id, state.pid, state.place.level, message,
-                              state.returncode, state.last_words, t_ns=time.monotonic_ns())
+                              state.returncode, state.last_words, t_ns=wire.clock_ns())
         self.metrics.failures.append(failure)
         if state.phase != "exited":
             state.phase = "dying"
@@ -415,7 +434,7 @@ class Coordinator:
         if state.pid is None:
             state.pid = pid
         state.phase = "ready"
-        self.metrics.nodes[state.place.id].ready_ns.append(time.monotonic_ns())
+        self.metrics.nodes[state.place.id].ready_ns.append(wire.clock_ns())
 
     def _on_heartbeat(self, state, msg):
         pass
@@ -440,10 +459,12 @@ class Coordinator:
     def _on_node_lost(self, state, msg):
         self._lose(msg.frames, msg.fields.get("reason", f"lost at node {state.place.id}"))
 
+    def _notices(self):
+        """Notices of every host (spawned, exit, bye), in arrival order per host."""
+        return [(h, note) for h, spawner in self.spawners.items() for note in spawner.notices()]
+
     def _drain_notices(self):
-        if self.forkserver is None:
-            return
-        for note in self.forkserver.notices():
+        for host, note in self._notices():
             if "spawned" in note:
                 state = self._nodes.get(note["spawned"])
                 if state is not None and state.phase == "spawning":
@@ -451,7 +472,7 @@ class Coordinator:
                     self.metrics.nodes[state.place.id].pids.append(note["pid"])
             elif "exit" in note:
                 self._on_exit(note)
-            elif "bye" in note:
+            elif "bye" in note and host == LOCAL:
                 self.metrics.forkserver.update(note)
 
     def _on_exit(self, note):
@@ -493,13 +514,12 @@ class Coordinator:
                 return
 
     def _check_liveness(self, now):
-        if self.forkserver is not None and not self.forkserver.alive() and self._fatal is None:
-            self._fatal = NodeFailed(f"the fork server (pid {self.forkserver.pid}) "
-                                     f"{_exit_text(self.forkserver.proc.returncode)}: its nodes "
-                                     "are gone")
-            if not self._all_started:
-                raise self._fatal
-            return
+        for host, spawner in self.spawners.items():
+            if self._fatal is None and not spawner.alive():
+                self._host_lost(host, spawner)
+                if not self._all_started:
+                    raise self._fatal
+                return
         if self._inflight and now - self._last_sink > self.config.stall_timeout_s:
             lost = sorted(self._inflight)
             reason = (f"no result for {now - self._last_sink:.0f} s while every node is alive "
@@ -511,6 +531,12 @@ class Coordinator:
         timeout = self.config.heartbeat_timeout_s
         for state in self._nodes.values():
             if state.phase in ("ready", "running") and now - state.last_seen > timeout:
+                host = self.spawners.get(state.place.host)
+                if isinstance(host, RemoteHost) and host.silent_s() > timeout / 2:
+                    # its whole host went quiet with it: the host is lost, not just this node
+                    host.mark_lost()
+                    self._host_lost(state.place.host, host)
+                    return
                 self._failed(state, f"is hung: no heartbeat for {now - state.last_seen:.1f} s "
                              "(killed)", None)
             elif state.phase in ("ready", "running") and \
@@ -550,10 +576,30 @@ class Coordinator:
     def _kill(self, state):
         state.t_dying = time.monotonic()
         if state.pid:
-            try:
-                os.kill(state.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
+            self.spawners[state.place.host].kill_node(state.pid)
+
+    def _host_lost(self, host, spawner):
+        """A host whose nodes are all gone (its fork server died, a worker went silent): every
+        node there is named like a dead node, the frames in flight are lost, the run ends."""
+        text = spawner.death_text()
+        lost = sorted(self._inflight)
+        gone = [s for s in self._nodes.values()
+                if s.place.host == host and s.phase not in ("exited",)]
+        for state in gone:
+            state.phase = "exited"
+            self.metrics.failures.append(NodeFailure(
+                state.place.id, state.pid, state.place.level, f"is gone with its host: {text}",
+                None, None, len(lost), t_ns=wire.clock_ns()))
+        logger.error("%s (nodes %s); %d frames in flight lost", text,
+                     ", ".join(str(s.place.id) for s in gone[:8])
+                     + (f" and {len(gone) - 8} more" if len(gone) > 8 else ""), len(lost))
+        if lost:
+            self._lose(lost, text)
+            self._broadcast_lost(lost, text)
+        nodes = ", ".join(str(s.place.id) for s in gone[:8]) + \
+            (f" and {len(gone) - 8} more" if len(gone) > 8 else "")
+        self._fatal = NodeFailed(f"{text} (nodes {nodes}); {len(lost)} frames in flight lost"
+                                 if gone else text)
 
     def _failed(self, state, what, returncode):
         """A running node died or hung: name it, lose the frames in flight, restart or end."""
@@ -564,7 +610,7 @@ class Coordinator:
             return
         lost = sorted(self._inflight)
         failure = NodeFailure(p.id, state.pid, p.level, what, returncode, state.last_words,
-                              len(lost), t_ns=time.monotonic_ns())
+                              len(lost), t_ns=wire.clock_ns())
         state.failure = failure
         self.metrics.failures.append(failure)
         text = failure.describe()
@@ -623,7 +669,7 @@ class Coordinator:
     # -- frames ------------------------------------------------------------------------------
 
     def _lose(self, frames, reason):
-        now = time.monotonic_ns()
+        now = wire.clock_ns()
         for f in frames:
             fr = self._inflight.pop(f, None)
             if fr is None:
@@ -712,7 +758,7 @@ class Coordinator:
                 parts = self.sink.recv_multipart(flags=zmq.NOBLOCK)
             except zmq.Again:
                 return
-            t_out = time.monotonic_ns()
+            t_out = wire.clock_ns()
             self._last_sink = time.monotonic()
             try:
                 msg = wire.decode(parts, self.limits)
@@ -804,7 +850,7 @@ class Coordinator:
                 if self._fatal is not None:
                     reason = str(self._fatal)
                     self._lose(sorted(self._inflight), reason)
-                    now = time.monotonic_ns()
+                    now = wire.clock_ns()
                     for f, _, t_in in batch:
                         self._resolved[f] = FrameOutcome(f, "lost", reason)
                         self.metrics.frame_done(f, False, t_in, now, reason)
@@ -825,7 +871,7 @@ class Coordinator:
                             break
                         frame, cent = self._frame_of(item)
                         self._order.append(frame)
-                        now = time.monotonic_ns()
+                        now = wire.clock_ns()
                         if room <= 0:  # latency policy: no credit, the frame is dropped
                             reason = (f"dropped: {window} frames in flight fill the credit "
                                       "window (policy latency)")
@@ -850,7 +896,7 @@ class Coordinator:
                 self._pump(0.0 if busy else c.heartbeat_interval_s / 2)
         finally:
             self._running = False
-            now = time.monotonic_ns()
+            now = wire.clock_ns()
             reason = "abandoned: the stream was closed before its result came back"
             for fr in self._inflight.values():
                 self.metrics.frame_done(fr.frame, False, fr.t_in_ns, now, reason)
@@ -871,7 +917,7 @@ class Coordinator:
             return
         self._closed = True
         try:
-            if self.forkserver is not None and self.ctx is not None:
+            if self.spawners and self.ctx is not None:
                 self._stop_nodes()
         except BaseException as exc:  # a second Ctrl-C, a dead fork server: kill below
             logger.warning("orderly stop interrupted (%s): killing the nodes",
@@ -880,16 +926,19 @@ class Coordinator:
             try:
                 # nodes still there: killed here while their parent still holds them (their
                 # pids cannot be reused), else by the fork server and its process group below
-                alive = self.forkserver is not None and self.forkserver.alive()
+                alive = {h: s.alive() for h, s in self.spawners.items()}
                 for state in self._nodes.values():
-                    if alive and state.pid and state.phase not in ("exited",):
-                        try:
-                            os.kill(state.pid, signal.SIGKILL)
-                        except ProcessLookupError:
-                            pass
-                if self.forkserver is not None:
-                    self.forkserver.close(timeout_s=5.0)
-                    self.metrics.forkserver.update(self.forkserver.bye)
+                    if alive.get(state.place.host) and state.pid and \
+                            state.phase not in ("exited",):
+                        self.spawners[state.place.host].kill_node(state.pid)
+                for host, spawner in self.spawners.items():
+                    try:
+                        spawner.close(timeout_s=5.0)
+                    finally:
+                        if host == LOCAL:
+                            self.metrics.forkserver.update(spawner.bye)
+                        elif self.metrics is not None:
+                            self.metrics.hosts.setdefault(host, {})["bye"] = dict(spawner.bye)
             finally:
                 for s in self._socks:
                     s.close(linger=self.config.linger_ms)
@@ -920,8 +969,9 @@ class Coordinator:
         self._wait_exits(time.monotonic() + 1.0)
 
     def _wait_exits(self, deadline):
-        while time.monotonic() < deadline and self.forkserver.alive() and any(
-                s.phase in ("stopping", "dying") and s.pid for s in self._nodes.values()):
+        while time.monotonic() < deadline and any(
+                s.phase in ("stopping", "dying") and s.pid and self.spawners[s.place.host].alive()
+                for s in self._nodes.values()):
             self._pump_stopping(min(0.05, max(deadline - time.monotonic(), 0.0)))
 
     def _pump_stopping(self, timeout_s):
@@ -934,8 +984,8 @@ class Coordinator:
                     self.sink.recv_multipart(flags=zmq.NOBLOCK)
                 except zmq.Again:
                     break
-        if self.forkserver is not None:
-            for note in self.forkserver.notices():
+        if self.spawners:
+            for host, note in self._notices():
                 if "exit" in note:
                     state = self._nodes.get(note["exit"])
                     if state is None:
@@ -946,5 +996,5 @@ class Coordinator:
                         state.phase = "exited"
                         if state.failure is not None and state.failure.returncode is None:
                             state.failure.returncode = note["returncode"]
-                elif "bye" in note:
+                elif "bye" in note and host == LOCAL:
                     self.metrics.forkserver.update(note)

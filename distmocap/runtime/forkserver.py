@@ -48,6 +48,7 @@ from ..errors import NodeFailed
 
 __all__ = [
     "ForkServer",
+    "exit_text",
     "rig_from_npz",
     "rig_to_npz",
     "set_parent_death_signal",
@@ -75,6 +76,19 @@ def set_parent_death_signal(sig: int = signal.SIGKILL) -> bool:
         return libc.prctl(_PR_SET_PDEATHSIG, int(sig), 0, 0, 0) == 0
     except (OSError, AttributeError):
         return False
+
+
+def exit_text(returncode) -> str:
+    """How a process ended, from its exit status (negative: killed by signal -status)."""
+    if returncode is None:
+        return "is gone"
+    if returncode < 0:
+        try:
+            name = signal.Signals(-returncode).name
+        except ValueError:
+            name = f"signal {-returncode}"
+        return f"was killed by {name}"
+    return f"exited with status {returncode}"
 
 
 def rig_to_npz(rig, path) -> None:
@@ -380,16 +394,49 @@ class ForkServer:
             if plan is not None:
                 plan_path = os.path.join(tmp, "plan.json")
                 plan.write(plan_path)
-            self._send({"op": "setup", "rig": rig_path, "plan": plan_path,
-                        "program": program.to_dict()})
-            reply = self._wait_for("setup", self.start_timeout_s)
+            self.setup_files(rig_path, plan_path, program.to_dict())
+
+    def setup_files(self, rig_path, plan_path, program: dict) -> None:
+        """`setup` from files: a rig saved by `rig_to_npz`, a plan JSON (either may be None), a
+        program reference as a dict (``ProgramRef.to_dict``)."""
+        self._send({"op": "setup", "rig": rig_path, "plan": plan_path, "program": program})
+        reply = self._wait_for("setup", self.start_timeout_s)
         if not reply["setup"]:
-            raise NodeFailed(f"the fork server cannot build program {program.target}: "
+            raise NodeFailed(f"the fork server cannot build program {program.get('target')}: "
                              f"{reply.get('error')}")
 
     def spawn(self, spec) -> None:
         """Ask for one node process (its pid comes as a ``spawned`` notice)."""
-        self._send({"op": "spawn", "spec": spec.to_dict()})
+        self.spawn_dict(spec.to_dict())
+
+    def spawn_dict(self, spec: dict) -> None:
+        """`spawn` with the spec as a dict (``NodeSpec.to_dict``)."""
+        self._send({"op": "spawn", "spec": spec})
+
+    # -- what the coordinator asks of every host -------------------------------------------
+
+    name = "local"
+    clock_offset_ns = 0
+
+    @property
+    def pollable(self):
+        """What a zmq.Poller watches for notices."""
+        return self.fileno()
+
+    def kill_node(self, pid: int) -> None:
+        """SIGKILL one of this server's nodes."""
+        try:
+            os.kill(pid, signal.SIGKILL)
+        except ProcessLookupError:
+            pass
+
+    def beat(self) -> None:
+        """Nothing to do: the server watches its command pipe."""
+
+    def death_text(self) -> str:
+        """Why this host's nodes are gone (when not `alive`)."""
+        rc = self.proc.returncode if self.proc is not None else None
+        return f"the fork server (pid {self.pid}) {exit_text(rc)}: its nodes are gone"
 
     # -- notices -----------------------------------------------------------------------------
 

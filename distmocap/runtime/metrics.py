@@ -90,11 +90,13 @@ class NodeMetrics:
     ready_ns : list of int, when the coordinator got each READY
     stats : dict, the node's latest counters (cumulative) and, after STOP, its CPU and memory
     exit_codes : list of int, one per process that ended
+    host : str, where it ran ("local" or a worker's name)
     """
 
     node: int
     level: int
     senders: tuple
+    host: str = "local"
     pids: list = field(default_factory=list)
     ready_ns: list = field(default_factory=list)
     stats: dict = field(default_factory=dict)
@@ -156,7 +158,8 @@ class NodeMetrics:
               for name, col in (("compute", "compute_ns"), ("encode", "encode_ns"),
                                 ("decode", "decode_ns"), ("send", "send_ns"))}
         ms["wait"] = {k: (v * _MS if v is not None else None) for k, v in _stats(wait).items()}
-        return {"node": self.node, "level": self.level, "pids": list(self.pids),
+        return {"node": self.node, "level": self.level, "host": self.host,
+                "pids": list(self.pids),
                 "batches": int(ok.sum()), "frames": frames,
                 "lost_batches": int((~ok).sum()), "ms_per_frame": ms, "edges": edges,
                 "bytes_out_per_frame": float(t["out_bytes"][ok].sum() / frames) if frames
@@ -177,10 +180,12 @@ class RunMetrics:
 
     def __init__(self, topology):
         self.n_levels = topology.n_levels
-        self.nodes = {p.id: NodeMetrics(p.id, p.level, p.senders) for p in topology.nodes}
+        self.nodes = {p.id: NodeMetrics(p.id, p.level, p.senders, p.host)
+                      for p in topology.nodes}
         self.startup_s: float | None = None
         self.startup_phases: dict = {}
         self.forkserver: dict = {}
+        self.hosts: dict = {}  # worker name -> address, pid, clock offset and round trip, bye
         self.coordinator: dict = {}
         self.failures: list = []
         self.errors: list = []
@@ -269,6 +274,9 @@ class RunMetrics:
         """CPU seconds: nodes (all processes, restarts too), fork server, coordinator, total."""
         nodes = sum(m.cpu_s for m in self.nodes.values())
         fs = self.forkserver.get("cpu_user_s", 0.0) + self.forkserver.get("cpu_sys_s", 0.0)
+        for host in self.hosts.values():  # the workers' fork servers
+            bye = host.get("bye", {})
+            fs += bye.get("cpu_user_s", 0.0) + bye.get("cpu_sys_s", 0.0)
         co = self.coordinator.get("cpu_s", 0.0)
         return {"nodes": nodes, "forkserver": fs, "coordinator": co, "total": nodes + fs + co}
 
@@ -351,6 +359,7 @@ class RunMetrics:
             "levels": self.level_summary(),
             "nodes": [m.summary() for m in sorted(self.nodes.values(), key=lambda m: m.node)],
             "forkserver": dict(self.forkserver),
+            "hosts": {name: dict(h) for name, h in self.hosts.items()},
         }
 
     def summary_table(self) -> str:
@@ -384,6 +393,12 @@ class RunMetrics:
             f"start-up {num(self.startup_s, '{:.2f}')} s; CPU {cpu['total']:.2f} s (nodes "
             f"{cpu['nodes']:.2f}); memory: nodes PSS {num(mem.get('nodes_pss_sum'), '{:.0f}')} "
             f"MiB, per node USS {num(mem.get('node_uss_mean'), '{:.1f}')} MiB")
+        for name, h in self.hosts.items():
+            n = sum(1 for m in self.nodes.values() if m.host == name)
+            rtt = h.get("clock_rtt_ns")
+            lines.append(f"host {name} ({h.get('address')}, {h.get('host')}): {n} nodes; clock "
+                         f"offset {h.get('clock_offset_ns', 0) / 1e6:+.3f} ms (+/- "
+                         f"{num(rtt and rtt / 2e6, '{:.3f}')} ms)")
         if self.failures:
             lines.append(f"failures: {len(self.failures)} (first: "
                          f"{self.failures[0].describe()})")

@@ -217,6 +217,8 @@ class NodeSpec:
         PUSH endpoints (``bind = "sender"``)
     n_cameras : int, cameras of the rig
     attempt : int, 0 for the first start, n for the n-th restart
+    clock_offset_ns : int, the node's host clock minus the coordinator's (0 on its host): the
+        node's timestamps are on the coordinator's clock (`wire.clock_ns`)
     rig, plan : the run's Rig and Plan (set in the fork server, not sent per node)
     """
 
@@ -226,6 +228,7 @@ class NodeSpec:
     connect_endpoints: tuple
     n_cameras: int
     attempt: int = 0
+    clock_offset_ns: int = 0
     rig: Any = None
     plan: Any = None
 
@@ -238,10 +241,11 @@ class NodeSpec:
         p = self.place
         return {"place": {"id": p.id, "level": p.level, "children": [list(c) for c in p.children],
                           "cameras": list(p.cameras), "parent": p.parent, "endpoint": p.endpoint,
-                          "source_endpoint": p.source_endpoint, "host": p.host},
+                          "source_endpoint": p.source_endpoint, "host": p.host,
+                          "bind_endpoint": p.bind_endpoint},
                 "config": self.config.model_dump(), "control_endpoint": self.control_endpoint,
                 "connect_endpoints": list(self.connect_endpoints), "n_cameras": self.n_cameras,
-                "attempt": self.attempt}
+                "attempt": self.attempt, "clock_offset_ns": self.clock_offset_ns}
 
     @classmethod
     def from_dict(cls, d: dict, rig=None, plan=None) -> NodeSpec:
@@ -250,7 +254,7 @@ class NodeSpec:
         p["cameras"] = tuple(p["cameras"])
         return cls(NodePlace(**p), RuntimeConfig.model_validate(d["config"]),
                    d["control_endpoint"], tuple(d["connect_endpoints"]), int(d["n_cameras"]),
-                   int(d.get("attempt", 0)), rig, plan)
+                   int(d.get("attempt", 0)), int(d.get("clock_offset_ns", 0)), rig, plan)
 
 
 class ConcatProgram:
@@ -684,11 +688,11 @@ class NodeProcess:
         self.din.setsockopt(zmq.MAXMSGSIZE, c.max_message_bytes)
         self.dout = self._socket(zmq.PUSH, c.hwm)
         if c.bind == "receiver":
-            self._bind(self.din, self.place.endpoint)
+            self._bind(self.din, self.place.binds)
             for ep in self.spec.connect_endpoints:
                 self.dout.connect(ep)
         else:
-            self._bind(self.dout, self.place.endpoint)
+            self._bind(self.dout, self.place.binds)
             for ep in self.spec.connect_endpoints:
                 self.din.connect(ep)
         self.poller = zmq.Poller()
@@ -824,7 +828,7 @@ class NodeProcess:
                 parts = self.din.recv_multipart(flags=zmq.NOBLOCK)
             except zmq.Again:
                 return
-            t_recv = time.monotonic_ns()
+            t_recv = wire.clock_ns()
             t0 = time.perf_counter_ns()
             try:
                 msg = wire.decode(parts, self.limits)
@@ -888,7 +892,7 @@ class NodeProcess:
             self._record(event, 0, 0, 0, 0, 0, lost=1)
             return
         left, right = self._sides(event.inputs)
-        t_start = time.monotonic_ns()
+        t_start = wire.clock_ns()
         t0 = time.perf_counter_ns()
         try:
             (cent, hyp), stats = self.program.step(self.state, left, right)
@@ -1000,6 +1004,7 @@ class NodeProcess:
             self._close()
 
     def _run(self) -> int:
+        wire.set_clock_offset(self.spec.clock_offset_ns)
         try:
             self._open()
         except (BindError, zmq.ZMQError) as exc:

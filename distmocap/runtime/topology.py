@@ -17,6 +17,12 @@ endpoints comes from a `RuntimeConfig` (the ``[runtime]`` table of a run config)
   and hands the ports it got to the nodes in their specs, so that no port is picked and then
   bound by someone else — or ``coordinator_port + 0, 1, 2 + i`` otherwise.
 - The coordinator always binds its control ROUTER; every node connects a DEALER to it.
+- Several hosts (``[[runtime.workers]]``, tcp only): each worker (``distmocap worker``) runs a
+  share of the nodes, placed by `place_nodes` (explicit ``nodes`` lists, then whole subtrees per
+  worker or each level dealt round-robin). A node on a worker binds ``tcp://*:port`` there (the
+  worker may narrow ``*`` to its ``--bind-host``) and its peers connect to
+  ``tcp://<worker advertise>:port``; nodes reach the coordinator at ``advertise`` (default
+  ``host``), which may differ from the address it binds (``0.0.0.0`` in a container).
 
 Every node endpoint is known before the node starts (deterministic paths and ports), so a node
 binds and connects everything at start-up, before it reports READY, and a restarted node binds
@@ -26,16 +32,18 @@ the same endpoint again: its peers reconnect by themselves.
 from __future__ import annotations
 
 import os
+import re
 import tempfile
 from dataclasses import dataclass
-from typing import Literal
+from typing import Literal, Optional
 
 from pydantic import Field, model_validator
 
 from ..config import StrictModel, invalid
 from ..errors import ConfigError
 
-__all__ = ["IPC_PATH_MAX", "SINK", "SOURCE", "NodePlace", "RuntimeConfig", "Topology"]
+__all__ = ["IPC_PATH_MAX", "LOCAL", "SINK", "SOURCE", "NodePlace", "RuntimeConfig", "Topology",
+           "WorkerConfig", "place_nodes"]
 
 SOURCE = -1
 """Sender id of the coordinator's camera data (the children ``("camera", c)`` of leaf nodes)."""
@@ -43,6 +51,37 @@ SINK = -1
 """Parent id of the root: the coordinator's sink."""
 IPC_PATH_MAX = 100
 """Longest ipc:// path accepted (the kernel's limit, sun_path, is 107 bytes on Linux)."""
+LOCAL = "local"
+"""Host name of the nodes the coordinator's own fork server runs."""
+_TCP_ADDRESS = re.compile(r"tcp://(?P<host>[A-Za-z0-9_.\-]+|\[[0-9A-Fa-f:.]+\]):(?P<port>\d{1,5})")
+
+
+class WorkerConfig(StrictModel):
+    """``[[runtime.workers]]``: one host running ``distmocap worker``."""
+
+    name: Optional[str] = Field(None, min_length=1, max_length=64, description="Name in "
+                                "messages and metrics (default w1, w2, ...).")
+    address: str = Field(description="The worker's --listen endpoint as the coordinator reaches "
+                         "it, tcp://host:port.")
+    advertise: Optional[str] = Field(None, min_length=1, description="Address the other hosts "
+                                     "connect to for nodes on this worker (default: the host of "
+                                     "address).")
+    nodes: list[int] = Field(default_factory=list, description="Plan node ids placed on this "
+                             "worker (the others are placed by runtime.placement).")
+
+    @model_validator(mode="after")
+    def _address(self):
+        m = _TCP_ADDRESS.fullmatch(self.address)
+        if m is None or not 0 < int(m["port"]) <= 65535:
+            raise invalid(f"address must be tcp://host:port, got {self.address!r}")
+        if any(n < 0 for n in self.nodes) or len(set(self.nodes)) != len(self.nodes):
+            raise invalid("nodes must be distinct node ids >= 0")
+        return self
+
+    @property
+    def connect_host(self) -> str:
+        """What other hosts connect to for nodes on this worker."""
+        return self.advertise or _TCP_ADDRESS.fullmatch(self.address)["host"]
 
 
 class RuntimeConfig(StrictModel):
@@ -53,8 +92,19 @@ class RuntimeConfig(StrictModel):
     bind: Literal["receiver", "sender"] = Field(
         "receiver", description="Which end of a data edge binds: the receiver (a node binds its "
         "PULL, its children connect) or the sender (a node binds its PUSH, its parent connects).")
-    host: str = Field("127.0.0.1", min_length=1, description="Address tcp sockets bind and "
-                      "connect to (transport = \"tcp\").")
+    host: str = Field("127.0.0.1", min_length=1, description="Address the coordinator's (and "
+                      "local nodes') tcp sockets bind (transport = \"tcp\").")
+    advertise: Optional[str] = Field(None, min_length=1, description="Address nodes connect to "
+                                     "for the coordinator's and local nodes' sockets (default: "
+                                     "host; set it when host is 0.0.0.0).")
+    workers: list[WorkerConfig] = Field(default_factory=list, description="Hosts that run the "
+                                        "nodes (distmocap worker); none: every node runs here.")
+    placement: Literal["subtrees", "round_robin"] = Field(
+        "subtrees", description="Nodes not named by a worker's nodes list: whole subtrees per "
+        "worker (few edges cross hosts, every level balanced) or each level's nodes dealt "
+        "round-robin across workers.")
+    worker_timeout_s: float = Field(30.0, gt=0, description="Time for each worker to answer "
+                                    "and to set up at start, seconds.")
     port_base: int = Field(0, ge=0, le=65535, description="tcp port of node 0; node i binds "
                            "port_base + i (required with transport = \"tcp\").")
     coordinator_port: int = Field(0, ge=0, le=65535, description="tcp port of the coordinator's "
@@ -117,10 +167,97 @@ class RuntimeConfig(StrictModel):
         if self.batch_frames > self.credit_window:
             raise invalid(f"batch_frames ({self.batch_frames}) must be <= credit_window "
                           f"({self.credit_window})")
+        if self.workers:
+            if self.transport != "tcp":
+                raise invalid("workers need transport = \"tcp\" (nodes on other hosts)")
+            names = [w.name or f"w{i + 1}" for i, w in enumerate(self.workers)]
+            if len(set(names)) != len(names) or LOCAL in names:
+                raise invalid(f"worker names must be distinct and not {LOCAL!r}, got {names}")
+            if self.connect_host in ("0.0.0.0", "*", "::"):
+                raise invalid(f"host = {self.host!r} binds every interface: set advertise to "
+                              "the address the workers reach this machine at")
         if self.heartbeat_timeout_s <= self.heartbeat_interval_s:
             raise invalid(f"heartbeat_timeout_s ({self.heartbeat_timeout_s}) must be > "
                           f"heartbeat_interval_s ({self.heartbeat_interval_s})")
         return self
+
+    @property
+    def connect_host(self) -> str:
+        """What nodes connect to for the coordinator's sockets."""
+        return self.advertise or self.host
+
+    @property
+    def worker_names(self) -> tuple:
+        return tuple(w.name or f"w{i + 1}" for i, w in enumerate(self.workers))
+
+
+def place_nodes(plan, config: RuntimeConfig) -> dict:
+    """Which host runs each node: ``{node id: worker name}`` (every node on "local" without
+    workers).
+
+    Explicit ``nodes`` lists first. Then ``placement = "subtrees"``: the tree is cut into at
+    least as many whole subtrees as there are workers (splitting the largest subtree until there
+    are enough), the subtrees go largest first to the least loaded worker (by node count), and
+    each node above the cut goes to the worker of its larger child. ``"round_robin"``: the nodes
+    of each level, in id order, are dealt across the workers in turn.
+    """
+    n_nodes = len(plan.nodes)
+    if not config.workers:
+        return {i: LOCAL for i in range(n_nodes)}
+    names = config.worker_names
+    hosts: dict = {}
+    for name, w in zip(names, config.workers):
+        for n in w.nodes:
+            if n >= n_nodes:
+                raise ConfigError(f"runtime.workers: worker {name!r} names node {n}; the plan "
+                                  f"has {n_nodes} nodes (0..{n_nodes - 1})")
+            if n in hosts:
+                raise ConfigError(f"runtime.workers: node {n} is placed on both {hosts[n]!r} "
+                                  f"and {name!r}")
+            hosts[n] = name
+    load = {name: sum(1 for h in hosts.values() if h == name) for name in names}
+    children = [[ref for kind, ref in n.children if kind == "node"] for n in plan.nodes]
+    if config.placement == "round_robin":
+        turn = 0
+        for level in sorted({n.level for n in plan.nodes}):
+            for n in plan.nodes:
+                if n.level == level and n.id not in hosts:
+                    hosts[n.id] = names[turn % len(names)]
+                    turn += 1
+        return hosts
+    size = [0] * n_nodes
+    for n in plan.nodes:  # plan order is topological: children before parents
+        size[n.id] = 1 + sum(size[c] for c in children[n.id])
+    frontier, upper = [plan.nodes[-1].id], []
+    while len(frontier) < len(names):
+        splittable = [f for f in frontier if children[f]]
+        if not splittable:
+            break
+        big = max(splittable, key=lambda f: size[f])
+        frontier.remove(big)
+        upper.append(big)
+        frontier.extend(children[big])
+
+    def subtree(root):
+        out, todo = [], [root]
+        while todo:
+            n = todo.pop()
+            out.append(n)
+            todo.extend(children[n])
+        return out
+
+    for root in sorted(frontier, key=lambda f: (-size[f], f)):
+        free = [n for n in subtree(root) if n not in hosts]
+        if not free:
+            continue
+        target = min(names, key=lambda name: (load[name], names.index(name)))
+        for n in free:
+            hosts[n] = target
+        load[target] += len(free)
+    for n in reversed(upper):  # deepest first: its children are placed
+        if n not in hosts:
+            hosts[n] = hosts[max(children[n], key=lambda c: size[c])]
+    return hosts
 
 
 @dataclass(frozen=True)
@@ -139,7 +276,10 @@ class NodePlace:
     source_endpoint : str or None, the coordinator's source socket of this node (bound by the
         coordinator when ``bind = "sender"`` and the node has camera children; may be
         ``tcp://host:*``, the port the coordinator got is what the node is told)
-    host : str, where the process runs ("local": the coordinator's fork server)
+    host : str, where the process runs ("local": the coordinator's fork server, else a worker's
+        name)
+    bind_endpoint : str or None, what the node binds when it differs from `endpoint` (a node on
+        a worker binds ``tcp://*:port``; its peers connect to `endpoint`)
     """
 
     id: int
@@ -149,7 +289,13 @@ class NodePlace:
     parent: int
     endpoint: str
     source_endpoint: str | None
-    host: str = "local"
+    host: str = LOCAL
+    bind_endpoint: str | None = None
+
+    @property
+    def binds(self) -> str:
+        """The endpoint the node's bound data socket binds."""
+        return self.bind_endpoint or self.endpoint
 
     @property
     def camera_children(self) -> tuple:
@@ -209,6 +355,12 @@ class Topology:
     def node(self, node_id: int) -> NodePlace:
         return self.nodes[node_id]
 
+    @property
+    def hosts(self) -> tuple:
+        """Host names that run nodes, "local" first if any node runs here."""
+        seen = dict.fromkeys(n.host for n in self.nodes)
+        return tuple(sorted(seen, key=lambda h: (h != LOCAL, h)))
+
     @classmethod
     def from_plan(cls, plan, config: RuntimeConfig, hosts=None) -> Topology:
         """Place `plan` on processes.
@@ -217,19 +369,22 @@ class Topology:
         ----------
         plan : distmocap.plan.tree.Plan
         config : RuntimeConfig
-        hosts : dict node id -> host name, or None for every node on this host ("local").
-            Only "local" runs in this version (remote hosts come with `distmocap worker`).
+        hosts : dict node id -> host name ("local" or a worker's name), or None for
+            `place_nodes` (the config's workers and placement)
 
         Returns
         -------
         Topology; for ipc the per-run socket folder is created (`remove` deletes it).
         """
-        hosts = dict(hosts or {})
-        remote = sorted(i for i, h in hosts.items() if h != "local")
-        if remote:
-            raise ConfigError(f"runtime: node {remote[0]} is placed on host "
-                              f"{hosts[remote[0]]!r}; this version runs every node on the "
-                              "local host")
+        hosts = place_nodes(plan, config) if hosts is None else dict(hosts)
+        workers = dict(zip(config.worker_names, config.workers))
+        unknown = sorted(i for i, h in hosts.items() if h != LOCAL and h not in workers)
+        if unknown:
+            raise ConfigError(f"runtime: node {unknown[0]} is placed on host "
+                              f"{hosts[unknown[0]]!r}, which is not one of the workers "
+                              f"({', '.join(workers) or 'none configured'})")
+        if any(h != LOCAL for h in hosts.values()) and config.transport != "tcp":
+            raise ConfigError("runtime: nodes on other hosts need transport = \"tcp\"")
         n_nodes = len(plan.nodes)
         parents = plan.parents
         run_dir = None
@@ -246,11 +401,16 @@ class Topology:
                 raise ConfigError(f"runtime.ipc_dir: socket paths such as {longest!r} are longer "
                                   f"than {IPC_PATH_MAX} characters; choose a shorter folder")
 
-        def endpoint(name: str, offset: int) -> str:
-            """A node's endpoint (offset from port_base)."""
+        def endpoint(name: str, offset: int, host: str) -> tuple:
+            """A node's endpoint (offset from port_base) and what it binds, if different."""
             if config.transport == "ipc":
-                return "ipc://" + os.path.join(run_dir, name)
-            return f"tcp://{config.host}:{config.port_base + offset}"
+                return "ipc://" + os.path.join(run_dir, name), None
+            port = config.port_base + offset
+            if host == LOCAL:
+                bound = f"tcp://{config.host}:{port}"
+                connect = f"tcp://{config.connect_host}:{port}"
+                return connect, (bound if bound != connect else None)
+            return f"tcp://{workers[host].connect_host}:{port}", f"tcp://*:{port}"
 
         def own(name: str, offset: int) -> str:
             """One of the coordinator's endpoints (offset from coordinator_port)."""
@@ -272,11 +432,12 @@ class Topology:
             has_cameras = any(kind == "camera" for kind, _ in n.children)
             source = own(f"src{n.id}", 2 + n.id) \
                 if has_cameras and config.bind == "sender" else None
+            host = hosts.get(n.id, LOCAL)
+            connect, bound = endpoint(str(n.id), n.id, host)
             places.append(NodePlace(
                 id=n.id, level=n.level, children=tuple(n.children), cameras=tuple(n.cameras),
                 parent=parents[n.id] if parents[n.id] >= 0 else SINK,
-                endpoint=endpoint(str(n.id), n.id), source_endpoint=source,
-                host=hosts.get(n.id, "local")))
+                endpoint=connect, source_endpoint=source, host=host, bind_endpoint=bound))
         return cls(
             nodes=tuple(places), n_cameras=plan.n_cameras, camera_node=tuple(plan.camera_nodes),
             bind=config.bind, transport=config.transport, run_dir=run_dir,

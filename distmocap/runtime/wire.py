@@ -7,8 +7,8 @@ A message is a list of parts (the runtime sends it as one multipart ZeroMQ messa
 - ``PROTOCOL`` is ``b"DMC/1"``: protocol id and version, checked before anything else is parsed.
 - ``header`` is a msgpack map: schema version ``v``, ``kind``, sender ``node`` (-1 for the
   coordinator, source or sink), the capture ``frames`` the message covers (a message may carry a
-  batch of frames), ``t_send_ns`` (the sender's ``time.monotonic_ns()``), the dtype and shape of
-  every array part (``arrays``), and the small fields of its kind.
+  batch of frames), ``t_send_ns`` (the run clock `clock_ns`: the coordinator's monotonic clock,
+  in ns), the dtype and shape of every array part (``arrays``), and the small fields of its kind.
 - every array travels as one part of raw C-contiguous little-endian bytes: no per-element lists,
   zero-copy on both sides (a memoryview of the array when encoding, a read-only
   ``np.frombuffer`` view of the part when decoding).
@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import operator
+import os
 import re
 import reprlib
 import time
@@ -42,7 +43,8 @@ __all__ = [
     "PROTOCOL", "SCHEMA_VERSION", "DATA_KINDS", "CONTROL_KINDS", "KINDS", "Limits",
     "DEFAULT_LIMITS", "Message", "RejectedMessage", "encode_message", "encode_centroids",
     "encode_node_output", "encode_points", "encode_control", "decode", "message_centroids",
-    "message_hypotheses", "parts_nbytes", "WireError",
+    "message_hypotheses", "parts_nbytes", "WireError", "clock_ns", "set_clock_offset",
+    "WORKER_OPS", "WorkerMessage", "encode_worker", "decode_worker",
 ]
 
 log = logging.getLogger(__name__)
@@ -58,6 +60,43 @@ KINDS = DATA_KINDS + CONTROL_KINDS
 
 _INT64_MAX = 2 ** 63 - 1
 _NODE_MAX = 2 ** 31 - 1
+
+
+# --- the run clock ----------------------------------------------------------------------------
+# Every timestamp on the wire (``t_send_ns``, the nodes' timing records) is on the *run clock*:
+# the coordinator's ``time.monotonic_ns()``. A process on another host reads its own monotonic
+# clock and subtracts the offset its coordinator measured for that host (`set_clock_offset`), so
+# that send -> receive differences across hosts stay meaningful. On the coordinator's host the
+# offset is 0.
+
+_clock_offset_ns = 0
+_HOST_SKEW_NS = int(os.environ.get("DISTMOCAP_CLOCK_SKEW_NS", "0") or 0)
+"""Added to this host's monotonic clock: simulates a host whose clock differs from the
+coordinator's (``distmocap worker --clock-skew-ms``), to test the offset estimate."""
+
+
+def set_host_clock_skew(skew_ns: int) -> None:
+    """Simulate a host whose clock is off by `skew_ns` (this process and the processes it
+    starts: the variable ``DISTMOCAP_CLOCK_SKEW_NS`` is inherited)."""
+    global _HOST_SKEW_NS
+    _HOST_SKEW_NS = int(skew_ns)
+    os.environ["DISTMOCAP_CLOCK_SKEW_NS"] = str(_HOST_SKEW_NS)
+
+
+def host_clock_ns() -> int:
+    """This host's monotonic clock, nanoseconds (what the coordinator's offset estimate reads)."""
+    return time.monotonic_ns() + _HOST_SKEW_NS
+
+
+def clock_ns() -> int:
+    """The run clock (the coordinator's monotonic clock), nanoseconds."""
+    return time.monotonic_ns() + _HOST_SKEW_NS - _clock_offset_ns
+
+
+def set_clock_offset(offset_ns: int) -> None:
+    """This process's host clock minus the coordinator's (measured by the coordinator)."""
+    global _clock_offset_ns
+    _clock_offset_ns = int(offset_ns)
 
 
 @dataclass(frozen=True)
@@ -142,7 +181,7 @@ class Message:
     version : int, schema version (`SCHEMA_VERSION`)
     node : int, sender node id, -1 for the coordinator (source, sink)
     frames : tuple of int, capture frames the message covers, strictly increasing
-    t_send_ns : int, sender's ``time.monotonic_ns()`` when it encoded the message
+    t_send_ns : int, run clock (`clock_ns`) when the sender encoded the message
     fields : dict, the other header fields (kind-specific ones, ``seq``, ``t_recv_ns``...);
         ``cams`` as a tuple, ``incomplete`` as a dict frame -> tuple of cameras
     arrays : dict name -> read-only ndarray viewing the received parts (no copy)
@@ -717,7 +756,7 @@ def encode_message(kind: str, node: int, frames=(), arrays=None, *, t_send_ns: i
     frames : iterable of int, capture frames covered, strictly increasing
     arrays : dict name -> ndarray or None; an array whose dtype the schema does not allow is
         cast to the canonical dtype when that cast is safe (else ValueError)
-    t_send_ns : int, default ``time.monotonic_ns()`` now
+    t_send_ns : int, default `clock_ns()` now
     **fields : the kind's header fields (see docs/wire.md), e.g. ``reason=``, ``seq=``
 
     Returns
@@ -742,7 +781,7 @@ def _encode(kind, node, frames, arrays, t_send_ns, fields, check_arrays):
         raise ValueError(f"cannot encode a {kind} message: node and frames must be ints ({e})") \
             from None
     header = {"v": SCHEMA_VERSION, "kind": kind, "node": node, "frames": frames,
-              "t_send_ns": time.monotonic_ns() if t_send_ns is None else int(t_send_ns)}
+              "t_send_ns": clock_ns() if t_send_ns is None else int(t_send_ns)}
     try:
         for key, value in fields.items():
             header[key] = _header_value(key, value)
@@ -890,3 +929,114 @@ def _readonly(a, dtype):
     out = a.astype(dtype)
     out.flags.writeable = False
     return out
+
+
+# --- worker messages ---------------------------------------------------------------------------
+# Between a coordinator and a `distmocap worker` (a host that runs a share of the tree's nodes):
+# ``[PROTOCOL, b"W", header, *blobs]``, the header a msgpack map ``{"v", "op", ...fields}``. The
+# fields of each op are checked by type; nested maps (a node spec, a fork-server notice, a
+# program reference) are bounded by the header size limit; blobs (the rig, the plan) by
+# `Limits.max_array_bytes` each. docs/wire.md lists the ops.
+
+WORKER_TAG = b"W"
+_ANY_MAP = dict
+# op -> (required {field: type}, optional {field: type}, number of blobs)
+_WORKER_SCHEMA = {
+    "hello": ({"run": str}, {}, 0),                                       # coordinator -> worker
+    "welcome": ({"pid": int, "host": str, "cpus": int, "protocol": str}, {}, 0),  # reply
+    "busy": ({"reason": str}, {}, 0),                                     # reply: refused
+    "clock": ({"t0_ns": int}, {"t_host_ns": int}, 0),                     # both ways
+    "setup": ({"program": _ANY_MAP, "preload_kernels": bool},
+              {}, 2),                                                     # blobs: rig npz, plan
+    "ready": ({"ok": bool}, {"error": str, "preload_s": float, "warm_s": float}, 0),
+    "spawn": ({"spec": _ANY_MAP}, {}, 0),
+    "notice": ({"note": _ANY_MAP}, {}, 0),                                # spawned / exit / bye
+    "kill": ({"pid": int}, {}, 0),
+    "beat": ({}, {}, 0),                                                  # both ways
+    "close": ({}, {"reason": str}, 0),
+    "bye": ({}, {"cpu_user_s": float, "cpu_sys_s": float, "maxrss_kb": int}, 0),
+}
+WORKER_OPS = tuple(_WORKER_SCHEMA)
+
+
+@dataclass(frozen=True, eq=False)
+class WorkerMessage:
+    """A decoded coordinator <-> worker message: ``op``, its ``fields`` and its ``blobs``."""
+
+    op: str
+    fields: dict
+    blobs: tuple = ()
+
+
+def encode_worker(op: str, blobs=(), **fields) -> list:
+    """Encode a worker message (see the section comment); ValueError if the schema forbids it."""
+    blobs = tuple(blobs)
+    header = {"v": SCHEMA_VERSION, "op": op, **fields}
+    try:
+        _check_worker(header, len(blobs), _UNLIMITED)
+    except _Bad as e:
+        raise ValueError(f"cannot encode a worker {op!r} message: {e}") from None
+    return [PROTOCOL, WORKER_TAG, msgpack.packb(header, use_bin_type=True), *blobs]
+
+
+def decode_worker(parts, limits: Limits = DEFAULT_LIMITS) -> WorkerMessage:
+    """Decode and validate a worker message; raises `RejectedMessage` (one line) on any input."""
+    try:
+        if not isinstance(parts, (list, tuple)) or len(parts) < 3:
+            raise _Bad("a worker message has at least 3 parts (protocol, tag, header)")
+        if len(parts) > limits.max_parts:
+            raise _Bad(f"message has {len(parts)} parts, limit {limits.max_parts}")
+        views = [_as_view(p, i) for i, p in enumerate(parts)]
+        if views[0] != PROTOCOL:
+            raise _Bad(_protocol_error(views, limits)[1])
+        if views[1] != WORKER_TAG:
+            raise _Bad("not a worker message")
+        if views[2].nbytes > limits.max_header_bytes:
+            raise _Bad(f"header has {views[2].nbytes} bytes, limit {limits.max_header_bytes}")
+        for i, v in enumerate(views[3:]):
+            if v.nbytes > limits.max_array_bytes:
+                raise _Bad(f"blob {i} has {v.nbytes} bytes, limit {limits.max_array_bytes}")
+        try:
+            header = _unpack(views[2])
+        except _Bad:
+            raise
+        except Exception as e:
+            raise _Bad(f"header is not valid msgpack ({type(e).__name__})") from None
+        _check_worker(header, len(views) - 3, limits)
+    except _Bad as e:
+        raise RejectedMessage(str(e), None, "worker") from None
+    except Exception as e:  # never let a malformed message crash a worker
+        log.exception("decoder fault on a worker message")
+        raise RejectedMessage(f"decoder fault ({type(e).__name__})", None, "worker") from e
+    fields = {k: v for k, v in header.items() if k not in ("v", "op")}
+    return WorkerMessage(header["op"], fields, tuple(bytes(v) for v in views[3:]))
+
+
+def _check_worker(header, n_blobs, limits):
+    if type(header) is not dict:
+        raise _Bad(f"header must be a map, got {type(header).__name__}")
+    if header.get("v") != SCHEMA_VERSION:
+        raise _Bad(f"speaks schema v{_show(header.get('v'))}, expected v{SCHEMA_VERSION}")
+    op = header.get("op")
+    if op not in _WORKER_SCHEMA:
+        raise _Bad(f"unknown worker op {_show(op)}, expected one of {', '.join(WORKER_OPS)}")
+    required, optional, blobs = _WORKER_SCHEMA[op]
+    missing = [k for k in required if k not in header]
+    if missing:
+        raise _Bad(f"worker {op} lacks {', '.join(missing)}")
+    for key, value in header.items():
+        if key in ("v", "op"):
+            continue
+        want = required.get(key) or optional.get(key)
+        if want is None:
+            raise _Bad(f"unknown field {_show(key)} in a worker {op} message")
+        ok = type(value) is want or (want is float and type(value) is int)
+        if want is int and type(value) is int:
+            ok = -_INT64_MAX - 1 <= value <= _INT64_MAX
+        if not ok:
+            raise _Bad(f"worker {op}: {key} must be {want.__name__}, got {_show(value)}")
+        if want is str and len(value) > limits.max_text:
+            raise _Bad(f"worker {op}: {key} has {len(value)} characters, limit "
+                       f"{limits.max_text}")
+    if n_blobs != blobs:
+        raise _Bad(f"a worker {op} message carries {blobs} blobs, got {n_blobs}")

@@ -1,0 +1,524 @@
+"""Several hosts: a worker daemon that runs a share of a tree's nodes, and its coordinator-side
+handle.
+
+``distmocap worker --listen tcp://0.0.0.0:7100`` (`Worker`) waits for a coordinator on a ZeroMQ
+ROUTER. A coordinator whose ``[runtime]`` names the worker in ``[[runtime.workers]]`` connects a
+DEALER to it (`RemoteHost`) and, per run::
+
+    coordinator                                 worker
+    hello(run)                       ->         welcome(pid, host, cpus, protocol) | busy(reason)
+    clock(t0) x 16                   ->         clock(t0, t_host)        (the offset estimate)
+    setup(program, rig, plan)        ->         starts its own fork server, hands it the run
+                                     <-         ready(ok, error?)
+    spawn(spec) per node             ->         forks the node there
+                                     <-         notice(spawned / exit of a node)
+    beat  (every heartbeat interval) <->        beat
+    kill(pid)                        ->         SIGKILL one of its nodes
+    close                            ->         kills what is left, bye(cpu, memory)
+
+The nodes on a worker talk to each other, to nodes on other hosts and to the coordinator over
+tcp:// directly; the worker only forks them and reports their exits. Messages are those of
+`wire.encode_worker` (one versioned schema with the node protocol).
+
+Clock offset: the coordinator sends its clock ``t0``, the worker answers with its own clock
+``t_host``, the coordinator reads ``t1`` on receipt; offset = ``t_host - (t0 + t1) / 2``, taken
+from the sample with the shortest round trip (its error is at most half that round trip, which
+is recorded). Every node on the worker subtracts the offset (`wire.set_clock_offset`), so all
+timestamps of a run are on the coordinator's clock and send -> receive times across hosts stay
+meaningful.
+
+Failures: a worker that goes silent (cut off, killed, its machine down) for
+``heartbeat_timeout_s`` is *lost*: the coordinator names it and its nodes like a dead node, the
+frames in flight are reported lost and the run ends with `NodeFailed`. A coordinator that goes
+silent for ``coordinator_timeout_s`` makes the worker end that run (kill its nodes; they also
+exit by themselves) and wait for the next one. One run at a time: a second coordinator is told
+``busy`` while the first one is heard from.
+"""
+
+from __future__ import annotations
+
+import io
+import logging
+import os
+import shutil
+import socket
+import tempfile
+import time
+import uuid
+
+import zmq
+
+from ..errors import ConfigError, NodeFailed
+from . import wire
+from .forkserver import ForkServer, rig_to_npz
+
+__all__ = ["CLOCK_SAMPLES", "RemoteHost", "Worker"]
+
+logger = logging.getLogger(__name__)
+
+CLOCK_SAMPLES = 16
+"""Round trips of the clock offset estimate."""
+SETUP_TIMEOUT_S = 60.0
+"""How long a worker waits for a coordinator that said hello but has not set the run up yet
+(the coordinator may be busy starting other hosts)."""
+
+
+def _send(sock, parts, ident=None):
+    try:
+        sock.send_multipart(([ident] if ident is not None else []) + parts, flags=zmq.NOBLOCK)
+        return True
+    except zmq.Again:
+        return False
+
+
+# ------------------------------------------------------------------------------------------------
+# the worker daemon
+
+class _Session:
+    """One coordinator's run on this worker."""
+
+    def __init__(self, ident: bytes, run: str):
+        self.ident = ident
+        self.run = run
+        self.last_heard = time.monotonic()
+        self.server: ForkServer | None = None
+        self.tmp: str | None = None
+        self.pids: set = set()
+        self.heartbeat_interval_s = 0.25
+        self.coordinator_timeout_s = SETUP_TIMEOUT_S  # the run's own value once it is set up
+        self.next_beat = 0.0
+
+
+class Worker:
+    """The ``distmocap worker`` daemon (see the module docstring).
+
+    Parameters
+    ----------
+    listen : str, the ROUTER endpoint, e.g. ``tcp://0.0.0.0:7100``
+    bind_host : str, the address nodes bind their data sockets to (``*``: every interface)
+    once : bool, exit after one run
+    """
+
+    def __init__(self, listen: str, bind_host: str = "*", once: bool = False):
+        self.listen = listen
+        self.bind_host = bind_host
+        self.once = once
+        self.session: _Session | None = None
+        self.runs = 0
+        self.bad_messages = 0
+        self._stop = False
+        self.endpoint: str | None = None
+
+    def request_stop(self, *_):
+        self._stop = True
+
+    def serve(self, ready=None) -> int:
+        """Serve until SIGTERM/SIGINT (or one run with `once`); returns the exit status.
+
+        `ready`, if given, is called with the bound endpoint once the worker listens.
+        """
+        ctx = zmq.Context(io_threads=1)
+        sock = ctx.socket(zmq.ROUTER)
+        sock.linger = 100
+        sock.setsockopt(zmq.ROUTER_HANDOVER, 1)
+        sock.setsockopt(zmq.MAXMSGSIZE, wire.DEFAULT_LIMITS.max_message_bytes)
+        try:
+            sock.bind(self.listen)
+        except zmq.ZMQError as exc:
+            sock.close(0)
+            ctx.term()
+            raise ConfigError(f"worker --listen: cannot bind {self.listen}: {exc.strerror}") \
+                from None
+        self.endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.sock = sock
+        logger.debug("worker %s (pid %d) listening on %s", socket.gethostname(), os.getpid(),
+                    self.endpoint)
+        if ready is not None:
+            ready(self.endpoint)
+        poller = zmq.Poller()
+        poller.register(sock, zmq.POLLIN)
+        try:
+            while not self._stop:
+                server = self.session.server if self.session is not None else None
+                fd = server.pollable if server is not None else None
+                if fd is not None:
+                    poller.register(fd, zmq.POLLIN)
+                events = dict(poller.poll(100))
+                if sock in events:
+                    self._drain()
+                if server is not None:
+                    self._forward(server)
+                    poller.unregister(fd)
+                self._tick()
+                if self.once and self.runs and self.session is None:
+                    break
+        finally:
+            self._end_session("the worker stops")
+            sock.close(100)
+            ctx.term()
+        return 0
+
+    # -- messages ----------------------------------------------------------------------------
+
+    def _drain(self, budget=1000):
+        for _ in range(budget):
+            try:
+                frames = self.sock.recv_multipart(flags=zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            ident, parts = frames[0], frames[1:]
+            try:
+                msg = wire.decode_worker(parts)
+            except wire.WireError as exc:
+                self.bad_messages += 1
+                logger.warning("worker: %s", exc)
+                continue
+            self._handle(ident, msg)
+
+    def _reply(self, ident, op, blobs=(), **fields):
+        _send(self.sock, wire.encode_worker(op, blobs, **fields), ident)
+
+    def _handle(self, ident, msg):
+        s = self.session
+        if msg.op == "hello":
+            if s is not None and s.ident != ident:
+                if time.monotonic() - s.last_heard < s.coordinator_timeout_s:
+                    self._reply(ident, "busy", reason=f"busy with run {s.run}")
+                    return
+                self._end_session("a new coordinator took over")
+            if self.session is None:
+                self.session = _Session(ident, msg.fields["run"])
+                logger.info("run %s: coordinator connected", msg.fields["run"])
+            self._reply(ident, "welcome", pid=os.getpid(), host=socket.gethostname(),
+                        cpus=os.cpu_count() or 1,
+                        protocol=wire.PROTOCOL.decode("ascii"))
+            return
+        if s is None or s.ident != ident:
+            self.bad_messages += 1
+            logger.warning("worker: %s from a coordinator that did not say hello", msg.op)
+            return
+        s.last_heard = time.monotonic()
+        if msg.op == "clock":
+            self._reply(ident, "clock", t0_ns=msg.fields["t0_ns"], t_host_ns=wire.host_clock_ns())
+        elif msg.op == "setup":
+            self._setup(s, msg)
+        elif msg.op == "spawn":
+            self._spawn(s, msg.fields["spec"])
+        elif msg.op == "kill":
+            pid = msg.fields["pid"]
+            if pid in s.pids and s.server is not None:
+                s.server.kill_node(pid)
+        elif msg.op == "close":
+            bye = self._end_session(msg.fields.get("reason", "end of run"))
+            self._reply(ident, "bye", **bye)
+        elif msg.op != "beat":
+            self.bad_messages += 1
+            logger.warning("worker: unexpected %s", msg.op)
+
+    def _setup(self, s, msg):
+        if s.server is not None:
+            self._reply(s.ident, "ready", ok=False, error="this run was set up already")
+            return
+        f = msg.fields
+        rig_blob, plan_blob = msg.blobs
+        config = f["program"].get("runtime", {})
+        s.heartbeat_interval_s = float(config.get("heartbeat_interval_s", 0.25))
+        timeout_s = float(config.get("coordinator_timeout_s", 10.0))
+        program = {k: v for k, v in f["program"].items() if k != "runtime"}
+        try:
+            s.tmp = tempfile.mkdtemp(prefix="dmc-worker-")
+            rig_path = plan_path = None
+            if rig_blob:
+                rig_path = os.path.join(s.tmp, "rig.npz")
+                with open(rig_path, "wb") as fh:
+                    fh.write(rig_blob)
+            if plan_blob:
+                plan_path = os.path.join(s.tmp, "plan.json")
+                with open(plan_path, "wb") as fh:
+                    fh.write(plan_blob)
+            s.server = ForkServer(f["preload_kernels"], 120.0).start()
+            s.server.setup_files(rig_path, plan_path, program)
+            s.coordinator_timeout_s = timeout_s
+        except (NodeFailed, OSError) as exc:
+            logger.error("run %s: setup failed: %s", s.run, exc)
+            self._reply(s.ident, "ready", ok=False, error=str(exc))
+            return
+        hello = s.server.hello
+        s.last_heard = time.monotonic()
+        self._reply(s.ident, "ready", ok=True, preload_s=float(hello.get("preload_s", 0.0)),
+                    warm_s=float(hello.get("warm_s", 0.0)))
+
+    def _spawn(self, s, spec):
+        if s.server is None:
+            node = spec.get("place", {}).get("id", -1)
+            self._reply(s.ident, "notice", note={"exit": node, "pid": 0, "returncode": 1,
+                                                 "error": "spawn before setup"})
+            return
+        place = spec.get("place", {})
+        bound = place.get("bind_endpoint")
+        if self.bind_host != "*" and isinstance(bound, str) and bound.startswith("tcp://*:"):
+            place["bind_endpoint"] = f"tcp://{self.bind_host}:{bound.rsplit(':', 1)[1]}"
+        try:
+            s.server.spawn_dict(spec)
+        except NodeFailed as exc:
+            self._reply(s.ident, "notice", note={"exit": place.get("id", -1), "pid": 0,
+                                                 "returncode": 1, "error": str(exc)})
+
+    def _forward(self, server):
+        s = self.session
+        if s is None or s.server is not server:
+            return
+        for note in server.notices():
+            if "spawned" in note:
+                s.pids.add(note["pid"])
+            if "bye" not in note:
+                self._reply(s.ident, "notice", note=note)
+        if not server.alive():
+            self._reply(s.ident, "notice", note={"server_exit": server.proc.returncode,
+                                                 "error": server.death_text()})
+            self._end_session("its fork server died")
+
+    def _tick(self):
+        s = self.session
+        if s is None:
+            return
+        now = time.monotonic()
+        if now - s.last_heard > s.coordinator_timeout_s:
+            logger.warning("run %s: nothing heard from the coordinator for %.1f s: ending the "
+                           "run", s.run, now - s.last_heard)
+            self._end_session("coordinator silent")
+            return
+        if now >= s.next_beat:
+            self._reply(s.ident, "beat")
+            s.next_beat = now + s.heartbeat_interval_s
+
+    def _end_session(self, why) -> dict:
+        s, self.session = self.session, None
+        if s is None:
+            return {}
+        bye = {}
+        if s.server is not None:
+            s.server.close(timeout_s=5.0)
+            bye = {k: s.server.bye[k] for k in ("cpu_user_s", "cpu_sys_s", "maxrss_kb")
+                   if k in s.server.bye}
+        if s.tmp is not None:
+            shutil.rmtree(s.tmp, ignore_errors=True)
+        self.runs += 1
+        logger.info("run %s ended (%s)", s.run, why)
+        return bye
+
+
+# ------------------------------------------------------------------------------------------------
+# the coordinator's handle on a worker
+
+class RemoteHost:
+    """A worker seen from the coordinator: the same calls as a local `ForkServer`.
+
+    Parameters
+    ----------
+    ctx : zmq.Context of the coordinator
+    name : str, the worker's name in the config
+    worker : WorkerConfig
+    config : RuntimeConfig
+    """
+
+    def __init__(self, ctx, name, worker, config):
+        self.ctx = ctx
+        self.name = name
+        self.address = worker.address
+        self.config = config
+        self.sock = None
+        self.hello: dict = {}
+        self.bye: dict = {}
+        self.pid = None
+        self.clock_offset_ns = 0
+        self.clock_rtt_ns = None
+        self.last_heard = time.monotonic()
+        self._queue: list = []
+        self._replies: list = []
+        self._lost_why: str | None = None
+        self.run_id = uuid.uuid4().hex[:12]
+        self.siblings: tuple = (self,)  # every worker of the run: all hear beats while one waits
+        self._next_beat = 0.0
+
+    def __repr__(self):
+        return f"worker {self.name} ({self.address})"
+
+    # -- start -------------------------------------------------------------------------------
+
+    def connect(self) -> None:
+        """Connect and say hello (the answer is awaited by `wait_welcome`)."""
+        self.sock = self.ctx.socket(zmq.DEALER)
+        self.sock.linger = self.config.linger_ms
+        self.sock.setsockopt(zmq.MAXMSGSIZE, self.config.max_message_bytes)
+        try:
+            self.sock.connect(self.address)
+        except zmq.ZMQError as exc:
+            raise ConfigError(f"runtime.workers: cannot connect to {self.name} at "
+                              f"{self.address}: {exc.strerror}") from None
+        self._send("hello", run=self.run_id)
+
+    def wait_welcome(self) -> None:
+        reply = self._wait_for(("welcome", "busy"), self.config.worker_timeout_s, "hello")
+        if reply.op == "busy":
+            raise NodeFailed(f"{self} refused this run: {reply.fields['reason']}")
+        if reply.fields["protocol"] != wire.PROTOCOL.decode("ascii"):
+            raise NodeFailed(f"{self} speaks {reply.fields['protocol']}, expected "
+                             f"{wire.PROTOCOL.decode('ascii')}")
+        self.hello = dict(reply.fields)
+        self.pid = reply.fields["pid"]
+
+    def measure_clock(self, samples: int = CLOCK_SAMPLES) -> None:
+        """Estimate this worker's clock offset (module docstring)."""
+        best = None
+        for _ in range(samples):
+            t0 = time.monotonic_ns()
+            self._send("clock", t0_ns=t0)
+            while True:
+                reply = self._wait_for(("clock",), self.config.worker_timeout_s, "clock")
+                if reply.fields["t0_ns"] == t0:
+                    break
+            t1 = time.monotonic_ns()
+            rtt = t1 - t0
+            offset = reply.fields["t_host_ns"] - (t0 + t1) // 2
+            if best is None or rtt < best[0]:
+                best = (rtt, offset)
+        self.clock_rtt_ns, self.clock_offset_ns = best
+        logger.info("%s: clock offset %.3f ms (round trip %.3f ms)", self,
+                    self.clock_offset_ns / 1e6, self.clock_rtt_ns / 1e6)
+
+    def send_setup(self, rig, plan, program) -> None:
+        """Hand the run's rig, plan and program to the worker (answer: `wait_setup`)."""
+        rig_blob = plan_blob = b""
+        if rig is not None:
+            buf = io.BytesIO()
+            rig_to_npz(rig, buf)
+            rig_blob = buf.getvalue()
+        if plan is not None:
+            with tempfile.TemporaryDirectory(prefix="dmc-plan-") as tmp:
+                path = os.path.join(tmp, "plan.json")
+                plan.write(path)
+                with open(path, "rb") as fh:
+                    plan_blob = fh.read()
+        runtime = {"heartbeat_interval_s": self.config.heartbeat_interval_s,
+                   "coordinator_timeout_s": self.config.coordinator_timeout_s}
+        self._send("setup", (rig_blob, plan_blob),
+                   program={**program.to_dict(), "runtime": runtime},
+                   preload_kernels=self.config.preload_kernels)
+
+    def wait_setup(self) -> None:
+        reply = self._wait_for(("ready",), max(self.config.worker_timeout_s, 60.0), "setup")
+        if not reply.fields["ok"]:
+            raise NodeFailed(f"{self} cannot set up the run: {reply.fields.get('error')}")
+        self.hello.update(preload_s=reply.fields.get("preload_s", 0.0),
+                          warm_s=reply.fields.get("warm_s", 0.0))
+        self.last_heard = time.monotonic()
+
+    # -- what the coordinator asks of every host -------------------------------------------
+
+    @property
+    def pollable(self):
+        return self.sock
+
+    def spawn(self, spec) -> None:
+        self._send("spawn", spec=spec.to_dict())
+
+    def kill_node(self, pid: int) -> None:
+        self._send("kill", pid=int(pid))
+
+    def beat(self) -> None:
+        self._send("beat")
+
+    def notices(self) -> list:
+        """Notices received so far (spawned, exit), oldest first; clears the queue."""
+        self._read()
+        out, self._queue = self._queue, []
+        return out
+
+    def alive(self) -> bool:
+        if self._lost_why is not None:
+            return False
+        if self.silent_s() > self.config.heartbeat_timeout_s:
+            self.mark_lost()
+            return False
+        return True
+
+    def silent_s(self) -> float:
+        """Seconds since the worker was last heard from."""
+        self._read()
+        return time.monotonic() - self.last_heard
+
+    def mark_lost(self) -> None:
+        """Declare the worker lost (its nodes went silent with it)."""
+        if self._lost_why is None:
+            self._lost_why = f"is cut off: nothing heard for {self.silent_s():.1f} s"
+
+    def death_text(self) -> str:
+        return f"{self} {self._lost_why or 'is gone'}: its nodes are lost"
+
+    def close(self, timeout_s: float = 5.0) -> None:
+        """End the run on the worker (it kills what is left) and wait for its bye."""
+        if self.sock is None:
+            return
+        try:
+            if self._lost_why is None:
+                self._send("close", reason="end of run")
+                try:
+                    self._wait_for(("bye",), timeout_s, "close")
+                except NodeFailed as exc:
+                    logger.warning("%s", exc)
+        finally:
+            self.sock.close(linger=self.config.linger_ms)
+            self.sock = None
+
+    def kill(self) -> None:
+        if self.sock is not None:
+            self._send("close", reason="killed by the coordinator")
+
+    # -- plumbing ----------------------------------------------------------------------------
+
+    def _send(self, op, blobs=(), **fields):
+        if self.sock is not None and not _send(self.sock, wire.encode_worker(op, blobs, **fields)):
+            logger.warning("%s: %s not sent (queue full)", self, op)
+
+    def _read(self):
+        while self.sock is not None:
+            try:
+                parts = self.sock.recv_multipart(flags=zmq.NOBLOCK)
+            except zmq.Again:
+                return
+            try:
+                msg = wire.decode_worker(parts)
+            except wire.WireError as exc:
+                logger.warning("%s: %s", self, exc)
+                continue
+            self.last_heard = time.monotonic()
+            if msg.op == "notice":
+                note = msg.fields["note"]
+                if "server_exit" in note:
+                    self._lost_why = note.get("error", "lost its fork server")
+                    continue
+                self._queue.append(note)
+            elif msg.op != "beat":
+                if msg.op == "bye":
+                    self.bye = dict(msg.fields)
+                self._replies.append(msg)
+
+    def _wait_for(self, ops, timeout_s, what):
+        deadline = time.monotonic() + timeout_s
+        while True:
+            self._read()
+            for i, item in enumerate(self._replies):
+                if item.op in ops:
+                    return self._replies.pop(i)
+            now = time.monotonic()
+            left = deadline - now
+            if left <= 0:
+                raise NodeFailed(f"{self} did not answer {what} within {timeout_s:g} s")
+            if now >= self._next_beat:  # the run's other workers must not think it is gone
+                for host in self.siblings:
+                    if host is not self and host.sock is not None:
+                        host.beat()
+                self._next_beat = now + self.config.heartbeat_interval_s
+            self.sock.poll(int(min(left, 0.1) * 1000) + 1)
+
