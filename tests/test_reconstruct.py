@@ -356,3 +356,37 @@ def test_refine_fit_test_drops_a_wrong_ray_inside_the_residual_gate(rng):
     assert tested.n_rays[0] == len(rows) - 1     # the fit is not one marker: the stolen ray goes
     assert set(tested.ray_gid) == set(cent.gid[m0[:-1]])
     assert np.linalg.norm(tested.X[0] - X[0]) < np.linalg.norm(loose.X[0] - X[0])
+
+
+# --- integer sets (distmocap.reconstruct.intsets) -----------------------------------------------
+
+from hypothesis import given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from distmocap.reconstruct import intsets  # noqa: E402
+
+_ids = st.one_of(
+    st.lists(st.integers(0, 50), max_size=60),                      # dense: the table path
+    st.lists(st.integers(-3, 10 ** 12), max_size=30),               # sparse: numpy's path
+    st.lists(st.integers(10 ** 6, 10 ** 6 + 200000), max_size=40),  # offset range
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(_ids, _ids)
+def test_intsets_equal_numpy(a, b):
+    a = np.asarray(a, dtype=np.int64)
+    b = np.asarray(b, dtype=np.int64)
+    np.testing.assert_array_equal(intsets.isin(a, b), np.isin(a, b))
+    np.testing.assert_array_equal(intsets.unique(a), np.unique(a))
+    values, inverse = intsets.unique_inverse(a)
+    want_values, want_inverse = np.unique(a, return_inverse=True)
+    np.testing.assert_array_equal(values, want_values)
+    np.testing.assert_array_equal(inverse, want_inverse.ravel())
+    assert intsets.has_duplicates(a) == (len(np.unique(a)) != len(a))
+    assert intsets.unique(a).dtype == a.dtype
+
+
+def test_intsets_refuse_floats():
+    with pytest.raises(TypeError, match="integer ids"):
+        intsets.isin(np.array([0.5]), np.array([1]))

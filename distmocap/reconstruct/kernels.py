@@ -29,6 +29,7 @@ from scipy.stats import chi2
 
 from ..geometry.triangulate import rms_residual, triangulate, triangulate_pairs
 from ..assignment import sparse_assignment
+from . import intsets
 from .frame import Centroids, Hypotheses, concat_hypotheses
 
 __all__ = [
@@ -209,7 +210,7 @@ def frame_slots(*frame_arrays):
     """
     allf = np.concatenate([np.asarray(f, dtype=np.int64) for f in frame_arrays]) \
         if frame_arrays else np.zeros(0, np.int64)
-    frames = np.unique(allf)
+    frames = intsets.unique(allf)
     return frames, [np.searchsorted(frames, f) for f in frame_arrays]
 
 
@@ -403,7 +404,7 @@ def reassociate(hyp: Hypotheses, cent: Centroids, rig, radius_px, min_rays, grid
     owner, rows, dist = gather_rays(hyp, cent, rig, radius_px, grid, skip_held=False,
                                     nearest=False, index=index)
     node = owner * len(rig) + cent.cam[rows]
-    unode, node_idx = np.unique(node, return_inverse=True)
+    unode, node_idx = intsets.unique_inverse(node)
     chosen = sparse_assignment(node_idx, rows, dist ** 2, len(unode), len(cent))
     empty = Hypotheses._raw(hyp.frame, hyp.X, hyp.rms_px, np.zeros(len(hyp) + 1, np.int64),
                        np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros((0, 2)))
@@ -589,7 +590,7 @@ def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, outlier_px=np.inf,
     """
     claimed_in = np.asarray(claimed_gids if claimed_gids is not None else [], np.int64)
     # one compact id space for every gid involved: masks instead of set operations per pass
-    all_gids, local = np.unique(np.concatenate([hyp.ray_gid, claimed_in]), return_inverse=True)
+    all_gids, local = intsets.unique_inverse(np.concatenate([hyp.ray_gid, claimed_in]))
     taken = np.zeros(len(all_gids), dtype=bool)
     taken[local[len(hyp.ray_gid):]] = True
     hyp = Hypotheses._raw(hyp.frame, hyp.X, hyp.rms_px, hyp.ray_ptr, local[:len(hyp.ray_gid)],
@@ -756,7 +757,7 @@ def _one_ray_per_camera(hyp: Hypotheses, P, refine_passes=1) -> Hypotheses:
     """Where a hypothesis holds two rays of one camera, keep the one closer to its point."""
     owner = hyp.ray_owner
     key = owner * (int(hyp.ray_cam.max(initial=0)) + 1) + hyp.ray_cam
-    if len(np.unique(key)) == len(key):
+    if not intsets.has_duplicates(key):
         return hyp
     X, res = triangulate(P, hyp.ray_ptr, hyp.ray_cam, hyp.ray_uv, refine=refine_passes)
     r = np.where(np.isfinite(res), res, np.inf)

@@ -54,6 +54,7 @@ import numpy as np
 
 from ..geometry.camera import Rig
 from ..geometry.epipolar import fundamental_matrices
+from . import intsets
 from .frame import Centroids, Hypotheses, concat_centroids, concat_hypotheses
 from .kernels import (CentroidIndex, add_rays, gather_rays,
                       merge_close, refine, resolve)
@@ -341,16 +342,16 @@ def node_step(left: NodeOutput, right: NodeOutput, rig: Rig, params: Reconstruct
         points = big.take(big.n_rays >= p.rays_out)
         strong = points.n_rays >= p.min_rays
         out_hyp = points
-        held = np.unique(points.ray_gid)
+        held = points.ray_gid
         n_big, n_small = int(strong.sum()), int((~strong).sum())
         big_out = points.take(strong)
     else:
         out_hyp = concat_hypotheses([big, small])
-        held = np.unique(big.ray_gid)
+        held = big.ray_gid
         n_big, n_small = len(big), len(small)
         big_out = big
     alive_out = _without(pool, held)
-    new = np.isin(alive_in.gid, held)
+    new = intsets.isin(alive_in.gid, held)
     stats = NodeStats(
         node=-1, level=0, compute_s=0.0, n2d_in=len(alive_in), n2d_deleted=int(new.sum()),
         n2d_out=len(alive_out), n3d_in=n3d_in, n3d_big=n_big, n3d_small=n_small,
@@ -407,7 +408,7 @@ def _camera_mask(cameras, n_cameras, name):
 def _resolve(hyp, P, min_rays, claimed, outlier_px):
     """`resolve`, without its set-up cost for no hypotheses (most level-1 nodes)."""
     if len(hyp) == 0:
-        done = np.unique(np.asarray(claimed if claimed is not None else [], np.int64))
+        done = intsets.unique(np.asarray(claimed if claimed is not None else [], np.int64))
         return hyp, hyp, done
     return resolve(hyp, P, min_rays, claimed, outlier_px=outlier_px)
 
@@ -415,15 +416,19 @@ def _resolve(hyp, P, min_rays, claimed, outlier_px):
 def _pool(alive: Centroids, hyp: Hypotheses) -> Centroids:
     """Every centroid a node holds: the alive ones and its hypotheses' rays, once per gid."""
     rays = Centroids._raw(hyp.frame[hyp.ray_owner], hyp.ray_cam, hyp.ray_uv, hyp.ray_gid)
-    both = concat_centroids([alive, rays])
-    _, first = np.unique(both.gid, return_index=True)
-    return both if len(first) == len(both) and len(rays) == 0 else both.take(np.sort(first))
+    if len(rays) == 0:
+        return alive
+    rays = rays.take(~intsets.isin(rays.gid, alive.gid))  # alive ones are listed once already
+    if intsets.has_duplicates(rays.gid):  # a centroid held by several hypotheses: first one
+        _, first = np.unique(rays.gid, return_index=True)
+        rays = rays.take(np.sort(first))
+    return concat_centroids([alive, rays])
 
 
 def _without(cent: Centroids, gids) -> Centroids:
     """The rows of `cent` whose gid is not in `gids`."""
     if len(gids) == 0 or len(cent) == 0:
         return cent
-    return cent.take(~np.isin(cent.gid, gids))
+    return cent.take(~intsets.isin(cent.gid, gids))
 
 
