@@ -353,17 +353,23 @@ def run(config_path, quiet):
 @click.option("--bind-host", default="*", show_default=True, metavar="ADDR",
               help="Address the nodes here bind their data sockets to (* = every interface).")
 @click.option("--once", is_flag=True, help="Exit after one run.")
+@click.option("--allow-program", "allow_programs", multiple=True, metavar="PREFIX",
+              help="Also build node programs from modules starting with PREFIX (repeatable; "
+                   "default: only distmocap's own).")
 @click.option("--clock-skew-ms", type=float, default=0.0, show_default=True,
               help="Pretend this host's clock is off by this much (tests the coordinator's "
                    "clock offset estimate).")
 @_report_errors
-def worker(listen, bind_host, once, clock_skew_ms):
+def worker(listen, bind_host, once, allow_programs, clock_skew_ms):
     """Host a share of a distributed run's tree nodes on this machine.
 
     Waits for a coordinator (a run whose [runtime] lists this worker in [[runtime.workers]]),
     forks the nodes it is given from a preloaded fork server, reports their exits, and ends the
     run's processes when the coordinator says so or goes silent. One run at a time; it then
     waits for the next (or exits with --once). SIGTERM or Ctrl-C stop it (exit 0).
+
+    The worker protocol has no authentication: run workers on a trusted network only. They
+    build only distmocap's own node programs unless --allow-program says otherwise.
     """
     import signal as _signal
 
@@ -373,7 +379,8 @@ def worker(listen, bind_host, once, clock_skew_ms):
     if clock_skew_ms:
         wire.set_host_clock_skew(int(clock_skew_ms * 1e6))
     logging.getLogger("distmocap.runtime.worker").setLevel(logging.INFO)
-    w = Worker(listen, bind_host=bind_host, once=once)
+    w = Worker(listen, bind_host=bind_host, once=once,
+               allow_programs=("distmocap.", *allow_programs))
     for sig in (_signal.SIGTERM, _signal.SIGINT):
         _signal.signal(sig, w.request_stop)
     w.serve(ready=lambda ep: click.echo(f"distmocap worker: listening on {ep} (pid "

@@ -322,6 +322,18 @@ def test_a_worker_serves_runs_one_after_another_and_refuses_a_second_coordinator
         assert all(o.ok for o in again.run(frames_of(4, 3)))
 
 
+def test_a_worker_builds_only_programs_it_trusts(workers):
+    w = workers()
+    plan = seq_plan(4)
+    cfg = remote_config([w.endpoint], len(plan.nodes), worker_timeout_s=10.0)
+    with pytest.raises(NodeFailed, match=r"worker w1 .* cannot set up the run: program "
+                                         r"'json:loads' is not allowed on this worker"):
+        Coordinator(None, plan, "json:loads", cfg).start()
+    assert not w.descendants()  # no fork server was started for it
+    with Coordinator(None, plan, CONCAT, cfg) as coord:  # and it serves the next run
+        assert all(o.ok for o in coord.run(frames_of(4, 3)))
+
+
 def test_a_worker_nobody_runs_is_named_at_start():
     port = free_port_base(1)
     cfg = remote_config([f"tcp://127.0.0.1:{port}"], 3, worker_timeout_s=1.0)

@@ -97,12 +97,18 @@ class Worker:
     listen : str, the ROUTER endpoint, e.g. ``tcp://0.0.0.0:7100``
     bind_host : str, the address nodes bind their data sockets to (``*``: every interface)
     once : bool, exit after one run
+    allow_programs : tuple of str, module prefixes whose node programs this worker builds
+        (default: distmocap's own). A program is code the worker imports and runs on a
+        coordinator's word: the protocol has no authentication, so a worker belongs on a trusted
+        network (a compose network, a lab VLAN) and builds only programs it was told to trust.
     """
 
-    def __init__(self, listen: str, bind_host: str = "*", once: bool = False):
+    def __init__(self, listen: str, bind_host: str = "*", once: bool = False,
+                 allow_programs: tuple = ("distmocap.",)):
         self.listen = listen
         self.bind_host = bind_host
         self.once = once
+        self.allow_programs = tuple(allow_programs)
         self.session: _Session | None = None
         self.runs = 0
         self.bad_messages = 0
@@ -225,6 +231,15 @@ class Worker:
         s.heartbeat_interval_s = float(config.get("heartbeat_interval_s", 0.25))
         timeout_s = float(config.get("coordinator_timeout_s", 10.0))
         program = {k: v for k, v in f["program"].items() if k != "runtime"}
+        target = program.get("target")
+        if not isinstance(target, str) or not target.startswith(self.allow_programs):
+            logger.warning("run %s: program %r refused (allowed: %s)", s.run, target,
+                           ", ".join(self.allow_programs))
+            self._reply(s.ident, "ready", ok=False,
+                        error=f"program {target!r} is not allowed on this worker (allowed "
+                              f"module prefixes: {', '.join(self.allow_programs)}; see "
+                              "distmocap worker --allow-program)")
+            return
         try:
             s.tmp = tempfile.mkdtemp(prefix="dmc-worker-")
             rig_path = plan_path = None
