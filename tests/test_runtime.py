@@ -744,6 +744,24 @@ def test_killed_coordinator_leaves_no_node_behind(tmp_path):
     assert not left
 
 
+def test_nodes_wait_for_start_while_the_coordinator_is_busy_spawning(tmp_path):
+    # 1023 nodes on 2 cores: the coordinator's spawn requests queue on the fork server's pipe
+    # for many seconds, and it sends no heartbeat meanwhile. A node that is READY must not give
+    # its coordinator up before START (it did, with "no message from the coordinator").
+    class SlowSpawner(Coordinator):
+        def _spawn(self, state):
+            super()._spawn(state)
+            if not self._all_started:
+                time.sleep(0.5)  # the coordinator blocked, as on a full pipe
+
+    plan = seq_plan(4)  # 3 nodes: the first one waits 1.5 s > coordinator_timeout_s
+    cfg = config(tmp_path, coordinator_timeout_s=0.6, ready_timeout_s=5.0)
+    with SlowSpawner(None, plan, CONCAT, cfg) as coord:
+        out = list(coord.run(frames_of(4, 5)))
+    assert all(o.ok for o in out)
+    assert all(rc == 0 for rc in coord.exit_codes.values())
+
+
 def test_ctrl_c_stops_the_tree_cleanly(tmp_path):
     proc, info = _start_script(tmp_path)
     t0 = time.monotonic()

@@ -733,7 +733,11 @@ class NodeProcess:
         self.progress += 1
         if self.records and now >= self.next_stats:
             self._send_stats(final=False)
-        if now - self.last_coordinator > self.config.coordinator_timeout_s:
+        # before START the coordinator may be busy starting hundreds of other nodes (its spawn
+        # requests wait on the fork server): allow it the time it gives them to become ready
+        limit = self.config.coordinator_timeout_s + \
+            (0.0 if self.started else self.config.ready_timeout_s)
+        if now - self.last_coordinator > limit:
             logger.error("node %d: no message from the coordinator for %.1f s, exiting",
                          self.node, now - self.last_coordinator)
             raise _Stop(EXIT_COORDINATOR_GONE)
