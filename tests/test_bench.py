@@ -1,0 +1,148 @@
+"""scripts/bench.py, the modes section: four modes on a tiny scene, the figures derived from
+them, the report and the plots."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+SCRIPTS = Path(__file__).resolve().parent.parent / "scripts"
+sys.path.insert(0, str(SCRIPTS))
+import bench  # scripts/bench.py
+
+TINY = bench.Variant(
+    "tiny", "thesis-256", 4, ("stream", "cameras", "markers"),
+    overrides={**bench._ring(8),
+               "subjects": [{"kind": "people", "name": "people", "count": 1, "groups": 1,
+                             "group_ring_radius_m": 3.0, "group_radius_m": 0.5,
+                             "motion": {"kind": "sway"}}]},
+    note="one person inside a ring of 8 cameras")
+
+
+@pytest.fixture(scope="module")
+def tiny_run():
+    args = bench.parse_args(["--sections", "modes", "--batch-frames", "2",
+                             "--job-timeout", "150", "--busy-retry", "-1"])
+    body, payload = bench.bench_modes(args, variants=[TINY])
+    return body, payload
+
+
+def _records(payload):
+    return {r["mode"]: r for r in payload["records"]}
+
+
+def test_every_mode_reconstructs_every_frame(tiny_run):
+    _, payload = tiny_run
+    recs = _records(payload)
+    assert set(recs) == set(bench.MODES)
+    for mode, r in recs.items():
+        assert "error" not in r, (mode, r.get("error"), r.get("traceback"))
+        assert r["frames"] == 4 and r["frames_ok"] == 4, mode
+        assert r["cameras"] == 8 and r["markers"] == 47
+        assert r["fps"] > 0 and r["latency_ms"]["mean"] > 0
+        assert r["cpu_ms"] > 0
+        assert 0 <= r["others_cores"] <= os.cpu_count() + 0.5  # what other programs used
+        # one person seen by a ring of 8: nearly every reconstructable marker is found
+        assert r["missed"] <= 0.1 * r["reconstructable"], mode
+        assert r["ghosts"] <= 2, mode
+    # the process tree gives exactly the in-process tree's points
+    assert recs["distributed"]["points"] == recs["tree"]["points"]
+    # frame-parallel: the pipe costs something, never a negative time
+    assert recs["parallel"]["workers"] == 2
+    assert recs["parallel"]["comm_ms"] >= 0
+    assert recs["parallel"]["latency_ms"]["mean"] >= recs["parallel"]["compute_ms"]
+
+
+def test_distributed_levels_and_shares(tiny_run):
+    _, payload = tiny_run
+    d = _records(payload)["distributed"]
+    levels = d["levels"]
+    assert [lv["level"] for lv in levels] == [1, 2, 3]  # 8 cameras: 4 + 2 + 1 nodes
+    assert [lv["nodes"] for lv in levels] == [4, 2, 1]
+    assert d["nodes"] == 7 and d["batch_frames"] == 2
+    for lv in levels:
+        assert 0 < lv["comm_share"] < 1
+        assert lv["batch_comm_ms"] == pytest.approx(lv["batch_coding_ms"]
+                                                    + lv["transport_ms"])
+    assert d["comm_share"] == pytest.approx(sum(lv["comm_share"] for lv in levels))
+    assert d["comm_ms"] < d["latency_ms"]["mean"]
+    mem = d["memory"]
+    assert 0 < mem["node_uss_mean"] < 100 and mem["node_pss_mean"] >= mem["node_uss_mean"]
+    assert mem["footprint_mb"] > mem["nodes_pss_sum"]
+
+
+def test_summary_ratios_come_from_the_records(tiny_run):
+    _, payload = tiny_run
+    recs = _records(payload)
+    r = payload["summary"]["ratios"]["tiny"]
+    assert r["distributed_over_centralized"] == pytest.approx(
+        recs["distributed"]["fps"] / recs["centralized"]["fps"])
+    assert r["distributed_over_parallel"] == pytest.approx(
+        recs["distributed"]["fps"] / recs["parallel"]["fps"])
+    assert r["centralized_over_tree_eq31"] == pytest.approx(
+        recs["centralized"]["compute_ms"] / recs["tree"]["eq31_ms"])
+    assert payload["summary"]["memory"]["tiny"]["nodes"] == 7
+    assert payload["summary"]["failed"] == []
+
+
+def test_report_states_command_machine_and_rows(tiny_run):
+    body, payload = tiny_run
+    assert body.startswith("## Distributed runtime against the centralized reconstructor")
+    assert "- command: `python" in body and "- machine: " in body
+    row = next(line for line in body.splitlines() if line.startswith("| tiny | 8 | 47 |"))
+    fps = _records(payload)["distributed"]["fps"]
+    assert f"| {fps:.2f} |" in row
+    for mode in bench.MODES:
+        assert bench._mode_name(mode, 2) in body
+    assert "share of latency" in body  # the per-level table of the headline scenario
+    assert "FAILED" not in body
+
+
+def test_plots_are_png_files(tiny_run, tmp_path):
+    pytest.importorskip("matplotlib")
+    _, payload = tiny_run
+    paths = bench.plot_modes(payload["records"], [TINY], payload["summary"], tmp_path, 2)
+    names = {p.name for p in paths}
+    assert {"bench-levels.png", "bench-memory.png"} <= names
+    for p in paths:
+        data = p.read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
+
+
+def test_missing_matplotlib_is_one_line_before_any_measurement(monkeypatch, tmp_path):
+    monkeypatch.setitem(sys.modules, "matplotlib", None)  # import matplotlib -> ImportError
+    monkeypatch.setattr(bench, "run_job", lambda *a, **k: pytest.fail("measured anyway"))
+    with pytest.raises(SystemExit) as info:
+        bench.main(["--sections", "modes", "--write", "--out", str(tmp_path / "r.md")])
+    msg = str(info.value)
+    assert "matplotlib" in msg and "pip install" in msg and "\n" not in msg
+    assert not (tmp_path / "r.md").exists()
+
+
+def test_failed_measurement_is_a_row_not_a_crash():
+    job = bench._jobs([bench.Variant("bad", "no-such-scenario", 2, ("stream",))],
+                      ["centralized"], bench.parse_args([]))[0]
+    rec = bench.run_job(job, timeout_s=60)
+    assert "unknown scenario 'no-such-scenario'" in rec["error"]
+    assert rec["variant"] == "bad" and rec["mode"] == "centralized"
+
+
+def test_unknown_variant_names_the_choices():
+    with pytest.raises(SystemExit, match="unknown --variants nope: choose from .*ring-8"):
+        bench.select_variants(bench.parse_args(["--variants", "nope"]))
+
+
+@pytest.mark.parametrize(("frames", "batch", "expected"),
+                         [(200, 8, (8, 200)), (8, 8, (4, 8)), (5, 8, (2, 6)), (16, 8, (8, 16)),
+                          (2, 8, (1, 2))])
+def test_batches_are_whole(frames, batch, expected):
+    assert bench._batch_and_frames(frames, batch) == expected
+
+
+def test_growth_exponent():
+    assert bench._slope([1, 2, 4, 8], [3, 12, 48, 192]) == pytest.approx(2.0)
+    assert bench._slope([128, 1024], [5.0, 5.0]) == pytest.approx(0.0, abs=1e-12)
+    assert bench._slope([1, 2], [None, 4]) is None
