@@ -18,7 +18,8 @@ import click
 
 from . import __version__
 from .errors import DistmocapError
-from .interrupt import Interrupted, install as install_signal_handlers
+from .interrupt import Interrupted
+from .interrupt import install as install_signal_handlers
 
 log = logging.getLogger("distmocap")
 

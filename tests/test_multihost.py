@@ -26,7 +26,13 @@ from test_runtime import CONCAT, frames_of, seq_plan
 from distmocap.errors import ConfigError, NodeFailed
 from distmocap.runtime import wire
 from distmocap.runtime.coordinator import Coordinator
-from distmocap.runtime.topology import LOCAL, RuntimeConfig, Topology, WorkerConfig, place_nodes
+from distmocap.runtime.topology import (
+    LOCAL,
+    RuntimeConfig,
+    Topology,
+    WorkerConfig,
+    place_nodes,
+)
 
 REPO = Path(__file__).resolve().parents[1]
 LISTENING = re.compile(r"listening on (tcp://\S+) \(pid (\d+)\)")

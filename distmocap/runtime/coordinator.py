@@ -29,6 +29,11 @@ node after ``heartbeat_timeout_s`` without a heartbeat (it is then killed). The 
 reported lost, every other node forgets them, and the node is restarted (up to
 ``max_restarts`` per run, the stream goes on) or the run ends with `NodeFailed`.
 
+Several hosts: with ``[[runtime.workers]]`` the nodes are placed on the workers
+(`topology.place_nodes`); each worker is a `worker.RemoteHost` that answers the same calls as
+the local fork server (spawn, notices, kill, close), and a worker that goes silent is a lost
+host: its nodes are named like dead ones and the run ends (docs/runtime.md, "Several hosts").
+
 End (`close`, done by ``with`` on a normal end, an exception, Ctrl-C): STOP to every node (each
 sends its stats and exits 0), wait ``stop_timeout_s``, then kill what is left, close the fork
 server (which kills anything it still has) and kill its process group; every socket closes with
@@ -38,9 +43,7 @@ a bounded linger. Nothing is left running.
 from __future__ import annotations
 
 import logging
-import os
 import resource
-import signal
 import time
 from collections import OrderedDict, deque
 from dataclasses import dataclass
@@ -52,7 +55,8 @@ from .. import interrupt
 from ..errors import ConfigError, NodeFailed
 from ..reconstruct.frame import Centroids, Hypotheses, concat_centroids
 from . import wire
-from .forkserver import ForkServer, exit_text as _exit_text
+from .forkserver import ForkServer
+from .forkserver import exit_text as _exit_text
 from .metrics import NodeFailure, RunMetrics
 from .node import NodeSpec, ProgramRef, identity_of, limits_of, node_of_identity
 from .topology import LOCAL, SINK, SOURCE, RuntimeConfig, Topology
@@ -590,14 +594,12 @@ class Coordinator:
             self.metrics.failures.append(NodeFailure(
                 state.place.id, state.pid, state.place.level, f"is gone with its host: {text}",
                 None, None, len(lost), t_ns=wire.clock_ns()))
-        logger.error("%s (nodes %s); %d frames in flight lost", text,
-                     ", ".join(str(s.place.id) for s in gone[:8])
-                     + (f" and {len(gone) - 8} more" if len(gone) > 8 else ""), len(lost))
+        nodes = ", ".join(str(s.place.id) for s in gone[:8]) + \
+            (f" and {len(gone) - 8} more" if len(gone) > 8 else "")
+        logger.error("%s (nodes %s); %d frames in flight lost", text, nodes, len(lost))
         if lost:
             self._lose(lost, text)
             self._broadcast_lost(lost, text)
-        nodes = ", ".join(str(s.place.id) for s in gone[:8]) + \
-            (f" and {len(gone) - 8} more" if len(gone) > 8 else "")
         self._fatal = NodeFailed(f"{text} (nodes {nodes}); {len(lost)} frames in flight lost"
                                  if gone else text)
 

@@ -35,7 +35,7 @@ import os
 import re
 import tempfile
 from dataclasses import dataclass
-from typing import Literal, Optional
+from typing import Literal
 
 from pydantic import Field, model_validator
 
@@ -59,11 +59,11 @@ _TCP_ADDRESS = re.compile(r"tcp://(?P<host>[A-Za-z0-9_.\-]+|\[[0-9A-Fa-f:.]+\]):
 class WorkerConfig(StrictModel):
     """``[[runtime.workers]]``: one host running ``distmocap worker``."""
 
-    name: Optional[str] = Field(None, min_length=1, max_length=64, description="Name in "
+    name: str | None = Field(None, min_length=1, max_length=64, description="Name in "
                                 "messages and metrics (default w1, w2, ...).")
     address: str = Field(description="The worker's --listen endpoint as the coordinator reaches "
                          "it, tcp://host:port.")
-    advertise: Optional[str] = Field(None, min_length=1, description="Address the other hosts "
+    advertise: str | None = Field(None, min_length=1, description="Address the other hosts "
                                      "connect to for nodes on this worker (default: the host of "
                                      "address).")
     nodes: list[int] = Field(default_factory=list, description="Plan node ids placed on this "
@@ -94,7 +94,7 @@ class RuntimeConfig(StrictModel):
         "PULL, its children connect) or the sender (a node binds its PUSH, its parent connects).")
     host: str = Field("127.0.0.1", min_length=1, description="Address the coordinator's (and "
                       "local nodes') tcp sockets bind (transport = \"tcp\").")
-    advertise: Optional[str] = Field(None, min_length=1, description="Address nodes connect to "
+    advertise: str | None = Field(None, min_length=1, description="Address nodes connect to "
                                      "for the coordinator's and local nodes' sockets (default: "
                                      "host; set it when host is 0.0.0.0).")
     workers: list[WorkerConfig] = Field(default_factory=list, description="Hosts that run the "
