@@ -613,3 +613,17 @@ def test_cutting_a_host_off_mid_stream_is_reported_like_a_dead_node(lab, demo_ca
     assert ws[2].proc.poll() is None and ws[1].proc.poll() is None
     for w in ws.values():
         w.stop()
+
+
+def test_a_worker_that_cannot_listen_says_so_in_one_line(workers):
+    w = workers()
+    port = w.endpoint.rsplit(":", 1)[1]
+    for listen, why in ((f"tcp://127.0.0.1:{port}", "Address already in use"),
+                        ("udp://127.0.0.1:7100",
+                         "The protocol is not compatible with the socket type"),
+                        ("tcp://203.0.113.9:7100", "Cannot assign requested address")):
+        r = subprocess.run([sys.executable, "-m", "distmocap.cli", "worker", "--listen", listen],
+                           capture_output=True, text=True, timeout=60, check=False)
+        assert r.returncode == 1
+        assert r.stderr.strip() == (f"distmocap worker: error: worker --listen: cannot bind "
+                                    f"{listen}: {why}"), r.stderr

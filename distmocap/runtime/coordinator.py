@@ -268,7 +268,7 @@ class Coordinator:
         except zmq.ZMQError as exc:
             key = "runtime.coordinator_port" if endpoint.startswith("tcp") else "runtime.ipc_dir"
             raise ConfigError(f"{key}: cannot bind {endpoint} (coordinator {what}): "
-                              f"{exc.strerror}") from None
+                              f"{zmq.strerror(exc.errno)}") from None
         bound = sock.getsockopt_string(zmq.LAST_ENDPOINT)
         if bound.startswith("tcp://"):  # what the nodes connect to: the advertised address
             bound = f"tcp://{self.config.connect_host}:{bound.rsplit(':', 1)[1]}"

@@ -673,7 +673,8 @@ class NodeProcess:
         try:
             sock.bind(endpoint)
         except zmq.ZMQError as exc:
-            raise BindError(f"cannot bind {endpoint}: {exc.strerror}") from None
+            raise BindError(f"cannot bind {endpoint}: {zmq.strerror(exc.errno)}") \
+                from None
 
     def _open(self):
         c = self.config

@@ -133,8 +133,8 @@ class Worker:
         except zmq.ZMQError as exc:
             sock.close(0)
             ctx.term()
-            raise ConfigError(f"worker --listen: cannot bind {self.listen}: {exc.strerror}") \
-                from None
+            raise ConfigError(f"worker --listen: cannot bind {self.listen}: "
+                              f"{zmq.strerror(exc.errno)}") from None
         self.endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
         self.sock = sock
         logger.debug("worker %s (pid %d) listening on %s", socket.gethostname(), os.getpid(),
@@ -370,7 +370,7 @@ class RemoteHost:
             self.sock.connect(self.address)
         except zmq.ZMQError as exc:
             raise ConfigError(f"runtime.workers: cannot connect to {self.name} at "
-                              f"{self.address}: {exc.strerror}") from None
+                              f"{self.address}: {zmq.strerror(exc.errno)}") from None
         self._send("hello", run=self.run_id)
 
     def wait_welcome(self) -> None:
