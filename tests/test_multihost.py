@@ -509,7 +509,8 @@ def lab(request):
 
 def _run_config(path, lab, port_base, **runtime):
     runtime = {"batch_frames": 4, **runtime}
-    lines = ["[runtime]", 'transport = "tcp"', f'host = "{lab.addr[0]}"',
+    # as in the compose demo: the coordinator binds every interface and advertises its address
+    lines = ["[runtime]", 'transport = "tcp"', 'host = "0.0.0.0"', f'advertise = "{lab.addr[0]}"',
              f"port_base = {port_base}"]
     lines += [f"{k} = {v}" for k, v in runtime.items()]
     for i, addr in enumerate(lab.addr[1:], start=1):

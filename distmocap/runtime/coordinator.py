@@ -403,7 +403,8 @@ class Coordinator:
     def _die(self, state, message):
         """A node that cannot take part: at start-up the start fails, later the run ends."""
         failure = NodeFailure(state.place.id, state.pid, state.place.level, message,
-                              state.returncode, state.last_words, t_ns=wire.clock_ns())
+                              state.returncode, state.last_words, t_ns=wire.clock_ns(),
+                              host=state.place.host)
         self.metrics.failures.append(failure)
         if state.phase != "exited":
             state.phase = "dying"
@@ -536,11 +537,11 @@ class Coordinator:
         for state in self._nodes.values():
             if state.phase in ("ready", "running") and now - state.last_seen > timeout:
                 host = self.spawners.get(state.place.host)
-                if isinstance(host, RemoteHost) and host.silent_s() > timeout / 2:
-                    # its whole host went quiet with it: the host is lost, not just this node
-                    host.mark_lost()
-                    self._host_lost(state.place.host, host)
-                    return
+                if isinstance(host, RemoteHost) and \
+                        host.silent_s() > 1.5 * self.config.heartbeat_interval_s:
+                    # its host has gone quiet too: a cut cable, not a hung node. The host is
+                    # judged (lost after heartbeat_timeout_s of silence) rather than the node
+                    continue
                 self._failed(state, f"is hung: no heartbeat for {now - state.last_seen:.1f} s "
                              "(killed)", None)
             elif state.phase in ("ready", "running") and \
@@ -593,7 +594,7 @@ class Coordinator:
             state.phase = "exited"
             self.metrics.failures.append(NodeFailure(
                 state.place.id, state.pid, state.place.level, f"is gone with its host: {text}",
-                None, None, len(lost), t_ns=wire.clock_ns()))
+                None, None, len(lost), t_ns=wire.clock_ns(), host=host))
         nodes = ", ".join(str(s.place.id) for s in gone[:8]) + \
             (f" and {len(gone) - 8} more" if len(gone) > 8 else "")
         logger.error("%s (nodes %s); %d frames in flight lost", text, nodes, len(lost))
@@ -612,7 +613,7 @@ class Coordinator:
             return
         lost = sorted(self._inflight)
         failure = NodeFailure(p.id, state.pid, p.level, what, returncode, state.last_words,
-                              len(lost), t_ns=wire.clock_ns())
+                              len(lost), t_ns=wire.clock_ns(), host=p.host)
         state.failure = failure
         self.metrics.failures.append(failure)
         text = failure.describe()

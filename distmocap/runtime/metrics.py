@@ -52,7 +52,8 @@ class NodeFailure:
     last_words : str or None, the node's own report ("RuntimeError: ...") if it sent one
     lost_frames : int, frames in flight at the failure, reported lost
     restarted : bool
-    t_ns : int, when the coordinator noticed (monotonic)
+    t_ns : int, when the coordinator noticed (the run clock)
+    host : str, where it ran ("local" or a worker's name; named in `describe` when remote)
     """
 
     node: int
@@ -64,10 +65,12 @@ class NodeFailure:
     lost_frames: int = 0
     restarted: bool = False
     t_ns: int = 0
+    host: str = "local"
 
     def describe(self) -> str:
         pid = f"pid {self.pid}, " if self.pid else ""
-        text = f"node {self.node} ({pid}level {self.level}) {self.reason}"
+        where = f", on worker {self.host}" if self.host != "local" else ""
+        text = f"node {self.node} ({pid}level {self.level}{where}) {self.reason}"
         if self.last_words and self.last_words not in self.reason:
             text += f"; its last words: {self.last_words}"
         return text
@@ -75,7 +78,8 @@ class NodeFailure:
     def to_dict(self) -> dict:
         return {"node": self.node, "pid": self.pid, "level": self.level, "reason": self.reason,
                 "returncode": self.returncode, "last_words": self.last_words,
-                "lost_frames": self.lost_frames, "restarted": self.restarted}
+                "lost_frames": self.lost_frames, "restarted": self.restarted,
+                "host": self.host}
 
 
 @dataclass

@@ -739,6 +739,8 @@ class NodeProcess:
         limit = self.config.coordinator_timeout_s + \
             (0.0 if self.started else self.config.ready_timeout_s)
         if now - self.last_coordinator > limit:
+            self._handle_control()  # what waited while this node computed counts as heard
+        if now - self.last_coordinator > limit:
             logger.error("node %d: no message from the coordinator for %.1f s, exiting",
                          self.node, now - self.last_coordinator)
             raise _Stop(EXIT_COORDINATOR_GONE)
