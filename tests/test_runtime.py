@@ -762,6 +762,27 @@ def test_nodes_wait_for_start_while_the_coordinator_is_busy_spawning(tmp_path):
     assert all(rc == 0 for rc in coord.exit_codes.values())
 
 
+def test_watchdog_timings_grow_with_nodes_per_core_unless_set():
+    from distmocap.runtime.topology import scaled_for
+
+    base = RuntimeConfig()
+    assert scaled_for(base, 255, cores=2) is base  # thesis-256 on 2 cores: the defaults
+    big = scaled_for(base, 1023, cores=2)  # thesis-1024: about 4x
+    factor = 1023 / 2 / 128
+    assert big.heartbeat_interval_s == pytest.approx(0.25 * factor)
+    assert big.heartbeat_timeout_s == pytest.approx(1.0 * factor)
+    assert big.coordinator_timeout_s == pytest.approx(10.0 * factor)
+    assert big.stall_timeout_s == pytest.approx(30.0 * factor)
+    assert big.heartbeat_timeout_s > big.heartbeat_interval_s
+    assert scaled_for(base, 1023, cores=64) is base
+    mine = RuntimeConfig(heartbeat_timeout_s=2.0, coordinator_timeout_s=5.0)
+    kept = scaled_for(mine, 1023, cores=2)
+    assert (kept.heartbeat_timeout_s, kept.coordinator_timeout_s) == (2.0, 5.0)
+    assert kept.heartbeat_interval_s == pytest.approx(0.5)  # a quarter of the explicit timeout
+    tight = scaled_for(RuntimeConfig(heartbeat_timeout_s=1.0), 1023, cores=2)
+    assert tight.heartbeat_interval_s == pytest.approx(0.25)
+
+
 def test_ctrl_c_stops_the_tree_cleanly(tmp_path):
     proc, info = _start_script(tmp_path)
     t0 = time.monotonic()

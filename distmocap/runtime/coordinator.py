@@ -43,6 +43,7 @@ a bounded linger. Nothing is left running.
 from __future__ import annotations
 
 import logging
+import os
 import resource
 import time
 from collections import OrderedDict, deque
@@ -59,7 +60,7 @@ from .forkserver import ForkServer
 from .forkserver import exit_text as _exit_text
 from .metrics import NodeFailure, RunMetrics
 from .node import NodeSpec, ProgramRef, identity_of, limits_of, node_of_identity
-from .topology import LOCAL, SINK, SOURCE, RuntimeConfig, Topology
+from .topology import LOCAL, SCALED_TIMINGS, SINK, SOURCE, RuntimeConfig, Topology, scaled_for
 from .worker import RemoteHost
 
 __all__ = ["Coordinator", "FrameOutcome"]
@@ -137,7 +138,11 @@ class Coordinator:
         self.rig = rig
         self.plan = plan
         self.program = ProgramRef.coerce(program)
-        self.config = config if config is not None else RuntimeConfig()
+        given = config if config is not None else RuntimeConfig()
+        self.config = scaled_for(given, len(plan.nodes))  # watchdogs for hundreds of nodes
+        if self.config is not given:
+            logger.info("%d nodes: watchdog timings scaled to %s", len(plan.nodes),
+                        {k: round(getattr(self.config, k), 3) for k in SCALED_TIMINGS})
         self.hosts = hosts
         self.limits = limits_of(self.config)
         self.topology: Topology | None = None
@@ -162,6 +167,7 @@ class Coordinator:
         self._ru0 = None
         self._all_started = False
         self._purge_floor = -1
+        self._keeping_alive = False
 
     # -- public ------------------------------------------------------------------------------
 
@@ -212,6 +218,7 @@ class Coordinator:
                 self.forkserver = ForkServer(self.config.preload_kernels,
                                              max(self.config.ready_timeout_s, 10.0)).start()
                 self.metrics.forkserver.update(self.forkserver.hello)
+                self.forkserver.on_wait = self._keep_alive
                 self.spawners[LOCAL] = self.forkserver
             for h in remote:
                 host = self.spawners[h]
@@ -353,17 +360,34 @@ class Coordinator:
         if now < self._next_liveness:
             return
         self._next_liveness = now + min(0.05, self.config.heartbeat_timeout_s / 10)
-        if now >= self._next_heartbeat:
-            hb = wire.encode_control("heartbeat", SOURCE)
-            for n, state in self._nodes.items():
-                if state.phase in ("ready", "running"):
-                    self._to_node(n, hb)
-            for spawner in self.spawners.values():
-                spawner.beat()
-            # nodes only need to know that their coordinator lives (coordinator_timeout_s)
-            self._next_heartbeat = now + max(self.config.heartbeat_interval_s,
-                                             self.config.coordinator_timeout_s / 4)
+        self._heartbeats(now)
         self._check_liveness(now)
+
+    def _heartbeats(self, now):
+        if now < self._next_heartbeat:
+            return
+        hb = wire.encode_control("heartbeat", SOURCE)
+        for n, state in self._nodes.items():
+            if state.phase in ("ready", "running"):
+                self._to_node(n, hb)
+        for spawner in self.spawners.values():
+            spawner.beat()
+        # nodes only need to know that their coordinator lives (coordinator_timeout_s)
+        self._next_heartbeat = now + max(self.config.heartbeat_interval_s,
+                                         self.config.coordinator_timeout_s / 4)
+
+    def _keep_alive(self):
+        """While a spawn request waits for the fork server (busy forking hundreds of nodes):
+        take the READYs and heartbeats that arrive and keep the ready nodes' heartbeats going;
+        no failure is judged here (`_pump` does that)."""
+        if self._keeping_alive:
+            return
+        self._keeping_alive = True
+        try:
+            self._drain_control()
+            self._heartbeats(time.monotonic())
+        finally:
+            self._keeping_alive = False
 
     def _drain_control(self, budget=10000):
         for _ in range(budget):

@@ -336,6 +336,9 @@ class ForkServer:
         self.bye: dict = {}
         self._buf = b""
         self._queue: list = []
+        self.on_wait = None
+        """Called while a command waits for room in the server's pipe (the server is busy
+        forking): the coordinator keeps its nodes' heartbeats going meanwhile."""
 
     # -- process -----------------------------------------------------------------------------
 
@@ -370,9 +373,11 @@ class ForkServer:
         data = (json.dumps(obj) + "\n").encode()
         fd = self.proc.stdin.fileno()
         while data:
-            _, writable, _ = select.select([], [fd], [], 1.0)
+            _, writable, _ = select.select([], [fd], [], 1.0 if self.on_wait is None else 0.05)
             self._read()  # never both ends blocked on full pipes
             if not writable:
+                if self.on_wait is not None:
+                    self.on_wait()
                 if not self.alive():
                     raise NodeFailed(f"the fork server (pid {self.pid}) died "
                                      f"(exit status {self.proc.returncode})")

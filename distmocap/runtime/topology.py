@@ -43,7 +43,7 @@ from ..config import StrictModel, invalid
 from ..errors import ConfigError
 
 __all__ = ["IPC_PATH_MAX", "LOCAL", "SINK", "SOURCE", "NodePlace", "RuntimeConfig", "Topology",
-           "WorkerConfig", "place_nodes"]
+           "WorkerConfig", "place_nodes", "scaled_for"]
 
 SOURCE = -1
 """Sender id of the coordinator's camera data (the children ``("camera", c)`` of leaf nodes)."""
@@ -189,6 +189,38 @@ class RuntimeConfig(StrictModel):
     @property
     def worker_names(self) -> tuple:
         return tuple(w.name or f"w{i + 1}" for i, w in enumerate(self.workers))
+
+
+NODES_PER_CORE_AT_DEFAULTS = 128
+"""Up to this many node processes per core the default watchdog timings hold (measured: a
+255-node plan on 2 cores). Beyond it `scaled_for` stretches the defaults that were not set."""
+SCALED_TIMINGS = ("heartbeat_interval_s", "heartbeat_timeout_s", "coordinator_timeout_s",
+                  "stall_timeout_s")
+
+
+def scaled_for(config: RuntimeConfig, n_nodes: int, cores: int | None = None) -> RuntimeConfig:
+    """The config a run of `n_nodes` processes on `cores` cores uses.
+
+    Every node sends a heartbeat each ``heartbeat_interval_s`` and the coordinator decodes them
+    all: with more than `NODES_PER_CORE_AT_DEFAULTS` nodes per core that traffic, and the time
+    hundreds of processes wait for a core, outgrow the default timings (a 1023-node plan on 2
+    cores: 4,000 heartbeats per second and nodes that gave their coordinator up). The timings in
+    `SCALED_TIMINGS` that the config did not set explicitly grow in proportion to nodes per
+    core; explicit values are kept as they are.
+    """
+    if cores is None:
+        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") \
+            else (os.cpu_count() or 1)
+    cores = max(1, cores)
+    factor = n_nodes / cores / NODES_PER_CORE_AT_DEFAULTS
+    if factor <= 1.0:
+        return config
+    update = {k: getattr(config, k) * factor for k in SCALED_TIMINGS
+              if k not in config.model_fields_set}
+    if "heartbeat_interval_s" in update:  # never at or past an explicit heartbeat timeout
+        timeout = update.get("heartbeat_timeout_s", config.heartbeat_timeout_s)
+        update["heartbeat_interval_s"] = min(update["heartbeat_interval_s"], timeout / 4)
+    return config.model_copy(update=update) if update else config
 
 
 def place_nodes(plan, config: RuntimeConfig) -> dict:
