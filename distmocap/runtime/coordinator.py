@@ -43,7 +43,6 @@ a bounded linger. Nothing is left running.
 from __future__ import annotations
 
 import logging
-import os
 import resource
 import time
 from collections import OrderedDict, deque
@@ -60,7 +59,15 @@ from .forkserver import ForkServer
 from .forkserver import exit_text as _exit_text
 from .metrics import NodeFailure, RunMetrics
 from .node import NodeSpec, ProgramRef, identity_of, limits_of, node_of_identity
-from .topology import LOCAL, SCALED_TIMINGS, SINK, SOURCE, RuntimeConfig, Topology, scaled_for
+from .topology import (
+    LOCAL,
+    SCALED_TIMINGS,
+    SINK,
+    SOURCE,
+    RuntimeConfig,
+    Topology,
+    scaled_for,
+)
 from .worker import RemoteHost
 
 __all__ = ["Coordinator", "FrameOutcome"]
