@@ -240,15 +240,18 @@ def test_worker_config_errors(kw, match):
 # --- the worker protocol ------------------------------------------------------------------------
 
 def test_worker_messages_round_trip_and_bad_ones_are_named():
+    timings = {"heartbeat_interval_s": 0.25, "coordinator_timeout_s": 10.0}
     parts = wire.encode_worker("setup", (b"rig", b"plan"), program={"target": "a:b"},
-                               preload_kernels=False)
+                               preload_kernels=False, **timings)
     msg = wire.decode_worker(parts)
     assert (msg.op, msg.blobs) == ("setup", (b"rig", b"plan"))
-    assert msg.fields == {"program": {"target": "a:b"}, "preload_kernels": False}
+    assert msg.fields == {"program": {"target": "a:b"}, "preload_kernels": False, **timings}
     with pytest.raises(ValueError, match="lacks pid"):
         wire.encode_worker("kill")
+    with pytest.raises(ValueError, match="lacks heartbeat_interval_s"):
+        wire.encode_worker("setup", (b"", b""), program={}, preload_kernels=True)
     with pytest.raises(ValueError, match="2 blobs"):
-        wire.encode_worker("setup", program={}, preload_kernels=True)
+        wire.encode_worker("setup", program={}, preload_kernels=True, **timings)
     header = msgpack.packb({"v": 1, "op": "kill", "pid": "7"})
     cases = [
         ([wire.PROTOCOL, b"W", header], "pid must be int"),
@@ -468,10 +471,6 @@ class Lab:
     def cut(self, i: int):
         """Pull host i's cable out of the switch."""
         _ip("-n", self.switch, "link", "set", self.cables[i], "down")
-
-    def pids(self, i: int) -> list:
-        r = _ip("netns", "pids", self.hosts[i], check=False)
-        return [int(x) for x in r.stdout.split()]
 
     def remove(self):
         for ns in reversed(self.made):

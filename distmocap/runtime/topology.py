@@ -170,7 +170,7 @@ class RuntimeConfig(StrictModel):
         if self.workers:
             if self.transport != "tcp":
                 raise invalid("workers need transport = \"tcp\" (nodes on other hosts)")
-            names = [w.name or f"w{i + 1}" for i, w in enumerate(self.workers)]
+            names = self.worker_names
             if len(set(names)) != len(names) or LOCAL in names:
                 raise invalid(f"worker names must be distinct and not {LOCAL!r}, got {names}")
             if self.connect_host in ("0.0.0.0", "*", "::"):

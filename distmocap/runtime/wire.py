@@ -946,7 +946,8 @@ _WORKER_SCHEMA = {
     "welcome": ({"pid": int, "host": str, "cpus": int, "protocol": str}, {}, 0),  # reply
     "busy": ({"reason": str}, {}, 0),                                     # reply: refused
     "clock": ({"t0_ns": int}, {"t_host_ns": int}, 0),                     # both ways
-    "setup": ({"program": _ANY_MAP, "preload_kernels": bool},
+    "setup": ({"program": _ANY_MAP, "preload_kernels": bool, "heartbeat_interval_s": float,
+               "coordinator_timeout_s": float},
               {}, 2),                                                     # blobs: rig npz, plan
     "ready": ({"ok": bool}, {"error": str, "preload_s": float, "warm_s": float}, 0),
     "spawn": ({"spec": _ANY_MAP}, {}, 0),

@@ -38,6 +38,7 @@ exit by themselves) and wait for the next one. One run at a time: a second coord
 from __future__ import annotations
 
 import io
+import json
 import logging
 import os
 import shutil
@@ -227,10 +228,9 @@ class Worker:
             return
         f = msg.fields
         rig_blob, plan_blob = msg.blobs
-        config = f["program"].get("runtime", {})
-        s.heartbeat_interval_s = float(config.get("heartbeat_interval_s", 0.25))
-        timeout_s = float(config.get("coordinator_timeout_s", 10.0))
-        program = {k: v for k, v in f["program"].items() if k != "runtime"}
+        s.heartbeat_interval_s = f["heartbeat_interval_s"]
+        timeout_s = f["coordinator_timeout_s"]
+        program = f["program"]
         target = program.get("target")
         if not isinstance(target, str) or not target.startswith(self.allow_programs):
             logger.warning("run %s: program %r refused (allowed: %s)", s.run, target,
@@ -410,16 +410,11 @@ class RemoteHost:
             rig_to_npz(rig, buf)
             rig_blob = buf.getvalue()
         if plan is not None:
-            with tempfile.TemporaryDirectory(prefix="dmc-plan-") as tmp:
-                path = os.path.join(tmp, "plan.json")
-                plan.write(path)
-                with open(path, "rb") as fh:
-                    plan_blob = fh.read()
-        runtime = {"heartbeat_interval_s": self.config.heartbeat_interval_s,
-                   "coordinator_timeout_s": self.config.coordinator_timeout_s}
-        self._send("setup", (rig_blob, plan_blob),
-                   program={**program.to_dict(), "runtime": runtime},
-                   preload_kernels=self.config.preload_kernels)
+            plan_blob = json.dumps(plan.to_dict()).encode("utf-8")
+        self._send("setup", (rig_blob, plan_blob), program=program.to_dict(),
+                   preload_kernels=self.config.preload_kernels,
+                   heartbeat_interval_s=float(self.config.heartbeat_interval_s),
+                   coordinator_timeout_s=float(self.config.coordinator_timeout_s))
 
     def wait_setup(self) -> None:
         reply = self._wait_for(("ready",), max(self.config.worker_timeout_s, 60.0), "setup")
