@@ -361,7 +361,7 @@ class Coordinator:
             self._drain_control()
         if self.sink in events:
             self._drain_sink()
-        if self.spawners:
+        if any(spawner.pollable in events for spawner in self.spawners.values()):
             self._drain_notices()
         now = time.monotonic()
         if now < self._next_liveness:
