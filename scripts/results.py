@@ -13,6 +13,13 @@ levels of thesis §5.8 (sigma = 1/8 .. 2 px), each frame is generated with
 (d) oracle: every reconstructable marker triangulated from exactly its own true centroids,
     scored at 15 mm: the misses and ghosts that position error alone forces.
 
+The thesis's and the issue's targets are judged under (c), the definition of §5.8 ("missed: the
+real markers the algorithm cannot reconstruct; ghosts: markers reconstructed that are not present
+in the real data"): a point made of one marker's rays is that marker wherever noise puts it. A
+position tolerance cannot judge them: at 2 px even the oracle misses about 35 markers per frame
+within 15 mm, so a target of 17 would be out of reach of any reconstructor. (a) and (b) stay in
+the tables, with rms_mm, as the measure of position error.
+
 Usage::
 
     python scripts/results.py                 # 3 seeds, 5 noise levels, writes docs/results.md
@@ -312,8 +319,8 @@ def report(scenario, config_text, records, sigmas, seeds, quick) -> str:
     header = ["sigma px", "reconstructable", "points", "rms_mm (a)", "ms/frame",
               "(a) 15 mm m / g", "(b) tol: m / g", "(c) corr. m / g", "(d) oracle m / g"]
     if thesis:
-        header += ["thesis m / g", "issue target m / g", "(a) no worse than thesis",
-                   "(a) issue target"]
+        header += ["thesis m / g", "issue target m / g", "(c) no worse than thesis",
+                   "(c) issue target"]
     rows = []
     for g in aggs:
         row = [_sig(g["sigma"]), _num(g["reconstructable"]), _num(g["points"]),
@@ -323,7 +330,7 @@ def report(scenario, config_text, records, sigmas, seeds, quick) -> str:
             th = THESIS.get(g["sigma"])
             tg = ISSUE_TARGET.get(g["sigma"])
             row += [f"{th[0]} / {th[1]}" if th else "-", f"{tg[0]} / {tg[1]}" if tg else "-",
-                    _check(g, "a", th), _check(g, "a", tg)]
+                    _check(g, "c", th), _check(g, "c", tg)]
         rows.append(row)
     lines.append(common.md_table(header, rows))
     lines.append("")
@@ -331,7 +338,10 @@ def report(scenario, config_text, records, sigmas, seeds, quick) -> str:
         lines.append("The thesis's figures are its distributed reconstructor on one frame of "
                      "this scene (§5.8, Tables 5.17-5.21, with parameters tuned per noise "
                      "level); the issue's targets: at most 4 / 4 at 1 px and 17 / 17 at 2 px, "
-                     "no worse than the thesis anywhere.")
+                     "no worse than the thesis anywhere. They are judged under (c), the thesis's "
+                     "definition (missed: real markers not reconstructed; ghosts: points that are "
+                     "no real marker); a position tolerance cannot judge them, since at 2 px the "
+                     "oracle itself misses about 35 markers per frame within 15 mm (column (d)).")
         lines.append("")
         lines.append("Both targets (no worse than the thesis, and the issue's target where it "
                      "states one) under each scoring, worst frame:")

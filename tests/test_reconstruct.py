@@ -390,3 +390,102 @@ def test_intsets_equal_numpy(a, b):
 def test_intsets_refuse_floats():
     with pytest.raises(TypeError, match="integer ids"):
         intsets.isin(np.array([0.5]), np.array([1]))
+
+
+# --------------------------------------------------------------------------------------------
+# borrow: a marker whose centroid a stronger point took
+# --------------------------------------------------------------------------------------------
+
+from distmocap.geometry.camera import project_ideal, rays  # noqa: E402
+from distmocap.reconstruct.stages import borrow  # noqa: E402
+
+
+def _behind_on_ray(rig, cam, X, offset_px, back_m):
+    """A point `back_m` nearer camera `cam` than X, projecting `offset_px` (u) away from X."""
+    uv = project_ideal(X, rig.P[cam]) + [offset_px, 0.0]
+    origin, direction = rays(rig, np.array([cam]), uv[None])
+    depth = np.linalg.norm(X - rig.centers[cam])
+    return origin[0] + direction[0] * (depth - back_m)
+
+
+def _lending_scene(offset_px, b_cams, a_rays):
+    """Marker A seen by cameras `a_rays`; marker B behind A's ray in camera 0, seen by `b_cams`.
+
+    Camera 0 does not see A; B's centroid in camera 0 lies `offset_px` from A's projection and is
+    held by A's point (as a greedy claim leaves it). Returns rig, centroid table, A's point
+    (Hypotheses), the two markers and B's rows.
+    """
+    rig = ring_rig(8)
+    A = np.array([0.0, 0.0, 1.0])
+    B = _behind_on_ray(rig, 0, A, offset_px, 0.6)
+    cam_a, uv_a, _, _ = observe(rig, A[None])
+    cam_b, uv_b, _, _ = observe(rig, B[None])
+    keep_a, keep_b = np.isin(cam_a, a_rays) & (cam_a != 0), np.isin(cam_b, b_cams)
+    cam = np.r_[cam_a[keep_a], cam_b[keep_b]]
+    uv = np.r_[uv_a[keep_a], uv_b[keep_b]]
+    cent = centroids_from_frame(0, cam, uv, rig)
+    n_a = int(keep_a.sum())
+    b_rows = np.arange(n_a, len(cent))
+    b_in_0 = b_rows[cent.cam[b_rows] == 0]
+    point_a = hyp_from(rig, [A], [np.r_[np.arange(n_a), b_in_0]], cent)
+    return rig, cent, point_a, A, B, b_rows
+
+
+def _all_pairs(rig):
+    a, b = np.triu_indices(len(rig), 1)
+    pairs = np.stack([a, b], axis=1).astype(np.int64)
+    return pairs, fundamental_matrices(rig, pairs)
+
+
+def test_borrow_returns_a_centroid_the_stronger_point_took():
+    params = ReconstructionParams(camera_error_px=0.5)
+    # B's centroid in camera 0 is 1.4 px (2.8 sigma) from A's projection, inside A's 1.5 px gate
+    rig, cent, point_a, A, B, b_rows = _lending_scene(1.4, [0, 3, 5], [1, 2, 3, 4, 5, 6, 7])
+    assert point_a.n_rays[0] == 8
+    pairs, F = _all_pairs(rig)
+    out, n = borrow(point_a, cent, rig, params, pairs, F)
+    assert n == 1 and len(out) == 2
+    d, j = cKDTree(np.stack([A, B])).query(out.X)
+    assert sorted(j) == [0, 1] and d.max() < 1e-6
+    b_point = out.take(j == 1)
+    assert sorted(b_point.ray_gid) == sorted(cent.gid[b_rows])
+    # A lent the centroid: it keeps its own seven rays, and no centroid is in two points
+    assert out.n_rays[j == 0][0] == 7
+    assert len(np.unique(out.ray_gid)) == len(out.ray_gid)
+
+
+@pytest.mark.parametrize("case", ["fits the lender", "lender too weak", "nothing free"])
+def test_borrow_refuses(case):
+    params = ReconstructionParams(camera_error_px=0.5)
+    offset, a_rays, b_cams = 1.4, [1, 2, 3, 4, 5, 6, 7], [0, 3, 5]
+    if case == "fits the lender":  # 0.5 px (1 sigma): as likely A's own centroid as B's
+        offset = 0.5
+    if case == "lender too weak":  # A holds exactly min_rays with the centroid
+        a_rays = [2, 4]
+    if case == "nothing free":
+        b_cams = [0]
+    rig, cent, point_a, A, B, b_rows = _lending_scene(offset, b_cams, a_rays)
+    pairs, F = _all_pairs(rig)
+    out, n = borrow(point_a, cent, rig, params, pairs, F)
+    assert n == 0
+    assert len(out) == 1 and sorted(out.ray_gid) == sorted(point_a.ray_gid)
+
+
+def test_thesis_scene_marker_whose_centroid_a_neighbour_took():
+    # thesis-256, seed 5, 0.25 px: marker 15 is seen by cameras 10, 145 and 168; camera 168
+    # does not see marker 21, whose projection there falls within 0.75 px of marker 15's
+    # centroid, so marker 21's point (seven rays) takes it and marker 15 stays with two free
+    # centroids. `borrow` gives it back: every reconstructable marker is found, no ghost.
+    from pathlib import Path
+
+    from distmocap.scene.scenarios import generate_scene, load_scene_config
+
+    config = Path(__file__).resolve().parents[1] / "configs" / "thesis-256.toml"
+    scene = generate_scene(load_scene_config(config, {"seed": 5, "frames": 1,
+                                                      "detection": {"noise_px": 0.25}}))
+    fr = scene.frame(0)
+    assert fr.n_views[15] == 3
+    res = run_centralized(scene.rig, fr.cam, fr.uv, camera_error_px=0.25)
+    assert res.stats["borrowed"] >= 1
+    found, missed, ghosts = score(res.points.X, fr.X, fr.n_views)
+    assert (missed, ghosts) == (0, 0)

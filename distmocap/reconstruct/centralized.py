@@ -13,7 +13,10 @@ Per frame:
 3. C.2 — points are taken best score first: a BIG point is accepted; a smaller one is accepted
    only if none of its rays is claimed by an accepted point, otherwise it loses those rays, is
    re-triangulated and re-queued, or deleted below two rays.
-4. Output: points with at least ``min_rays_out`` rays.
+4. Beyond the thesis: after settling and a recovery pass, a marker whose centroid a stronger
+   point took (a camera that does not see the stronger marker) borrows it back when that point
+   keeps ``min_rays`` without it (`stages.borrow`).
+5. Output: points with at least ``min_rays_out`` rays.
 
 Vectorized, not a Python loop over centroid pairs: camera pairs are processed in *rounds*, the
 next pairs in volume order up to ``pair_budget`` centroid combinations with the centroids still
@@ -38,7 +41,7 @@ from ..plan.volume import CaptureVolume, VisibilityGrid, visibility_grid
 from .frame import Centroids, Hypotheses, concat_hypotheses
 from .kernels import resolve
 from .params import ReconstructionParams
-from .stages import RECOVERY_PASSES, round_candidates, settle
+from .stages import RECOVERY_PASSES, borrow, round_candidates, settle
 
 __all__ = ["centroids_from_frame", "CentralizedReconstructor", "FrameResult", "pair_order"]
 
@@ -168,6 +171,8 @@ class CentralizedReconstructor:
             if len(more) == 0:
                 break
             points = self._settle(concat_hypotheses([points, more]), cent, stats)
+        points, stats["borrowed"] = borrow(points, cent, self.rig, p, self.pairs, self.F,
+                                           self.grid)
         if p.rays_out < p.min_rays and small:
             extra, _, _ = resolve(concat_hypotheses(small), self.P, p.rays_out, points.ray_gid,
                                   outlier_px=p.distance2d3d)

@@ -36,8 +36,9 @@ of exactly one BIG hypothesis. So the root holds the whole frame's centroids.
 The root then ends as the centralized reconstructor ends a frame: `settle` (merge split markers,
 let strong points absorb, one-to-one re-association over the whole frame, merge again), a
 recovery pass (C.1 over every camera pair for the centroids the settling set free, then settle
-again), C.2 for the SMALL hypotheses when two-ray output is wanted; it outputs the points with at
-least ``min_rays_out`` rays.
+again), `borrow` (a marker whose centroid a stronger point took gets it back when that point can
+spare it), C.2 for the SMALL hypotheses when two-ray output is wanted; it outputs the points with
+at least ``min_rays_out`` rays.
 
 Everything a node needs that does not depend on the frame (its cameras, its camera pairs across
 the children and their fundamental matrices; at the root every camera pair for the recovery) is
@@ -59,8 +60,8 @@ from .frame import Centroids, Hypotheses, concat_centroids, concat_hypotheses
 from .kernels import (CentroidIndex, add_rays, gather_rays,
                       merge_close, refine, resolve)
 from .params import ReconstructionParams
-from .stages import (FIRST_GATHER_FACTOR, MERGE_RESIDUAL_FACTOR, RECOVERY_PASSES, round_candidates,
-                     settle)
+from .stages import (FIRST_GATHER_FACTOR, MERGE_RESIDUAL_FACTOR, RECOVERY_PASSES, borrow,
+                     round_candidates, settle)
 
 __all__ = ["NodeOutput", "NodeSetup", "NodeStats", "camera_pairs", "cross_pairs", "node_setups",
            "node_step"]
@@ -384,6 +385,7 @@ def _finish(big, small, pool, rig, p, grid, recovery_data):
         if len(acc) == 0:
             break
         big, _ = settle(concat_hypotheses([big, acc]), pool, rig, p, grid)
+    big, _ = borrow(big, pool, rig, p, recovery_data[0], recovery_data[1], grid)
     small = concat_hypotheses(smalls)
     if p.rays_out < p.min_rays and len(small):
         extra, _, _ = resolve(small, rig.P, p.rays_out, big.ray_gid, outlier_px=p.distance2d3d)

@@ -9,15 +9,19 @@ root). The constants are the tuning both share.
 from __future__ import annotations
 
 import numpy as np
+from scipy.stats import chi2
 
-from ..geometry.camera import Rig
-from .frame import Centroids, Hypotheses
-from .kernels import (CentroidIndex, absorb, add_rays, dedupe_close, gather_rays, match_pairs,
-                      merge_close, pair_hypotheses, reassociate, refine, score_order)
+from ..geometry.camera import Rig, project_ideal
+from ..geometry.triangulate import triangulate
+from . import intsets
+from .frame import Centroids, Hypotheses, concat_hypotheses
+from .kernels import (CentroidIndex, absorb, add_rays, dedupe_close, drop_rays, gather_rays,
+                      match_pairs, merge_close, pair_hypotheses, reassociate, refine, resolve,
+                      score_order)
 from .params import ReconstructionParams
 
 __all__ = ["GATHER_PASSES", "FIRST_GATHER_FACTOR", "DEDUPE_RADIUS_M", "RECOVERY_PASSES",
-           "MERGE_RADIUS_FACTOR", "MERGE_RESIDUAL_FACTOR", "round_candidates", "settle"]
+           "MERGE_RADIUS_FACTOR", "MERGE_RESIDUAL_FACTOR", "LEND_QUANTILE", "round_candidates", "settle", "borrow"]
 
 GATHER_PASSES = 2
 """Back-projection passes of a 2D+2D candidate: the second from the re-triangulated point."""
@@ -35,6 +39,13 @@ MERGE_RADIUS_FACTOR = 3.0
 MERGE_RESIDUAL_FACTOR = 2.0
 """A merge may leave no ray further than this times distance2d3d_px (the chi-square test on the
 whole fit decides first)."""
+LEND_QUANTILE = 0.9
+"""`borrow`: a point lends a centroid only when that centroid is an unlikely ray of it: its
+squared distance to the point's projection exceeds this quantile of camera_error_px**2 times a
+chi-square with 2 degrees of freedom (and the borrower's projection is nearer). Measured on
+thesis-256 at 1 px, seeds 1-5: without the test 17 of 24 borrowers took a centroid of the
+lender's own marker (markers seen by two cameras took a third ray); with it, 4 of 5 true
+borrowers were kept."""
 
 
 
@@ -122,3 +133,101 @@ def settle(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
                                 sigma_px=p.camera_error_px)
         n_merged += n
     return points, n_merged
+
+
+def borrow(points: Hypotheses, cent: Centroids, rig: Rig, params: ReconstructionParams, pairs, F,
+           grid=None):
+    """Markers whose rays a stronger point took: a short candidate borrows the centroids it lacks.
+
+    The last step of a frame, after settling and recovery. A marker seen by few cameras whose
+    centroid in one camera lies within ``distance2d3d_px`` of another point's projection (a
+    marker that camera does not see: occluded, out of range) loses that centroid to the
+    stronger point in C.1, and stays below ``min_rays`` with the rest of its centroids, which
+    remain free. Here the free centroids are matched again (`round_candidates` over `pairs`);
+    each candidate with at least two but fewer than ``min_rays`` rays is back-projected into
+    every camera that may see it, takes the nearest centroid within ``distance2d3d_px`` whoever
+    holds it, and is re-triangulated with the outlier and whole-fit tests of `refine`.
+    Candidates that reach ``min_rays`` are resolved among themselves best score first (C.2);
+    one is kept only when every centroid it takes from a point is nearer its own projection than
+    that point's and an unlikely ray of that point (`LEND_QUANTILE`), when every such point keeps
+    at least ``min_rays`` rays without it (it loses that ray and is re-triangulated), and when it
+    is not a fragment of such a point (closer to it than ``MERGE_RADIUS_FACTOR * distance3d_m``).
+
+    Parameters
+    ----------
+    points : Hypotheses, the frame's points (no centroid in two)
+    cent : Centroids, every centroid of the frame
+    rig : Rig
+    params : ReconstructionParams
+    pairs : (P, 2) int64 camera pairs to match the free centroids over
+    F : (P, 3, 3) fundamental matrices of `pairs`
+    grid : VisibilityGrid or None
+
+    Returns
+    -------
+    points : Hypotheses, the holders (re-triangulated where they lent a ray) and the new points
+    n_borrowed : int, points added
+    """
+    p = params
+    held = intsets.isin(cent.gid, points.ray_gid)
+    if np.count_nonzero(~held) < 2 or len(pairs) == 0:
+        return points, 0
+    free = cent.take(np.flatnonzero(~held))
+    cand, _ = round_candidates(free, rig, p, pairs, F, grid)
+    cand = cand.take((cand.n_rays >= 2) & (cand.n_rays < p.min_rays))
+    if len(cand) == 0:
+        return points, 0
+    owner, rows, _ = gather_rays(cand, cent, rig, p.distance2d3d, grid)
+    lent = held[rows]
+    if not lent.any():
+        return points, 0
+    cand = add_rays(cand, owner, cent, rows)
+    cand = refine(cand, rig.P, p.distance2d3d, max_drop=p.max_outlier_drops,
+                  sigma_px=p.camera_error_px)
+    cand, _, _ = resolve(cand.take(cand.n_rays >= p.min_rays), rig.P, p.min_rays,
+                         outlier_px=p.distance2d3d)
+    if len(cand) == 0:
+        return points, 0
+    # which point holds each ray of the candidates (-1: a free centroid)
+    order = np.argsort(points.ray_gid, kind="stable")
+    sorted_gid = points.ray_gid[order]
+    at = np.minimum(np.searchsorted(sorted_gid, cand.ray_gid), len(sorted_gid) - 1)
+    is_lent = sorted_gid[at] == cand.ray_gid
+    holder = np.where(is_lent, points.ray_owner[order[at]], -1)
+    cand_of_ray = cand.ray_owner
+    # a lent centroid must fit the borrower better, and the lender (triangulated from its other
+    # rays, so that the centroid does not pull it) badly
+    lose = intsets.isin(points.ray_gid, cand.ray_gid[is_lent])
+    lenders = np.zeros(len(points), dtype=bool)
+    lenders[points.ray_owner[lose]] = True
+    rest = drop_rays(points, lose).take(lenders)
+    X_rest = np.full((len(points), 3), np.nan)
+    X_rest[lenders], _ = triangulate(rig.P, rest.ray_ptr, rest.ray_cam, rest.ray_uv)
+    d_borrower = np.linalg.norm(project_ideal(cand.X[cand_of_ray], rig.P[cand.ray_cam])
+                                - cand.ray_uv, axis=1)
+    d_lender = np.linalg.norm(project_ideal(X_rest[np.maximum(holder, 0)], rig.P[cand.ray_cam])
+                              - cand.ray_uv, axis=1)
+    unlikely = d_lender ** 2 > p.camera_error_px ** 2 * chi2.ppf(LEND_QUANTILE, 2)
+    misfit = is_lent & ~((d_borrower < d_lender) & unlikely)
+    # a holder must keep min_rays; a candidate near its holder is a fragment of that marker
+    loss = np.bincount(holder[is_lent], minlength=len(points))
+    poor = points.n_rays - loss < p.min_rays
+    near = np.zeros(len(cand.ray_gid), dtype=bool)
+    if is_lent.any():
+        gap = np.linalg.norm(cand.X[cand_of_ray[is_lent]] - points.X[holder[is_lent]], axis=1)
+        near[is_lent] = gap < MERGE_RADIUS_FACTOR * p.distance3d
+    bad = np.zeros(len(cand), dtype=bool)
+    bad[cand_of_ray[is_lent & (poor[np.maximum(holder, 0)] | near)]] = True
+    bad[cand_of_ray[misfit]] = True
+    bad |= np.bincount(cand_of_ray[is_lent], minlength=len(cand)) == 0  # nothing borrowed
+    keep = ~bad
+    if not keep.any():
+        return points, 0
+    taken = cand.ray_gid[is_lent & keep[cand_of_ray]]
+    lose = intsets.isin(points.ray_gid, taken)
+    lenders = np.zeros(len(points), dtype=bool)
+    lenders[points.ray_owner[lose]] = True
+    points = drop_rays(points, lose)
+    redone = refine(points.take(lenders), rig.P, p.distance2d3d, max_drop=0)
+    points = concat_hypotheses([points.take(~lenders), redone, cand.take(keep)])
+    return points, int(keep.sum())
