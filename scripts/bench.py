@@ -661,7 +661,7 @@ def _distributed_fields(rec, out):
     per frame) turned into what one batch spends at each level, and its share of the latency."""
     B = out["batch_frames"]
     lat = rec["latency_ms"]["mean"]
-    levels, path_comm, compute_total, wire_cpu = [], 0.0, 0.0, 0.0
+    levels, path_comm, compute_total, compute_cpu, wire_cpu = [], 0.0, 0.0, 0.0, 0.0
     for lv in out.pop("levels"):
         def z(k, lv=lv):
             return lv.get(k) or 0.0
@@ -670,14 +670,17 @@ def _distributed_fields(rec, out):
         comm = coding_b + transport
         path_comm += comm
         compute_total += z("compute_ms") * lv["nodes"]
-        wire_cpu += z("coding_ms") * lv["nodes"]
+        compute_cpu += z("compute_cpu_ms") * lv["nodes"]
+        wire_cpu += z("coding_cpu_ms") * lv["nodes"]
         levels.append({**lv, "batch_compute_ms": z("compute_ms") * B,
+                       "batch_compute_cpu_ms": z("compute_cpu_ms") * B,
                        "batch_compute_slowest_ms": z("compute_slowest_ms") * B,
                        "batch_wait_ms": z("wait_ms") * B, "batch_coding_ms": coding_b,
                        "batch_comm_ms": comm,
                        "comm_share": comm / lat if lat else None})
     rec["levels"] = levels
     rec["compute_ms"] = compute_total
+    rec["compute_cpu_ms"] = compute_cpu
     rec["wire_cpu_ms"] = wire_cpu
     rec["comm_ms"] = path_comm
     rec["comm_share"] = path_comm / lat if lat else None
@@ -972,15 +975,17 @@ def _levels_table(rec) -> str:
     rows = []
     for lv in rec["levels"]:
         rows.append([lv["level"], lv["nodes"], _num(lv["batch_compute_ms"]),
+                     _num(lv.get("batch_compute_cpu_ms")),
                      _num(lv["batch_compute_slowest_ms"]), _num(lv["batch_wait_ms"]),
                      _num(lv["batch_coding_ms"]), _num(lv.get("transport_ms")),
                      _num(lv.get("transport_p95_ms")), _num(lv["batch_comm_ms"]),
                      _pct(lv["comm_share"]),
                      _num(lv["bytes_per_frame"] / 1024.0 if lv.get("bytes_per_frame") else None)])
-    rows.append(["all", sum(lv["nodes"] for lv in rec["levels"]), "", "", "", "", "", "",
+    rows.append(["all", sum(lv["nodes"] for lv in rec["levels"]), "", "", "", "", "", "", "",
                  _num(rec["comm_ms"]), _pct(rec["comm_share"]), ""])
     return common.md_table(
-        ["level", "nodes", "compute ms (mean node)", "slowest node ms", "wait ms",
+        ["level", "nodes", "compute ms (mean node)", "CPU ms (mean node)", "slowest node ms",
+         "wait ms",
          "enc+dec ms", "transport ms", "transport p95 ms", "communication ms",
          "share of latency", "KiB in / frame"], rows)
 
@@ -1090,7 +1095,8 @@ def report_modes(records, variants, summary, args, plots, load_start, load_end, 
         lines.append("")
         lines.append(
             "Per batch (one message) at each level: compute of the mean and of the slowest "
-            "node, wait for the slower child, encode + decode, transport of the message into "
+            "node (wall time; CPU = the mean node's CPU time in its steps, without the waits "
+            "for a core), wait for the slower child, encode + decode, transport of the message into "
             "the level; communication = enc+dec + transport; share = communication / mean "
             f"end-to-end latency ({_num(rec['latency_ms']['mean'], 0)} ms; p95 "
             f"{_num(rec['latency_ms']['p95'], 0)} ms). What the levels do not account for is "
@@ -1134,7 +1140,9 @@ def report_modes(records, variants, summary, args, plots, load_start, load_end, 
          "frames/s", "CPU ms / frame", "peak RSS MiB", "footprint MiB", "node USS MiB",
          "points", "missed / ghosts", "others (cores)"], rows))
     lines.append("")
-    lines.append("wire CPU = sum over the nodes of encode + decode per frame; others = cores "
+    lines.append("wire CPU = sum over the nodes of the CPU time of encode + decode per frame "
+                 "(compute ms is wall time, which on saturated cores holds the waits for a "
+                 "core); others = cores "
                  "other programs used during the measurement. Per-level tables of every "
                  "distributed run:")
     lines.append("")

@@ -423,6 +423,12 @@ def test_backpressure_bounds_frames_in_flight_without_loss(tmp_path):
     assert np.nanmax(lat) < 0.5
     assert np.median(m.nodes[2].per_frame("compute_ns")) > 15e6
     assert np.median(m.nodes[0].per_frame("compute_ns")) < 10e6
+    # the slow root sleeps: 20 ms of wall time per frame, next to no CPU
+    assert np.median(m.nodes[2].per_frame("compute_cpu_ns")) < 5e6
+    cpu = m.cpu_s()
+    assert 0 < cpu["nodes_step"] < cpu["nodes"] and 0 < cpu["nodes_wire"] < cpu["nodes"]
+    row = m.level_summary()[-1]
+    assert row["compute_cpu_ms"] < row["compute_ms"] / 3
 
 
 def test_latency_policy_drops_frames_and_reports_them(tmp_path):

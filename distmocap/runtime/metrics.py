@@ -5,8 +5,9 @@ host's monotonic clock, which every process of one host shares) and send them in
 messages; the coordinator records every frame's way from the source to the sink. `RunMetrics`
 holds both and derives:
 
-- per node and per level: compute, encode, decode, wait for the slower child, time blocked in
-  send, transport latency and bytes of each input edge (sender's ``t_send_ns`` to receipt);
+- per node and per level: compute, encode, decode (wall time, and CPU time of the node's
+  thread: with many nodes per core the wall time also holds the wait for a core), wait for the
+  slower child, time blocked in send, transport latency and bytes of each input edge (sender's ``t_send_ns`` to receipt);
 - per frame: end-to-end latency (the frame entering the coordinator to its result at the sink);
 - per run: throughput (frames/s), CPU time and memory of every process, start-up time, and the
   thesis's eq. 3.1 compute time: the sum over levels of the slowest node of the level (per
@@ -160,7 +161,9 @@ class NodeMetrics:
         ms = {name: {k: (v * _MS if v is not None else None)
                      for k, v in _stats(self.per_frame(col)).items()}
               for name, col in (("compute", "compute_ns"), ("encode", "encode_ns"),
-                                ("decode", "decode_ns"), ("send", "send_ns"))}
+                                ("decode", "decode_ns"), ("send", "send_ns"),
+                                ("compute_cpu", "compute_cpu_ns"), ("encode_cpu", "encode_cpu_ns"),
+                                ("decode_cpu", "decode_cpu_ns"))}
         ms["wait"] = {k: (v * _MS if v is not None else None) for k, v in _stats(wait).items()}
         return {"node": self.node, "level": self.level, "host": self.host,
                 "pids": list(self.pids),
@@ -275,14 +278,21 @@ class RunMetrics:
         return float(np.mean(total)) * 1e-9
 
     def cpu_s(self) -> dict:
-        """CPU seconds: nodes (all processes, restarts too), fork server, coordinator, total."""
+        """CPU seconds: nodes (all processes, restarts too), fork server, coordinator, total;
+        of the nodes' CPU, what their steps (``nodes_step``) and their encoding and decoding
+        (``nodes_wire``) took on the node's thread (the rest: the event loop, sockets,
+        heartbeats, ZeroMQ's I/O thread, start-up)."""
         nodes = sum(m.cpu_s for m in self.nodes.values())
+        step = sum(float(m.table["compute_cpu_ns"].sum()) for m in self.nodes.values()) * 1e-9
+        wire = sum(float(m.table["encode_cpu_ns"].sum() + m.table["decode_cpu_ns"].sum())
+                   for m in self.nodes.values()) * 1e-9
         fs = self.forkserver.get("cpu_user_s", 0.0) + self.forkserver.get("cpu_sys_s", 0.0)
         for host in self.hosts.values():  # the workers' fork servers
             bye = host.get("bye", {})
             fs += bye.get("cpu_user_s", 0.0) + bye.get("cpu_sys_s", 0.0)
         co = self.coordinator.get("cpu_s", 0.0)
-        return {"nodes": nodes, "forkserver": fs, "coordinator": co, "total": nodes + fs + co}
+        return {"nodes": nodes, "nodes_step": step, "nodes_wire": wire, "forkserver": fs,
+                "coordinator": co, "total": nodes + fs + co}
 
     def memory_mb(self) -> dict:
         """Memory of all processes, MiB: the sum of peak RSS (counts pages the fork server
@@ -303,15 +313,20 @@ class RunMetrics:
         return out
 
     def level_summary(self) -> list:
-        """Per level: nodes, compute (mean node, slowest node), wait, encode+decode, transport
-        latency into the level, bytes per frame into the level (all edges), per frame."""
+        """Per level: nodes, compute (mean node, slowest node; wall, and the mean node's CPU),
+        wait, encode+decode (wall and CPU), transport latency into the level, bytes per frame
+        into the level (all edges), per frame."""
         rows = []
         for level in range(1, self.n_levels + 1):
             ms = self._level_nodes(level)
             comp = [m.per_frame("compute_ns") for m in ms]
             means = [c.mean() for c in comp if len(c)]
+            cpu = [c.mean() for c in (m.per_frame("compute_cpu_ns") for m in ms) if len(c)]
             coding = np.concatenate([m.per_frame("encode_ns") + m.per_frame("decode_ns")
                                      for m in ms]) if ms else np.zeros(0)
+            coding_cpu = np.concatenate([m.per_frame("encode_cpu_ns")
+                                         + m.per_frame("decode_cpu_ns")
+                                         for m in ms]) if ms else np.zeros(0)
             waits, lats, in_bytes, frames = [], [], 0.0, 0
             for m in ms:
                 t = m.table
@@ -329,8 +344,10 @@ class RunMetrics:
                 "level": level, "nodes": len(ms),
                 "compute_ms": float(np.mean(means)) * _MS if means else None,
                 "compute_slowest_ms": float(np.max(means)) * _MS if means else None,
+                "compute_cpu_ms": float(np.mean(cpu)) * _MS if cpu else None,
                 "wait_ms": float(wait.mean()) * _MS if len(wait) else None,
                 "coding_ms": float(coding.mean()) * _MS if len(coding) else None,
+                "coding_cpu_ms": float(coding_cpu.mean()) * _MS if len(coding_cpu) else None,
                 "transport_ms": float(lat.mean()) * _MS if len(lat) else None,
                 "transport_p95_ms": float(np.percentile(lat, 95)) * _MS if len(lat) else None,
                 "bytes_per_frame": in_bytes / frames if frames else None,
@@ -372,12 +389,13 @@ class RunMetrics:
         def num(v, fmt="{:.3f}"):
             return "-" if v is None else fmt.format(v)
 
-        head = ("level", "nodes", "compute ms", "slowest ms", "wait ms", "enc+dec ms",
-                "transport ms", "p95 ms", "bytes/frame")
+        head = ("level", "nodes", "compute ms", "cpu ms", "slowest ms", "wait ms", "enc+dec ms",
+                "cpu ms", "transport ms", "p95 ms", "bytes/frame")
         rows = [head]
         for r in self.level_summary():
             rows.append((str(r["level"]), str(r["nodes"]), num(r["compute_ms"]),
-                         num(r["compute_slowest_ms"]), num(r["wait_ms"]), num(r["coding_ms"]),
+                         num(r["compute_cpu_ms"]), num(r["compute_slowest_ms"]),
+                         num(r["wait_ms"]), num(r["coding_ms"]), num(r["coding_cpu_ms"]),
                          num(r["transport_ms"]), num(r["transport_p95_ms"]),
                          num(r["bytes_per_frame"], "{:.0f}")))
         widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
@@ -395,7 +413,8 @@ class RunMetrics:
             f"{num(eq31 and eq31 * 1e3, '{:.3f}')} ms/frame")
         lines.append(
             f"start-up {num(self.startup_s, '{:.2f}')} s; CPU {cpu['total']:.2f} s (nodes "
-            f"{cpu['nodes']:.2f}); memory: nodes PSS {num(mem.get('nodes_pss_sum'), '{:.0f}')} "
+            f"{cpu['nodes']:.2f}: steps {cpu['nodes_step']:.2f}, wire {cpu['nodes_wire']:.2f}; "
+            f"coordinator {cpu['coordinator']:.2f}); memory: nodes PSS {num(mem.get('nodes_pss_sum'), '{:.0f}')} "
             f"MiB, per node USS {num(mem.get('node_uss_mean'), '{:.1f}')} MiB")
         for name, h in self.hosts.items():
             n = sum(1 for m in self.nodes.values() if m.host == name)

@@ -30,7 +30,7 @@ or exits with status 1 (``"fail"``).
 
 Per batch the node records (`RECORD_COLUMNS`, nanoseconds on the host's monotonic clock):
 arrival of the first and the last input (their difference is the wait for the slower child),
-compute, encode and decode time, time blocked in send, bytes and transport latency (sender's
+compute, encode and decode time (wall, and CPU of the node's thread), time blocked in send, bytes and transport latency (sender's
 ``t_send_ns`` to receipt) of each input edge, bytes out.
 """
 
@@ -95,8 +95,12 @@ EXIT_PARENT_GONE = 3
 
 RECORD_COLUMNS = ("key", "n_frames", "t_first_ns", "t_ready_ns", "t_start_ns", "compute_ns",
                   "encode_ns", "send_ns", "decode_ns", "out_bytes", "in0_bytes",
-                  "in0_transport_ns", "in1_bytes", "in1_transport_ns", "lost")
-"""Columns of a node's per-batch timing table (int64; ``in1_*`` is -1 for a single input)."""
+                  "in0_transport_ns", "in1_bytes", "in1_transport_ns", "lost",
+                  "compute_cpu_ns", "encode_cpu_ns", "decode_cpu_ns")
+"""Columns of a node's per-batch timing table (int64; ``in1_*`` is -1 for a single input).
+``compute_ns``, ``encode_ns`` and ``decode_ns`` are wall time; the ``*_cpu_ns`` columns the CPU
+time of the node's thread over the same spans (with hundreds of nodes per core the wall time also
+counts the time the node waited for a core)."""
 
 _EMPTY_INPUT = None  # built lazily: (Centroids.empty(), Hypotheses.empty())
 
@@ -440,6 +444,7 @@ class _Input:
     transport_ns: int = -1
     t_recv_ns: int = 0
     decode_ns: int = 0
+    decode_cpu_ns: int = 0
 
 
 @dataclass(frozen=True)
@@ -836,7 +841,7 @@ class NodeProcess:
             except zmq.Again:
                 return
             t_recv = wire.clock_ns()
-            t0 = time.perf_counter_ns()
+            t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
             try:
                 msg = wire.decode(parts, self.limits)
                 item = self._input(msg, t_recv)
@@ -844,6 +849,7 @@ class NodeProcess:
                 self._bad(getattr(exc, "node", None), exc)
                 continue
             item.decode_ns = time.perf_counter_ns() - t0
+            item.decode_cpu_ns = time.thread_time_ns() - c0
             for event in self.joiner.add(msg.node, msg.frames[0], item):
                 self._process(event)
 
@@ -900,7 +906,8 @@ class NodeProcess:
             return
         left, right = self._sides(event.inputs)
         t_start = wire.clock_ns()
-        t0 = time.perf_counter_ns()
+        t0, c0 = time.perf_counter_ns(), time.thread_time_ns()
+        cpu = [0, 0]  # compute, encode: CPU ns of this thread
         try:
             (cent, hyp), stats = self.program.step(self.state, left, right)
             _check_output(cent, hyp)
@@ -912,32 +919,36 @@ class NodeProcess:
             self._last_words(exc, event.frames)
             self._forward_lost(event.frames, f"node {self.node}: {type(exc).__name__}: {exc}",
                                self.node)
-            self._record(event, t_start, time.perf_counter_ns() - t0, 0, 0, 0, lost=1)
+            cpu[0] = time.thread_time_ns() - c0
+            self._record(event, t_start, time.perf_counter_ns() - t0, 0, 0, 0, lost=1, cpu=cpu)
             if self.config.on_step_error == "fail":
                 raise _Stop(EXIT_FAILED) from None
             return
         compute_ns = time.perf_counter_ns() - t0
+        cpu[0] = time.thread_time_ns() - c0
         for k, v in (stats or {}).items():
             if isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, bool):
                 self.program_stats[k] = self.program_stats.get(k, 0) + v
-        t1 = time.perf_counter_ns()
+        t1, c1 = time.perf_counter_ns(), time.thread_time_ns()
         parts = wire.encode_node_output(cent, hyp, event.frames, self.node)
         encode_ns = time.perf_counter_ns() - t1
+        cpu[1] = time.thread_time_ns() - c1
         size = wire.parts_nbytes(parts)
         if size > self.config.max_message_bytes:  # the parent would drop it: say so instead
             self.counters["lost_batches"] += 1
             self._forward_lost(event.frames, f"node {self.node}: output of {size} bytes exceeds "
                                f"runtime.max_message_bytes ({self.config.max_message_bytes})",
                                self.node)
-            self._record(event, t_start, compute_ns, encode_ns, 0, 0, lost=1)
+            self._record(event, t_start, compute_ns, encode_ns, 0, 0, lost=1, cpu=cpu)
             return
         sent, send_ns = self._send(parts, event.frames)
         self.counters["batches"] += 1
         self.counters["frames"] += len(event.frames)
         self._record(event, t_start, compute_ns, encode_ns, send_ns,
-                     wire.parts_nbytes(parts) if sent else 0, lost=0 if sent else 1)
+                     wire.parts_nbytes(parts) if sent else 0, lost=0 if sent else 1, cpu=cpu)
 
-    def _record(self, event, t_start, compute_ns, encode_ns, send_ns, out_bytes, lost):
+    def _record(self, event, t_start, compute_ns, encode_ns, send_ns, out_bytes, lost,
+                cpu=(0, 0)):
         self.progress += 1
         ins = [event.inputs.get(s) for s in self.senders] + [None]
         got = [i for i in ins if i is not None]
@@ -948,7 +959,7 @@ class NodeProcess:
                send_ns, decode_ns, out_bytes]
         for i in ins[:2]:
             row += [i.nbytes, i.transport_ns] if i is not None else [-1, -1]
-        row.append(lost)
+        row += [lost, cpu[0], cpu[1], sum(i.decode_cpu_ns for i in got)]
         self.records.append(row)
 
     def _forward_lost(self, frames, reason, lost_node):
