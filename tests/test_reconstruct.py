@@ -390,3 +390,59 @@ def test_intsets_equal_numpy(a, b):
 def test_intsets_refuse_floats():
     with pytest.raises(TypeError, match="integer ids"):
         intsets.isin(np.array([0.5]), np.array([1]))
+
+
+def reference_gather(hyp, cent, rig, radius, nearest):
+    """Brute force `gather_rays` (grid None, skip_held False): every (hypothesis, camera) in
+    order, the centroids of that camera and frame within the radius in (u, row) order; nearest:
+    the one at the smallest distance, the last in that order among equals."""
+    out = []
+    uv_all, depth = rig.project(hyp.X, distorted=False)
+    for h in range(len(hyp)):
+        for c in range(len(rig)):
+            rng_m = np.linalg.norm(hyp.X[h] - rig.centers[c])
+            if not depth[c, h] > 0 or rng_m < rig.d_min[c] or rng_m > rig.d_max[c]:
+                continue
+            u, v = uv_all[c, h]
+            rows = np.flatnonzero((cent.cam == c) & (cent.frame == hyp.frame[h]))
+            rows = rows[np.lexsort((rows, cent.uv[rows, 0]))]
+            du, dv = cent.uv[rows, 0] - u, cent.uv[rows, 1] - v
+            d2 = du * du + dv * dv
+            hit = (cent.uv[rows, 0] >= u - radius) & (cent.uv[rows, 0] <= u + radius) & \
+                (d2 <= radius * radius)
+            rows, d2 = rows[hit], d2[hit]
+            if nearest and len(rows):
+                k = np.flatnonzero(d2 == d2.min())[-1]
+                rows, d2 = rows[k:k + 1], d2[k:k + 1]
+            out += [(h, int(r), float(np.sqrt(d))) for r, d in zip(rows, d2)]
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_gather_rays_equals_brute_force(seed):
+    """The cell-grid search finds exactly the brute-force hits, in the same order, ties (repeated
+    centroids) included, never across frames."""
+    rng = np.random.default_rng(seed)
+    rig = ring_rig(6)
+    X = spread_points(rng, 40, [-1.0, -1.0, 0.2], [1.0, 1.0, 1.8])
+    cam, uv, _, _ = observe(rig, X, sigma_px=0.3, rng=rng)
+    cent = centroids_from_frame(0, cam, uv, rig)
+    # a second frame, repeated centroids (ties), and centroids scattered around the projections
+    extra = rng.integers(0, len(cent), 30)
+    jitter = rng.normal(0, 2.0, (30, 2)) * (rng.random((30, 1)) < 0.7)
+    cam2 = np.r_[cent.cam, cent.cam[extra], cent.cam]
+    uv2 = np.r_[cent.uv, cent.uv[extra] + jitter, cent.uv + 0.5]
+    frame2 = np.r_[np.zeros(len(cent) + 30, np.int64), np.full(len(cent), 7)]
+    table = Centroids(frame2, cam2, uv2, np.arange(len(cam2)))
+    Xh = np.r_[X, X + rng.normal(0, 0.002, X.shape)]
+    hyp = Hypotheses(np.r_[np.zeros(len(X), np.int64), np.full(len(X), 7)], Xh,
+                     np.zeros(len(Xh)), np.zeros(len(Xh) + 1, np.int64), np.zeros(0, np.int64),
+                     np.zeros(0, np.int32), np.zeros((0, 2)))
+    for radius in (0.5, 3.0, 40.0):
+        for nearest in (True, False):
+            owner, rows, dist = gather_rays(hyp, table, rig, radius, skip_held=False,
+                                            nearest=nearest)
+            ref = reference_gather(hyp, table, rig, radius, nearest)
+            assert len(ref) > 0
+            assert list(zip(owner.tolist(), rows.tolist())) == [(h, r) for h, r, _ in ref]
+            np.testing.assert_allclose(dist, [d for _, _, d in ref], rtol=1e-9, atol=1e-9)

@@ -112,12 +112,94 @@ def _epipolar_candidates(uv, order, start, counts, va, vb, vpair, F, max_err):  
     return out_a[:n], out_b[:n], out_p[:n], out_e[:n]
 
 
+CELLS_PER_CENTROID = 4.0
+"""Cells of a camera's search grid per centroid it holds (measured on thesis-256: 2-8 equally
+fast, about half the time of the binary search in a u-sorted strip it replaced)."""
+
+
 @njit(cache=True, nogil=True)
-def _project_search(X, hq, cq, hslot, P, centers, d_min, d_max, n_cameras, u_sorted, v_sorted,
-                    row_sorted, start, counts, radius, nearest):  # pragma: no cover
+def _cell_grid(vcam, uv, n_virtual, cells_per_centroid):  # pragma: no cover
+    """Compiled body of `CentroidIndex`: a 2D cell grid over each virtual camera's centroids.
+
+    Each virtual camera ``v`` (frame slot * C + camera) gets a grid over the bounding box of its
+    finite centroids, ``box[v] = (u_min, v_min, u_max, v_max, 1 / cell_px)``, of ``dims[v] =
+    (nu, nv, first cell)`` square cells, about `cells_per_centroid` cells per centroid (at most
+    ``4 n + 1`` along a side). Cell ``dims[v, 2] + iv * nu + iu`` holds the centroids
+    ``cell_row[cell_ptr[cell]:cell_ptr[cell + 1]]`` (rows of the table, their pixels in
+    `cell_uv`); a virtual camera without centroids has an empty box (``u_min = inf``).
+    """
+    K = len(vcam)
+    V = n_virtual
+    box = np.empty((V, 5))
+    box[:, 0] = box[:, 1] = np.inf
+    box[:, 2] = box[:, 3] = -np.inf
+    box[:, 4] = 0.0
+    dims = np.zeros((V, 3), np.int64)
+    n = np.zeros(V, np.int64)
+    for k in range(K):
+        u, w = uv[k, 0], uv[k, 1]
+        if np.isfinite(u) and np.isfinite(w):
+            c = vcam[k]
+            n[c] += 1
+            box[c, 0] = min(box[c, 0], u)
+            box[c, 1] = min(box[c, 1], w)
+            box[c, 2] = max(box[c, 2], u)
+            box[c, 3] = max(box[c, 3], w)
+    n_cells = 0
+    for c in range(V):
+        dims[c, 2] = n_cells
+        if n[c] == 0:
+            continue
+        wu, wv = box[c, 2] - box[c, 0], box[c, 3] - box[c, 1]
+        inv = 1.0 / np.sqrt(max(wu, 1.0) * max(wv, 1.0) / (cells_per_centroid * n[c]))
+        box[c, 4] = inv
+        dims[c, 0] = min(int(wu * inv) + 1, 4 * n[c] + 1)
+        dims[c, 1] = min(int(wv * inv) + 1, 4 * n[c] + 1)
+        n_cells += dims[c, 0] * dims[c, 1]
+    cell = np.full(K, -1, np.int64)
+    cell_ptr = np.zeros(n_cells + 1, np.int64)
+    for k in range(K):
+        u, w = uv[k, 0], uv[k, 1]
+        if np.isfinite(u) and np.isfinite(w):
+            c = vcam[k]
+            iu = min(int((u - box[c, 0]) * box[c, 4]), dims[c, 0] - 1)
+            iv = min(int((w - box[c, 1]) * box[c, 4]), dims[c, 1] - 1)
+            cell[k] = dims[c, 2] + iv * dims[c, 0] + iu
+            cell_ptr[cell[k] + 1] += 1
+    for i in range(n_cells):
+        cell_ptr[i + 1] += cell_ptr[i]
+    fill = cell_ptr[:-1].copy()
+    cell_row = np.empty(cell_ptr[-1], np.int64)
+    cell_uv = np.empty((cell_ptr[-1], 2))
+    for k in range(K):
+        if cell[k] >= 0:
+            j = fill[cell[k]]
+            cell_row[j] = k
+            cell_uv[j, 0], cell_uv[j, 1] = uv[k, 0], uv[k, 1]
+            fill[cell[k]] += 1
+    return box, dims, cell_ptr, cell_row, cell_uv
+
+
+@njit(cache=True, nogil=True)
+def _cell_range(a, b, lo, inv, n):  # pragma: no cover
+    """Cells ``i0..i1`` (clamped to 0..n-1) of a grid axis that cover the interval a..b."""
+    i0 = min(max(int(np.floor((a - lo) * inv)), 0), n - 1)
+    i1 = max(min(int(np.floor((b - lo) * inv)), n - 1), 0)
+    return i0, i1
+
+
+@njit(cache=True, nogil=True)
+def _project_search(X, hq, cq, hslot, P, centers, d_min, d_max, n_cameras, uv, box, dims,
+                    cell_ptr, cell_row, cell_uv, radius, nearest):  # pragma: no cover
     """Compiled body of `gather_rays`: project hypothesis ``hq[i]`` into camera ``cq[i]``; if it
     is in front and within the camera's range, search that camera's centroids (frame slot
-    ``hslot[hq[i]]``) within `radius` — the nearest one, or all (`nearest` False).
+    ``hslot[hq[i]]``; the `_cell_grid` of `CentroidIndex`) within `radius` — the nearest one,
+    or all (`nearest` False).
+
+    A centroid ``(cu, cv)`` is within the radius of the projection ``(u, v)`` when
+    ``u - radius <= cu <= u + radius`` and ``(cu - u)**2 + (cv - v)**2 <= radius**2``; the cells
+    searched cover that window with a margin. Among centroids at the same distance the nearest is
+    the one last in (u, row) order; all hits of a query come in (u, row) order.
 
     Returns query index, centroid row and distance (pixels) of every hit.
     """
@@ -142,39 +224,52 @@ def _project_search(X, hq, cq, hslot, P, centers, d_min, d_max, n_cameras, u_sor
         u = (P[c, 0, 0] * x + P[c, 0, 1] * y + P[c, 0, 2] * z + P[c, 0, 3]) / w
         v = (P[c, 1, 0] * x + P[c, 1, 1] * y + P[c, 1, 2] * z + P[c, 1, 3]) / w
         vc = hslot[h] * n_cameras + c
-        s, m = start[vc], counts[vc]
-        if m == 0:
+        margin = 1e-6 * (1.0 + abs(u) + abs(v) + radius)  # far above rounding, below a cell
+        ua, ub = u - radius - margin, u + radius + margin
+        va, vb = v - radius - margin, v + radius + margin
+        if not (ub >= box[vc, 0] and ua <= box[vc, 2] and vb >= box[vc, 1] and va <= box[vc, 3]):
             continue
-        lo, hi = s, s + m  # first centroid with u >= u - radius (binary search)
-        while lo < hi:
-            mid = (lo + hi) // 2
-            if u_sorted[mid] < u - radius:
-                lo = mid + 1
-            else:
-                hi = mid
-        k = lo
+        nu = dims[vc, 0]
+        iu0, iu1 = _cell_range(ua, ub, box[vc, 0], box[vc, 4], nu)
+        iv0, iv1 = _cell_range(va, vb, box[vc, 1], box[vc, 4], dims[vc, 1])
+        lo_u, hi_u = u - radius, u + radius
         best_d = r2
         best_r = -1
-        while k < s + m and u_sorted[k] <= u + radius:
-            du = u_sorted[k] - u
-            dv = v_sorted[k] - v
-            d2 = du * du + dv * dv
-            if d2 <= r2:
-                if nearest:
-                    if d2 <= best_d:
-                        best_d = d2
-                        best_r = row_sorted[k]
-                else:
+        best_u = 0.0
+        first = n
+        for iv in range(iv0, iv1 + 1):
+            for iu in range(iu0, iu1 + 1):
+                cell = dims[vc, 2] + iv * nu + iu
+                for j in range(cell_ptr[cell], cell_ptr[cell + 1]):
+                    cu = cell_uv[j, 0]
+                    if cu < lo_u or cu > hi_u:
+                        continue
+                    du = cu - u
+                    dv = cell_uv[j, 1] - v
+                    d2 = du * du + dv * dv
+                    if not d2 <= r2:
+                        continue
+                    row = cell_row[j]
+                    if nearest:
+                        if d2 < best_d or (d2 == best_d and (best_r < 0 or cu > best_u or (
+                                cu == best_u and row > best_r))):
+                            best_d, best_r, best_u = d2, row, cu
+                        continue
                     if n == cap:
                         cap *= 2
                         out_q = np.concatenate((out_q, np.empty(cap - n, np.int64)))
                         out_r = np.concatenate((out_r, np.empty(cap - n, np.int64)))
                         out_d = np.concatenate((out_d, np.empty(cap - n, np.float64)))
+                    t = n  # insert in (u, row) order among this query's hits
+                    while t > first and (uv[out_r[t - 1], 0] > cu or (
+                            uv[out_r[t - 1], 0] == cu and out_r[t - 1] > row)):
+                        out_r[t] = out_r[t - 1]
+                        out_d[t] = out_d[t - 1]
+                        t -= 1
                     out_q[n] = i
-                    out_r[n] = row_sorted[k]
-                    out_d[n] = np.sqrt(d2)
+                    out_r[t] = row
+                    out_d[t] = np.sqrt(d2)
                     n += 1
-            k += 1
         if nearest and best_r >= 0:
             out_q[n] = i
             out_r[n] = best_r
@@ -184,20 +279,17 @@ def _project_search(X, hq, cq, hslot, P, centers, d_min, d_max, n_cameras, u_sor
 
 
 class CentroidIndex:
-    """Centroids sorted by (frame slot, camera, u) for the back-projection search; build once per
-    table and pass to `gather_rays` for every search in it."""
+    """Centroids in a 2D cell grid per (frame slot, camera) for the back-projection search
+    (`_cell_grid`); build once per table and pass to `gather_rays` for every search in it."""
 
     def __init__(self, cent: Centroids, n_cameras: int):
         self.frames, (slot,) = frame_slots(cent.frame)
         C = int(n_cameras)
-        vcam = slot * C + cent.cam
-        self.order = np.lexsort((cent.uv[:, 0], vcam)).astype(np.int64)
         B = max(len(self.frames), 1)
-        self.counts = np.bincount(vcam, minlength=B * C).astype(np.int64)
-        self.start = np.zeros(B * C, np.int64)
-        np.cumsum(self.counts[:-1], out=self.start[1:])
-        self.u = np.ascontiguousarray(cent.uv[self.order, 0])
-        self.v = np.ascontiguousarray(cent.uv[self.order, 1])
+        vcam = (slot * C + cent.cam).astype(np.int64)
+        self.uv = np.ascontiguousarray(cent.uv)
+        self.box, self.dims, self.cell_ptr, self.cell_row, self.cell_uv = _cell_grid(
+            vcam, self.uv, B * C, CELLS_PER_CENTROID)
 
 
 def frame_slots(*frame_arrays):
@@ -465,9 +557,9 @@ def gather_rays(hyp: Hypotheses, cent: Centroids, rig, radius_px, grid=None, cam
     hslot = np.searchsorted(index.frames, hyp.frame)
     hslot = np.minimum(hslot, max(len(index.frames) - 1, 0))
     q, row, dist = _project_search(hyp.X, hq.astype(np.int64), cq.astype(np.int64), hslot,
-                                   rig.P, rig.centers, rig.d_min, rig.d_max, C, index.u,
-                                   index.v, index.order, index.start, index.counts,
-                                   float(radius_px), bool(nearest))
+                                   rig.P, rig.centers, rig.d_min, rig.d_max, C, index.uv,
+                                   index.box, index.dims, index.cell_ptr, index.cell_row,
+                                   index.cell_uv, float(radius_px), bool(nearest))
     # a hypothesis frame the centroids do not hold maps onto a neighbouring slot: reject
     same = cent.frame[row] == hyp.frame[hq[q]]
     return hq[q[same]], row[same], dist[same]
