@@ -392,14 +392,17 @@ def test_intsets_refuse_floats():
         intsets.isin(np.array([0.5]), np.array([1]))
 
 
-def reference_gather(hyp, cent, rig, radius, nearest):
-    """Brute force `gather_rays` (grid None, skip_held False): every (hypothesis, camera) in
-    order, the centroids of that camera and frame within the radius in (u, row) order; nearest:
-    the one at the smallest distance, the last in that order among equals."""
+def reference_gather(hyp, cent, rig, radius, nearest, skip_held, cameras):
+    """Brute force `gather_rays` (grid None): every (hypothesis, camera) in order, the centroids
+    of that camera and frame within the radius in (u, row) order; nearest: the one at the
+    smallest distance, the last in that order among equals."""
     out = []
     uv_all, depth = rig.project(hyp.X, distorted=False)
     for h in range(len(hyp)):
         for c in range(len(rig)):
+            held = c in hyp.ray_cam[hyp.ray_ptr[h]:hyp.ray_ptr[h + 1]]
+            if not cameras[c] or (skip_held and held):
+                continue
             rng_m = np.linalg.norm(hyp.X[h] - rig.centers[c])
             if not depth[c, h] > 0 or rng_m < rig.d_min[c] or rng_m > rig.d_max[c]:
                 continue
@@ -421,7 +424,7 @@ def reference_gather(hyp, cent, rig, radius, nearest):
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_gather_rays_equals_brute_force(seed):
     """The cell-grid search finds exactly the brute-force hits, in the same order, ties (repeated
-    centroids) included, never across frames."""
+    centroids) included, never across frames, skipping held and masked cameras."""
     rng = np.random.default_rng(seed)
     rig = ring_rig(6)
     X = spread_points(rng, 40, [-1.0, -1.0, 0.2], [1.0, 1.0, 1.8])
@@ -435,14 +438,18 @@ def test_gather_rays_equals_brute_force(seed):
     frame2 = np.r_[np.zeros(len(cent) + 30, np.int64), np.full(len(cent), 7)]
     table = Centroids(frame2, cam2, uv2, np.arange(len(cam2)))
     Xh = np.r_[X, X + rng.normal(0, 0.002, X.shape)]
+    n_rays = rng.integers(0, 4, len(Xh))
+    ray_cam = rng.integers(0, len(rig), n_rays.sum()).astype(np.int32)
     hyp = Hypotheses(np.r_[np.zeros(len(X), np.int64), np.full(len(X), 7)], Xh,
-                     np.zeros(len(Xh)), np.zeros(len(Xh) + 1, np.int64), np.zeros(0, np.int64),
-                     np.zeros(0, np.int32), np.zeros((0, 2)))
-    for radius in (0.5, 3.0, 40.0):
-        for nearest in (True, False):
-            owner, rows, dist = gather_rays(hyp, table, rig, radius, skip_held=False,
-                                            nearest=nearest)
-            ref = reference_gather(hyp, table, rig, radius, nearest)
-            assert len(ref) > 0
-            assert list(zip(owner.tolist(), rows.tolist())) == [(h, r) for h, r, _ in ref]
-            np.testing.assert_allclose(dist, [d for _, _, d in ref], rtol=1e-9, atol=1e-9)
+                     np.zeros(len(Xh)), np.r_[0, np.cumsum(n_rays)], np.zeros(len(ray_cam)),
+                     ray_cam, np.zeros((len(ray_cam), 2)))
+    cases = [(r, nearest, skip, cams) for r in (0.5, 3.0, 40.0) for nearest in (True, False)
+             for skip, cams in ((False, None), (True, np.arange(6) != 2))]
+    for radius, nearest, skip_held, cameras in cases:
+        owner, rows, dist = gather_rays(hyp, table, rig, radius, skip_held=skip_held,
+                                        nearest=nearest, cameras=cameras)
+        ref = reference_gather(hyp, table, rig, radius, nearest, skip_held,
+                               np.ones(6, bool) if cameras is None else cameras)
+        assert len(ref) > 0
+        assert list(zip(owner.tolist(), rows.tolist())) == [(h, r) for h, r, _ in ref]
+        np.testing.assert_allclose(dist, [d for _, _, d in ref], rtol=1e-9, atol=1e-9)

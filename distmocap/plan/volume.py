@@ -116,17 +116,26 @@ class VisibilityGrid:
 
 
 @njit(cache=True, nogil=True)
+def voxel_index(X, n, lo, voxel_m, shape):  # pragma: no cover
+    """Compiled: voxel of point ``X[n]`` (N, 3) metres in a grid of `shape` voxels of edge
+    `voxel_m` from corner `lo` (3,); outside the grid, the nearest voxel (a non-finite coordinate
+    counts as voxel 0 on its axis)."""
+    v = 0
+    for i in range(3):
+        k = int(np.floor((X[n, i] - lo[i]) / voxel_m)) if np.isfinite(X[n, i]) else 0
+        k = min(max(k, 0), shape[i] - 1)
+        v = v * shape[i] + k
+    return v
+
+
+@njit(cache=True, nogil=True)
 def _cameras_of_points(X, lo, voxel_m, shape, indptr, indices):  # pragma: no cover
     """Compiled body of `VisibilityGrid.cameras_of`: expand each point's voxel row."""
     N = len(X)
     vox = np.empty(N, np.int64)
     total = 0
     for n in range(N):
-        v = 0
-        for i in range(3):
-            k = int(np.floor((X[n, i] - lo[i]) / voxel_m)) if np.isfinite(X[n, i]) else 0
-            k = min(max(k, 0), shape[i] - 1)
-            v = v * shape[i] + k
+        v = voxel_index(X, n, lo, voxel_m, shape)
         vox[n] = v
         total += indptr[v + 1] - indptr[v]
     point = np.empty(total, np.int64)

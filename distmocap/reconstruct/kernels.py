@@ -27,8 +27,9 @@ from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
-from ..geometry.triangulate import rms_residual, triangulate, triangulate_pairs
 from ..assignment import sparse_assignment
+from ..geometry.triangulate import rms_residual, triangulate, triangulate_pairs
+from ..plan.volume import voxel_index
 from . import intsets
 from .frame import Centroids, Hypotheses, concat_hypotheses
 
@@ -189,92 +190,114 @@ def _cell_range(a, b, lo, inv, n):  # pragma: no cover
 
 
 @njit(cache=True, nogil=True)
-def _project_search(X, hq, cq, hslot, P, centers, d_min, d_max, n_cameras, uv, box, dims,
-                    cell_ptr, cell_row, cell_uv, radius, nearest):  # pragma: no cover
-    """Compiled body of `gather_rays`: project hypothesis ``hq[i]`` into camera ``cq[i]``; if it
-    is in front and within the camera's range, search that camera's centroids (frame slot
-    ``hslot[hq[i]]``; the `_cell_grid` of `CentroidIndex`) within `radius` — the nearest one,
-    or all (`nearest` False).
+def _grow(out_q, out_r, out_d):  # pragma: no cover
+    """The three hit buffers of `_project_search`, twice as long (contents kept)."""
+    n = len(out_q)
+    return (np.concatenate((out_q, np.empty(n, np.int64))),
+            np.concatenate((out_r, np.empty(n, np.int64))),
+            np.concatenate((out_d, np.empty(n, np.float64))))
+
+
+@njit(cache=True, nogil=True)
+def _project_search(X, hslot, ray_ptr, ray_cam, skip_held, cam_ok, lo, voxel_m, shape, indptr,
+                    indices, P, centers, d_min, d_max, n_cameras, uv, box, dims, cell_ptr,
+                    cell_row, cell_uv, radius, nearest):  # pragma: no cover
+    """Compiled body of `gather_rays`: project every hypothesis ``h`` into each camera ``c`` of
+    its voxel's row of the visibility grid (``indices[indptr[v]:indptr[v + 1]]``, v =
+    `voxel_index`) with ``cam_ok[c]``, skipping the cameras of its rays (CSR `ray_ptr`,
+    `ray_cam`) when `skip_held`; if it is in front and within the camera's range, search that
+    camera's centroids (frame slot ``hslot[h]``; the `_cell_grid` of `CentroidIndex`) within
+    `radius` — the nearest one, or all (`nearest` False).
 
     A centroid ``(cu, cv)`` is within the radius of the projection ``(u, v)`` when
     ``u - radius <= cu <= u + radius`` and ``(cu - u)**2 + (cv - v)**2 <= radius**2``; the cells
     searched cover that window with a margin. Among centroids at the same distance the nearest is
     the one last in (u, row) order; all hits of a query come in (u, row) order.
 
-    Returns query index, centroid row and distance (pixels) of every hit.
+    Returns hypothesis, centroid row and distance (pixels) of every hit, by hypothesis, then
+    camera in the grid row's order.
     """
-    Q = len(hq)
-    cap = (Q if nearest else 4 * Q) + 16
-    out_q = np.empty(cap, np.int64)
-    out_r = np.empty(cap, np.int64)
-    out_d = np.empty(cap, np.float64)
+    H = len(X)
+    out_q = np.empty(4 * H + 16, np.int64)
+    out_r = np.empty(4 * H + 16, np.int64)
+    out_d = np.empty(4 * H + 16, np.float64)
+    held = np.zeros(len(cam_ok), np.bool_)
     n = 0
     r2 = radius * radius
-    for i in range(Q):
-        h = hq[i]
-        c = cq[i]
+    for h in range(H):
+        if skip_held:
+            for k in range(ray_ptr[h], ray_ptr[h + 1]):
+                held[ray_cam[k]] = True
+        vox = voxel_index(X, h, lo, voxel_m, shape)
         x, y, z = X[h, 0], X[h, 1], X[h, 2]
-        dx, dy, dz = x - centers[c, 0], y - centers[c, 1], z - centers[c, 2]
-        rng = np.sqrt(dx * dx + dy * dy + dz * dz)
-        if rng < d_min[c] or rng > d_max[c]:
-            continue
-        w = P[c, 2, 0] * x + P[c, 2, 1] * y + P[c, 2, 2] * z + P[c, 2, 3]
-        if not w > 0:
-            continue
-        u = (P[c, 0, 0] * x + P[c, 0, 1] * y + P[c, 0, 2] * z + P[c, 0, 3]) / w
-        v = (P[c, 1, 0] * x + P[c, 1, 1] * y + P[c, 1, 2] * z + P[c, 1, 3]) / w
-        vc = hslot[h] * n_cameras + c
-        margin = 1e-6 * (1.0 + abs(u) + abs(v) + radius)  # far above rounding, below a cell
-        ua, ub = u - radius - margin, u + radius + margin
-        va, vb = v - radius - margin, v + radius + margin
-        if not (ub >= box[vc, 0] and ua <= box[vc, 2] and vb >= box[vc, 1] and va <= box[vc, 3]):
-            continue
-        nu = dims[vc, 0]
-        iu0, iu1 = _cell_range(ua, ub, box[vc, 0], box[vc, 4], nu)
-        iv0, iv1 = _cell_range(va, vb, box[vc, 1], box[vc, 4], dims[vc, 1])
-        lo_u, hi_u = u - radius, u + radius
-        best_d = r2
-        best_r = -1
-        best_u = 0.0
-        first = n
-        for iv in range(iv0, iv1 + 1):
-            for iu in range(iu0, iu1 + 1):
-                cell = dims[vc, 2] + iv * nu + iu
-                for j in range(cell_ptr[cell], cell_ptr[cell + 1]):
-                    cu = cell_uv[j, 0]
-                    if cu < lo_u or cu > hi_u:
-                        continue
-                    du = cu - u
-                    dv = cell_uv[j, 1] - v
-                    d2 = du * du + dv * dv
-                    if not d2 <= r2:
-                        continue
-                    row = cell_row[j]
-                    if nearest:
-                        if d2 < best_d or (d2 == best_d and (best_r < 0 or cu > best_u or (
-                                cu == best_u and row > best_r))):
-                            best_d, best_r, best_u = d2, row, cu
-                        continue
-                    if n == cap:
-                        cap *= 2
-                        out_q = np.concatenate((out_q, np.empty(cap - n, np.int64)))
-                        out_r = np.concatenate((out_r, np.empty(cap - n, np.int64)))
-                        out_d = np.concatenate((out_d, np.empty(cap - n, np.float64)))
-                    t = n  # insert in (u, row) order among this query's hits
-                    while t > first and (uv[out_r[t - 1], 0] > cu or (
-                            uv[out_r[t - 1], 0] == cu and out_r[t - 1] > row)):
-                        out_r[t] = out_r[t - 1]
-                        out_d[t] = out_d[t - 1]
-                        t -= 1
-                    out_q[n] = i
-                    out_r[t] = row
-                    out_d[t] = np.sqrt(d2)
-                    n += 1
-        if nearest and best_r >= 0:
-            out_q[n] = i
-            out_r[n] = best_r
-            out_d[n] = np.sqrt(best_d)
-            n += 1
+        for jc in range(indptr[vox], indptr[vox + 1]):
+            c = indices[jc]
+            if not cam_ok[c] or held[c]:
+                continue
+            dx, dy, dz = x - centers[c, 0], y - centers[c, 1], z - centers[c, 2]
+            rng = np.sqrt(dx * dx + dy * dy + dz * dz)
+            if rng < d_min[c] or rng > d_max[c]:
+                continue
+            w = P[c, 2, 0] * x + P[c, 2, 1] * y + P[c, 2, 2] * z + P[c, 2, 3]
+            if not w > 0:
+                continue
+            u = (P[c, 0, 0] * x + P[c, 0, 1] * y + P[c, 0, 2] * z + P[c, 0, 3]) / w
+            v = (P[c, 1, 0] * x + P[c, 1, 1] * y + P[c, 1, 2] * z + P[c, 1, 3]) / w
+            vc = hslot[h] * n_cameras + c
+            margin = 1e-6 * (1.0 + abs(u) + abs(v) + radius)  # far above rounding, below a cell
+            ua, ub = u - radius - margin, u + radius + margin
+            va, vb = v - radius - margin, v + radius + margin
+            if not (ub >= box[vc, 0] and ua <= box[vc, 2] and vb >= box[vc, 1]
+                    and va <= box[vc, 3]):
+                continue
+            nu = dims[vc, 0]
+            iu0, iu1 = _cell_range(ua, ub, box[vc, 0], box[vc, 4], nu)
+            iv0, iv1 = _cell_range(va, vb, box[vc, 1], box[vc, 4], dims[vc, 1])
+            lo_u, hi_u = u - radius, u + radius
+            best_d = r2
+            best_r = -1
+            best_u = 0.0
+            first = n
+            for iv in range(iv0, iv1 + 1):
+                for iu in range(iu0, iu1 + 1):
+                    cell = dims[vc, 2] + iv * nu + iu
+                    for j in range(cell_ptr[cell], cell_ptr[cell + 1]):
+                        cu = cell_uv[j, 0]
+                        if cu < lo_u or cu > hi_u:
+                            continue
+                        du = cu - u
+                        dv = cell_uv[j, 1] - v
+                        d2 = du * du + dv * dv
+                        if not d2 <= r2:
+                            continue
+                        row = cell_row[j]
+                        if nearest:
+                            if d2 < best_d or (d2 == best_d and (best_r < 0 or cu > best_u or (
+                                    cu == best_u and row > best_r))):
+                                best_d, best_r, best_u = d2, row, cu
+                            continue
+                        if n == len(out_q):
+                            out_q, out_r, out_d = _grow(out_q, out_r, out_d)
+                        t = n  # insert in (u, row) order among this query's hits
+                        while t > first and (uv[out_r[t - 1], 0] > cu or (
+                                uv[out_r[t - 1], 0] == cu and out_r[t - 1] > row)):
+                            out_r[t] = out_r[t - 1]
+                            out_d[t] = out_d[t - 1]
+                            t -= 1
+                        out_q[n] = h
+                        out_r[t] = row
+                        out_d[t] = np.sqrt(d2)
+                        n += 1
+            if nearest and best_r >= 0:
+                if n == len(out_q):
+                    out_q, out_r, out_d = _grow(out_q, out_r, out_d)
+                out_q[n] = h
+                out_r[n] = best_r
+                out_d[n] = np.sqrt(best_d)
+                n += 1
+        if skip_held:
+            for k in range(ray_ptr[h], ray_ptr[h + 1]):
+                held[ray_cam[k]] = False
     return out_q[:n], out_r[:n], out_d[:n]
 
 
@@ -539,30 +562,23 @@ def gather_rays(hyp: Hypotheses, cent: Centroids, rig, radius_px, grid=None, cam
     if len(hyp) == 0 or len(cent) == 0:
         return none
     if grid is not None:
-        hq, cq = grid.cameras_of(hyp.X)
-    else:
-        hq = np.repeat(np.arange(len(hyp), dtype=np.int64), C)
-        cq = np.tile(np.arange(C, dtype=np.int32), len(hyp))
-    if cameras is not None:
-        keep = np.asarray(cameras, dtype=bool)[cq]
-        hq, cq = hq[keep], cq[keep]
-    if skip_held:
-        held = np.zeros((len(hyp), C), dtype=bool)
-        held[hyp.ray_owner, hyp.ray_cam] = True
-        fresh = ~held[hq, cq]
-        hq, cq = hq[fresh], cq[fresh]
-    if len(hq) == 0:
-        return none
+        lo, voxel_m, shape = grid.lo, float(grid.voxel_m), np.asarray(grid.shape, np.int64)
+        indptr, indices = grid.sees.indptr, grid.sees.indices
+    else:  # one voxel seen by every camera
+        lo, voxel_m, shape = np.zeros(3), 1.0, np.ones(3, np.int64)
+        indptr, indices = np.array([0, C], np.int64), np.arange(C, dtype=np.int64)
+    cam_ok = np.ones(C, dtype=bool) if cameras is None else np.asarray(cameras, dtype=bool)
     index = index if index is not None else CentroidIndex(cent, C)
     hslot = np.searchsorted(index.frames, hyp.frame)
     hslot = np.minimum(hslot, max(len(index.frames) - 1, 0))
-    q, row, dist = _project_search(hyp.X, hq.astype(np.int64), cq.astype(np.int64), hslot,
-                                   rig.P, rig.centers, rig.d_min, rig.d_max, C, index.uv,
-                                   index.box, index.dims, index.cell_ptr, index.cell_row,
-                                   index.cell_uv, float(radius_px), bool(nearest))
+    owner, row, dist = _project_search(
+        np.ascontiguousarray(hyp.X), hslot, hyp.ray_ptr, hyp.ray_cam, bool(skip_held), cam_ok,
+        np.asarray(lo, dtype=float), voxel_m, shape, indptr, indices, rig.P, rig.centers,
+        rig.d_min, rig.d_max, C, index.uv, index.box, index.dims, index.cell_ptr,
+        index.cell_row, index.cell_uv, float(radius_px), bool(nearest))
     # a hypothesis frame the centroids do not hold maps onto a neighbouring slot: reject
-    same = cent.frame[row] == hyp.frame[hq[q]]
-    return hq[q[same]], row[same], dist[same]
+    same = cent.frame[row] == hyp.frame[owner]
+    return (owner, row, dist) if same.all() else (owner[same], row[same], dist[same])
 
 
 @njit(cache=True, nogil=True)
