@@ -453,3 +453,54 @@ def test_gather_rays_equals_brute_force(seed):
         assert len(ref) > 0
         assert list(zip(owner.tolist(), rows.tolist())) == [(h, r) for h, r, _ in ref]
         np.testing.assert_allclose(dist, [d for _, _, d in ref], rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_dedupe_close_equals_connected_components(seed):
+    """One member per connected component of the "at most radius apart, same frame" graph (the
+    lowest priority, the lower index among equal priorities), as scipy's components find them."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from distmocap.reconstruct.kernels import dedupe_close
+
+    rng = np.random.default_rng(seed)
+    centres = rng.uniform(-1, 1, (30, 3))
+    X = centres[rng.integers(0, 30, 300)] + rng.normal(0, 0.006, (300, 3))
+    X[:20] = X[20:40]  # coincident points
+    frame = rng.integers(3, 6, 300)
+    priority = rng.integers(0, 5, 300).astype(float)  # many ties
+    priority[rng.random(300) < 0.05] = np.nan
+    hyp = Hypotheses(frame, X, np.zeros(300), np.zeros(301, np.int64), np.zeros(0, np.int64),
+                     np.zeros(0, np.int32), np.zeros((0, 2)))
+    radius = 0.01
+    d = np.linalg.norm(X[:, None] - X[None], axis=2)
+    i, j = np.nonzero((d <= radius) & (frame[:, None] == frame[None]))
+    _, label = connected_components(coo_matrix((np.ones(len(i)), (i, j)), shape=(300, 300)),
+                                    directed=False)
+    expect = [min(np.flatnonzero(label == g),
+                  key=lambda k: (np.isnan(priority[k]), np.nan_to_num(priority[k]), k))
+              for g in range(label.max() + 1)]
+    assert label.max() + 1 < 200  # clusters did form
+    assert dedupe_close(hyp, radius, priority).tolist() == sorted(expect)
+
+
+def test_add_rays_appends_in_given_order():
+    """Each hypothesis keeps its rays and gets the new ones after them, in the order given."""
+    from distmocap.reconstruct.kernels import add_rays
+
+    rng = np.random.default_rng(5)
+    cent = Centroids(np.zeros(50, np.int64), rng.integers(0, 8, 50), rng.normal(0, 100, (50, 2)),
+                     np.arange(100, 150))
+    n_rays = rng.integers(0, 4, 12)
+    old = rng.integers(0, 50, n_rays.sum())
+    hyp = Hypotheses(np.zeros(12, np.int64), rng.normal(size=(12, 3)), np.zeros(12),
+                     np.r_[0, np.cumsum(n_rays)], cent.gid[old], cent.cam[old], cent.uv[old])
+    owner, rows = rng.integers(0, 12, 40), rng.integers(0, 50, 40)
+    out = add_rays(hyp, owner, cent, rows)
+    for h in range(12):
+        want = list(old[hyp.ray_ptr[h]:hyp.ray_ptr[h + 1]]) + list(rows[owner == h])
+        s, e = out.ray_ptr[h], out.ray_ptr[h + 1]
+        assert out.ray_gid[s:e].tolist() == cent.gid[want].tolist()
+        assert out.ray_cam[s:e].tolist() == cent.cam[want].tolist()
+        np.testing.assert_array_equal(out.ray_uv[s:e], cent.uv[want])

@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
@@ -419,11 +417,60 @@ def _frame_offset_points(X, frame):
     return Y
 
 
+@njit(cache=True, nogil=True)
+def _close_components(Y, order, slot, radius, priority):  # pragma: no cover
+    """Compiled body of `dedupe_close`: per connected component of the graph "distance of
+    ``Y[i]`` and ``Y[j]`` at most `radius`" (the pairs of ``cKDTree.query_pairs``), its member of
+    lowest `priority` (NaN last, ties to the lower index). A sweep in x over `order` (points by
+    slot, then x) finds the pairs; a union-find joins them.
+
+    Returns keep : (H,) bool.
+    """
+    H = len(Y)
+    parent = np.arange(H)
+    r2 = radius * radius
+    reach = radius * (1.0 + 1e-9) + 1e-300  # the sweep may only be wider than the test
+    for a in range(H):
+        i = order[a]
+        for b in range(a + 1, H):
+            j = order[b]
+            if slot[j] != slot[i] or Y[j, 0] - Y[i, 0] > reach:
+                break
+            dx, dy, dz = Y[i, 0] - Y[j, 0], Y[i, 1] - Y[j, 1], Y[i, 2] - Y[j, 2]
+            if dx * dx + dy * dy + dz * dz <= r2:
+                ri, rj = i, j
+                while parent[ri] != ri:
+                    parent[ri] = parent[parent[ri]]
+                    ri = parent[ri]
+                while parent[rj] != rj:
+                    parent[rj] = parent[parent[rj]]
+                    rj = parent[rj]
+                if ri != rj:
+                    parent[max(ri, rj)] = min(ri, rj)
+    best = np.full(H, -1, np.int64)
+    for i in range(H):
+        r = i
+        while parent[r] != r:
+            r = parent[r]
+        k = best[r]
+        if k < 0:
+            best[r] = i
+            continue
+        pi, pk = priority[i], priority[k]
+        if (np.isnan(pk) and not np.isnan(pi)) or pi < pk:  # equal: the lower index stays
+            best[r] = i
+    keep = np.zeros(H, np.bool_)
+    for r in range(H):
+        if best[r] >= 0:
+            keep[best[r]] = True
+    return keep
+
+
 def dedupe_close(hyp: Hypotheses, radius_m, priority) -> np.ndarray:
     """Indices of one representative per cluster of hypotheses closer than `radius_m`.
 
-    Clusters are connected components of the "closer than radius, same frame" graph; each keeps
-    its member with the lowest `priority` value.
+    Clusters are connected components of the "at most radius apart, same frame" graph; each keeps
+    its member with the lowest `priority` value (the lower index among equals).
 
     Parameters
     ----------
@@ -438,31 +485,56 @@ def dedupe_close(hyp: Hypotheses, radius_m, priority) -> np.ndarray:
     H = len(hyp)
     if H <= 1:
         return np.arange(H, dtype=np.int64)
-    tree = cKDTree(_frame_offset_points(hyp.X, hyp.frame))
-    ij = tree.query_pairs(radius_m, output_type="ndarray")
-    if len(ij) == 0:
-        return np.arange(H, dtype=np.int64)
-    graph = coo_matrix((np.ones(len(ij), dtype=np.int8), (ij[:, 0], ij[:, 1])), shape=(H, H))
-    _, label = connected_components(graph, directed=False)
-    order = np.lexsort((np.asarray(priority, dtype=float), label))
-    first = np.ones(H, dtype=bool)
-    first[1:] = label[order][1:] != label[order][:-1]
-    return np.sort(order[first])
+    _, (slot,) = frame_slots(hyp.frame)
+    Y = _frame_offset_points(hyp.X, hyp.frame)
+    order = np.lexsort((Y[:, 0], slot))
+    keep = _close_components(Y, order, slot, float(radius_m),
+                             np.ascontiguousarray(priority, dtype=float))
+    return np.flatnonzero(keep)
+
+
+@njit(cache=True, nogil=True)
+def _add_rays_csr(ray_ptr, ray_gid, ray_cam, ray_uv, owner, rows, gid, cam, uv):  # pragma: no cover
+    """Compiled body of `add_rays`: per hypothesis its rays, then the new ones (centroid rows
+    `rows` of the table ``gid, cam, uv``) in the order they come."""
+    H = len(ray_ptr) - 1
+    ptr = np.zeros(H + 1, np.int64)
+    for h in range(H):
+        ptr[h + 1] = ray_ptr[h + 1] - ray_ptr[h]
+    for i in range(len(owner)):
+        ptr[owner[i] + 1] += 1
+    for h in range(H):
+        ptr[h + 1] += ptr[h]
+    R = ptr[H]
+    out_gid = np.empty(R, np.int64)
+    out_cam = np.empty(R, np.int32)
+    out_uv = np.empty((R, 2))
+    fill = np.empty(H, np.int64)
+    for h in range(H):
+        k = ptr[h]
+        for r in range(ray_ptr[h], ray_ptr[h + 1]):
+            out_gid[k], out_cam[k] = ray_gid[r], ray_cam[r]
+            out_uv[k, 0], out_uv[k, 1] = ray_uv[r, 0], ray_uv[r, 1]
+            k += 1
+        fill[h] = k
+    for i in range(len(owner)):
+        k = fill[owner[i]]
+        r = rows[i]
+        out_gid[k], out_cam[k] = gid[r], cam[r]
+        out_uv[k, 0], out_uv[k, 1] = uv[r, 0], uv[r, 1]
+        fill[owner[i]] = k + 1
+    return ptr, out_gid, out_cam, out_uv
 
 
 def add_rays(hyp: Hypotheses, owner, cent: Centroids, rows) -> Hypotheses:
-    """Hypotheses with extra rays: centroid ``rows[i]`` of `cent` joins hypothesis ``owner[i]``."""
+    """Hypotheses with extra rays: centroid ``rows[i]`` of `cent` joins hypothesis ``owner[i]``
+    (after the hypothesis' own rays, in the order given)."""
     owner = np.asarray(owner, dtype=np.int64)
     rows = np.asarray(rows, dtype=np.int64)
     if len(owner) == 0:
         return hyp
-    all_owner = np.concatenate([hyp.ray_owner, owner])
-    order = np.argsort(all_owner, kind="stable")
-    ptr = np.zeros(len(hyp) + 1, np.int64)
-    np.cumsum(np.bincount(all_owner, minlength=len(hyp)), out=ptr[1:])
-    gid = np.concatenate([hyp.ray_gid, cent.gid[rows]])[order]
-    cam = np.concatenate([hyp.ray_cam, cent.cam[rows]])[order]
-    uv = np.concatenate([hyp.ray_uv, cent.uv[rows]])[order]
+    ptr, gid, cam, uv = _add_rays_csr(hyp.ray_ptr, hyp.ray_gid, hyp.ray_cam, hyp.ray_uv, owner,
+                                      rows, cent.gid, cent.cam, cent.uv)
     return Hypotheses._raw(hyp.frame, hyp.X, hyp.rms_px, ptr, gid, cam, uv)
 
 
