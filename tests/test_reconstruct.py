@@ -504,3 +504,42 @@ def test_add_rays_appends_in_given_order():
         assert out.ray_gid[s:e].tolist() == cent.gid[want].tolist()
         assert out.ray_cam[s:e].tolist() == cent.cam[want].tolist()
         np.testing.assert_array_equal(out.ray_uv[s:e], cent.uv[want])
+
+
+def test_take_drop_and_unique_rays_keep_rays_with_their_points():
+    """take (indices, repeats, masks), drop_rays and _unique_rays against per-hypothesis lists."""
+    from distmocap.reconstruct.kernels import _unique_rays, drop_rays
+
+    rng = np.random.default_rng(11)
+    n_rays = rng.integers(0, 6, 20)
+    R = int(n_rays.sum())
+    hyp = Hypotheses(np.arange(20), rng.normal(size=(20, 3)), rng.random(20),
+                     np.r_[0, np.cumsum(n_rays)], rng.integers(0, 8, R), rng.integers(0, 4, R),
+                     rng.normal(size=(R, 2)))
+
+    def rays(h, hh=hyp):
+        s, e = hh.ray_ptr[h], hh.ray_ptr[h + 1]
+        return list(zip(hh.ray_gid[s:e].tolist(), hh.ray_cam[s:e].tolist(),
+                        map(tuple, hh.ray_uv[s:e].tolist())))
+
+    for index in (np.array([3, 3, 0, 19, 7]), rng.random(20) < 0.5, np.zeros(0, np.int64)):
+        sub = hyp.take(index)
+        idx = np.flatnonzero(index) if index.dtype == bool else index
+        assert sub.frame.tolist() == idx.tolist()
+        assert [rays(i, sub) for i in range(len(sub))] == [rays(h) for h in idx]
+    with pytest.raises(IndexError):
+        hyp.take(np.array([20]))
+    drop = rng.random(R) < 0.3
+    out = drop_rays(hyp, drop)
+    for h in range(20):
+        flags = drop[hyp.ray_ptr[h]:hyp.ray_ptr[h + 1]]
+        assert rays(h, out) == [r for r, d in zip(rays(h), flags) if not d]
+    uniq = _unique_rays(hyp)
+    for h in range(20):
+        seen, want = set(), []
+        for ray in rays(h):
+            if ray[0] not in seen:
+                seen.add(ray[0])
+                want.append(ray)
+        assert rays(h, uniq) == want
+    assert len(uniq.ray_gid) < R  # some gids did repeat

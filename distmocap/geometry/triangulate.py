@@ -345,8 +345,20 @@ def rms_residual(residual_px, ray_ptr):
     if len(ray_ptr) < 1 or ray_ptr[0] != 0 or ray_ptr[-1] != R or np.any(np.diff(ray_ptr) < 0):
         raise ValueError(f"ray_ptr must be non-decreasing from 0 to {R} (number of residuals), "
                          f"got {ray_ptr[:1]}..{ray_ptr[-1:]}")
-    counts = np.diff(ray_ptr)
-    point = np.repeat(np.arange(len(counts)), counts)
-    total = np.bincount(point, weights=residual_px ** 2, minlength=len(counts))
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(counts > 0, np.sqrt(total / counts), np.nan)
+    return _rms_csr(residual_px, ray_ptr.astype(np.int64, copy=False))
+
+
+@njit(cache=True, nogil=True)
+def _rms_csr(residual_px, ray_ptr):  # pragma: no cover
+    """Compiled body of `rms_residual` (squares summed in ray order)."""
+    H = len(ray_ptr) - 1
+    rms = np.full(H, np.nan)
+    for h in range(H):
+        n = ray_ptr[h + 1] - ray_ptr[h]
+        if n == 0:
+            continue
+        total = 0.0
+        for r in range(ray_ptr[h], ray_ptr[h + 1]):
+            total += residual_px[r] * residual_px[r]
+        rms[h] = np.sqrt(total / n)
+    return rms

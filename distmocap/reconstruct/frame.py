@@ -19,6 +19,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 __all__ = ["Centroids", "Hypotheses", "concat_hypotheses", "concat_centroids"]
 
@@ -151,12 +152,10 @@ class Hypotheses:
         index = np.asarray(index)
         index = np.flatnonzero(index) if index.dtype == bool else index.astype(np.int64,
                                                                                 copy=False)
-        counts = self.ray_ptr[index + 1] - self.ray_ptr[index]
-        ptr = np.zeros(len(index) + 1, np.int64)
-        np.cumsum(counts, out=ptr[1:])
-        rays = _csr_rows(self.ray_ptr, index, counts)
-        return Hypotheses._raw(self.frame[index], self.X[index], self.rms_px[index], ptr,
-                               self.ray_gid[rays], self.ray_cam[rays], self.ray_uv[rays])
+        frame = self.frame[index]  # IndexError here, before the compiled part
+        ptr, gid, cam, uv = _take_rays(self.ray_ptr, index, self.ray_gid, self.ray_cam,
+                                       self.ray_uv)
+        return Hypotheses._raw(frame, self.X[index], self.rms_px[index], ptr, gid, cam, uv)
 
     def cameras_of(self, h: int, names) -> tuple:
         """Camera names of hypothesis `h`'s rays (for output files)."""
@@ -164,16 +163,24 @@ class Hypotheses:
         return tuple(names[c] for c in self.ray_cam[s:e])
 
 
-def _csr_rows(ptr, index, counts=None):
-    """Flat positions of the CSR rows `index` of a CSR with pointers `ptr` (vectorized)."""
-    if counts is None:
-        counts = ptr[index + 1] - ptr[index]
-    total = int(counts.sum())
-    if total == 0:
-        return np.zeros(0, np.int64)
-    starts = ptr[index]
-    offsets = np.repeat(starts - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
-    return np.arange(total, dtype=np.int64) + offsets
+@njit(cache=True, nogil=True)
+def _take_rays(ray_ptr, index, ray_gid, ray_cam, ray_uv):  # pragma: no cover
+    """Compiled body of `Hypotheses.take`: the rays of CSR rows `index` (H',) of ``ray_ptr``,
+    in that order; returns ptr (H'+1,), gid, cam, uv."""
+    ptr = np.zeros(len(index) + 1, np.int64)
+    for i in range(len(index)):
+        ptr[i + 1] = ptr[i] + ray_ptr[index[i] + 1] - ray_ptr[index[i]]
+    R = ptr[-1]
+    gid = np.empty(R, np.int64)
+    cam = np.empty(R, np.int32)
+    uv = np.empty((R, 2))
+    for i in range(len(index)):
+        k = ptr[i]
+        for r in range(ray_ptr[index[i]], ray_ptr[index[i] + 1]):
+            gid[k], cam[k] = ray_gid[r], ray_cam[r]
+            uv[k, 0], uv[k, 1] = ray_uv[r, 0], ray_uv[r, 1]
+            k += 1
+    return ptr, gid, cam, uv
 
 
 def concat_hypotheses(parts) -> Hypotheses:

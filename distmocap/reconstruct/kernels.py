@@ -26,7 +26,7 @@ from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
 from ..assignment import sparse_assignment
-from ..geometry.triangulate import rms_residual, triangulate, triangulate_pairs
+from ..geometry.triangulate import rms_residual, triangulate
 from ..plan.volume import voxel_index
 from . import intsets
 from .frame import Centroids, Hypotheses, concat_hypotheses
@@ -399,14 +399,18 @@ def pair_hypotheses(cent: Centroids, ia, ib, P, refine_passes=1):
     ib = np.asarray(ib, dtype=np.int64)
     if len(ia) == 0:
         return Hypotheses.empty(), np.zeros(0, np.int64)
-    X = triangulate_pairs(P[cent.cam[ia]], cent.uv[ia], P[cent.cam[ib]], cent.uv[ib],
-                          refine=refine_passes)
-    kept = np.flatnonzero(np.all(np.isfinite(X), axis=1))
-    ia, ib, X = ia[kept], ib[kept], X[kept]
-    H = len(ia)
     rows = np.stack([ia, ib], axis=1).ravel()
+    cam, uv = cent.cam[rows], cent.uv[rows]
+    X, _ = triangulate(P, np.arange(0, 2 * len(ia) + 1, 2), cam, uv, refine=refine_passes)
+    ok = np.all(np.isfinite(X), axis=1)
+    kept = np.flatnonzero(ok)
+    if len(kept) < len(ia):
+        ia, X = ia[kept], X[kept]
+        ray_ok = np.repeat(ok, 2)
+        rows, cam, uv = rows[ray_ok], cam[ray_ok], uv[ray_ok]
+    H = len(ia)
     hyp = Hypotheses._raw(cent.frame[ia], X, np.zeros(H), np.arange(0, 2 * H + 1, 2),
-                     cent.gid[rows], cent.cam[rows], cent.uv[rows])
+                          cent.gid[rows], cam, uv)
     return hyp, kept
 
 
@@ -669,17 +673,36 @@ def _worst_ray(residual, ray_ptr):  # pragma: no cover
     return idx, worst
 
 
+@njit(cache=True, nogil=True)
+def _keep_rays(ray_ptr, keep, ray_gid, ray_cam, ray_uv):  # pragma: no cover
+    """Compiled body of `drop_rays`: the CSR of the rays flagged in `keep` (R,) bool."""
+    H = len(ray_ptr) - 1
+    ptr = np.zeros(H + 1, np.int64)
+    for h in range(H):
+        n = 0
+        for r in range(ray_ptr[h], ray_ptr[h + 1]):
+            n += keep[r]
+        ptr[h + 1] = ptr[h] + n
+    R = ptr[-1]
+    gid = np.empty(R, np.int64)
+    cam = np.empty(R, np.int32)
+    uv = np.empty((R, 2))
+    k = 0
+    for r in range(len(keep)):
+        if keep[r]:
+            gid[k], cam[k] = ray_gid[r], ray_cam[r]
+            uv[k, 0], uv[k, 1] = ray_uv[r, 0], ray_uv[r, 1]
+            k += 1
+    return ptr, gid, cam, uv
+
+
 def drop_rays(hyp: Hypotheses, drop) -> Hypotheses:
     """Hypotheses without the rays flagged in `drop` (R,) bool (positions not re-triangulated)."""
     drop = np.asarray(drop, dtype=bool)
     if not drop.any():
         return hyp
-    keep = ~drop
-    counts = np.bincount(hyp.ray_owner[keep], minlength=len(hyp))
-    ptr = np.zeros(len(hyp) + 1, np.int64)
-    np.cumsum(counts, out=ptr[1:])
-    return Hypotheses._raw(hyp.frame, hyp.X, hyp.rms_px, ptr, hyp.ray_gid[keep], hyp.ray_cam[keep],
-                      hyp.ray_uv[keep])
+    ptr, gid, cam, uv = _keep_rays(hyp.ray_ptr, ~drop, hyp.ray_gid, hyp.ray_cam, hyp.ray_uv)
+    return Hypotheses._raw(hyp.frame, hyp.X, hyp.rms_px, ptr, gid, cam, uv)
 
 
 def refine(hyp: Hypotheses, P, outlier_px, max_drop=2, refine_passes=1, sigma_px=None,
@@ -921,16 +944,22 @@ def merge_close(hyp: Hypotheses, P, radius_m, side=None, max_residual_px=np.inf,
     return hyp, H0 - len(hyp)
 
 
+@njit(cache=True, nogil=True)
+def _repeated_rays(ray_ptr, ray_gid):  # pragma: no cover
+    """(R,) bool: rays whose centroid gid an earlier ray of the same hypothesis has."""
+    rep = np.zeros(len(ray_gid), np.bool_)
+    for h in range(len(ray_ptr) - 1):
+        for r in range(ray_ptr[h] + 1, ray_ptr[h + 1]):
+            for q in range(ray_ptr[h], r):
+                if ray_gid[q] == ray_gid[r]:
+                    rep[r] = True
+                    break
+    return rep
+
+
 def _unique_rays(hyp: Hypotheses) -> Hypotheses:
-    """Drop repeated rays (same centroid gid) within each hypothesis."""
-    owner = hyp.ray_owner
-    order = np.lexsort((hyp.ray_gid, owner))
-    dup = np.zeros(len(order), dtype=bool)
-    dup[1:] = (owner[order][1:] == owner[order][:-1]) & \
-        (hyp.ray_gid[order][1:] == hyp.ray_gid[order][:-1])
-    drop = np.zeros(len(order), dtype=bool)
-    drop[order[dup]] = True
-    return drop_rays(hyp, drop)
+    """Drop repeated rays (same centroid gid) within each hypothesis; the first stays."""
+    return drop_rays(hyp, _repeated_rays(hyp.ray_ptr, hyp.ray_gid))
 
 
 def _one_ray_per_camera(hyp: Hypotheses, P, refine_passes=1) -> Hypotheses:
