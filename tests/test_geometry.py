@@ -551,3 +551,38 @@ def test_shape_errors_raise_value_error(call):
     rig = ceiling_rig(np.random.default_rng(0), 3)
     with pytest.raises(ValueError):
         call(rig)
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_triangulate_dropping_equals_dropping_one_point_at_a_time(seed):
+    """Per point: drop the worst ray while it is an outlier (or the fit fails its limit) and
+    triangulate again — exactly what a loop over `triangulate` of single points does."""
+    from distmocap.geometry.triangulate import triangulate_dropping
+
+    rng = np.random.default_rng(seed)
+    rig = ceiling_rig(rng, 12)
+    X = volume_points(rng, 40)
+    ray_ptr, ray_cam, uv, counts = csr_rays(rng, rig, X)
+    uv = uv + rng.normal(0, 0.3, uv.shape)
+    wrong = rng.random(len(uv)) < 0.15
+    uv[wrong] += rng.normal(0, 6.0, (wrong.sum(), 2))  # outlier rays
+    fit_limit = 0.3 ** 2 * np.arange(1, 3 * counts.max() + 3, 2.0)
+    for limit in (None, fit_limit):
+        Xd, res, keep = triangulate_dropping(rig.P, ray_ptr, ray_cam, uv, 2.0, 3, limit)
+        assert (~keep).any()
+        for h in range(len(X)):
+            rays = list(range(ray_ptr[h], ray_ptr[h + 1]))
+            for _ in range(3):
+                Xh, rh = triangulate(rig.P, [0, len(rays)], ray_cam[rays], uv[rays])
+                worst = int(np.argmax(np.where(np.isfinite(rh), rh, np.inf)))
+                bad = rh[worst] > 2.0 and len(rays) > 2
+                if limit is not None and len(rays) > 3:
+                    bad |= np.sum(rh ** 2) > limit[len(rays)] * (1 + 1e-12)
+                if not bad:
+                    break
+                rays.pop(worst)
+            Xh, rh = triangulate(rig.P, [0, len(rays)], ray_cam[rays], uv[rays])
+            assert np.flatnonzero(keep[ray_ptr[h]:ray_ptr[h + 1]]).tolist() == \
+                [r - ray_ptr[h] for r in rays]
+            np.testing.assert_array_equal(Xd[h], Xh[0])
+            np.testing.assert_array_equal(res[rays], rh)

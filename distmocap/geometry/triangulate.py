@@ -35,7 +35,7 @@ import weakref
 import numpy as np
 from numba import njit
 
-__all__ = ["triangulate", "triangulate_pairs", "rms_residual"]
+__all__ = ["triangulate", "triangulate_dropping", "triangulate_pairs", "rms_residual"]
 
 MIN_ANGLE_DEG = 1.0
 """Default smallest angle between two rays (degrees) for a point to be triangulated."""
@@ -107,16 +107,10 @@ def _camera_table(P):
 
 
 @njit(cache=True, nogil=True)
-def _triangulate_csr(table, ray_ptr, ray_cam, ray_uv, refine, rcond):  # pragma: no cover
-    """Compiled core of `triangulate`: the same conditioned DLT, one point at a time.
-
-    `table` is `_camera_table(P)` (28, C). Semantics as `_triangulate_rays` (reference point =
-    the centre of the point's first ray; validity, refinement and front tests identical).
-    """
-    H = len(ray_ptr) - 1
+def _ray_lines(table, ray_cam, ray_uv):  # pragma: no cover
+    """Per ray: unit direction ``d`` (R, 3), camera centre ``cen`` (R, 3) metres and whether
+    both are finite ``ok`` (R,) (zeros where not)."""
     R = len(ray_cam)
-    X = np.full((H, 3), np.nan)
-    res = np.full(R, np.nan)
     d = np.empty((R, 3))
     cen = np.empty((R, 3))
     ok = np.empty(R, np.bool_)
@@ -136,89 +130,123 @@ def _triangulate_csr(table, ray_ptr, ray_cam, ray_uv, refine, rcond):  # pragma:
         else:
             d[r, 0] = d[r, 1] = d[r, 2] = 0.0
             cen[r, 0] = cen[r, 1] = cen[r, 2] = 0.0
-    for h in range(H):
-        s, e = ray_ptr[h], ray_ptr[h + 1]
-        if e - s < 2:
-            continue
-        rx, ry, rz = cen[s, 0], cen[s, 1], cen[s, 2]
+    return d, cen, ok
+
+
+@njit(cache=True, nogil=True)
+def _solve_point(table, d, cen, ok, ray_cam, ray_uv, rays, m, refine, rcond, res):  # pragma: no cover
+    """Compiled: one point from its rays ``rays[:m]`` (indices into the ray arrays and the
+    `_ray_lines` output); returns its coordinates (NaN when it cannot be triangulated) and writes
+    the reprojection error of each of its rays into `res` (NaN for a NaN point).
+
+    The reference point is the centre of its first ray; validity, refinement and front tests as
+    described in the module docstring.
+    """
+    for k in range(m):
+        res[rays[k]] = np.nan
+    if m < 2:
+        return np.nan, np.nan, np.nan
+    s0 = rays[0]
+    rx, ry, rz = cen[s0, 0], cen[s0, 1], cen[s0, 2]
+    a00 = a01 = a02 = a11 = a12 = a22 = b0 = b1 = b2 = 0.0
+    bad = False
+    for k in range(m):
+        r = rays[k]
+        if not ok[r]:
+            bad = True
+        dx, dy, dz = d[r, 0], d[r, 1], d[r, 2]
+        ox, oy, oz = cen[r, 0] - rx, cen[r, 1] - ry, cen[r, 2] - rz
+        m00, m01, m02 = 1.0 - dx * dx, -dx * dy, -dx * dz
+        m11, m12, m22 = 1.0 - dy * dy, -dy * dz, 1.0 - dz * dz
+        a00 += m00
+        a01 += m01
+        a02 += m02
+        a11 += m11
+        a12 += m12
+        a22 += m22
+        b0 += m00 * ox + m01 * oy + m02 * oz
+        b1 += m01 * ox + m11 * oy + m12 * oz
+        b2 += m02 * ox + m12 * oy + m22 * oz
+    if bad:
+        return np.nan, np.nan, np.nan
+    # extreme eigenvalues (closed form), conditioning test
+    q = (a00 + a11 + a22) / 3.0
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    c00, c11, c22 = a00 - q, a11 - q, a22 - q
+    p = np.sqrt((c00 * c00 + c11 * c11 + c22 * c22 + 2.0 * p1) / 6.0)
+    if p > 0:
+        detb = (c00 * (c11 * c22 - a12 * a12) - a01 * (a01 * c22 - a12 * a02)
+                + a02 * (a01 * a12 - c11 * a02))
+        rr = detb / (2.0 * p ** 3)
+        rr = min(1.0, max(-1.0, rr))
+    else:
+        rr = 0.0
+    phi = np.arccos(rr) / 3.0
+    lam_max = q + 2.0 * p * np.cos(phi)
+    lam_min = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    if not (lam_min > rcond * lam_max):
+        return np.nan, np.nan, np.nan
+    x0, x1, x2 = _solve3(a00, a01, a02, a11, a12, a22, b0, b1, b2)
+    for _ in range(refine):
         a00 = a01 = a02 = a11 = a12 = a22 = b0 = b1 = b2 = 0.0
-        bad = False
-        for r in range(s, e):
-            if not ok[r]:
-                bad = True
-            dx, dy, dz = d[r, 0], d[r, 1], d[r, 2]
+        for k in range(m):
+            r = rays[k]
+            c = ray_cam[r]
             ox, oy, oz = cen[r, 0] - rx, cen[r, 1] - ry, cen[r, 2] - rz
+            depth = ((x0 - ox) * table[12, c] + (x1 - oy) * table[13, c]
+                     + (x2 - oz) * table[14, c])
+            w = (table[15, c] / depth) ** 2 if depth > 0 else 0.0
+            dx, dy, dz = d[r, 0], d[r, 1], d[r, 2]
             m00, m01, m02 = 1.0 - dx * dx, -dx * dy, -dx * dz
             m11, m12, m22 = 1.0 - dy * dy, -dy * dz, 1.0 - dz * dz
-            a00 += m00
-            a01 += m01
-            a02 += m02
-            a11 += m11
-            a12 += m12
-            a22 += m22
-            b0 += m00 * ox + m01 * oy + m02 * oz
-            b1 += m01 * ox + m11 * oy + m12 * oz
-            b2 += m02 * ox + m12 * oy + m22 * oz
-        if bad:
-            continue
-        # extreme eigenvalues (closed form), conditioning test
-        q = (a00 + a11 + a22) / 3.0
-        p1 = a01 * a01 + a02 * a02 + a12 * a12
-        c00, c11, c22 = a00 - q, a11 - q, a22 - q
-        p = np.sqrt((c00 * c00 + c11 * c11 + c22 * c22 + 2.0 * p1) / 6.0)
-        if p > 0:
-            detb = (c00 * (c11 * c22 - a12 * a12) - a01 * (a01 * c22 - a12 * a02)
-                    + a02 * (a01 * a12 - c11 * a02))
-            rr = detb / (2.0 * p ** 3)
-            rr = min(1.0, max(-1.0, rr))
-        else:
-            rr = 0.0
-        phi = np.arccos(rr) / 3.0
-        lam_max = q + 2.0 * p * np.cos(phi)
-        lam_min = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
-        if not (lam_min > rcond * lam_max):
-            continue
-        x0, x1, x2 = _solve3(a00, a01, a02, a11, a12, a22, b0, b1, b2)
-        for _ in range(refine):
-            a00 = a01 = a02 = a11 = a12 = a22 = b0 = b1 = b2 = 0.0
-            for r in range(s, e):
-                c = ray_cam[r]
-                ox, oy, oz = cen[r, 0] - rx, cen[r, 1] - ry, cen[r, 2] - rz
-                depth = ((x0 - ox) * table[12, c] + (x1 - oy) * table[13, c]
-                         + (x2 - oz) * table[14, c])
-                w = (table[15, c] / depth) ** 2 if depth > 0 else 0.0
-                dx, dy, dz = d[r, 0], d[r, 1], d[r, 2]
-                m00, m01, m02 = 1.0 - dx * dx, -dx * dy, -dx * dz
-                m11, m12, m22 = 1.0 - dy * dy, -dy * dz, 1.0 - dz * dz
-                a00 += w * m00
-                a01 += w * m01
-                a02 += w * m02
-                a11 += w * m11
-                a12 += w * m12
-                a22 += w * m22
-                b0 += w * (m00 * ox + m01 * oy + m02 * oz)
-                b1 += w * (m01 * ox + m11 * oy + m12 * oz)
-                b2 += w * (m02 * ox + m12 * oy + m22 * oz)
-            y0, y1, y2 = _solve3(a00, a01, a02, a11, a12, a22, b0, b1, b2)
-            if np.isfinite(y0) and np.isfinite(y1) and np.isfinite(y2):
-                x0, x1, x2 = y0, y1, y2
-        x0, x1, x2 = x0 + rx, x1 + ry, x2 + rz
-        front = True
-        for r in range(s, e):
-            c = ray_cam[r]
-            depth = ((x0 - cen[r, 0]) * table[12, c] + (x1 - cen[r, 1]) * table[13, c]
-                     + (x2 - cen[r, 2]) * table[14, c])
-            if not depth > 0:
-                front = False
-        if not front:
-            continue
-        X[h, 0], X[h, 1], X[h, 2] = x0, x1, x2
-        for r in range(s, e):
-            c = ray_cam[r]
-            hx = table[16, c] * x0 + table[17, c] * x1 + table[18, c] * x2 + table[19, c]
-            hy = table[20, c] * x0 + table[21, c] * x1 + table[22, c] * x2 + table[23, c]
-            hw = table[24, c] * x0 + table[25, c] * x1 + table[26, c] * x2 + table[27, c]
-            res[r] = np.hypot(hx / hw - ray_uv[r, 0], hy / hw - ray_uv[r, 1])
+            a00 += w * m00
+            a01 += w * m01
+            a02 += w * m02
+            a11 += w * m11
+            a12 += w * m12
+            a22 += w * m22
+            b0 += w * (m00 * ox + m01 * oy + m02 * oz)
+            b1 += w * (m01 * ox + m11 * oy + m12 * oz)
+            b2 += w * (m02 * ox + m12 * oy + m22 * oz)
+        y0, y1, y2 = _solve3(a00, a01, a02, a11, a12, a22, b0, b1, b2)
+        if np.isfinite(y0) and np.isfinite(y1) and np.isfinite(y2):
+            x0, x1, x2 = y0, y1, y2
+    x0, x1, x2 = x0 + rx, x1 + ry, x2 + rz
+    for k in range(m):
+        r = rays[k]
+        c = ray_cam[r]
+        depth = ((x0 - cen[r, 0]) * table[12, c] + (x1 - cen[r, 1]) * table[13, c]
+                 + (x2 - cen[r, 2]) * table[14, c])
+        if not depth > 0:
+            return np.nan, np.nan, np.nan
+    for k in range(m):
+        r = rays[k]
+        c = ray_cam[r]
+        hx = table[16, c] * x0 + table[17, c] * x1 + table[18, c] * x2 + table[19, c]
+        hy = table[20, c] * x0 + table[21, c] * x1 + table[22, c] * x2 + table[23, c]
+        hw = table[24, c] * x0 + table[25, c] * x1 + table[26, c] * x2 + table[27, c]
+        res[r] = np.hypot(hx / hw - ray_uv[r, 0], hy / hw - ray_uv[r, 1])
+    return x0, x1, x2
+
+
+@njit(cache=True, nogil=True)
+def _triangulate_csr(table, ray_ptr, ray_cam, ray_uv, refine, rcond):  # pragma: no cover
+    """Compiled core of `triangulate`: the conditioned DLT, one point at a time
+    (`_solve_point`). `table` is `_camera_table(P)` (28, C)."""
+    H = len(ray_ptr) - 1
+    X = np.empty((H, 3))
+    res = np.empty(len(ray_cam))
+    d, cen, ok = _ray_lines(table, ray_cam, ray_uv)
+    width = 0
+    for h in range(H):
+        width = max(width, ray_ptr[h + 1] - ray_ptr[h])
+    rays = np.empty(width, np.int64)
+    for h in range(H):
+        s, e = ray_ptr[h], ray_ptr[h + 1]
+        for k in range(e - s):
+            rays[k] = s + k
+        X[h, 0], X[h, 1], X[h, 2] = _solve_point(table, d, cen, ok, ray_cam, ray_uv, rays, e - s,
+                                                 refine, rcond, res)
     return X, res
 
 
@@ -275,6 +303,95 @@ def triangulate(P, ray_ptr, ray_cam, ray_uv, refine=1, min_angle_deg=MIN_ANGLE_D
     return _triangulate_csr(_rig_table(P), ray_ptr.astype(np.int64),
                             ray_cam.astype(np.int64), np.ascontiguousarray(ray_uv), refine,
                             _rcond(min_angle_deg))
+
+
+@njit(cache=True, nogil=True)
+def _drop_worst_csr(table, ray_ptr, ray_cam, ray_uv, refine, rcond, outlier_px, max_drop,
+                    fit_limit):  # pragma: no cover
+    """Compiled body of `triangulate_dropping`, one point at a time."""
+    H = len(ray_ptr) - 1
+    X = np.empty((H, 3))
+    res = np.empty(len(ray_cam))
+    keep = np.ones(len(ray_cam), np.bool_)
+    d, cen, ok = _ray_lines(table, ray_cam, ray_uv)
+    width = 0
+    for h in range(H):
+        width = max(width, ray_ptr[h + 1] - ray_ptr[h])
+    rays = np.empty(width, np.int64)
+    use_fit = len(fit_limit) > 0
+    for h in range(H):
+        s, e = ray_ptr[h], ray_ptr[h + 1]
+        m = e - s
+        for k in range(m):
+            rays[k] = s + k
+        x0, x1, x2 = _solve_point(table, d, cen, ok, ray_cam, ray_uv, rays, m, refine, rcond, res)
+        for _ in range(max_drop):
+            worst_k, worst = -1, -np.inf
+            total = 0.0
+            for k in range(m):
+                v = res[rays[k]]
+                total += v * v
+                v = v if np.isfinite(v) else np.inf
+                if worst_k < 0 or v > worst:
+                    worst_k, worst = k, v
+            bad = worst > outlier_px and m > 2
+            if use_fit and m > 3:
+                rms = np.sqrt(total / m)
+                bad = bad or rms * rms * m > fit_limit[m]
+            if not bad:
+                break
+            keep[rays[worst_k]] = False
+            for k in range(worst_k, m - 1):
+                rays[k] = rays[k + 1]
+            m -= 1
+            x0, x1, x2 = _solve_point(table, d, cen, ok, ray_cam, ray_uv, rays, m, refine, rcond,
+                                      res)
+        X[h, 0], X[h, 1], X[h, 2] = x0, x1, x2
+    return X, res, keep
+
+
+def triangulate_dropping(P, ray_ptr, ray_cam, ray_uv, outlier_px, max_drop, fit_limit=None,
+                         refine=1, min_angle_deg=MIN_ANGLE_DEG):
+    """`triangulate`, then per point: while it has more than two rays and its worst ray's
+    reprojection error exceeds `outlier_px` (or, with `fit_limit`, it has more than three rays
+    and their sum of squared errors exceeds ``fit_limit[n]`` for n rays), drop that ray and
+    triangulate again, at most `max_drop` times.
+
+    Parameters
+    ----------
+    P, ray_ptr, ray_cam, ray_uv, refine, min_angle_deg : see `triangulate`
+    outlier_px : float, pixels (a non-finite residual counts as the worst)
+    max_drop : int >= 0
+    fit_limit : (N,) float or None, px**2, indexed by the point's number of rays (N above the
+        largest)
+
+    Returns
+    -------
+    X : (H, 3) ndarray, metres (NaN as in `triangulate`)
+    residual_px : (R,) ndarray, reprojection errors of the last triangulation of each point;
+        dropped rays keep the value they had when dropped
+    keep : (R,) bool, False for the dropped rays
+    """
+    P = _check_P(P)
+    ray_ptr = _as_index(ray_ptr, "ray_ptr", "(H + 1,)")
+    ray_cam = _as_index(ray_cam, "ray_cam", "(R,)")
+    ray_uv = np.asarray(ray_uv, dtype=float)
+    R = len(ray_cam)
+    if ray_uv.shape != (R, 2):
+        raise ValueError(f"ray_uv must be ({R}, 2), got {ray_uv.shape}")
+    if len(ray_ptr) < 1 or ray_ptr[0] != 0 or ray_ptr[-1] != R or np.any(np.diff(ray_ptr) < 0):
+        raise ValueError(f"ray_ptr must be non-decreasing from 0 to {R} (number of rays), "
+                         f"got {ray_ptr[:1]}..{ray_ptr[-1:]}")
+    if R and (ray_cam.min() < 0 or ray_cam.max() >= len(P)):
+        raise ValueError(f"ray_cam must index cameras 0..{len(P) - 1}, "
+                         f"got {ray_cam.min()}..{ray_cam.max()}")
+    fit_limit = np.zeros(0) if fit_limit is None else np.asarray(fit_limit, dtype=float)
+    if len(fit_limit) and len(ray_ptr) > 1 and np.diff(ray_ptr).max() >= len(fit_limit):
+        raise ValueError(f"fit_limit must cover {np.diff(ray_ptr).max()} rays, "
+                         f"got {len(fit_limit)} values")
+    return _drop_worst_csr(_rig_table(P), ray_ptr.astype(np.int64), ray_cam.astype(np.int64),
+                           np.ascontiguousarray(ray_uv), _check_refine(refine),
+                           _rcond(min_angle_deg), float(outlier_px), int(max_drop), fit_limit)
 
 
 def _rcond(min_angle_deg):

@@ -26,7 +26,7 @@ from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
 from ..assignment import sparse_assignment
-from ..geometry.triangulate import rms_residual, triangulate
+from ..geometry.triangulate import rms_residual, triangulate, triangulate_dropping
 from ..plan.volume import voxel_index
 from . import intsets
 from .frame import Centroids, Hypotheses, concat_hypotheses
@@ -723,27 +723,15 @@ def refine(hyp: Hypotheses, P, outlier_px, max_drop=2, refine_passes=1, sigma_px
     """
     if len(hyp) == 0:
         return hyp
-    X, res = triangulate(P, hyp.ray_ptr, hyp.ray_cam, hyp.ray_uv, refine=refine_passes)
-    for _ in range(max_drop):
-        idx, worst = _worst_ray(res, hyp.ray_ptr)
-        bad = (worst > outlier_px) & (hyp.n_rays > 2)
-        if sigma_px is not None:
-            n = hyp.n_rays
-            sse = rms_residual(res, hyp.ray_ptr) ** 2 * n
-            limit = sigma_px ** 2 * chi2.ppf(fit_quantile, np.maximum(2 * n - 3, 1))
-            bad |= (sse > limit) & (n > 3)
-        if not bad.any():
-            break
-        keep_ray = np.ones(len(hyp.ray_gid), dtype=bool)
-        keep_ray[idx[bad]] = False
-        hyp = drop_rays(hyp, ~keep_ray)
-        res = res[keep_ray]
-        # re-triangulate only the hypotheses that lost a ray
-        sub = hyp.take(np.flatnonzero(bad))
-        Xs, rs = triangulate(P, sub.ray_ptr, sub.ray_cam, sub.ray_uv, refine=refine_passes)
-        X = X.copy()
-        X[bad] = Xs
-        res[np.repeat(bad, hyp.n_rays)] = rs
+    fit_limit = None
+    if sigma_px is not None:
+        n = np.arange(int(hyp.n_rays.max()) + 1)
+        fit_limit = sigma_px ** 2 * chi2.ppf(fit_quantile, np.maximum(2 * n - 3, 1))
+    X, res, keep = triangulate_dropping(P, hyp.ray_ptr, hyp.ray_cam, hyp.ray_uv, outlier_px,
+                                        max_drop, fit_limit, refine=refine_passes)
+    if not keep.all():
+        hyp = drop_rays(hyp, ~keep)
+        res = res[keep]
     rms = rms_residual(res, hyp.ray_ptr)
     out = Hypotheses._raw(hyp.frame, X, rms, hyp.ray_ptr, hyp.ray_gid, hyp.ray_cam, hyp.ray_uv)
     ok = np.all(np.isfinite(X), axis=1)
