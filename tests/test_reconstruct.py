@@ -543,3 +543,32 @@ def test_take_drop_and_unique_rays_keep_rays_with_their_points():
                 want.append(ray)
         assert rays(h, uniq) == want
     assert len(uniq.ray_gid) < R  # some gids did repeat
+
+
+def test_one_ray_per_camera_keeps_the_nearest_ray_of_each_camera():
+    """Of two rays of one camera the one with the smaller residual stays (the first among equal
+    residuals); hypotheses without a repeated camera are untouched."""
+    from distmocap.geometry.triangulate import triangulate
+    from distmocap.reconstruct.kernels import _one_ray_per_camera
+
+    rng = np.random.default_rng(3)
+    rig = ring_rig(8)
+    X = spread_points(rng, 10, [-1.0, -1.0, 0.5], [1.0, 1.0, 1.5])
+    cam, uv, marker, _ = observe(rig, X, sigma_px=0.2, rng=rng)
+    cent = centroids_from_frame(0, cam, uv, rig)
+    sets = [list(np.flatnonzero(marker == m)) for m in range(10)]
+    for m in range(0, 10, 2):  # a second, farther centroid in one of its cameras
+        sets[m].append(int(sets[m + 1][0]) if cent.cam[sets[m + 1][0]] in cent.cam[sets[m]]
+                       else sets[m][0])
+    hyp = hyp_from(rig, X, sets, cent)
+    out = _one_ray_per_camera(hyp, rig.P)
+    _, res = triangulate(rig.P, hyp.ray_ptr, hyp.ray_cam, hyp.ray_uv)
+    for h in range(10):
+        s, e = hyp.ray_ptr[h], hyp.ray_ptr[h + 1]
+        want = []
+        for r in range(s, e):
+            same = [q for q in range(s, e) if hyp.ray_cam[q] == hyp.ray_cam[r]]
+            if min(same, key=lambda q: (res[q], q)) == r:
+                want.append(hyp.ray_gid[r])
+        assert out.ray_gid[out.ray_ptr[h]:out.ray_ptr[h + 1]].tolist() == want
+    assert len(out.ray_gid) < len(hyp.ray_gid)

@@ -321,10 +321,12 @@ def frame_slots(*frame_arrays):
     frames : (B,) int64 sorted unique frame numbers
     slots : list of arrays, the slot of every element of each input array
     """
-    allf = np.concatenate([np.asarray(f, dtype=np.int64) for f in frame_arrays]) \
-        if frame_arrays else np.zeros(0, np.int64)
+    arrays = [np.asarray(f, dtype=np.int64) for f in frame_arrays]
+    allf = np.concatenate(arrays) if arrays else np.zeros(0, np.int64)
+    if len(allf) and allf.min() == allf.max():  # one frame (the common case)
+        return allf[:1].copy(), [np.zeros(len(f), np.int64) for f in arrays]
     frames = intsets.unique(allf)
-    return frames, [np.searchsorted(frames, f) for f in frame_arrays]
+    return frames, [np.searchsorted(frames, f) for f in arrays]
 
 
 def _segments(keys, n_keys):
@@ -950,17 +952,38 @@ def _unique_rays(hyp: Hypotheses) -> Hypotheses:
     return drop_rays(hyp, _repeated_rays(hyp.ray_ptr, hyp.ray_gid))
 
 
+@njit(cache=True, nogil=True)
+def _shares_camera(ray_ptr, ray_cam):  # pragma: no cover
+    """True when some hypothesis holds two rays of one camera."""
+    for h in range(len(ray_ptr) - 1):
+        for r in range(ray_ptr[h] + 1, ray_ptr[h + 1]):
+            for q in range(ray_ptr[h], r):
+                if ray_cam[q] == ray_cam[r]:
+                    return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def _farther_rays(ray_ptr, ray_cam, residual):  # pragma: no cover
+    """(R,) bool: rays of a camera of which the hypothesis holds a ray with a smaller residual
+    (non-finite counts as infinite; among equal residuals the first stays)."""
+    drop = np.zeros(len(ray_cam), np.bool_)
+    for h in range(len(ray_ptr) - 1):
+        for r in range(ray_ptr[h], ray_ptr[h + 1]):
+            vr = residual[r] if np.isfinite(residual[r]) else np.inf
+            for q in range(ray_ptr[h], ray_ptr[h + 1]):
+                if q == r or ray_cam[q] != ray_cam[r]:
+                    continue
+                vq = residual[q] if np.isfinite(residual[q]) else np.inf
+                if vq < vr or (vq == vr and q < r):
+                    drop[r] = True
+                    break
+    return drop
+
+
 def _one_ray_per_camera(hyp: Hypotheses, P, refine_passes=1) -> Hypotheses:
     """Where a hypothesis holds two rays of one camera, keep the one closer to its point."""
-    owner = hyp.ray_owner
-    key = owner * (int(hyp.ray_cam.max(initial=0)) + 1) + hyp.ray_cam
-    if not intsets.has_duplicates(key):
+    if not _shares_camera(hyp.ray_ptr, hyp.ray_cam):
         return hyp
-    X, res = triangulate(P, hyp.ray_ptr, hyp.ray_cam, hyp.ray_uv, refine=refine_passes)
-    r = np.where(np.isfinite(res), res, np.inf)
-    order = np.lexsort((r, key))
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = key[order][1:] != key[order][:-1]
-    drop = np.ones(len(key), dtype=bool)
-    drop[order[first]] = False
-    return drop_rays(hyp, drop)
+    _, res = triangulate(P, hyp.ray_ptr, hyp.ray_cam, hyp.ray_uv, refine=refine_passes)
+    return drop_rays(hyp, _farther_rays(hyp.ray_ptr, hyp.ray_cam, res))
