@@ -586,3 +586,28 @@ def test_triangulate_dropping_equals_dropping_one_point_at_a_time(seed):
                 [r - ray_ptr[h] for r in rays]
             np.testing.assert_array_equal(Xd[h], Xh[0])
             np.testing.assert_array_equal(res[rays], rh)
+
+
+def test_conditioning_test_matches_eigenvalues_near_the_limit():
+    """The shortcut of the conditioning test never changes its outcome: normal matrices of ray
+    bundles with angles around the limit, against numpy's eigenvalues."""
+    from distmocap.geometry.triangulate import _rcond, _well_conditioned
+
+    rng = np.random.default_rng(7)
+    rcond = _rcond(1.0)
+    seen = set()
+    for _ in range(3000):
+        n = rng.integers(2, 6)
+        axis = rng.normal(size=3)
+        spread = np.radians(rng.uniform(0.2, 8.0))
+        d = axis / np.linalg.norm(axis) + rng.normal(0, spread, (n, 3))
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        A = sum(np.eye(3) - np.outer(v, v) for v in d)
+        lam = np.linalg.eigvalsh(A)
+        ratio = lam[0] / lam[-1]
+        if abs(ratio - rcond) < 1e-6 * rcond:
+            continue
+        got = _well_conditioned(A[0, 0], A[0, 1], A[0, 2], A[1, 1], A[1, 2], A[2, 2], rcond)
+        assert got == (ratio > rcond)
+        seen.add(bool(got))
+    assert seen == {True, False}

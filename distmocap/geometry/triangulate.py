@@ -169,22 +169,7 @@ def _solve_point(table, d, cen, ok, ray_cam, ray_uv, rays, m, refine, rcond, res
         b2 += m02 * ox + m12 * oy + m22 * oz
     if bad:
         return np.nan, np.nan, np.nan
-    # extreme eigenvalues (closed form), conditioning test
-    q = (a00 + a11 + a22) / 3.0
-    p1 = a01 * a01 + a02 * a02 + a12 * a12
-    c00, c11, c22 = a00 - q, a11 - q, a22 - q
-    p = np.sqrt((c00 * c00 + c11 * c11 + c22 * c22 + 2.0 * p1) / 6.0)
-    if p > 0:
-        detb = (c00 * (c11 * c22 - a12 * a12) - a01 * (a01 * c22 - a12 * a02)
-                + a02 * (a01 * a12 - c11 * a02))
-        rr = detb / (2.0 * p ** 3)
-        rr = min(1.0, max(-1.0, rr))
-    else:
-        rr = 0.0
-    phi = np.arccos(rr) / 3.0
-    lam_max = q + 2.0 * p * np.cos(phi)
-    lam_min = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
-    if not (lam_min > rcond * lam_max):
+    if not _well_conditioned(a00, a01, a02, a11, a12, a22, rcond):
         return np.nan, np.nan, np.nan
     x0, x1, x2 = _solve3(a00, a01, a02, a11, a12, a22, b0, b1, b2)
     for _ in range(refine):
@@ -248,6 +233,38 @@ def _triangulate_csr(table, ray_ptr, ray_cam, ray_uv, refine, rcond):  # pragma:
         X[h, 0], X[h, 1], X[h, 2] = _solve_point(table, d, cen, ok, ray_cam, ray_uv, rays, e - s,
                                                  refine, rcond, res)
     return X, res
+
+
+@njit(cache=True, nogil=True)
+def _well_conditioned(a00, a01, a02, a11, a12, a22, rcond):  # pragma: no cover
+    """Conditioning test of a point's normal matrix (symmetric, positive semi-definite):
+    smallest over largest eigenvalue above `rcond`, the extreme eigenvalues in closed form.
+
+    Most points pass by far, and a bound decides them without the trigonometric closed form:
+    for a 3x3 PSD matrix ``lam_max <= trace`` and ``lam_min >= 4 det / trace**2``, so
+    ``4 det / trace**3 > 2 rcond`` means the ratio is at least twice `rcond` (the factor 2 is
+    many orders of magnitude above the rounding of either computation: same outcome).
+    """
+    tr = a00 + a11 + a22
+    det = (a00 * (a11 * a22 - a12 * a12) - a01 * (a01 * a22 - a12 * a02)
+           + a02 * (a01 * a12 - a11 * a02))
+    if 4.0 * det > 2.0 * rcond * tr * tr * tr:
+        return True
+    q = (a00 + a11 + a22) / 3.0
+    p1 = a01 * a01 + a02 * a02 + a12 * a12
+    c00, c11, c22 = a00 - q, a11 - q, a22 - q
+    p = np.sqrt((c00 * c00 + c11 * c11 + c22 * c22 + 2.0 * p1) / 6.0)
+    if p > 0:
+        detb = (c00 * (c11 * c22 - a12 * a12) - a01 * (a01 * c22 - a12 * a02)
+                + a02 * (a01 * a12 - c11 * a02))
+        rr = detb / (2.0 * p ** 3)
+        rr = min(1.0, max(-1.0, rr))
+    else:
+        rr = 0.0
+    phi = np.arccos(rr) / 3.0
+    lam_max = q + 2.0 * p * np.cos(phi)
+    lam_min = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    return lam_min > rcond * lam_max
 
 
 @njit(cache=True, nogil=True)
