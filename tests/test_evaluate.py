@@ -319,3 +319,47 @@ def test_evaluate_csv_files(tmp_path):
     assert (d["frames"], d["truth"], d["reconstructable"]) == (3, 18, 12)
     assert (d["found"], d["found_reconstructable"], d["missed"], d["ghosts"]) == (11, 8, 4, 1)
     assert d["rms_mm"] == pytest.approx(math.sqrt(5 * 12 / 11))
+
+
+def _reference_assignment(rows, cols, cost, n_rows, n_cols):
+    """Per connected component (scipy), the Hungarian method on the dense gated matrix."""
+    from scipy.optimize import linear_sum_assignment
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    E = len(rows)
+    graph = coo_matrix((np.ones(E), (rows, cols + n_rows)), shape=(n_rows + n_cols,) * 2)
+    _, label = connected_components(graph, directed=False)
+    chosen = []
+    for g in np.unique(label[rows]):
+        sel = np.flatnonzero(label[rows] == g)
+        ur, ri = np.unique(rows[sel], return_inverse=True)
+        uc, ci = np.unique(cols[sel], return_inverse=True)
+        gate = (float(cost[sel].max()) + 1.0) * (min(ur.size, uc.size) + 1) * 2.0
+        dense = np.full((ur.size, uc.size), gate)
+        edge_at = np.full((ur.size, uc.size), -1)
+        srt = np.argsort(-cost[sel], kind="stable")
+        dense[ri[srt], ci[srt]] = cost[sel][srt]
+        edge_at[ri[srt], ci[srt]] = sel[srt]
+        r, c = linear_sum_assignment(dense)
+        chosen += edge_at[r, c][dense[r, c] < gate].tolist()
+    return sorted(chosen)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_sparse_assignment_equals_per_component_hungarian(seed):
+    """Same edges as the Hungarian method on each connected component (scipy's components),
+    repeated edges and equal costs included; one-to-one; refuses out-of-range nodes."""
+    from distmocap.assignment import sparse_assignment
+
+    rng = np.random.default_rng(seed)
+    n_rows, n_cols, E = 60, 50, 120
+    rows = rng.integers(0, n_rows, E)
+    cols = rng.integers(0, n_cols, E)
+    cost = rng.integers(0, 4, E).astype(float)  # many equal costs
+    rows[:10], cols[:10] = rows[10:20], cols[10:20]  # repeated edges
+    chosen = sparse_assignment(rows, cols, cost, n_rows, n_cols)
+    assert chosen.tolist() == _reference_assignment(rows, cols, cost, n_rows, n_cols)
+    assert len(set(rows[chosen])) == len(chosen) == len(set(cols[chosen]))
+    with pytest.raises(ValueError):
+        sparse_assignment(np.array([n_rows]), np.array([0]), np.array([1.0]), n_rows, n_cols)
