@@ -489,3 +489,185 @@ def test_thesis_scene_marker_whose_centroid_a_neighbour_took():
     assert res.stats["borrowed"] >= 1
     found, missed, ghosts = score(res.points.X, fr.X, fr.n_views)
     assert (missed, ghosts) == (0, 0)
+
+
+def reference_gather(hyp, cent, rig, radius, nearest, skip_held, cameras):
+    """Brute force `gather_rays` (grid None): every (hypothesis, camera) in order, the centroids
+    of that camera and frame within the radius in (u, row) order; nearest: the one at the
+    smallest distance, the last in that order among equals."""
+    out = []
+    uv_all, depth = rig.project(hyp.X, distorted=False)
+    for h in range(len(hyp)):
+        for c in range(len(rig)):
+            held = c in hyp.ray_cam[hyp.ray_ptr[h]:hyp.ray_ptr[h + 1]]
+            if not cameras[c] or (skip_held and held):
+                continue
+            rng_m = np.linalg.norm(hyp.X[h] - rig.centers[c])
+            if not depth[c, h] > 0 or rng_m < rig.d_min[c] or rng_m > rig.d_max[c]:
+                continue
+            u, v = uv_all[c, h]
+            rows = np.flatnonzero((cent.cam == c) & (cent.frame == hyp.frame[h]))
+            rows = rows[np.lexsort((rows, cent.uv[rows, 0]))]
+            du, dv = cent.uv[rows, 0] - u, cent.uv[rows, 1] - v
+            d2 = du * du + dv * dv
+            hit = (cent.uv[rows, 0] >= u - radius) & (cent.uv[rows, 0] <= u + radius) & \
+                (d2 <= radius * radius)
+            rows, d2 = rows[hit], d2[hit]
+            if nearest and len(rows):
+                k = np.flatnonzero(d2 == d2.min())[-1]
+                rows, d2 = rows[k:k + 1], d2[k:k + 1]
+            out += [(h, int(r), float(np.sqrt(d))) for r, d in zip(rows, d2)]
+    return out
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_gather_rays_equals_brute_force(seed):
+    """The cell-grid search finds exactly the brute-force hits, in the same order, ties (repeated
+    centroids) included, never across frames, skipping held and masked cameras."""
+    rng = np.random.default_rng(seed)
+    rig = ring_rig(6)
+    X = spread_points(rng, 40, [-1.0, -1.0, 0.2], [1.0, 1.0, 1.8])
+    cam, uv, _, _ = observe(rig, X, sigma_px=0.3, rng=rng)
+    cent = centroids_from_frame(0, cam, uv, rig)
+    # a second frame, repeated centroids (ties), and centroids scattered around the projections
+    extra = rng.integers(0, len(cent), 30)
+    jitter = rng.normal(0, 2.0, (30, 2)) * (rng.random((30, 1)) < 0.7)
+    cam2 = np.r_[cent.cam, cent.cam[extra], cent.cam]
+    uv2 = np.r_[cent.uv, cent.uv[extra] + jitter, cent.uv + 0.5]
+    frame2 = np.r_[np.zeros(len(cent) + 30, np.int64), np.full(len(cent), 7)]
+    table = Centroids(frame2, cam2, uv2, np.arange(len(cam2)))
+    Xh = np.r_[X, X + rng.normal(0, 0.002, X.shape)]
+    n_rays = rng.integers(0, 4, len(Xh))
+    ray_cam = rng.integers(0, len(rig), n_rays.sum()).astype(np.int32)
+    hyp = Hypotheses(np.r_[np.zeros(len(X), np.int64), np.full(len(X), 7)], Xh,
+                     np.zeros(len(Xh)), np.r_[0, np.cumsum(n_rays)], np.zeros(len(ray_cam)),
+                     ray_cam, np.zeros((len(ray_cam), 2)))
+    cases = [(r, nearest, skip, cams) for r in (0.5, 3.0, 40.0) for nearest in (True, False)
+             for skip, cams in ((False, None), (True, np.arange(6) != 2))]
+    for radius, nearest, skip_held, cameras in cases:
+        owner, rows, dist = gather_rays(hyp, table, rig, radius, skip_held=skip_held,
+                                        nearest=nearest, cameras=cameras)
+        ref = reference_gather(hyp, table, rig, radius, nearest, skip_held,
+                               np.ones(6, bool) if cameras is None else cameras)
+        assert len(ref) > 0
+        assert list(zip(owner.tolist(), rows.tolist())) == [(h, r) for h, r, _ in ref]
+        np.testing.assert_allclose(dist, [d for _, _, d in ref], rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_dedupe_close_equals_connected_components(seed):
+    """One member per connected component of the "at most radius apart, same frame" graph (the
+    lowest priority, the lower index among equal priorities), as scipy's components find them."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    from distmocap.reconstruct.kernels import dedupe_close
+
+    rng = np.random.default_rng(seed)
+    centres = rng.uniform(-1, 1, (30, 3))
+    X = centres[rng.integers(0, 30, 300)] + rng.normal(0, 0.006, (300, 3))
+    X[:20] = X[20:40]  # coincident points
+    frame = rng.integers(3, 6, 300)
+    priority = rng.integers(0, 5, 300).astype(float)  # many ties
+    priority[rng.random(300) < 0.05] = np.nan
+    hyp = Hypotheses(frame, X, np.zeros(300), np.zeros(301, np.int64), np.zeros(0, np.int64),
+                     np.zeros(0, np.int32), np.zeros((0, 2)))
+    radius = 0.01
+    d = np.linalg.norm(X[:, None] - X[None], axis=2)
+    i, j = np.nonzero((d <= radius) & (frame[:, None] == frame[None]))
+    _, label = connected_components(coo_matrix((np.ones(len(i)), (i, j)), shape=(300, 300)),
+                                    directed=False)
+    expect = [min(np.flatnonzero(label == g),
+                  key=lambda k: (np.isnan(priority[k]), np.nan_to_num(priority[k]), k))
+              for g in range(label.max() + 1)]
+    assert label.max() + 1 < 200  # clusters did form
+    assert dedupe_close(hyp, radius, priority).tolist() == sorted(expect)
+
+
+def test_add_rays_appends_in_given_order():
+    """Each hypothesis keeps its rays and gets the new ones after them, in the order given."""
+    from distmocap.reconstruct.kernels import add_rays
+
+    rng = np.random.default_rng(5)
+    cent = Centroids(np.zeros(50, np.int64), rng.integers(0, 8, 50), rng.normal(0, 100, (50, 2)),
+                     np.arange(100, 150))
+    n_rays = rng.integers(0, 4, 12)
+    old = rng.integers(0, 50, n_rays.sum())
+    hyp = Hypotheses(np.zeros(12, np.int64), rng.normal(size=(12, 3)), np.zeros(12),
+                     np.r_[0, np.cumsum(n_rays)], cent.gid[old], cent.cam[old], cent.uv[old])
+    owner, rows = rng.integers(0, 12, 40), rng.integers(0, 50, 40)
+    out = add_rays(hyp, owner, cent, rows)
+    for h in range(12):
+        want = list(old[hyp.ray_ptr[h]:hyp.ray_ptr[h + 1]]) + list(rows[owner == h])
+        s, e = out.ray_ptr[h], out.ray_ptr[h + 1]
+        assert out.ray_gid[s:e].tolist() == cent.gid[want].tolist()
+        assert out.ray_cam[s:e].tolist() == cent.cam[want].tolist()
+        np.testing.assert_array_equal(out.ray_uv[s:e], cent.uv[want])
+
+
+def test_take_drop_and_unique_rays_keep_rays_with_their_points():
+    """take (indices, repeats, masks), drop_rays and _unique_rays against per-hypothesis lists."""
+    from distmocap.reconstruct.kernels import _unique_rays, drop_rays
+
+    rng = np.random.default_rng(11)
+    n_rays = rng.integers(0, 6, 20)
+    R = int(n_rays.sum())
+    hyp = Hypotheses(np.arange(20), rng.normal(size=(20, 3)), rng.random(20),
+                     np.r_[0, np.cumsum(n_rays)], rng.integers(0, 8, R), rng.integers(0, 4, R),
+                     rng.normal(size=(R, 2)))
+
+    def rays(h, hh=hyp):
+        s, e = hh.ray_ptr[h], hh.ray_ptr[h + 1]
+        return list(zip(hh.ray_gid[s:e].tolist(), hh.ray_cam[s:e].tolist(),
+                        map(tuple, hh.ray_uv[s:e].tolist())))
+
+    for index in (np.array([3, 3, 0, 19, 7]), rng.random(20) < 0.5, np.zeros(0, np.int64)):
+        sub = hyp.take(index)
+        idx = np.flatnonzero(index) if index.dtype == bool else index
+        assert sub.frame.tolist() == idx.tolist()
+        assert [rays(i, sub) for i in range(len(sub))] == [rays(h) for h in idx]
+    with pytest.raises(IndexError):
+        hyp.take(np.array([20]))
+    drop = rng.random(R) < 0.3
+    out = drop_rays(hyp, drop)
+    for h in range(20):
+        flags = drop[hyp.ray_ptr[h]:hyp.ray_ptr[h + 1]]
+        assert rays(h, out) == [r for r, d in zip(rays(h), flags) if not d]
+    uniq = _unique_rays(hyp)
+    for h in range(20):
+        seen, want = set(), []
+        for ray in rays(h):
+            if ray[0] not in seen:
+                seen.add(ray[0])
+                want.append(ray)
+        assert rays(h, uniq) == want
+    assert len(uniq.ray_gid) < R  # some gids did repeat
+
+
+def test_one_ray_per_camera_keeps_the_nearest_ray_of_each_camera():
+    """Of two rays of one camera the one with the smaller residual stays (the first among equal
+    residuals); hypotheses without a repeated camera are untouched."""
+    from distmocap.geometry.triangulate import triangulate
+    from distmocap.reconstruct.kernels import _one_ray_per_camera
+
+    rng = np.random.default_rng(3)
+    rig = ring_rig(8)
+    X = spread_points(rng, 10, [-1.0, -1.0, 0.5], [1.0, 1.0, 1.5])
+    cam, uv, marker, _ = observe(rig, X, sigma_px=0.2, rng=rng)
+    cent = centroids_from_frame(0, cam, uv, rig)
+    sets = [list(np.flatnonzero(marker == m)) for m in range(10)]
+    for m in range(0, 10, 2):  # a second, farther centroid in one of its cameras
+        sets[m].append(int(sets[m + 1][0]) if cent.cam[sets[m + 1][0]] in cent.cam[sets[m]]
+                       else sets[m][0])
+    hyp = hyp_from(rig, X, sets, cent)
+    out = _one_ray_per_camera(hyp, rig.P)
+    _, res = triangulate(rig.P, hyp.ray_ptr, hyp.ray_cam, hyp.ray_uv)
+    for h in range(10):
+        s, e = hyp.ray_ptr[h], hyp.ray_ptr[h + 1]
+        want = []
+        for r in range(s, e):
+            same = [q for q in range(s, e) if hyp.ray_cam[q] == hyp.ray_cam[r]]
+            if min(same, key=lambda q: (res[q], q)) == r:
+                want.append(hyp.ray_gid[r])
+        assert out.ray_gid[out.ray_ptr[h]:out.ray_ptr[h + 1]].tolist() == want
+    assert len(out.ray_gid) < len(hyp.ray_gid)

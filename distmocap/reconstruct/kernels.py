@@ -22,13 +22,12 @@ from __future__ import annotations
 
 import numpy as np
 from numba import njit
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
-from ..geometry.triangulate import rms_residual, triangulate, triangulate_pairs
 from ..assignment import sparse_assignment
+from ..geometry.triangulate import rms_residual, triangulate, triangulate_dropping
+from ..plan.volume import voxel_index
 from . import intsets
 from .frame import Centroids, Hypotheses, concat_hypotheses
 
@@ -112,92 +111,206 @@ def _epipolar_candidates(uv, order, start, counts, va, vb, vpair, F, max_err):  
     return out_a[:n], out_b[:n], out_p[:n], out_e[:n]
 
 
-@njit(cache=True, nogil=True)
-def _project_search(X, hq, cq, hslot, P, centers, d_min, d_max, n_cameras, u_sorted, v_sorted,
-                    row_sorted, start, counts, radius, nearest):  # pragma: no cover
-    """Compiled body of `gather_rays`: project hypothesis ``hq[i]`` into camera ``cq[i]``; if it
-    is in front and within the camera's range, search that camera's centroids (frame slot
-    ``hslot[hq[i]]``) within `radius` — the nearest one, or all (`nearest` False).
+CELLS_PER_CENTROID = 4.0
+"""Cells of a camera's search grid per centroid it holds (measured on thesis-256: 2-8 equally
+fast, about half the time of the binary search in a u-sorted strip it replaced)."""
 
-    Returns query index, centroid row and distance (pixels) of every hit.
+
+@njit(cache=True, nogil=True)
+def _cell_grid(vcam, uv, n_virtual, cells_per_centroid):  # pragma: no cover
+    """Compiled body of `CentroidIndex`: a 2D cell grid over each virtual camera's centroids.
+
+    Each virtual camera ``v`` (frame slot * C + camera) gets a grid over the bounding box of its
+    finite centroids, ``box[v] = (u_min, v_min, u_max, v_max, 1 / cell_px)``, of ``dims[v] =
+    (nu, nv, first cell)`` square cells, about `cells_per_centroid` cells per centroid (at most
+    ``4 n + 1`` along a side). Cell ``dims[v, 2] + iv * nu + iu`` holds the centroids
+    ``cell_row[cell_ptr[cell]:cell_ptr[cell + 1]]`` (rows of the table, their pixels in
+    `cell_uv`); a virtual camera without centroids has an empty box (``u_min = inf``).
     """
-    Q = len(hq)
-    cap = (Q if nearest else 4 * Q) + 16
-    out_q = np.empty(cap, np.int64)
-    out_r = np.empty(cap, np.int64)
-    out_d = np.empty(cap, np.float64)
+    K = len(vcam)
+    V = n_virtual
+    box = np.empty((V, 5))
+    box[:, 0] = box[:, 1] = np.inf
+    box[:, 2] = box[:, 3] = -np.inf
+    box[:, 4] = 0.0
+    dims = np.zeros((V, 3), np.int64)
+    n = np.zeros(V, np.int64)
+    for k in range(K):
+        u, w = uv[k, 0], uv[k, 1]
+        if np.isfinite(u) and np.isfinite(w):
+            c = vcam[k]
+            n[c] += 1
+            box[c, 0] = min(box[c, 0], u)
+            box[c, 1] = min(box[c, 1], w)
+            box[c, 2] = max(box[c, 2], u)
+            box[c, 3] = max(box[c, 3], w)
+    n_cells = 0
+    for c in range(V):
+        dims[c, 2] = n_cells
+        if n[c] == 0:
+            continue
+        wu, wv = box[c, 2] - box[c, 0], box[c, 3] - box[c, 1]
+        inv = 1.0 / np.sqrt(max(wu, 1.0) * max(wv, 1.0) / (cells_per_centroid * n[c]))
+        box[c, 4] = inv
+        dims[c, 0] = min(int(wu * inv) + 1, 4 * n[c] + 1)
+        dims[c, 1] = min(int(wv * inv) + 1, 4 * n[c] + 1)
+        n_cells += dims[c, 0] * dims[c, 1]
+    cell = np.full(K, -1, np.int64)
+    cell_ptr = np.zeros(n_cells + 1, np.int64)
+    for k in range(K):
+        u, w = uv[k, 0], uv[k, 1]
+        if np.isfinite(u) and np.isfinite(w):
+            c = vcam[k]
+            iu = min(int((u - box[c, 0]) * box[c, 4]), dims[c, 0] - 1)
+            iv = min(int((w - box[c, 1]) * box[c, 4]), dims[c, 1] - 1)
+            cell[k] = dims[c, 2] + iv * dims[c, 0] + iu
+            cell_ptr[cell[k] + 1] += 1
+    for i in range(n_cells):
+        cell_ptr[i + 1] += cell_ptr[i]
+    fill = cell_ptr[:-1].copy()
+    cell_row = np.empty(cell_ptr[-1], np.int64)
+    cell_uv = np.empty((cell_ptr[-1], 2))
+    for k in range(K):
+        if cell[k] >= 0:
+            j = fill[cell[k]]
+            cell_row[j] = k
+            cell_uv[j, 0], cell_uv[j, 1] = uv[k, 0], uv[k, 1]
+            fill[cell[k]] += 1
+    return box, dims, cell_ptr, cell_row, cell_uv
+
+
+@njit(cache=True, nogil=True)
+def _cell_range(a, b, lo, inv, n):  # pragma: no cover
+    """Cells ``i0..i1`` (clamped to 0..n-1) of a grid axis that cover the interval a..b."""
+    i0 = min(max(int(np.floor((a - lo) * inv)), 0), n - 1)
+    i1 = max(min(int(np.floor((b - lo) * inv)), n - 1), 0)
+    return i0, i1
+
+
+@njit(cache=True, nogil=True)
+def _grow(out_q, out_r, out_d):  # pragma: no cover
+    """The three hit buffers of `_project_search`, twice as long (contents kept)."""
+    n = len(out_q)
+    return (np.concatenate((out_q, np.empty(n, np.int64))),
+            np.concatenate((out_r, np.empty(n, np.int64))),
+            np.concatenate((out_d, np.empty(n, np.float64))))
+
+
+@njit(cache=True, nogil=True)
+def _project_search(X, hslot, ray_ptr, ray_cam, skip_held, cam_ok, lo, voxel_m, shape, indptr,
+                    indices, P, centers, d_min, d_max, n_cameras, uv, box, dims, cell_ptr,
+                    cell_row, cell_uv, radius, nearest):  # pragma: no cover
+    """Compiled body of `gather_rays`: project every hypothesis ``h`` into each camera ``c`` of
+    its voxel's row of the visibility grid (``indices[indptr[v]:indptr[v + 1]]``, v =
+    `voxel_index`) with ``cam_ok[c]``, skipping the cameras of its rays (CSR `ray_ptr`,
+    `ray_cam`) when `skip_held`; if it is in front and within the camera's range, search that
+    camera's centroids (frame slot ``hslot[h]``; the `_cell_grid` of `CentroidIndex`) within
+    `radius` — the nearest one, or all (`nearest` False).
+
+    A centroid ``(cu, cv)`` is within the radius of the projection ``(u, v)`` when
+    ``u - radius <= cu <= u + radius`` and ``(cu - u)**2 + (cv - v)**2 <= radius**2``; the cells
+    searched cover that window with a margin. Among centroids at the same distance the nearest is
+    the one last in (u, row) order; all hits of a query come in (u, row) order.
+
+    Returns hypothesis, centroid row and distance (pixels) of every hit, by hypothesis, then
+    camera in the grid row's order.
+    """
+    H = len(X)
+    out_q = np.empty(4 * H + 16, np.int64)
+    out_r = np.empty(4 * H + 16, np.int64)
+    out_d = np.empty(4 * H + 16, np.float64)
+    held = np.zeros(len(cam_ok), np.bool_)
     n = 0
     r2 = radius * radius
-    for i in range(Q):
-        h = hq[i]
-        c = cq[i]
+    for h in range(H):
+        if skip_held:
+            for k in range(ray_ptr[h], ray_ptr[h + 1]):
+                held[ray_cam[k]] = True
+        vox = voxel_index(X, h, lo, voxel_m, shape)
         x, y, z = X[h, 0], X[h, 1], X[h, 2]
-        dx, dy, dz = x - centers[c, 0], y - centers[c, 1], z - centers[c, 2]
-        rng = np.sqrt(dx * dx + dy * dy + dz * dz)
-        if rng < d_min[c] or rng > d_max[c]:
-            continue
-        w = P[c, 2, 0] * x + P[c, 2, 1] * y + P[c, 2, 2] * z + P[c, 2, 3]
-        if not w > 0:
-            continue
-        u = (P[c, 0, 0] * x + P[c, 0, 1] * y + P[c, 0, 2] * z + P[c, 0, 3]) / w
-        v = (P[c, 1, 0] * x + P[c, 1, 1] * y + P[c, 1, 2] * z + P[c, 1, 3]) / w
-        vc = hslot[h] * n_cameras + c
-        s, m = start[vc], counts[vc]
-        if m == 0:
-            continue
-        lo, hi = s, s + m  # first centroid with u >= u - radius (binary search)
-        while lo < hi:
-            mid = (lo + hi) // 2
-            if u_sorted[mid] < u - radius:
-                lo = mid + 1
-            else:
-                hi = mid
-        k = lo
-        best_d = r2
-        best_r = -1
-        while k < s + m and u_sorted[k] <= u + radius:
-            du = u_sorted[k] - u
-            dv = v_sorted[k] - v
-            d2 = du * du + dv * dv
-            if d2 <= r2:
-                if nearest:
-                    if d2 <= best_d:
-                        best_d = d2
-                        best_r = row_sorted[k]
-                else:
-                    if n == cap:
-                        cap *= 2
-                        out_q = np.concatenate((out_q, np.empty(cap - n, np.int64)))
-                        out_r = np.concatenate((out_r, np.empty(cap - n, np.int64)))
-                        out_d = np.concatenate((out_d, np.empty(cap - n, np.float64)))
-                    out_q[n] = i
-                    out_r[n] = row_sorted[k]
-                    out_d[n] = np.sqrt(d2)
-                    n += 1
-            k += 1
-        if nearest and best_r >= 0:
-            out_q[n] = i
-            out_r[n] = best_r
-            out_d[n] = np.sqrt(best_d)
-            n += 1
+        for jc in range(indptr[vox], indptr[vox + 1]):
+            c = indices[jc]
+            if not cam_ok[c] or held[c]:
+                continue
+            dx, dy, dz = x - centers[c, 0], y - centers[c, 1], z - centers[c, 2]
+            rng = np.sqrt(dx * dx + dy * dy + dz * dz)
+            if rng < d_min[c] or rng > d_max[c]:
+                continue
+            w = P[c, 2, 0] * x + P[c, 2, 1] * y + P[c, 2, 2] * z + P[c, 2, 3]
+            if not w > 0:
+                continue
+            u = (P[c, 0, 0] * x + P[c, 0, 1] * y + P[c, 0, 2] * z + P[c, 0, 3]) / w
+            v = (P[c, 1, 0] * x + P[c, 1, 1] * y + P[c, 1, 2] * z + P[c, 1, 3]) / w
+            vc = hslot[h] * n_cameras + c
+            margin = 1e-6 * (1.0 + abs(u) + abs(v) + radius)  # far above rounding, below a cell
+            ua, ub = u - radius - margin, u + radius + margin
+            va, vb = v - radius - margin, v + radius + margin
+            if not (ub >= box[vc, 0] and ua <= box[vc, 2] and vb >= box[vc, 1]
+                    and va <= box[vc, 3]):
+                continue
+            nu = dims[vc, 0]
+            iu0, iu1 = _cell_range(ua, ub, box[vc, 0], box[vc, 4], nu)
+            iv0, iv1 = _cell_range(va, vb, box[vc, 1], box[vc, 4], dims[vc, 1])
+            lo_u, hi_u = u - radius, u + radius
+            best_d = r2
+            best_r = -1
+            best_u = 0.0
+            first = n
+            for iv in range(iv0, iv1 + 1):
+                for iu in range(iu0, iu1 + 1):
+                    cell = dims[vc, 2] + iv * nu + iu
+                    for j in range(cell_ptr[cell], cell_ptr[cell + 1]):
+                        cu = cell_uv[j, 0]
+                        if cu < lo_u or cu > hi_u:
+                            continue
+                        du = cu - u
+                        dv = cell_uv[j, 1] - v
+                        d2 = du * du + dv * dv
+                        if not d2 <= r2:
+                            continue
+                        row = cell_row[j]
+                        if nearest:
+                            if d2 < best_d or (d2 == best_d and (best_r < 0 or cu > best_u or (
+                                    cu == best_u and row > best_r))):
+                                best_d, best_r, best_u = d2, row, cu
+                            continue
+                        if n == len(out_q):
+                            out_q, out_r, out_d = _grow(out_q, out_r, out_d)
+                        t = n  # insert in (u, row) order among this query's hits
+                        while t > first and (uv[out_r[t - 1], 0] > cu or (
+                                uv[out_r[t - 1], 0] == cu and out_r[t - 1] > row)):
+                            out_r[t] = out_r[t - 1]
+                            out_d[t] = out_d[t - 1]
+                            t -= 1
+                        out_q[n] = h
+                        out_r[t] = row
+                        out_d[t] = np.sqrt(d2)
+                        n += 1
+            if nearest and best_r >= 0:
+                if n == len(out_q):
+                    out_q, out_r, out_d = _grow(out_q, out_r, out_d)
+                out_q[n] = h
+                out_r[n] = best_r
+                out_d[n] = np.sqrt(best_d)
+                n += 1
+        if skip_held:
+            for k in range(ray_ptr[h], ray_ptr[h + 1]):
+                held[ray_cam[k]] = False
     return out_q[:n], out_r[:n], out_d[:n]
 
 
 class CentroidIndex:
-    """Centroids sorted by (frame slot, camera, u) for the back-projection search; build once per
-    table and pass to `gather_rays` for every search in it."""
+    """Centroids in a 2D cell grid per (frame slot, camera) for the back-projection search
+    (`_cell_grid`); build once per table and pass to `gather_rays` for every search in it."""
 
     def __init__(self, cent: Centroids, n_cameras: int):
         self.frames, (slot,) = frame_slots(cent.frame)
         C = int(n_cameras)
-        vcam = slot * C + cent.cam
-        self.order = np.lexsort((cent.uv[:, 0], vcam)).astype(np.int64)
         B = max(len(self.frames), 1)
-        self.counts = np.bincount(vcam, minlength=B * C).astype(np.int64)
-        self.start = np.zeros(B * C, np.int64)
-        np.cumsum(self.counts[:-1], out=self.start[1:])
-        self.u = np.ascontiguousarray(cent.uv[self.order, 0])
-        self.v = np.ascontiguousarray(cent.uv[self.order, 1])
+        vcam = (slot * C + cent.cam).astype(np.int64)
+        self.uv = np.ascontiguousarray(cent.uv)
+        self.box, self.dims, self.cell_ptr, self.cell_row, self.cell_uv = _cell_grid(
+            vcam, self.uv, B * C, CELLS_PER_CENTROID)
 
 
 def frame_slots(*frame_arrays):
@@ -208,10 +321,12 @@ def frame_slots(*frame_arrays):
     frames : (B,) int64 sorted unique frame numbers
     slots : list of arrays, the slot of every element of each input array
     """
-    allf = np.concatenate([np.asarray(f, dtype=np.int64) for f in frame_arrays]) \
-        if frame_arrays else np.zeros(0, np.int64)
+    arrays = [np.asarray(f, dtype=np.int64) for f in frame_arrays]
+    allf = np.concatenate(arrays) if arrays else np.zeros(0, np.int64)
+    if len(allf) and allf.min() == allf.max():  # one frame (the common case)
+        return allf[:1].copy(), [np.zeros(len(f), np.int64) for f in arrays]
     frames = intsets.unique(allf)
-    return frames, [np.searchsorted(frames, f) for f in frame_arrays]
+    return frames, [np.searchsorted(frames, f) for f in arrays]
 
 
 def _segments(keys, n_keys):
@@ -286,14 +401,18 @@ def pair_hypotheses(cent: Centroids, ia, ib, P, refine_passes=1):
     ib = np.asarray(ib, dtype=np.int64)
     if len(ia) == 0:
         return Hypotheses.empty(), np.zeros(0, np.int64)
-    X = triangulate_pairs(P[cent.cam[ia]], cent.uv[ia], P[cent.cam[ib]], cent.uv[ib],
-                          refine=refine_passes)
-    kept = np.flatnonzero(np.all(np.isfinite(X), axis=1))
-    ia, ib, X = ia[kept], ib[kept], X[kept]
-    H = len(ia)
     rows = np.stack([ia, ib], axis=1).ravel()
+    cam, uv = cent.cam[rows], cent.uv[rows]
+    X, _ = triangulate(P, np.arange(0, 2 * len(ia) + 1, 2), cam, uv, refine=refine_passes)
+    ok = np.all(np.isfinite(X), axis=1)
+    kept = np.flatnonzero(ok)
+    if len(kept) < len(ia):
+        ia, X = ia[kept], X[kept]
+        ray_ok = np.repeat(ok, 2)
+        rows, cam, uv = rows[ray_ok], cam[ray_ok], uv[ray_ok]
+    H = len(ia)
     hyp = Hypotheses._raw(cent.frame[ia], X, np.zeros(H), np.arange(0, 2 * H + 1, 2),
-                     cent.gid[rows], cent.cam[rows], cent.uv[rows])
+                          cent.gid[rows], cam, uv)
     return hyp, kept
 
 
@@ -304,11 +423,60 @@ def _frame_offset_points(X, frame):
     return Y
 
 
+@njit(cache=True, nogil=True)
+def _close_components(Y, order, slot, radius, priority):  # pragma: no cover
+    """Compiled body of `dedupe_close`: per connected component of the graph "distance of
+    ``Y[i]`` and ``Y[j]`` at most `radius`" (the pairs of ``cKDTree.query_pairs``), its member of
+    lowest `priority` (NaN last, ties to the lower index). A sweep in x over `order` (points by
+    slot, then x) finds the pairs; a union-find joins them.
+
+    Returns keep : (H,) bool.
+    """
+    H = len(Y)
+    parent = np.arange(H)
+    r2 = radius * radius
+    reach = radius * (1.0 + 1e-9) + 1e-300  # the sweep may only be wider than the test
+    for a in range(H):
+        i = order[a]
+        for b in range(a + 1, H):
+            j = order[b]
+            if slot[j] != slot[i] or Y[j, 0] - Y[i, 0] > reach:
+                break
+            dx, dy, dz = Y[i, 0] - Y[j, 0], Y[i, 1] - Y[j, 1], Y[i, 2] - Y[j, 2]
+            if dx * dx + dy * dy + dz * dz <= r2:
+                ri, rj = i, j
+                while parent[ri] != ri:
+                    parent[ri] = parent[parent[ri]]
+                    ri = parent[ri]
+                while parent[rj] != rj:
+                    parent[rj] = parent[parent[rj]]
+                    rj = parent[rj]
+                if ri != rj:
+                    parent[max(ri, rj)] = min(ri, rj)
+    best = np.full(H, -1, np.int64)
+    for i in range(H):
+        r = i
+        while parent[r] != r:
+            r = parent[r]
+        k = best[r]
+        if k < 0:
+            best[r] = i
+            continue
+        pi, pk = priority[i], priority[k]
+        if (np.isnan(pk) and not np.isnan(pi)) or pi < pk:  # equal: the lower index stays
+            best[r] = i
+    keep = np.zeros(H, np.bool_)
+    for r in range(H):
+        if best[r] >= 0:
+            keep[best[r]] = True
+    return keep
+
+
 def dedupe_close(hyp: Hypotheses, radius_m, priority) -> np.ndarray:
     """Indices of one representative per cluster of hypotheses closer than `radius_m`.
 
-    Clusters are connected components of the "closer than radius, same frame" graph; each keeps
-    its member with the lowest `priority` value.
+    Clusters are connected components of the "at most radius apart, same frame" graph; each keeps
+    its member with the lowest `priority` value (the lower index among equals).
 
     Parameters
     ----------
@@ -323,31 +491,56 @@ def dedupe_close(hyp: Hypotheses, radius_m, priority) -> np.ndarray:
     H = len(hyp)
     if H <= 1:
         return np.arange(H, dtype=np.int64)
-    tree = cKDTree(_frame_offset_points(hyp.X, hyp.frame))
-    ij = tree.query_pairs(radius_m, output_type="ndarray")
-    if len(ij) == 0:
-        return np.arange(H, dtype=np.int64)
-    graph = coo_matrix((np.ones(len(ij), dtype=np.int8), (ij[:, 0], ij[:, 1])), shape=(H, H))
-    _, label = connected_components(graph, directed=False)
-    order = np.lexsort((np.asarray(priority, dtype=float), label))
-    first = np.ones(H, dtype=bool)
-    first[1:] = label[order][1:] != label[order][:-1]
-    return np.sort(order[first])
+    _, (slot,) = frame_slots(hyp.frame)
+    Y = _frame_offset_points(hyp.X, hyp.frame)
+    order = np.lexsort((Y[:, 0], slot))
+    keep = _close_components(Y, order, slot, float(radius_m),
+                             np.ascontiguousarray(priority, dtype=float))
+    return np.flatnonzero(keep)
+
+
+@njit(cache=True, nogil=True)
+def _add_rays_csr(ray_ptr, ray_gid, ray_cam, ray_uv, owner, rows, gid, cam, uv):  # pragma: no cover
+    """Compiled body of `add_rays`: per hypothesis its rays, then the new ones (centroid rows
+    `rows` of the table ``gid, cam, uv``) in the order they come."""
+    H = len(ray_ptr) - 1
+    ptr = np.zeros(H + 1, np.int64)
+    for h in range(H):
+        ptr[h + 1] = ray_ptr[h + 1] - ray_ptr[h]
+    for i in range(len(owner)):
+        ptr[owner[i] + 1] += 1
+    for h in range(H):
+        ptr[h + 1] += ptr[h]
+    R = ptr[H]
+    out_gid = np.empty(R, np.int64)
+    out_cam = np.empty(R, np.int32)
+    out_uv = np.empty((R, 2))
+    fill = np.empty(H, np.int64)
+    for h in range(H):
+        k = ptr[h]
+        for r in range(ray_ptr[h], ray_ptr[h + 1]):
+            out_gid[k], out_cam[k] = ray_gid[r], ray_cam[r]
+            out_uv[k, 0], out_uv[k, 1] = ray_uv[r, 0], ray_uv[r, 1]
+            k += 1
+        fill[h] = k
+    for i in range(len(owner)):
+        k = fill[owner[i]]
+        r = rows[i]
+        out_gid[k], out_cam[k] = gid[r], cam[r]
+        out_uv[k, 0], out_uv[k, 1] = uv[r, 0], uv[r, 1]
+        fill[owner[i]] = k + 1
+    return ptr, out_gid, out_cam, out_uv
 
 
 def add_rays(hyp: Hypotheses, owner, cent: Centroids, rows) -> Hypotheses:
-    """Hypotheses with extra rays: centroid ``rows[i]`` of `cent` joins hypothesis ``owner[i]``."""
+    """Hypotheses with extra rays: centroid ``rows[i]`` of `cent` joins hypothesis ``owner[i]``
+    (after the hypothesis' own rays, in the order given)."""
     owner = np.asarray(owner, dtype=np.int64)
     rows = np.asarray(rows, dtype=np.int64)
     if len(owner) == 0:
         return hyp
-    all_owner = np.concatenate([hyp.ray_owner, owner])
-    order = np.argsort(all_owner, kind="stable")
-    ptr = np.zeros(len(hyp) + 1, np.int64)
-    np.cumsum(np.bincount(all_owner, minlength=len(hyp)), out=ptr[1:])
-    gid = np.concatenate([hyp.ray_gid, cent.gid[rows]])[order]
-    cam = np.concatenate([hyp.ray_cam, cent.cam[rows]])[order]
-    uv = np.concatenate([hyp.ray_uv, cent.uv[rows]])[order]
+    ptr, gid, cam, uv = _add_rays_csr(hyp.ray_ptr, hyp.ray_gid, hyp.ray_cam, hyp.ray_uv, owner,
+                                      rows, cent.gid, cent.cam, cent.uv)
     return Hypotheses._raw(hyp.frame, hyp.X, hyp.rms_px, ptr, gid, cam, uv)
 
 
@@ -447,30 +640,23 @@ def gather_rays(hyp: Hypotheses, cent: Centroids, rig, radius_px, grid=None, cam
     if len(hyp) == 0 or len(cent) == 0:
         return none
     if grid is not None:
-        hq, cq = grid.cameras_of(hyp.X)
-    else:
-        hq = np.repeat(np.arange(len(hyp), dtype=np.int64), C)
-        cq = np.tile(np.arange(C, dtype=np.int32), len(hyp))
-    if cameras is not None:
-        keep = np.asarray(cameras, dtype=bool)[cq]
-        hq, cq = hq[keep], cq[keep]
-    if skip_held:
-        held = np.zeros((len(hyp), C), dtype=bool)
-        held[hyp.ray_owner, hyp.ray_cam] = True
-        fresh = ~held[hq, cq]
-        hq, cq = hq[fresh], cq[fresh]
-    if len(hq) == 0:
-        return none
+        lo, voxel_m, shape = grid.lo, float(grid.voxel_m), np.asarray(grid.shape, np.int64)
+        indptr, indices = grid.sees.indptr, grid.sees.indices
+    else:  # one voxel seen by every camera
+        lo, voxel_m, shape = np.zeros(3), 1.0, np.ones(3, np.int64)
+        indptr, indices = np.array([0, C], np.int64), np.arange(C, dtype=np.int64)
+    cam_ok = np.ones(C, dtype=bool) if cameras is None else np.asarray(cameras, dtype=bool)
     index = index if index is not None else CentroidIndex(cent, C)
     hslot = np.searchsorted(index.frames, hyp.frame)
     hslot = np.minimum(hslot, max(len(index.frames) - 1, 0))
-    q, row, dist = _project_search(hyp.X, hq.astype(np.int64), cq.astype(np.int64), hslot,
-                                   rig.P, rig.centers, rig.d_min, rig.d_max, C, index.u,
-                                   index.v, index.order, index.start, index.counts,
-                                   float(radius_px), bool(nearest))
+    owner, row, dist = _project_search(
+        np.ascontiguousarray(hyp.X), hslot, hyp.ray_ptr, hyp.ray_cam, bool(skip_held), cam_ok,
+        np.asarray(lo, dtype=float), voxel_m, shape, indptr, indices, rig.P, rig.centers,
+        rig.d_min, rig.d_max, C, index.uv, index.box, index.dims, index.cell_ptr,
+        index.cell_row, index.cell_uv, float(radius_px), bool(nearest))
     # a hypothesis frame the centroids do not hold maps onto a neighbouring slot: reject
-    same = cent.frame[row] == hyp.frame[hq[q]]
-    return hq[q[same]], row[same], dist[same]
+    same = cent.frame[row] == hyp.frame[owner]
+    return (owner, row, dist) if same.all() else (owner[same], row[same], dist[same])
 
 
 @njit(cache=True, nogil=True)
@@ -489,17 +675,36 @@ def _worst_ray(residual, ray_ptr):  # pragma: no cover
     return idx, worst
 
 
+@njit(cache=True, nogil=True)
+def _keep_rays(ray_ptr, keep, ray_gid, ray_cam, ray_uv):  # pragma: no cover
+    """Compiled body of `drop_rays`: the CSR of the rays flagged in `keep` (R,) bool."""
+    H = len(ray_ptr) - 1
+    ptr = np.zeros(H + 1, np.int64)
+    for h in range(H):
+        n = 0
+        for r in range(ray_ptr[h], ray_ptr[h + 1]):
+            n += keep[r]
+        ptr[h + 1] = ptr[h] + n
+    R = ptr[-1]
+    gid = np.empty(R, np.int64)
+    cam = np.empty(R, np.int32)
+    uv = np.empty((R, 2))
+    k = 0
+    for r in range(len(keep)):
+        if keep[r]:
+            gid[k], cam[k] = ray_gid[r], ray_cam[r]
+            uv[k, 0], uv[k, 1] = ray_uv[r, 0], ray_uv[r, 1]
+            k += 1
+    return ptr, gid, cam, uv
+
+
 def drop_rays(hyp: Hypotheses, drop) -> Hypotheses:
     """Hypotheses without the rays flagged in `drop` (R,) bool (positions not re-triangulated)."""
     drop = np.asarray(drop, dtype=bool)
     if not drop.any():
         return hyp
-    keep = ~drop
-    counts = np.bincount(hyp.ray_owner[keep], minlength=len(hyp))
-    ptr = np.zeros(len(hyp) + 1, np.int64)
-    np.cumsum(counts, out=ptr[1:])
-    return Hypotheses._raw(hyp.frame, hyp.X, hyp.rms_px, ptr, hyp.ray_gid[keep], hyp.ray_cam[keep],
-                      hyp.ray_uv[keep])
+    ptr, gid, cam, uv = _keep_rays(hyp.ray_ptr, ~drop, hyp.ray_gid, hyp.ray_cam, hyp.ray_uv)
+    return Hypotheses._raw(hyp.frame, hyp.X, hyp.rms_px, ptr, gid, cam, uv)
 
 
 def refine(hyp: Hypotheses, P, outlier_px, max_drop=2, refine_passes=1, sigma_px=None,
@@ -520,27 +725,15 @@ def refine(hyp: Hypotheses, P, outlier_px, max_drop=2, refine_passes=1, sigma_px
     """
     if len(hyp) == 0:
         return hyp
-    X, res = triangulate(P, hyp.ray_ptr, hyp.ray_cam, hyp.ray_uv, refine=refine_passes)
-    for _ in range(max_drop):
-        idx, worst = _worst_ray(res, hyp.ray_ptr)
-        bad = (worst > outlier_px) & (hyp.n_rays > 2)
-        if sigma_px is not None:
-            n = hyp.n_rays
-            sse = rms_residual(res, hyp.ray_ptr) ** 2 * n
-            limit = sigma_px ** 2 * chi2.ppf(fit_quantile, np.maximum(2 * n - 3, 1))
-            bad |= (sse > limit) & (n > 3)
-        if not bad.any():
-            break
-        keep_ray = np.ones(len(hyp.ray_gid), dtype=bool)
-        keep_ray[idx[bad]] = False
-        hyp = drop_rays(hyp, ~keep_ray)
-        res = res[keep_ray]
-        # re-triangulate only the hypotheses that lost a ray
-        sub = hyp.take(np.flatnonzero(bad))
-        Xs, rs = triangulate(P, sub.ray_ptr, sub.ray_cam, sub.ray_uv, refine=refine_passes)
-        X = X.copy()
-        X[bad] = Xs
-        res[np.repeat(bad, hyp.n_rays)] = rs
+    fit_limit = None
+    if sigma_px is not None:
+        n = np.arange(int(hyp.n_rays.max()) + 1)
+        fit_limit = sigma_px ** 2 * chi2.ppf(fit_quantile, np.maximum(2 * n - 3, 1))
+    X, res, keep = triangulate_dropping(P, hyp.ray_ptr, hyp.ray_cam, hyp.ray_uv, outlier_px,
+                                        max_drop, fit_limit, refine=refine_passes)
+    if not keep.all():
+        hyp = drop_rays(hyp, ~keep)
+        res = res[keep]
     rms = rms_residual(res, hyp.ray_ptr)
     out = Hypotheses._raw(hyp.frame, X, rms, hyp.ray_ptr, hyp.ray_gid, hyp.ray_cam, hyp.ray_uv)
     ok = np.all(np.isfinite(X), axis=1)
@@ -741,29 +934,56 @@ def merge_close(hyp: Hypotheses, P, radius_m, side=None, max_residual_px=np.inf,
     return hyp, H0 - len(hyp)
 
 
+@njit(cache=True, nogil=True)
+def _repeated_rays(ray_ptr, ray_gid):  # pragma: no cover
+    """(R,) bool: rays whose centroid gid an earlier ray of the same hypothesis has."""
+    rep = np.zeros(len(ray_gid), np.bool_)
+    for h in range(len(ray_ptr) - 1):
+        for r in range(ray_ptr[h] + 1, ray_ptr[h + 1]):
+            for q in range(ray_ptr[h], r):
+                if ray_gid[q] == ray_gid[r]:
+                    rep[r] = True
+                    break
+    return rep
+
+
 def _unique_rays(hyp: Hypotheses) -> Hypotheses:
-    """Drop repeated rays (same centroid gid) within each hypothesis."""
-    owner = hyp.ray_owner
-    order = np.lexsort((hyp.ray_gid, owner))
-    dup = np.zeros(len(order), dtype=bool)
-    dup[1:] = (owner[order][1:] == owner[order][:-1]) & \
-        (hyp.ray_gid[order][1:] == hyp.ray_gid[order][:-1])
-    drop = np.zeros(len(order), dtype=bool)
-    drop[order[dup]] = True
-    return drop_rays(hyp, drop)
+    """Drop repeated rays (same centroid gid) within each hypothesis; the first stays."""
+    return drop_rays(hyp, _repeated_rays(hyp.ray_ptr, hyp.ray_gid))
+
+
+@njit(cache=True, nogil=True)
+def _shares_camera(ray_ptr, ray_cam):  # pragma: no cover
+    """True when some hypothesis holds two rays of one camera."""
+    for h in range(len(ray_ptr) - 1):
+        for r in range(ray_ptr[h] + 1, ray_ptr[h + 1]):
+            for q in range(ray_ptr[h], r):
+                if ray_cam[q] == ray_cam[r]:
+                    return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def _farther_rays(ray_ptr, ray_cam, residual):  # pragma: no cover
+    """(R,) bool: rays of a camera of which the hypothesis holds a ray with a smaller residual
+    (non-finite counts as infinite; among equal residuals the first stays)."""
+    drop = np.zeros(len(ray_cam), np.bool_)
+    for h in range(len(ray_ptr) - 1):
+        for r in range(ray_ptr[h], ray_ptr[h + 1]):
+            vr = residual[r] if np.isfinite(residual[r]) else np.inf
+            for q in range(ray_ptr[h], ray_ptr[h + 1]):
+                if q == r or ray_cam[q] != ray_cam[r]:
+                    continue
+                vq = residual[q] if np.isfinite(residual[q]) else np.inf
+                if vq < vr or (vq == vr and q < r):
+                    drop[r] = True
+                    break
+    return drop
 
 
 def _one_ray_per_camera(hyp: Hypotheses, P, refine_passes=1) -> Hypotheses:
     """Where a hypothesis holds two rays of one camera, keep the one closer to its point."""
-    owner = hyp.ray_owner
-    key = owner * (int(hyp.ray_cam.max(initial=0)) + 1) + hyp.ray_cam
-    if not intsets.has_duplicates(key):
+    if not _shares_camera(hyp.ray_ptr, hyp.ray_cam):
         return hyp
-    X, res = triangulate(P, hyp.ray_ptr, hyp.ray_cam, hyp.ray_uv, refine=refine_passes)
-    r = np.where(np.isfinite(res), res, np.inf)
-    order = np.lexsort((r, key))
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = key[order][1:] != key[order][:-1]
-    drop = np.ones(len(key), dtype=bool)
-    drop[order[first]] = False
-    return drop_rays(hyp, drop)
+    _, res = triangulate(P, hyp.ray_ptr, hyp.ray_cam, hyp.ray_uv, refine=refine_passes)
+    return drop_rays(hyp, _farther_rays(hyp.ray_ptr, hyp.ray_cam, res))
