@@ -23,6 +23,8 @@ from numba import njit
 
 __all__ = ["Centroids", "Hypotheses", "concat_hypotheses", "concat_centroids"]
 
+_I4, _I8, _F8 = np.dtype(np.int32), np.dtype(np.int64), np.dtype(np.float64)
+
 
 def _check(name, arr, shape, dtype):
     arr = np.asarray(arr, dtype=dtype)
@@ -124,11 +126,12 @@ class Hypotheses:
         """Build without the shape checks, for kernels whose arrays are consistent by
         construction (dtypes are still enforced; the checks cost ~10x the work of small sets)."""
         obj = object.__new__(cls)
-        for name, value, dtype in (("frame", frame, np.int64), ("X", X, np.float64),
-                                   ("rms_px", rms_px, np.float64), ("ray_ptr", ray_ptr, np.int64),
-                                   ("ray_gid", ray_gid, np.int64), ("ray_cam", ray_cam, np.int32),
-                                   ("ray_uv", ray_uv, np.float64)):
-            object.__setattr__(obj, name, np.asarray(value, dtype=dtype))
+        for name, value, dtype in (("frame", frame, _I8), ("X", X, _F8), ("rms_px", rms_px, _F8),
+                                   ("ray_ptr", ray_ptr, _I8), ("ray_gid", ray_gid, _I8),
+                                   ("ray_cam", ray_cam, _I4), ("ray_uv", ray_uv, _F8)):
+            if not (type(value) is np.ndarray and value.dtype == dtype):
+                value = np.asarray(value, dtype=dtype)
+            object.__setattr__(obj, name, value)
         return obj
 
     @classmethod
@@ -140,7 +143,7 @@ class Hypotheses:
     @property
     def n_rays(self) -> np.ndarray:
         """(H,) int64 number of rays per hypothesis."""
-        return np.diff(self.ray_ptr)
+        return self.ray_ptr[1:] - self.ray_ptr[:-1]
 
     @property
     def ray_owner(self) -> np.ndarray:
