@@ -263,11 +263,14 @@ def test_resolve_matches_sequential_reference(seed):
         hyps.append(np.sort(rng.choice(rows, k, replace=False)))
         pts.append(X[m])
     h = hyp_from(rig, pts, hyps, cent)
-    acc, _, _ = resolve(h, rig.P, min_rays=3)
-    got = {frozenset(acc.ray_gid[acc.ray_ptr[i]:acc.ray_ptr[i + 1]].tolist())
-           for i in range(len(acc))}
     want = {frozenset(cent.gid[sorted(r)].tolist()) for r in reference_resolve(rig, cent, hyps, 3)}
-    assert got == want
+    for max_passes in (64, 1, 0):  # 0: one hypothesis at a time from the start
+        acc, dem, claimed = resolve(h, rig.P, min_rays=3, max_passes=max_passes)
+        got = {frozenset(acc.ray_gid[acc.ray_ptr[i]:acc.ray_ptr[i + 1]].tolist())
+               for i in range(len(acc))}
+        assert got == want
+        assert sorted(claimed.tolist()) == sorted(acc.ray_gid.tolist())
+        assert (dem.n_rays >= 2).all() and (dem.n_rays < 3).all()
 
 
 def test_merge_close_merges_split_marker_and_keeps_neighbours(rng):

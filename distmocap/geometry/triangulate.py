@@ -134,7 +134,8 @@ def _ray_lines(table, ray_cam, ray_uv):  # pragma: no cover
 
 
 @njit(cache=True, nogil=True)
-def _solve_point(table, d, cen, ok, ray_cam, ray_uv, rays, m, refine, rcond, res):  # pragma: no cover
+def _solve_point(table, d, cen, ok, ray_cam, ray_uv, rays, m, refine, rcond,
+                 res):  # pragma: no cover
     """Compiled: one point from its rays ``rays[:m]`` (indices into the ray arrays and the
     `_ray_lines` output); returns its coordinates (NaN when it cannot be triangulated) and writes
     the reprojection error of each of its rays into `res` (NaN for a NaN point).

@@ -26,7 +26,9 @@ from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
 from ..assignment import sparse_assignment
-from ..geometry.triangulate import rms_residual, triangulate, triangulate_dropping
+from ..geometry.triangulate import (MIN_ANGLE_DEG, _ray_lines, _rcond, _rig_table,
+                                    _solve_point, rms_residual, triangulate,
+                                    triangulate_dropping)
 from ..plan.volume import voxel_index
 from . import intsets
 from .frame import Centroids, Hypotheses, concat_hypotheses
@@ -500,7 +502,8 @@ def dedupe_close(hyp: Hypotheses, radius_m, priority) -> np.ndarray:
 
 
 @njit(cache=True, nogil=True)
-def _add_rays_csr(ray_ptr, ray_gid, ray_cam, ray_uv, owner, rows, gid, cam, uv):  # pragma: no cover
+def _add_rays_csr(ray_ptr, ray_gid, ray_cam, ray_uv, owner, rows, gid, cam,
+                  uv):  # pragma: no cover
     """Compiled body of `add_rays`: per hypothesis its rays, then the new ones (centroid rows
     `rows` of the table ``gid, cam, uv``) in the order they come."""
     H = len(ray_ptr) - 1
@@ -740,19 +743,170 @@ def refine(hyp: Hypotheses, P, outlier_px, max_drop=2, refine_passes=1, sigma_px
     return out if ok.all() else out.take(ok)
 
 
-def _refine_kept(hyp: Hypotheses, P, refine_passes=1):
-    """Re-triangulate without dropping rays; also return which hypotheses survived."""
-    X, res = triangulate(P, hyp.ray_ptr, hyp.ray_cam, hyp.ray_uv, refine=refine_passes)
-    out = Hypotheses._raw(hyp.frame, X, rms_residual(res, hyp.ray_ptr), hyp.ray_ptr, hyp.ray_gid,
-                     hyp.ray_cam, hyp.ray_uv)
-    kept = np.flatnonzero(np.all(np.isfinite(X), axis=1))
-    return (out if len(kept) == len(hyp) else out.take(kept)), kept
-
-
 def score_order(hyp: Hypotheses) -> np.ndarray:
     """Indices of hypotheses best first: more rays, then smaller RMS residual (thesis C.2)."""
     rms = np.where(np.isfinite(hyp.rms_px), hyp.rms_px, np.inf)
     return np.lexsort((rms, -hyp.n_rays))
+
+
+@njit(cache=True, nogil=True)
+def _triangulate_kept(table, rcond, refine, d, cen, ok, ray_cam, ray_uv, rix, s, m, res, X, rms,
+                      h):  # pragma: no cover
+    """Triangulate hypothesis `h` from its rays ``rix[s:s + m]`` into ``X[h]``, ``rms[h]``
+    (as `triangulate` and `rms_residual`); returns whether the point is finite."""
+    rays = rix[s:s + m]
+    x0, x1, x2 = _solve_point(table, d, cen, ok, ray_cam, ray_uv, rays, m, refine, rcond, res)
+    X[h, 0], X[h, 1], X[h, 2] = x0, x1, x2
+    total = 0.0
+    for k in range(m):
+        total += res[rays[k]] * res[rays[k]]
+    rms[h] = np.sqrt(total / m) if m > 0 else np.nan
+    return np.isfinite(x0) and np.isfinite(x1) and np.isfinite(x2)
+
+
+@njit(cache=True, nogil=True)
+def _resolve_passes(table, rcond, refine, ray_ptr, gid, ray_cam, ray_uv, X, rms, taken, min_rays,
+                    max_passes):  # pragma: no cover
+    """Compiled body of `resolve` (gids are local 0..G-1, `taken` (G,) the claimed ones, updated
+    in place).
+
+    Returns the accepted and the demoted hypotheses in output order (ids), their updated
+    coordinates and residuals (X (H, 3), rms (H,)) and their rays: those of hypothesis h are
+    ``rix[ray_ptr[h]:ray_ptr[h] + n[h]]`` (indices into the input rays, in order).
+    """
+    H = len(ray_ptr) - 1
+    X = X.copy()
+    rms = rms.copy()
+    rix = np.arange(len(gid))
+    n = ray_ptr[1:] - ray_ptr[:-1]
+    d, cen, ok = _ray_lines(table, ray_cam, ray_uv)
+    res = np.empty(len(gid))
+    acc = np.empty(H, np.int64)
+    dem = np.empty(H, np.int64)
+    n_acc = n_dem = 0
+    queue = np.empty(H, np.int64)
+    qn = 0
+    for h in range(H):
+        if n[h] < min_rays:
+            if n[h] >= 2:
+                dem[n_dem] = h
+                n_dem += 1
+        else:
+            queue[qn] = h
+            qn += 1
+    changed = np.zeros(H, np.bool_)
+    rank = np.empty(H, np.int64)
+    best = np.empty(len(taken), np.int64)
+    big = np.iinfo(np.int64).max
+    npass = 0
+    while qn > 0:
+        # trim rays already claimed; re-triangulate what changed
+        any_lost = False
+        for i in range(qn):
+            h = queue[i]
+            s, m = ray_ptr[h], 0
+            for k in range(s, s + n[h]):
+                if taken[gid[rix[k]]]:
+                    changed[h] = True
+                else:
+                    rix[s + m] = rix[k]
+                    m += 1
+            if changed[h]:
+                any_lost = True
+                n[h] = m
+        if any_lost:
+            kept = 0
+            moved = np.empty(qn, np.int64)
+            n_moved = 0
+            for i in range(qn):
+                h = queue[i]
+                if not changed[h]:
+                    queue[kept] = h
+                    kept += 1
+                elif n[h] < min_rays:  # leaves the queue: demoted from two rays on
+                    if n[h] >= 2 and _triangulate_kept(table, rcond, refine, d, cen, ok, ray_cam,
+                                                       ray_uv, rix, ray_ptr[h], n[h], res, X,
+                                                       rms, h):
+                        dem[n_dem] = h
+                        n_dem += 1
+                else:
+                    moved[n_moved] = h
+                    n_moved += 1
+            for i in range(n_moved):  # re-triangulated ones go to the back of the queue
+                h = moved[i]
+                if _triangulate_kept(table, rcond, refine, d, cen, ok, ray_cam, ray_uv, rix,
+                                     ray_ptr[h], n[h], res, X, rms, h):
+                    queue[kept] = h
+                    kept += 1
+            for i in range(qn):
+                changed[queue[i]] = False
+            for i in range(n_moved):
+                changed[moved[i]] = False
+            qn = kept
+            if qn == 0:
+                break
+        # rank: more rays, then smaller RMS (non-finite last), then input order
+        q = queue[:qn]
+        order = np.argsort(q)
+        key = np.empty(qn)
+        for i in range(qn):
+            v = rms[q[order[i]]]
+            key[i] = v if np.isfinite(v) else np.inf
+        order = order[np.argsort(key, kind="mergesort")]
+        key_n = np.empty(qn, np.int64)
+        for i in range(qn):
+            key_n[i] = -n[q[order[i]]]
+        order = order[np.argsort(key_n, kind="mergesort")]
+        for i in range(qn):
+            rank[q[order[i]]] = i
+        for i in range(qn):
+            h = q[i]
+            for k in range(ray_ptr[h], ray_ptr[h] + n[h]):
+                best[gid[rix[k]]] = big
+        for i in range(qn):
+            h = q[i]
+            for k in range(ray_ptr[h], ray_ptr[h] + n[h]):
+                g = gid[rix[k]]
+                best[g] = min(best[g], rank[h])
+        win = np.empty(qn, np.bool_)
+        for i in range(qn):
+            h = q[i]
+            w = True
+            for k in range(ray_ptr[h], ray_ptr[h] + n[h]):
+                if best[gid[rix[k]]] != rank[h]:
+                    w = False
+            win[i] = w
+        if npass >= max_passes:  # bound the passes: then one at a time
+            win[:] = False
+            win[order[0]] = True
+        npass += 1
+        lost_n = 0
+        for i in range(qn):
+            h = q[i]
+            if win[i]:
+                acc[n_acc] = h
+                n_acc += 1
+                for k in range(ray_ptr[h], ray_ptr[h] + n[h]):
+                    taken[gid[rix[k]]] = True
+            else:
+                queue[lost_n] = h
+                lost_n += 1
+        qn = lost_n
+    return acc[:n_acc], dem[:n_dem], X, rms, n, rix
+
+
+@njit(cache=True, nogil=True)
+def _segment_rays(ids, ray_ptr, n, rix):  # pragma: no cover
+    """CSR of the hypotheses `ids`: pointers and the input ray of each of their rays."""
+    ptr = np.zeros(len(ids) + 1, np.int64)
+    for i in range(len(ids)):
+        ptr[i + 1] = ptr[i] + n[ids[i]]
+    rays = np.empty(ptr[-1], np.int64)
+    for i in range(len(ids)):
+        s = ray_ptr[ids[i]]
+        for k in range(n[ids[i]]):
+            rays[ptr[i] + k] = rix[s + k]
+    return ptr, rays
 
 
 def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, outlier_px=np.inf,
@@ -764,9 +918,10 @@ def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, outlier_px=np.inf,
     is re-triangulated and re-queued with its new score; below `min_rays` rays it leaves the
     queue (returned as *demoted* when it still has two rays, deleted below two).
 
-    The sequential rule is evaluated in vectorized passes: in each pass every hypothesis that is
-    the best-ranked among all queued hypotheses sharing any of its rays is accepted at once
-    (exactly the hypotheses the sequential scan would accept next); then losers are trimmed.
+    The sequential rule is evaluated in passes (compiled, `_resolve_passes`): in each pass every
+    hypothesis that is the best-ranked among all queued hypotheses sharing any of its rays is
+    accepted at once (exactly the hypotheses the sequential scan would accept next); then losers
+    are trimmed.
 
     Parameters
     ----------
@@ -786,64 +941,18 @@ def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, outlier_px=np.inf,
     all_gids, local = intsets.unique_inverse(np.concatenate([hyp.ray_gid, claimed_in]))
     taken = np.zeros(len(all_gids), dtype=bool)
     taken[local[len(hyp.ray_gid):]] = True
-    hyp = Hypotheses._raw(hyp.frame, hyp.X, hyp.rms_px, hyp.ray_ptr, local[:len(hyp.ray_gid)],
-                     hyp.ray_cam, hyp.ray_uv)
-    accepted, demoted = [], []
-    short = hyp.n_rays < min_rays
-    if short.any():
-        demoted.append(hyp.take(short & (hyp.n_rays >= 2)))
-        hyp = hyp.take(~short)
-    queue = hyp
-    qid = np.arange(len(hyp))  # original position: ties go to the earlier hypothesis
-    best = np.empty(len(all_gids), np.int64)
-    npass = 0
-    while len(queue):
-        # trim rays already claimed; re-triangulate what changed
-        lost = taken[queue.ray_gid]
-        if lost.any():
-            changed = np.zeros(len(queue), dtype=bool)
-            changed[queue.ray_owner[lost]] = True
-            queue = drop_rays(queue, lost)
-            nr = queue.n_rays
-            gone = changed & (nr < min_rays)
-            if gone.any():
-                dem = queue.take(gone & (nr >= 2))
-                if len(dem):
-                    demoted.append(refine(dem, P, outlier_px, max_drop=0,
-                                          refine_passes=refine_passes))
-                queue, qid, changed = queue.take(~gone), qid[~gone], changed[~gone]
-            if changed.any():
-                redone, kept = _refine_kept(queue.take(changed), P, refine_passes)
-                queue = concat_hypotheses([queue.take(~changed), redone])
-                qid = np.concatenate([qid[~changed], qid[changed][kept]])
-            if len(queue) == 0:
-                break
-        rms = np.where(np.isfinite(queue.rms_px), queue.rms_px, np.inf)
-        order = np.lexsort((qid, rms, -queue.n_rays))
-        rank = np.empty(len(queue), np.int64)
-        rank[order] = np.arange(len(queue))
-        owner = queue.ray_owner
-        ray_rank = rank[owner]
-        best[queue.ray_gid] = np.iinfo(np.int64).max
-        np.minimum.at(best, queue.ray_gid, ray_rank)
-        loses = np.zeros(len(queue), dtype=bool)
-        loses[owner[best[queue.ray_gid] != ray_rank]] = True
-        win = ~loses
-        if npass >= max_passes:  # bound the vectorized passes: then one at a time
-            win[:] = False
-            win[order[0]] = True
-        npass += 1
-        accepted.append(queue.take(win))
-        taken[queue.ray_gid[win[owner]]] = True
-        queue, qid = queue.take(~win), qid[~win]
-    acc = concat_hypotheses(accepted)
-    dem = concat_hypotheses(demoted)
-    # back to the callers' gids
-    acc = Hypotheses._raw(acc.frame, acc.X, acc.rms_px, acc.ray_ptr, all_gids[acc.ray_gid],
-                     acc.ray_cam, acc.ray_uv)
-    dem = Hypotheses._raw(dem.frame, dem.X, dem.rms_px, dem.ray_ptr, all_gids[dem.ray_gid],
-                     dem.ray_cam, dem.ray_uv)
-    return acc, dem, all_gids[taken]
+    P = np.asarray(P, dtype=float)
+    acc_ids, dem_ids, X, rms, n, rix = _resolve_passes(
+        _rig_table(P), _rcond(MIN_ANGLE_DEG), int(refine_passes), hyp.ray_ptr,
+        local[:len(hyp.ray_gid)], hyp.ray_cam.astype(np.int64), hyp.ray_uv, hyp.X, hyp.rms_px,
+        taken, int(min_rays), int(max_passes))
+
+    def pick(ids):
+        ptr, rays = _segment_rays(ids, hyp.ray_ptr, n, rix)
+        return Hypotheses._raw(hyp.frame[ids], X[ids], rms[ids], ptr, hyp.ray_gid[rays],
+                               hyp.ray_cam[rays], hyp.ray_uv[rays])
+
+    return pick(acc_ids), pick(dem_ids), all_gids[taken]
 
 
 def merge_close(hyp: Hypotheses, P, radius_m, side=None, max_residual_px=np.inf,
