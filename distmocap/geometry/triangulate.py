@@ -14,7 +14,8 @@ squares solution solves, per point, the 3x3 normal equations::
     sum_i w_i (I - d_i d_i^T) X = sum_i w_i (I - d_i d_i^T) c_i
 
 accumulated and solved in closed form per point by one compiled (numba) loop over the rays
-(`_triangulate_csr`; about 3x the vectorized numpy version it replaced). The first pass
+(`_triangulate_csr`, per point `_solve_point`; about 3x the vectorized numpy version it
+replaced; `triangulate_dropping` adds the outlier drops of a refinement). The first pass
 uses ``w_i = 1``; each of the ``refine`` passes that follow sets ``w_i = (f_i / z_i)**2`` with
 ``z_i`` the depth of the current estimate in camera ``i`` and ``f_i`` its focal length in pixels,
 i.e. divides each ray's equations by its depth, so that the cost approximates the sum of squared

@@ -1,9 +1,12 @@
 """The reconstruction kernels every mode shares (centralized, in-process tree, process tree).
 
-All functions are pure and vectorized over centroids and hypotheses; the only Python loops run
-over a handful of resolution passes. Tables may hold a batch of several frames: centroids and
-hypotheses of different frames never combine (a *virtual camera* ``frame_slot * C + cam`` keeps
-them apart in every index).
+All functions are pure; they work on whole tables (no Python loop over centroids or
+hypotheses): numpy where an operation is a few array expressions, a compiled numba body
+(``_name``, ``@njit(cache=True, nogil=True)``) where the work is a loop per point, per ray or per
+pass (back-projection search, CSR gathers, clustering, the passes of `resolve`), which spares the
+temporaries and the per-call overhead of many small numpy calls. Tables may hold a batch of
+several frames: centroids and hypotheses of different frames never combine (a *virtual camera*
+``frame_slot * C + cam`` keeps them apart in every index).
 
 Kernels
 -------
