@@ -25,11 +25,8 @@ def _components(rows, cols, n_rows, n_cols):  # pragma: no cover
 
     Returns
     -------
-    trivial : (E,) bool, the edge is its component (one row, one column, one edge)
-    ptr : (K+1,) int64, edges of the k-th other component are ``edges[ptr[k]:ptr[k + 1]]``
-    edges : (E',) int64, in ascending order within a component
-    local_r, local_c : (E',) int64, rank of the edge's row (column) among the component's
-        distinct rows (columns), ascending
+    comp : (E,) int64, component of each edge: -1 when the edge is its component (one row, one
+        column, one edge), else 0..K-1 in order of first appearance
     n_r, n_c : (K,) int64, distinct rows and columns of each component
     """
     E = len(rows)
@@ -47,58 +44,54 @@ def _components(rows, cols, n_rows, n_cols):  # pragma: no cover
             parent[max(a, b)] = min(a, b)
     root = np.empty(E, np.int64)
     n_edges = np.zeros(N, np.int64)
+    n_rn = np.zeros(N, np.int64)  # distinct rows and columns per root: each node counted once
+    n_cn = np.zeros(N, np.int64)
+    seen = np.zeros(N, np.bool_)
     for e in range(E):
         a = rows[e]
         while parent[a] != a:
             a = parent[a]
         root[e] = a
         n_edges[a] += 1
-    # distinct rows and columns per component: mark each node once
-    n_rn = np.zeros(N, np.int64)
-    n_cn = np.zeros(N, np.int64)
-    seen = np.zeros(N, np.bool_)
-    for e in range(E):
         if not seen[rows[e]]:
             seen[rows[e]] = True
-            n_rn[root[e]] += 1
+            n_rn[a] += 1
         if not seen[n_rows + cols[e]]:
             seen[n_rows + cols[e]] = True
-            n_cn[root[e]] += 1
-    trivial = np.empty(E, np.bool_)
-    comp = np.full(N, -1, np.int64)
+            n_cn[a] += 1
+    comp = np.empty(E, np.int64)
+    index = np.full(N, -1, np.int64)
     K = 0
     for e in range(E):
         r = root[e]
-        trivial[e] = n_rn[r] == 1 and n_cn[r] == 1 and n_edges[r] == 1
-        if not trivial[e] and comp[r] < 0:
-            comp[r] = K
+        if n_rn[r] == 1 and n_cn[r] == 1 and n_edges[r] == 1:
+            comp[e] = -1
+            continue
+        if index[r] < 0:
+            index[r] = K
             K += 1
-    ptr = np.zeros(K + 1, np.int64)
-    n_r = np.zeros(K, np.int64)
-    n_c = np.zeros(K, np.int64)
+        comp[e] = index[r]
+    n_r = np.empty(K, np.int64)
+    n_c = np.empty(K, np.int64)
     for r in range(N):
-        if comp[r] >= 0:
-            ptr[comp[r] + 1] = n_edges[r]
-            n_r[comp[r]] = n_rn[r]
-            n_c[comp[r]] = n_cn[r]
-    for k in range(K):
-        ptr[k + 1] += ptr[k]
-    edges = np.empty(ptr[K], np.int64)
-    fill = ptr[:K].copy()
-    for e in range(E):
-        if not trivial[e]:
-            k = comp[root[e]]
-            edges[fill[k]] = e
-            fill[k] += 1
-    local_r = np.empty(ptr[K], np.int64)
-    local_c = np.empty(ptr[K], np.int64)
-    for k in range(K):
-        sel = edges[ptr[k]:ptr[k + 1]]
-        ur = np.unique(rows[sel])
-        uc = np.unique(cols[sel])
-        local_r[ptr[k]:ptr[k + 1]] = np.searchsorted(ur, rows[sel])
-        local_c[ptr[k]:ptr[k + 1]] = np.searchsorted(uc, cols[sel])
-    return trivial, ptr, edges, local_r, local_c, n_r, n_c
+        if index[r] >= 0:
+            n_r[index[r]] = n_rn[r]
+            n_c[index[r]] = n_cn[r]
+    return comp, n_r, n_c
+
+
+def _local_ranks(comp, values):
+    """Rank of each value among the distinct values of its component, ascending (E,)."""
+    if len(values) == 0:
+        return np.zeros(0, np.int64)
+    order = np.lexsort((values, comp))
+    c, v = comp[order], values[order]
+    new_comp = np.r_[True, c[1:] != c[:-1]]
+    new_value = new_comp | np.r_[True, v[1:] != v[:-1]]
+    count = np.cumsum(new_value) - 1
+    rank = np.empty(len(order), np.int64)
+    rank[order] = count - np.maximum.accumulate(np.where(new_comp, count, 0))
+    return rank
 
 
 def sparse_assignment(rows, cols, cost, n_rows: int, n_cols: int) -> np.ndarray:
@@ -123,10 +116,14 @@ def sparse_assignment(rows, cols, cost, n_rows: int, n_cols: int) -> np.ndarray:
         return np.zeros(0, np.int64)
     if rows.min() < 0 or rows.max() >= n_rows or cols.min() < 0 or cols.max() >= n_cols:
         raise ValueError(f"rows must be in 0..{n_rows - 1} and cols in 0..{n_cols - 1}")
-    trivial, ptr, edges, local_r, local_c, n_r, n_c = _components(rows, cols, int(n_rows),
-                                                                  int(n_cols))
-    chosen = [np.flatnonzero(trivial)]
-    for k in range(len(ptr) - 1):
+    comp, n_r, n_c = _components(rows, cols, int(n_rows), int(n_cols))
+    chosen = [np.flatnonzero(comp < 0)]
+    hard = np.flatnonzero(comp >= 0)
+    edges = hard[np.argsort(comp[hard], kind="stable")]  # by component, ascending within
+    ptr = np.searchsorted(comp[edges], np.arange(len(n_r) + 1))
+    local_r = _local_ranks(comp[edges], rows[edges])
+    local_c = _local_ranks(comp[edges], cols[edges])
+    for k in range(len(n_r)):
         sel = edges[ptr[k]:ptr[k + 1]]
         ri, ci = local_r[ptr[k]:ptr[k + 1]], local_c[ptr[k]:ptr[k + 1]]
         gate = (float(cost[sel].max()) + 1.0) * (min(n_r[k], n_c[k]) + 1) * 2.0

@@ -768,6 +768,52 @@ def _triangulate_kept(table, rcond, refine, d, cen, ok, ray_cam, ray_uv, rix, s,
 
 
 @njit(cache=True, nogil=True)
+def _score_before(a, b, n, rms):  # pragma: no cover
+    """Hypothesis `a` ranks before `b`: more rays, then smaller RMS (non-finite as infinite),
+    then the lower index."""
+    if n[a] != n[b]:
+        return n[a] > n[b]
+    ra = rms[a] if np.isfinite(rms[a]) else np.inf
+    rb = rms[b] if np.isfinite(rms[b]) else np.inf
+    if ra != rb:
+        return ra < rb
+    return a < b
+
+
+@njit(cache=True, nogil=True)
+def _score_order(q, n, rms):  # pragma: no cover
+    """Positions 0..len(q)-1 of the hypotheses `q` best first (`_score_before`; a total order),
+    by a bottom-up merge sort."""
+    m = len(q)
+    order = np.arange(m)
+    tmp = np.empty(m, np.int64)
+    width = 1
+    while width < m:
+        for lo in range(0, m, 2 * width):
+            mid, hi = min(lo + width, m), min(lo + 2 * width, m)
+            i, j, k = lo, mid, lo
+            while i < mid and j < hi:
+                if _score_before(q[order[j]], q[order[i]], n, rms):
+                    tmp[k] = order[j]
+                    j += 1
+                else:
+                    tmp[k] = order[i]
+                    i += 1
+                k += 1
+            while i < mid:
+                tmp[k] = order[i]
+                i += 1
+                k += 1
+            while j < hi:
+                tmp[k] = order[j]
+                j += 1
+                k += 1
+        order, tmp = tmp, order
+        width *= 2
+    return order
+
+
+@njit(cache=True, nogil=True)
 def _resolve_passes(table, rcond, refine, ray_ptr, gid, ray_cam, ray_uv, X, rms, taken, min_rays,
                     max_passes):  # pragma: no cover
     """Compiled body of `resolve` (gids are local 0..G-1, `taken` (G,) the claimed ones, updated
@@ -850,16 +896,7 @@ def _resolve_passes(table, rcond, refine, ray_ptr, gid, ray_cam, ray_uv, X, rms,
                 break
         # rank: more rays, then smaller RMS (non-finite last), then input order
         q = queue[:qn]
-        order = np.argsort(q)
-        key = np.empty(qn)
-        for i in range(qn):
-            v = rms[q[order[i]]]
-            key[i] = v if np.isfinite(v) else np.inf
-        order = order[np.argsort(key, kind="mergesort")]
-        key_n = np.empty(qn, np.int64)
-        for i in range(qn):
-            key_n[i] = -n[q[order[i]]]
-        order = order[np.argsort(key_n, kind="mergesort")]
+        order = _score_order(q, n, rms)
         for i in range(qn):
             rank[q[order[i]]] = i
         for i in range(qn):
@@ -880,8 +917,8 @@ def _resolve_passes(table, rcond, refine, ray_ptr, gid, ray_cam, ray_uv, X, rms,
                     w = False
             win[i] = w
         if npass >= max_passes:  # bound the passes: then one at a time
-            win[:] = False
-            win[order[0]] = True
+            for i in range(qn):
+                win[i] = i == order[0]
         npass += 1
         lost_n = 0
         for i in range(qn):
