@@ -19,6 +19,11 @@ COPY pyproject.toml README.md ./
 COPY distmocap/ distmocap/
 RUN pip install . && rm -rf /src
 
+# Compile the numba kernels into the image (NUMBA_CACHE_DIR) so that no container pays the
+# compilation (about 20 s) when it starts; any user id may read and extend the cache.
+RUN python -c "from distmocap.runtime.forkserver import warm_kernels; warm_kernels()" \
+    && chmod -R a+rwX /tmp/numba-cache
+
 # Configs are read relative to the working folder: `--config configs/demo.toml`.
 WORKDIR /app
 COPY configs/ configs/
