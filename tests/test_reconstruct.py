@@ -361,6 +361,48 @@ def test_refine_fit_test_drops_a_wrong_ray_inside_the_residual_gate(rng):
     assert np.linalg.norm(tested.X[0] - X[0]) < np.linalg.norm(loose.X[0] - X[0])
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_refine_only_flagged_equals_refine_of_all(seed):
+    """refine(only=mask) re-triangulates the flagged hypotheses and keeps the others (refined
+    already) in place: exactly refine of all, also when flagged ones drop rays or vanish."""
+    rng = np.random.default_rng(seed)
+    rig = ring_rig(8)
+    X = spread_points(rng, 30, [-1.0, -1.0, 0.2], [1.0, 1.0, 1.8])
+    cam, uv, marker, _ = observe(rig, X, sigma_px=0.3, rng=rng)
+    cent = centroids_from_frame(0, cam, uv, rig)
+    sets, flagged = [], []
+    for m in range(len(X)):
+        own = rng.permutation(np.flatnonzero(marker == m))
+        if len(own) < 3:
+            continue
+        sets.append(own[:2])                     # a two-ray point, refined below
+        flagged.append(False)
+        rays = own[:1 if rng.random() < 0.2 else int(rng.integers(2, len(own)))]
+        other = np.flatnonzero((marker != m) & ~np.isin(cent.cam, cent.cam[rays]))
+        if len(rays) > 1 and len(other) and rng.random() < 0.5:  # a wrong ray to drop
+            rays = np.r_[rays, rng.choice(other)]
+        sets.append(rays)                        # raw: one ray (vanishes) or several
+        flagged.append(True)
+    ptr = np.r_[0, np.cumsum([len(r) for r in sets])]
+    rows = np.concatenate(sets)
+    H = len(sets)
+    h = Hypotheses(np.zeros(H, np.int64), np.zeros((H, 3)), np.zeros(H), ptr, cent.gid[rows],
+                   cent.cam[rows], cent.uv[rows])
+    flagged = np.array(flagged)
+    done = refine(h.take(~flagged), rig.P, 5.0)
+    assert len(done) == (~flagged).sum()
+    order = rng.permutation(H)
+    h = concat_hypotheses([done, h.take(flagged)]).take(order)
+    flagged = np.r_[np.zeros(len(done), bool), np.ones(flagged.sum(), bool)][order]
+    ref = refine(h, rig.P, 5.0, max_drop=2)
+    assert len(ref) < H and ref.ray_ptr[-1] < h.ray_ptr[-1] - (H - len(ref))  # drops, removals
+    for mask in (flagged, np.ones(H, bool), flagged | (rng.random(H) < 0.5)):
+        got = refine(h, rig.P, 5.0, max_drop=2, only=mask)
+        for name in ("frame", "X", "rms_px", "ray_ptr", "ray_gid", "ray_cam", "ray_uv"):
+            np.testing.assert_array_equal(getattr(got, name), getattr(ref, name), err_msg=name)
+    assert refine(done, rig.P, 5.0, only=np.zeros(len(done), bool)) is done
+
+
 # --- integer sets (distmocap.reconstruct.intsets) -----------------------------------------------
 
 from hypothesis import given, settings  # noqa: E402

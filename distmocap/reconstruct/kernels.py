@@ -237,6 +237,9 @@ def _project_search(X, hslot, ray_ptr, ray_cam, skip_held, cam_ok, lo, voxel_m, 
             c = indices[jc]
             if not cam_ok[c] or held[c]:
                 continue
+            vc = hslot[h] * n_cameras + c
+            if not box[vc, 0] <= box[vc, 2]:  # no centroid of this camera in this frame
+                continue
             dx, dy, dz = x - centers[c, 0], y - centers[c, 1], z - centers[c, 2]
             rng = np.sqrt(dx * dx + dy * dy + dz * dz)
             if rng < d_min[c] or rng > d_max[c]:
@@ -246,7 +249,6 @@ def _project_search(X, hslot, ray_ptr, ray_cam, skip_held, cam_ok, lo, voxel_m, 
                 continue
             u = (P[c, 0, 0] * x + P[c, 0, 1] * y + P[c, 0, 2] * z + P[c, 0, 3]) / w
             v = (P[c, 1, 0] * x + P[c, 1, 1] * y + P[c, 1, 2] * z + P[c, 1, 3]) / w
-            vc = hslot[h] * n_cameras + c
             margin = 1e-6 * (1.0 + abs(u) + abs(v) + radius)  # far above rounding, below a cell
             ua, ub = u - radius - margin, u + radius + margin
             va, vb = v - radius - margin, v + radius + margin
@@ -386,7 +388,7 @@ def match_pairs(cent: Centroids, F, pairs, sampson_px, n_cameras):
                                 vpair.astype(np.int64), F, float(sampson_px))
 
 
-def pair_hypotheses(cent: Centroids, ia, ib, P, refine_passes=1):
+def pair_hypotheses(cent: Centroids, ia, ib, P, refine_passes=1, with_rms=False):
     """Two-ray hypotheses from candidate centroid pairs (rows of `cent`).
 
     Parameters
@@ -394,12 +396,14 @@ def pair_hypotheses(cent: Centroids, ia, ib, P, refine_passes=1):
     cent : Centroids
     ia, ib : (N,) int, rows of `cent`
     P : (C, 3, 4) ndarray, projection matrices (ideal pixels)
+    with_rms : bool, give each hypothesis the RMS reprojection residual of its two rays (what
+        `refine` gives it: a two-ray point drops no ray)
 
     Returns
     -------
     hyp : Hypotheses, one per candidate that could be triangulated (in front of both cameras,
-        rays not near-parallel); rms_px is 0 (two rays meet exactly in the linear solution's
-        sense only after refinement)
+        rays not near-parallel); rms_px is 0 unless `with_rms` (two rays meet exactly in the
+        linear solution's sense only after refinement)
     kept : (H,) int64, index of each hypothesis's candidate pair
     """
     ia = np.asarray(ia, dtype=np.int64)
@@ -408,16 +412,17 @@ def pair_hypotheses(cent: Centroids, ia, ib, P, refine_passes=1):
         return Hypotheses.empty(), np.zeros(0, np.int64)
     rows = np.stack([ia, ib], axis=1).ravel()
     cam, uv = cent.cam[rows], cent.uv[rows]
-    X, _ = triangulate(P, np.arange(0, 2 * len(ia) + 1, 2), cam, uv, refine=refine_passes)
+    X, res = triangulate(P, np.arange(0, 2 * len(ia) + 1, 2), cam, uv, refine=refine_passes)
     ok = np.all(np.isfinite(X), axis=1)
     kept = np.flatnonzero(ok)
     if len(kept) < len(ia):
         ia, X = ia[kept], X[kept]
         ray_ok = np.repeat(ok, 2)
-        rows, cam, uv = rows[ray_ok], cam[ray_ok], uv[ray_ok]
+        rows, cam, uv, res = rows[ray_ok], cam[ray_ok], uv[ray_ok], res[ray_ok]
     H = len(ia)
-    hyp = Hypotheses._raw(cent.frame[ia], X, np.zeros(H), np.arange(0, 2 * H + 1, 2),
-                          cent.gid[rows], cam, uv)
+    ptr = np.arange(0, 2 * H + 1, 2)
+    rms = rms_residual(res, ptr) if with_rms else np.zeros(H)
+    hyp = Hypotheses._raw(cent.frame[ia], X, rms, ptr, cent.gid[rows], cam, uv)
     return hyp, kept
 
 
@@ -714,7 +719,7 @@ def drop_rays(hyp: Hypotheses, drop) -> Hypotheses:
 
 
 def refine(hyp: Hypotheses, P, outlier_px, max_drop=2, refine_passes=1, sigma_px=None,
-           fit_quantile=FIT_QUANTILE):
+           fit_quantile=FIT_QUANTILE, only=None):
     """Re-triangulate every hypothesis from all its rays, dropping outlier rays.
 
     While a hypothesis has more than two rays and its worst ray's reprojection error exceeds
@@ -725,12 +730,40 @@ def refine(hyp: Hypotheses, P, outlier_px, max_drop=2, refine_passes=1, sigma_px
     its worst ray the same way (a neighbour's centroid taken within the radius, typically).
     Hypotheses that cannot be triangulated are removed.
 
+    `only` ((H,) bool) restricts the work to the flagged hypotheses; the others must be refined
+    already (X, rms_px and rays as this function would leave them) and are kept as they are,
+    in place: the result is that of refining all of them.
+
     Returns
     -------
     Hypotheses with updated X and rms_px
     """
     if len(hyp) == 0:
         return hyp
+    if only is not None and not np.all(only):
+        idx = np.flatnonzero(only)
+        if len(idx) == 0:
+            return hyp
+        part = hyp.take(idx)
+        done = _refine_all(part, P, outlier_px, max_drop, refine_passes, sigma_px, fit_quantile)
+        if done.ray_ptr[-1] == part.ray_ptr[-1]:  # no ray dropped: same CSR, new positions
+            X, rms = hyp.X.copy(), hyp.rms_px.copy()
+            X[idx], rms[idx] = done.X, done.rms_px
+            out = Hypotheses._raw(hyp.frame, X, rms, hyp.ray_ptr, hyp.ray_gid, hyp.ray_cam,
+                                  hyp.ray_uv)
+        else:
+            rest = np.flatnonzero(~np.asarray(only, dtype=bool))
+            out = concat_hypotheses([hyp.take(rest), done]).take(
+                np.argsort(np.concatenate([rest, idx]), kind="stable"))
+        ok = np.all(np.isfinite(out.X), axis=1)
+        return out if ok.all() else out.take(ok)
+    out = _refine_all(hyp, P, outlier_px, max_drop, refine_passes, sigma_px, fit_quantile)
+    ok = np.all(np.isfinite(out.X), axis=1)
+    return out if ok.all() else out.take(ok)
+
+
+def _refine_all(hyp, P, outlier_px, max_drop, refine_passes, sigma_px, fit_quantile):
+    """`refine` without the removal of the points that cannot be triangulated (NaN rows)."""
     fit_limit = None
     if sigma_px is not None:
         n = np.arange(int(hyp.n_rays.max()) + 1)
@@ -741,9 +774,7 @@ def refine(hyp: Hypotheses, P, outlier_px, max_drop=2, refine_passes=1, sigma_px
         hyp = drop_rays(hyp, ~keep)
         res = res[keep]
     rms = rms_residual(res, hyp.ray_ptr)
-    out = Hypotheses._raw(hyp.frame, X, rms, hyp.ray_ptr, hyp.ray_gid, hyp.ray_cam, hyp.ray_uv)
-    ok = np.all(np.isfinite(X), axis=1)
-    return out if ok.all() else out.take(ok)
+    return Hypotheses._raw(hyp.frame, X, rms, hyp.ray_ptr, hyp.ray_gid, hyp.ray_cam, hyp.ray_uv)
 
 
 def score_order(hyp: Hypotheses) -> np.ndarray:

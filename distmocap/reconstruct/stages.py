@@ -80,13 +80,23 @@ def round_candidates(alive: Centroids, rig: Rig, p: ReconstructionParams, pairs,
     ia, ib = np.concatenate(ia), np.concatenate(ib)
     if len(ia) == 0:
         return Hypotheses.empty(), 0
-    hyp, _ = pair_hypotheses(alive, ia, ib, rig.P)
-    index = CentroidIndex(alive, C)
+    # two-ray points as `refine` leaves them: only the ones that gain rays (or may still drop
+    # one) are re-triangulated below; refining the others again would give the same result
+    hyp, _ = pair_hypotheses(alive, ia, ib, rig.P, with_rms=True)
+    # with centroids in two cameras only (a node over two cameras), every candidate holds a ray
+    # in both: back-projection finds nothing
+    search = np.count_nonzero(counts) > 2
+    index = CentroidIndex(alive, C) if search else None
     for gather_pass in range(GATHER_PASSES):
         radius = p.distance2d3d * (FIRST_GATHER_FACTOR if gather_pass == 0 else 1.0)
-        owner, rows, _ = gather_rays(hyp, alive, rig, radius, grid, index=index)
+        if search:
+            owner, rows, _ = gather_rays(hyp, alive, rig, radius, grid, index=index)
+        else:
+            owner = rows = np.zeros(0, np.int64)
         hyp = add_rays(hyp, owner, alive, rows)
-        hyp = refine(hyp, rig.P, p.distance2d3d, max_drop=p.max_outlier_drops)
+        redo = hyp.n_rays > 2  # a point of more rays may drop one more when refined again
+        redo[owner] = True
+        hyp = refine(hyp, rig.P, p.distance2d3d, max_drop=p.max_outlier_drops, only=redo)
         if gather_pass == 0:
             rank = np.empty(len(hyp))
             rank[score_order(hyp)] = np.arange(len(hyp))
