@@ -403,6 +403,32 @@ def test_refine_only_flagged_equals_refine_of_all(seed):
     assert refine(done, rig.P, 5.0, only=np.zeros(len(done), bool)) is done
 
 
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_nearest_neighbours_equal_kdtree_query(seed):
+    """merge_close's neighbour sweep finds what a KD-tree query for k neighbours finds: the
+    nearest other point (of the other side) within the radius, if among the k nearest."""
+    from distmocap.reconstruct.kernels import _frame_offset_points, _nearest_neighbours
+    rng = np.random.default_rng(seed)
+    H = 400
+    centres = rng.uniform(-1, 1, (40, 3))
+    X = centres[rng.integers(0, 40, H)] + rng.normal(0, 0.01, (H, 3))  # clusters: k binds
+    frame = rng.integers(0, 3, H) * 5
+    hyp = Hypotheses(frame, X, np.zeros(H), np.zeros(H + 1, np.int64), np.zeros(0, np.int64),
+                     np.zeros(0, np.int32), np.zeros((0, 2)))
+    side = rng.integers(0, 2, H)
+    Y = _frame_offset_points(X, frame)
+    for radius, k, sd in ((0.02, 9, side), (0.02, 3, None), (0.05, 9, None), (0.005, 2, side)):
+        d, j = cKDTree(Y).query(Y, k=k, distance_upper_bound=radius)
+        valid = np.isfinite(d) & (j != np.arange(H)[:, None])
+        if sd is not None:
+            valid &= sd[np.where(valid, j, 0)] != sd[:, None]
+        has = valid.any(axis=1)
+        ref = np.where(has, j[np.arange(H), np.argmax(valid, axis=1)], -1)
+        got = _nearest_neighbours(hyp, radius, k, sd)
+        assert 0 < (ref >= 0).sum() < H
+        np.testing.assert_array_equal(got, ref)
+
+
 # --- integer sets (distmocap.reconstruct.intsets) -----------------------------------------------
 
 from hypothesis import given, settings  # noqa: E402

@@ -980,6 +980,12 @@ def _segment_rays(ids, ray_ptr, n, rix):  # pragma: no cover
     return ptr, rays
 
 
+_RESOLVE_SLACK, _RESOLVE_FLOOR = 64, 65536
+"""`resolve` indexes its claim mask by gid minus the smallest gid when the gids span at most
+``_RESOLVE_SLACK * n + _RESOLVE_FLOOR`` values (n gids; a batch's gids are dense): a mask of
+that size costs less to clear and scan than compacting the gids."""
+
+
 def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, outlier_px=np.inf,
             max_passes=64, refine_passes=1):
     """Give every centroid to at most one hypothesis, best score first (thesis function C.2).
@@ -1008,14 +1014,23 @@ def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, outlier_px=np.inf,
     claimed : (G',) int64 sorted gids claimed, including `claimed_gids`
     """
     claimed_in = np.asarray(claimed_gids if claimed_gids is not None else [], np.int64)
-    # one compact id space for every gid involved: masks instead of set operations per pass
-    all_gids, local = intsets.unique_inverse(np.concatenate([hyp.ray_gid, claimed_in]))
-    taken = np.zeros(len(all_gids), dtype=bool)
-    taken[local[len(hyp.ray_gid):]] = True
+    # one id space for every gid involved: masks instead of set operations per pass; the gids
+    # offset by the smallest when their range is narrow (one batch), else compacted
+    span = intsets._range(hyp.ray_gid, claimed_in, slack=_RESOLVE_SLACK, floor=_RESOLVE_FLOOR)
+    if span is not None:
+        lo, width = span
+        local, all_gids = hyp.ray_gid - lo, None
+        taken = np.zeros(width, dtype=bool)
+        taken[claimed_in - lo] = True
+    else:
+        all_gids, local = intsets.unique_inverse(np.concatenate([hyp.ray_gid, claimed_in]))
+        taken = np.zeros(len(all_gids), dtype=bool)
+        taken[local[len(hyp.ray_gid):]] = True
+        local = local[:len(hyp.ray_gid)]
     P = np.asarray(P, dtype=float)
     acc_ids, dem_ids, X, rms, n, rix = _resolve_passes(
         _rig_table(P), _rcond(MIN_ANGLE_DEG), int(refine_passes), hyp.ray_ptr,
-        local[:len(hyp.ray_gid)], hyp.ray_cam.astype(np.int64), hyp.ray_uv, hyp.X, hyp.rms_px,
+        local, hyp.ray_cam.astype(np.int64), hyp.ray_uv, hyp.X, hyp.rms_px,
         taken, int(min_rays), int(max_passes))
 
     def pick(ids):
@@ -1023,7 +1038,78 @@ def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, outlier_px=np.inf,
         return Hypotheses._raw(hyp.frame[ids], X[ids], rms[ids], ptr, hyp.ray_gid[rays],
                                hyp.ray_cam[rays], hyp.ray_uv[rays])
 
-    return pick(acc_ids), pick(dem_ids), all_gids[taken]
+    claimed = np.flatnonzero(taken) + lo if all_gids is None else all_gids[taken]
+    return pick(acc_ids), pick(dem_ids), claimed
+
+
+def _nearest_neighbours(hyp: Hypotheses, radius_m, k, side=None) -> np.ndarray:
+    """(H,) int64: per hypothesis the nearest other one of its frame (of the other side when
+    `side` is given) closer than `radius_m`, if it is among its `k` nearest points (itself
+    included, as a KD-tree query for k neighbours finds them); -1 where none.
+
+    A sweep in x over the frame-offset points (`_frame_offset_points`, the KD-tree's input);
+    among neighbours at equal distance the lower index is nearer (a KD-tree leaves that order
+    open). Non-finite positions: a KD-tree query.
+    """
+    H = len(hyp)
+    Y = _frame_offset_points(hyp.X, hyp.frame)
+    use_side = side is not None
+    side = np.zeros(H, np.int64) if side is None else np.asarray(side, np.int64)
+    if not np.isfinite(Y).all() or not np.isfinite(radius_m) or radius_m <= 0:
+        d, j = cKDTree(Y).query(Y, k=k, distance_upper_bound=radius_m)
+        d, j = d.reshape(H, -1), j.reshape(H, -1)
+        valid = np.isfinite(d) & (j != np.arange(H)[:, None])
+        jj = np.where(valid, j, 0)
+        valid &= side[jj] != side[:, None]
+        has = valid.any(axis=1)
+        return np.where(has, j[np.arange(H), np.argmax(valid, axis=1)], -1)
+    order = np.argsort(Y[:, 0], kind="stable")
+    return _sweep_nearest(Y, order, side, use_side, float(radius_m), int(k))
+
+
+@njit(cache=True, nogil=True)
+def _sweep_nearest(Y, order, side, use_side, radius, k):  # pragma: no cover
+    """Compiled body of `_nearest_neighbours`: `order` sorts the points by x; neighbours are
+    the points at squared distance below ``radius**2`` (frames lie far apart in `Y`)."""
+    H = len(Y)
+    nn = np.full(H, -1, np.int64)
+    r2 = radius * radius
+    reach = radius * (1.0 + 1e-9) + 1e-300  # the sweep may only be wider than the test
+    for a in range(H):
+        i = order[a]
+        best_j, best_d = -1, np.inf
+        for step in (-1, 1):
+            b = a + step
+            while 0 <= b < H:
+                j = order[b]
+                if abs(Y[j, 0] - Y[i, 0]) > reach:
+                    break
+                b += step
+                if use_side and side[j] == side[i]:
+                    continue
+                dx, dy, dz = Y[i, 0] - Y[j, 0], Y[i, 1] - Y[j, 1], Y[i, 2] - Y[j, 2]
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 < r2 and (d2 < best_d or (d2 == best_d and j < best_j)):
+                    best_j, best_d = j, d2
+        if best_j < 0:
+            continue
+        if k - 1 < H - 1:  # is it among the k nearest? count the points nearer than it
+            nearer = 0
+            for step in (-1, 1):
+                b = a + step
+                while 0 <= b < H:
+                    j = order[b]
+                    if abs(Y[j, 0] - Y[i, 0]) > reach:
+                        break
+                    b += step
+                    dx, dy, dz = Y[i, 0] - Y[j, 0], Y[i, 1] - Y[j, 1], Y[i, 2] - Y[j, 2]
+                    d2 = dx * dx + dy * dy + dz * dz
+                    if d2 < best_d or (d2 == best_d and j < best_j):
+                        nearer += 1
+            if nearer + 1 >= k:  # itself and `nearer` points fill the k
+                continue
+        nn[i] = best_j
+    return nn
 
 
 def merge_close(hyp: Hypotheses, P, radius_m, side=None, max_residual_px=np.inf,
@@ -1065,17 +1151,8 @@ def merge_close(hyp: Hypotheses, P, radius_m, side=None, max_residual_px=np.inf,
         H = len(hyp)
         if H <= 1:
             break
-        pts = _frame_offset_points(hyp.X, hyp.frame)
-        k = min(H, neighbours + 1)
-        d, j = cKDTree(pts).query(pts, k=k, distance_upper_bound=radius_m)
-        valid = np.isfinite(d) & (j != np.arange(H)[:, None])
-        if side is not None:
-            jj = np.where(valid, j, 0)
-            valid &= side[jj] != side[:, None]
-        has = valid.any(axis=1)
-        first = np.argmax(valid, axis=1)
-        nn = np.where(has, j[np.arange(H), first], -1)
-        i = np.flatnonzero(has)
+        nn = _nearest_neighbours(hyp, radius_m, min(H, neighbours + 1), side)
+        i = np.flatnonzero(nn >= 0)
         mutual = i[(nn[nn[i]] == i) & (i < nn[i])]
         if len(mutual) == 0:
             break
