@@ -1063,14 +1063,16 @@ def _nearest_neighbours(hyp: Hypotheses, radius_m, k, side=None) -> np.ndarray:
         valid &= side[jj] != side[:, None]
         has = valid.any(axis=1)
         return np.where(has, j[np.arange(H), np.argmax(valid, axis=1)], -1)
-    order = np.argsort(Y[:, 0], kind="stable")
-    return _sweep_nearest(Y, order, side, use_side, float(radius_m), int(k))
+    _, (slot,) = frame_slots(hyp.frame)
+    order = np.lexsort((Y[:, 0], slot))
+    return _sweep_nearest(Y, order, slot, side, use_side, float(radius_m), int(k))
 
 
 @njit(cache=True, nogil=True)
-def _sweep_nearest(Y, order, side, use_side, radius, k):  # pragma: no cover
-    """Compiled body of `_nearest_neighbours`: `order` sorts the points by x; neighbours are
-    the points at squared distance below ``radius**2`` (frames lie far apart in `Y`)."""
+def _sweep_nearest(Y, order, slot, side, use_side, radius, k):  # pragma: no cover
+    """Compiled body of `_nearest_neighbours`: `order` sorts the points by frame `slot`, then
+    x; neighbours are the points of the frame at squared distance below ``radius**2`` (the
+    frames lie far apart in `Y`)."""
     H = len(Y)
     nn = np.full(H, -1, np.int64)
     r2 = radius * radius
@@ -1082,7 +1084,7 @@ def _sweep_nearest(Y, order, side, use_side, radius, k):  # pragma: no cover
             b = a + step
             while 0 <= b < H:
                 j = order[b]
-                if abs(Y[j, 0] - Y[i, 0]) > reach:
+                if slot[j] != slot[i] or abs(Y[j, 0] - Y[i, 0]) > reach:
                     break
                 b += step
                 if use_side and side[j] == side[i]:
@@ -1099,7 +1101,7 @@ def _sweep_nearest(Y, order, side, use_side, radius, k):  # pragma: no cover
                 b = a + step
                 while 0 <= b < H:
                     j = order[b]
-                    if abs(Y[j, 0] - Y[i, 0]) > reach:
+                    if slot[j] != slot[i] or abs(Y[j, 0] - Y[i, 0]) > reach:
                         break
                     b += step
                     dx, dy, dz = Y[i, 0] - Y[j, 0], Y[i, 1] - Y[j, 1], Y[i, 2] - Y[j, 2]
