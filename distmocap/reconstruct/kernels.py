@@ -967,17 +967,24 @@ def _resolve_passes(table, rcond, refine, ray_ptr, gid, ray_cam, ray_uv, X, rms,
 
 
 @njit(cache=True, nogil=True)
-def _segment_rays(ids, ray_ptr, n, rix):  # pragma: no cover
-    """CSR of the hypotheses `ids`: pointers and the input ray of each of their rays."""
+def _segment_rays(ids, ray_ptr, n, rix, ray_gid, ray_cam, ray_uv):  # pragma: no cover
+    """CSR of the hypotheses `ids` (their rays ``rix[ray_ptr[h]:ray_ptr[h] + n[h]]``, indices
+    into the input rays): pointers, gids, cameras and pixels of their rays."""
     ptr = np.zeros(len(ids) + 1, np.int64)
     for i in range(len(ids)):
         ptr[i + 1] = ptr[i] + n[ids[i]]
-    rays = np.empty(ptr[-1], np.int64)
+    R = ptr[-1]
+    gid = np.empty(R, np.int64)
+    cam = np.empty(R, np.int32)
+    uv = np.empty((R, 2))
     for i in range(len(ids)):
         s = ray_ptr[ids[i]]
         for k in range(n[ids[i]]):
-            rays[ptr[i] + k] = rix[s + k]
-    return ptr, rays
+            r = rix[s + k]
+            j = ptr[i] + k
+            gid[j], cam[j] = ray_gid[r], ray_cam[r]
+            uv[j, 0], uv[j, 1] = ray_uv[r, 0], ray_uv[r, 1]
+    return ptr, gid, cam, uv
 
 
 _RESOLVE_SLACK, _RESOLVE_FLOOR = 64, 65536
@@ -1034,9 +1041,11 @@ def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, outlier_px=np.inf,
         taken, int(min_rays), int(max_passes))
 
     def pick(ids):
-        ptr, rays = _segment_rays(ids, hyp.ray_ptr, n, rix)
-        return Hypotheses._raw(hyp.frame[ids], X[ids], rms[ids], ptr, hyp.ray_gid[rays],
-                               hyp.ray_cam[rays], hyp.ray_uv[rays])
+        if len(ids) == 0:
+            return Hypotheses.empty()
+        ptr, gid, cam, uv = _segment_rays(ids, hyp.ray_ptr, n, rix, hyp.ray_gid, hyp.ray_cam,
+                                          hyp.ray_uv)
+        return Hypotheses._raw(hyp.frame[ids], X[ids], rms[ids], ptr, gid, cam, uv)
 
     claimed = np.flatnonzero(taken) + lo if all_gids is None else all_gids[taken]
     return pick(acc_ids), pick(dem_ids), claimed
