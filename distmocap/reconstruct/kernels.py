@@ -237,6 +237,9 @@ def _project_search(X, hslot, ray_ptr, ray_cam, skip_held, cam_ok, lo, voxel_m, 
             c = indices[jc]
             if not cam_ok[c] or held[c]:
                 continue
+            vc = hslot[h] * n_cameras + c
+            if not box[vc, 0] <= box[vc, 2]:  # no centroid of this camera in this frame
+                continue
             dx, dy, dz = x - centers[c, 0], y - centers[c, 1], z - centers[c, 2]
             rng = np.sqrt(dx * dx + dy * dy + dz * dz)
             if rng < d_min[c] or rng > d_max[c]:
@@ -246,7 +249,6 @@ def _project_search(X, hslot, ray_ptr, ray_cam, skip_held, cam_ok, lo, voxel_m, 
                 continue
             u = (P[c, 0, 0] * x + P[c, 0, 1] * y + P[c, 0, 2] * z + P[c, 0, 3]) / w
             v = (P[c, 1, 0] * x + P[c, 1, 1] * y + P[c, 1, 2] * z + P[c, 1, 3]) / w
-            vc = hslot[h] * n_cameras + c
             margin = 1e-6 * (1.0 + abs(u) + abs(v) + radius)  # far above rounding, below a cell
             ua, ub = u - radius - margin, u + radius + margin
             va, vb = v - radius - margin, v + radius + margin
@@ -386,7 +388,7 @@ def match_pairs(cent: Centroids, F, pairs, sampson_px, n_cameras):
                                 vpair.astype(np.int64), F, float(sampson_px))
 
 
-def pair_hypotheses(cent: Centroids, ia, ib, P, refine_passes=1):
+def pair_hypotheses(cent: Centroids, ia, ib, P, refine_passes=1, with_rms=False):
     """Two-ray hypotheses from candidate centroid pairs (rows of `cent`).
 
     Parameters
@@ -394,12 +396,14 @@ def pair_hypotheses(cent: Centroids, ia, ib, P, refine_passes=1):
     cent : Centroids
     ia, ib : (N,) int, rows of `cent`
     P : (C, 3, 4) ndarray, projection matrices (ideal pixels)
+    with_rms : bool, give each hypothesis the RMS reprojection residual of its two rays (what
+        `refine` gives it: a two-ray point drops no ray)
 
     Returns
     -------
     hyp : Hypotheses, one per candidate that could be triangulated (in front of both cameras,
-        rays not near-parallel); rms_px is 0 (two rays meet exactly in the linear solution's
-        sense only after refinement)
+        rays not near-parallel); rms_px is 0 unless `with_rms` (two rays meet exactly in the
+        linear solution's sense only after refinement)
     kept : (H,) int64, index of each hypothesis's candidate pair
     """
     ia = np.asarray(ia, dtype=np.int64)
@@ -408,16 +412,17 @@ def pair_hypotheses(cent: Centroids, ia, ib, P, refine_passes=1):
         return Hypotheses.empty(), np.zeros(0, np.int64)
     rows = np.stack([ia, ib], axis=1).ravel()
     cam, uv = cent.cam[rows], cent.uv[rows]
-    X, _ = triangulate(P, np.arange(0, 2 * len(ia) + 1, 2), cam, uv, refine=refine_passes)
+    X, res = triangulate(P, np.arange(0, 2 * len(ia) + 1, 2), cam, uv, refine=refine_passes)
     ok = np.all(np.isfinite(X), axis=1)
     kept = np.flatnonzero(ok)
     if len(kept) < len(ia):
         ia, X = ia[kept], X[kept]
         ray_ok = np.repeat(ok, 2)
-        rows, cam, uv = rows[ray_ok], cam[ray_ok], uv[ray_ok]
+        rows, cam, uv, res = rows[ray_ok], cam[ray_ok], uv[ray_ok], res[ray_ok]
     H = len(ia)
-    hyp = Hypotheses._raw(cent.frame[ia], X, np.zeros(H), np.arange(0, 2 * H + 1, 2),
-                          cent.gid[rows], cam, uv)
+    ptr = np.arange(0, 2 * H + 1, 2)
+    rms = rms_residual(res, ptr) if with_rms else np.zeros(H)
+    hyp = Hypotheses._raw(cent.frame[ia], X, rms, ptr, cent.gid[rows], cam, uv)
     return hyp, kept
 
 
@@ -714,7 +719,7 @@ def drop_rays(hyp: Hypotheses, drop) -> Hypotheses:
 
 
 def refine(hyp: Hypotheses, P, outlier_px, max_drop=2, refine_passes=1, sigma_px=None,
-           fit_quantile=FIT_QUANTILE):
+           fit_quantile=FIT_QUANTILE, only=None):
     """Re-triangulate every hypothesis from all its rays, dropping outlier rays.
 
     While a hypothesis has more than two rays and its worst ray's reprojection error exceeds
@@ -725,12 +730,40 @@ def refine(hyp: Hypotheses, P, outlier_px, max_drop=2, refine_passes=1, sigma_px
     its worst ray the same way (a neighbour's centroid taken within the radius, typically).
     Hypotheses that cannot be triangulated are removed.
 
+    `only` ((H,) bool) restricts the work to the flagged hypotheses; the others must be refined
+    already (X, rms_px and rays as this function would leave them) and are kept as they are,
+    in place: the result is that of refining all of them.
+
     Returns
     -------
     Hypotheses with updated X and rms_px
     """
     if len(hyp) == 0:
         return hyp
+    if only is not None and not np.all(only):
+        idx = np.flatnonzero(only)
+        if len(idx) == 0:
+            return hyp
+        part = hyp.take(idx)
+        done = _refine_all(part, P, outlier_px, max_drop, refine_passes, sigma_px, fit_quantile)
+        if done.ray_ptr[-1] == part.ray_ptr[-1]:  # no ray dropped: same CSR, new positions
+            X, rms = hyp.X.copy(), hyp.rms_px.copy()
+            X[idx], rms[idx] = done.X, done.rms_px
+            out = Hypotheses._raw(hyp.frame, X, rms, hyp.ray_ptr, hyp.ray_gid, hyp.ray_cam,
+                                  hyp.ray_uv)
+        else:
+            rest = np.flatnonzero(~np.asarray(only, dtype=bool))
+            out = concat_hypotheses([hyp.take(rest), done]).take(
+                np.argsort(np.concatenate([rest, idx]), kind="stable"))
+        ok = np.all(np.isfinite(out.X), axis=1)
+        return out if ok.all() else out.take(ok)
+    out = _refine_all(hyp, P, outlier_px, max_drop, refine_passes, sigma_px, fit_quantile)
+    ok = np.all(np.isfinite(out.X), axis=1)
+    return out if ok.all() else out.take(ok)
+
+
+def _refine_all(hyp, P, outlier_px, max_drop, refine_passes, sigma_px, fit_quantile):
+    """`refine` without the removal of the points that cannot be triangulated (NaN rows)."""
     fit_limit = None
     if sigma_px is not None:
         n = np.arange(int(hyp.n_rays.max()) + 1)
@@ -741,9 +774,7 @@ def refine(hyp: Hypotheses, P, outlier_px, max_drop=2, refine_passes=1, sigma_px
         hyp = drop_rays(hyp, ~keep)
         res = res[keep]
     rms = rms_residual(res, hyp.ray_ptr)
-    out = Hypotheses._raw(hyp.frame, X, rms, hyp.ray_ptr, hyp.ray_gid, hyp.ray_cam, hyp.ray_uv)
-    ok = np.all(np.isfinite(X), axis=1)
-    return out if ok.all() else out.take(ok)
+    return Hypotheses._raw(hyp.frame, X, rms, hyp.ray_ptr, hyp.ray_gid, hyp.ray_cam, hyp.ray_uv)
 
 
 def score_order(hyp: Hypotheses) -> np.ndarray:
@@ -936,17 +967,30 @@ def _resolve_passes(table, rcond, refine, ray_ptr, gid, ray_cam, ray_uv, X, rms,
 
 
 @njit(cache=True, nogil=True)
-def _segment_rays(ids, ray_ptr, n, rix):  # pragma: no cover
-    """CSR of the hypotheses `ids`: pointers and the input ray of each of their rays."""
+def _segment_rays(ids, ray_ptr, n, rix, ray_gid, ray_cam, ray_uv):  # pragma: no cover
+    """CSR of the hypotheses `ids` (their rays ``rix[ray_ptr[h]:ray_ptr[h] + n[h]]``, indices
+    into the input rays): pointers, gids, cameras and pixels of their rays."""
     ptr = np.zeros(len(ids) + 1, np.int64)
     for i in range(len(ids)):
         ptr[i + 1] = ptr[i] + n[ids[i]]
-    rays = np.empty(ptr[-1], np.int64)
+    R = ptr[-1]
+    gid = np.empty(R, np.int64)
+    cam = np.empty(R, np.int32)
+    uv = np.empty((R, 2))
     for i in range(len(ids)):
         s = ray_ptr[ids[i]]
         for k in range(n[ids[i]]):
-            rays[ptr[i] + k] = rix[s + k]
-    return ptr, rays
+            r = rix[s + k]
+            j = ptr[i] + k
+            gid[j], cam[j] = ray_gid[r], ray_cam[r]
+            uv[j, 0], uv[j, 1] = ray_uv[r, 0], ray_uv[r, 1]
+    return ptr, gid, cam, uv
+
+
+_RESOLVE_SLACK, _RESOLVE_FLOOR = 64, 65536
+"""`resolve` indexes its claim mask by gid minus the smallest gid when the gids span at most
+``_RESOLVE_SLACK * n + _RESOLVE_FLOOR`` values (n gids; a batch's gids are dense): a mask of
+that size costs less to clear and scan than compacting the gids."""
 
 
 def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, outlier_px=np.inf,
@@ -977,22 +1021,106 @@ def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, outlier_px=np.inf,
     claimed : (G',) int64 sorted gids claimed, including `claimed_gids`
     """
     claimed_in = np.asarray(claimed_gids if claimed_gids is not None else [], np.int64)
-    # one compact id space for every gid involved: masks instead of set operations per pass
-    all_gids, local = intsets.unique_inverse(np.concatenate([hyp.ray_gid, claimed_in]))
-    taken = np.zeros(len(all_gids), dtype=bool)
-    taken[local[len(hyp.ray_gid):]] = True
+    # one id space for every gid involved: masks instead of set operations per pass; the gids
+    # offset by the smallest when their range is narrow (one batch), else compacted
+    span = intsets._range(hyp.ray_gid, claimed_in, slack=_RESOLVE_SLACK, floor=_RESOLVE_FLOOR)
+    if span is not None:
+        lo, width = span
+        local, all_gids = hyp.ray_gid - lo, None
+        taken = np.zeros(width, dtype=bool)
+        taken[claimed_in - lo] = True
+    else:
+        all_gids, local = intsets.unique_inverse(np.concatenate([hyp.ray_gid, claimed_in]))
+        taken = np.zeros(len(all_gids), dtype=bool)
+        taken[local[len(hyp.ray_gid):]] = True
+        local = local[:len(hyp.ray_gid)]
     P = np.asarray(P, dtype=float)
     acc_ids, dem_ids, X, rms, n, rix = _resolve_passes(
         _rig_table(P), _rcond(MIN_ANGLE_DEG), int(refine_passes), hyp.ray_ptr,
-        local[:len(hyp.ray_gid)], hyp.ray_cam.astype(np.int64), hyp.ray_uv, hyp.X, hyp.rms_px,
+        local, hyp.ray_cam.astype(np.int64), hyp.ray_uv, hyp.X, hyp.rms_px,
         taken, int(min_rays), int(max_passes))
 
     def pick(ids):
-        ptr, rays = _segment_rays(ids, hyp.ray_ptr, n, rix)
-        return Hypotheses._raw(hyp.frame[ids], X[ids], rms[ids], ptr, hyp.ray_gid[rays],
-                               hyp.ray_cam[rays], hyp.ray_uv[rays])
+        if len(ids) == 0:
+            return Hypotheses.empty()
+        ptr, gid, cam, uv = _segment_rays(ids, hyp.ray_ptr, n, rix, hyp.ray_gid, hyp.ray_cam,
+                                          hyp.ray_uv)
+        return Hypotheses._raw(hyp.frame[ids], X[ids], rms[ids], ptr, gid, cam, uv)
 
-    return pick(acc_ids), pick(dem_ids), all_gids[taken]
+    claimed = np.flatnonzero(taken) + lo if all_gids is None else all_gids[taken]
+    return pick(acc_ids), pick(dem_ids), claimed
+
+
+def _nearest_neighbours(hyp: Hypotheses, radius_m, k, side=None) -> np.ndarray:
+    """(H,) int64: per hypothesis the nearest other one of its frame (of the other side when
+    `side` is given) closer than `radius_m`, if it is among its `k` nearest points (itself
+    included, as a KD-tree query for k neighbours finds them); -1 where none.
+
+    A sweep in x over the frame-offset points (`_frame_offset_points`, the KD-tree's input);
+    among neighbours at equal distance the lower index is nearer (a KD-tree leaves that order
+    open). Non-finite positions: a KD-tree query.
+    """
+    H = len(hyp)
+    Y = _frame_offset_points(hyp.X, hyp.frame)
+    use_side = side is not None
+    side = np.zeros(H, np.int64) if side is None else np.asarray(side, np.int64)
+    if not np.isfinite(Y).all() or not np.isfinite(radius_m) or radius_m <= 0:
+        d, j = cKDTree(Y).query(Y, k=k, distance_upper_bound=radius_m)
+        d, j = d.reshape(H, -1), j.reshape(H, -1)
+        valid = np.isfinite(d) & (j != np.arange(H)[:, None])
+        jj = np.where(valid, j, 0)
+        valid &= side[jj] != side[:, None]
+        has = valid.any(axis=1)
+        return np.where(has, j[np.arange(H), np.argmax(valid, axis=1)], -1)
+    _, (slot,) = frame_slots(hyp.frame)
+    order = np.lexsort((Y[:, 0], slot))
+    return _sweep_nearest(Y, order, slot, side, use_side, float(radius_m), int(k))
+
+
+@njit(cache=True, nogil=True)
+def _sweep_nearest(Y, order, slot, side, use_side, radius, k):  # pragma: no cover
+    """Compiled body of `_nearest_neighbours`: `order` sorts the points by frame `slot`, then
+    x; neighbours are the points of the frame at squared distance below ``radius**2`` (the
+    frames lie far apart in `Y`)."""
+    H = len(Y)
+    nn = np.full(H, -1, np.int64)
+    r2 = radius * radius
+    reach = radius * (1.0 + 1e-9) + 1e-300  # the sweep may only be wider than the test
+    for a in range(H):
+        i = order[a]
+        best_j, best_d = -1, np.inf
+        for step in (-1, 1):
+            b = a + step
+            while 0 <= b < H:
+                j = order[b]
+                if slot[j] != slot[i] or abs(Y[j, 0] - Y[i, 0]) > reach:
+                    break
+                b += step
+                if use_side and side[j] == side[i]:
+                    continue
+                dx, dy, dz = Y[i, 0] - Y[j, 0], Y[i, 1] - Y[j, 1], Y[i, 2] - Y[j, 2]
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 < r2 and (d2 < best_d or (d2 == best_d and j < best_j)):
+                    best_j, best_d = j, d2
+        if best_j < 0:
+            continue
+        if k - 1 < H - 1:  # is it among the k nearest? count the points nearer than it
+            nearer = 0
+            for step in (-1, 1):
+                b = a + step
+                while 0 <= b < H:
+                    j = order[b]
+                    if slot[j] != slot[i] or abs(Y[j, 0] - Y[i, 0]) > reach:
+                        break
+                    b += step
+                    dx, dy, dz = Y[i, 0] - Y[j, 0], Y[i, 1] - Y[j, 1], Y[i, 2] - Y[j, 2]
+                    d2 = dx * dx + dy * dy + dz * dz
+                    if d2 < best_d or (d2 == best_d and j < best_j):
+                        nearer += 1
+            if nearer + 1 >= k:  # itself and `nearer` points fill the k
+                continue
+        nn[i] = best_j
+    return nn
 
 
 def merge_close(hyp: Hypotheses, P, radius_m, side=None, max_residual_px=np.inf,
@@ -1034,17 +1162,8 @@ def merge_close(hyp: Hypotheses, P, radius_m, side=None, max_residual_px=np.inf,
         H = len(hyp)
         if H <= 1:
             break
-        pts = _frame_offset_points(hyp.X, hyp.frame)
-        k = min(H, neighbours + 1)
-        d, j = cKDTree(pts).query(pts, k=k, distance_upper_bound=radius_m)
-        valid = np.isfinite(d) & (j != np.arange(H)[:, None])
-        if side is not None:
-            jj = np.where(valid, j, 0)
-            valid &= side[jj] != side[:, None]
-        has = valid.any(axis=1)
-        first = np.argmax(valid, axis=1)
-        nn = np.where(has, j[np.arange(H), first], -1)
-        i = np.flatnonzero(has)
+        nn = _nearest_neighbours(hyp, radius_m, min(H, neighbours + 1), side)
+        i = np.flatnonzero(nn >= 0)
         mutual = i[(nn[nn[i]] == i) & (i < nn[i])]
         if len(mutual) == 0:
             break
