@@ -802,3 +802,47 @@ def test_ctrl_c_stops_the_tree_cleanly(tmp_path):
     assert report["frames"] >= 5
     assert all(_gone(p) for p in info["pids"] + [info["fs"]])
     assert not list(tmp_path.glob("dmc-*"))  # the socket folder is gone
+
+
+WARM_CHECK = r"""
+import importlib, sys
+import numpy as np
+from numba.core.registry import CPUDispatcher
+from distmocap.runtime.forkserver import warm_kernels
+MODULES = ["distmocap.reconstruct.kernels", "distmocap.reconstruct.frame",
+           "distmocap.reconstruct.intsets", "distmocap.geometry.triangulate",
+           "distmocap.plan.volume", "distmocap.assignment"]
+def compiled():
+    return {m + "." + k: len(v.signatures) for m in MODULES
+            for k, v in vars(importlib.import_module(m)).items() if isinstance(v, CPUDispatcher)}
+warm_kernels()
+before = compiled()
+sys.path.insert(0, sys.argv[1])
+from conftest import observe, ring_rig, spread_points
+from distmocap.plan.affinity import make_plan
+from distmocap.reconstruct.centralized import centroids_from_frame
+from distmocap.reconstruct.node import NodeOutput
+from distmocap.reconstruct.params import ReconstructionParams
+from distmocap.reconstruct.tree import TreeReconstructor
+from distmocap.runtime import wire
+def relay(out):
+    msg = wire.decode(wire.encode_node_output(out.cent, out.hyp, (0,), 0))
+    return NodeOutput(wire.message_centroids(msg), wire.message_hypotheses(msg))
+rng = np.random.default_rng(3)
+rig = ring_rig(8)
+cam, uv, _, _ = observe(rig, spread_points(rng, 40, [-1, -1, 0.2], [1, 1, 1.8]), 0.5, rng)
+tree = TreeReconstructor(rig, make_plan(rig, "affinity"), ReconstructionParams(camera_error_px=0.5))
+outputs, _ = tree.run_nodes(centroids_from_frame(0, cam, uv, rig), relay=relay)
+assert len(outputs[-1].hyp) > 30, len(outputs[-1].hyp)
+print({k: (before.get(k), n) for k, n in compiled().items() if n != before.get(k)})
+"""
+
+
+def test_warm_kernels_compiles_what_a_node_runs():
+    # a node's inputs are read-only views of the received message, for which numba compiles
+    # other versions of the kernels: the fork server must compile them before it forks, or
+    # every node compiles them itself on a cold cache (a 255-node tree stalled for minutes)
+    out = subprocess.run([sys.executable, "-c", WARM_CHECK, str(Path(__file__).parent)],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip() == "{}", out.stdout

@@ -21,7 +21,8 @@ from .kernels import (CentroidIndex, absorb, add_rays, dedupe_close, drop_rays, 
 from .params import ReconstructionParams
 
 __all__ = ["GATHER_PASSES", "FIRST_GATHER_FACTOR", "DEDUPE_RADIUS_M", "RECOVERY_PASSES",
-           "MERGE_RADIUS_FACTOR", "MERGE_RESIDUAL_FACTOR", "LEND_QUANTILE", "round_candidates", "settle", "borrow"]
+           "MERGE_RADIUS_FACTOR", "MERGE_RESIDUAL_FACTOR", "LEND_QUANTILE", "round_candidates",
+           "settle", "borrow"]
 
 GATHER_PASSES = 2
 """Back-projection passes of a 2D+2D candidate: the second from the re-triangulated point."""

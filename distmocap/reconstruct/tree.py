@@ -66,8 +66,13 @@ class TreeReconstructor:
         self.setups = node_setups(plan, rig, grid)
         self.levels = plan.levels
 
-    def run_nodes(self, cent: Centroids):
+    def run_nodes(self, cent: Centroids, relay=None):
         """Run every node on a centroid table (one frame or a batch).
+
+        `relay`, when given, is applied to every node's output before its parent takes it
+        (``relay(NodeOutput) -> NodeOutput``): the distributed runtime's wire, whose decoded
+        arrays are read-only views (``distmocap.runtime.forkserver.warm_kernels`` compiles the
+        kernels for those).
 
         Returns
         -------
@@ -89,6 +94,8 @@ class TreeReconstructor:
                     inputs.append(NodeOutput.empty())
                 outputs[nid], stats[nid] = setup.step(inputs[0], inputs[1], self.rig,
                                                       self.params, self.grid)
+                if relay is not None:
+                    outputs[nid] = relay(outputs[nid])
         return outputs, stats
 
     def reconstruct(self, cent: Centroids) -> FrameResult:

@@ -108,17 +108,26 @@ def rig_from_npz(path):
 
 def warm_kernels() -> float:
     """Import the reconstruction kernels and run them once on a tiny scene (numba compiles or
-    loads its cache now, once, instead of in every node). Returns the seconds it took."""
+    loads its cache now, once, instead of in every node). Returns the seconds it took.
+
+    The scene goes through the centralized reconstructor and through the tree with every node's
+    output relayed over the wire as in the distributed runtime: numba compiles a kernel anew for
+    read-only arrays (what a node decodes), and 255 nodes compiling on a cold cache each would
+    stall a run for minutes."""
     t0 = time.perf_counter()
     from ..geometry.camera import Rig, look_at
     from ..geometry.triangulate import triangulate
+    from ..plan.affinity import make_plan
     from ..reconstruct import kernels  # noqa: F401  (compiled kernels)
     from ..reconstruct.centralized import CentralizedReconstructor, centroids_from_frame
+    from ..reconstruct.node import NodeOutput
+    from ..reconstruct.tree import TreeReconstructor
+    from . import wire
 
-    try:  # the tree node operations, when this version has them
-        from ..reconstruct import node as _node  # noqa: F401
-    except ImportError as exc:
-        logger.debug("reconstruct.node not preloaded: %s", exc)
+    def relay(out):  # a node's output as its parent decodes it
+        msg = wire.decode(wire.encode_node_output(out.cent, out.hyp, (0,), 0))
+        return NodeOutput(wire.message_centroids(msg), wire.message_hypotheses(msg))
+
     a = np.linspace(0.0, 2.0 * np.pi, 4, endpoint=False)
     pos = np.stack([4.0 * np.cos(a), 4.0 * np.sin(a), np.full(4, 2.5)], axis=1)
     R, t = look_at(pos, np.tile([0.0, 0.0, 1.0], (4, 1)))
@@ -129,7 +138,9 @@ def warm_kernels() -> float:
     uv, _ = rig.project(X)
     cam = np.repeat(np.arange(4), len(X))
     triangulate(rig.P, np.array([0, 4]), np.arange(4), uv[:, 0])
-    CentralizedReconstructor(rig).reconstruct(centroids_from_frame(0, cam, uv.reshape(-1, 2), rig))
+    cent = centroids_from_frame(0, cam, uv.reshape(-1, 2), rig)
+    CentralizedReconstructor(rig).reconstruct(cent)
+    TreeReconstructor(rig, make_plan(rig, "affinity")).run_nodes(cent, relay=relay)
     return time.perf_counter() - t0
 
 
