@@ -7,7 +7,8 @@ holds both and derives:
 
 - per node and per level: compute, encode, decode (wall time, and CPU time of the node's
   thread: with many nodes per core the wall time also holds the wait for a core), wait for the
-  slower child, time blocked in send, transport latency and bytes of each input edge (sender's ``t_send_ns`` to receipt);
+  slower child, time blocked in send, transport latency and bytes of each input edge (sender's
+  ``t_send_ns`` to receipt);
 - per frame: end-to-end latency (the frame entering the coordinator to its result at the sink);
 - per run: throughput (frames/s), CPU time and memory of every process, start-up time, and the
   thesis's eq. 3.1 compute time: the sum over levels of the slowest node of the level (per
@@ -414,7 +415,8 @@ class RunMetrics:
         lines.append(
             f"start-up {num(self.startup_s, '{:.2f}')} s; CPU {cpu['total']:.2f} s (nodes "
             f"{cpu['nodes']:.2f}: steps {cpu['nodes_step']:.2f}, wire {cpu['nodes_wire']:.2f}; "
-            f"coordinator {cpu['coordinator']:.2f}); memory: nodes PSS {num(mem.get('nodes_pss_sum'), '{:.0f}')} "
+            f"coordinator {cpu['coordinator']:.2f}); memory: nodes PSS "
+            f"{num(mem.get('nodes_pss_sum'), '{:.0f}')} "
             f"MiB, per node USS {num(mem.get('node_uss_mean'), '{:.1f}')} MiB")
         for name, h in self.hosts.items():
             n = sum(1 for m in self.nodes.values() if m.host == name)

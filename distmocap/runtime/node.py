@@ -30,8 +30,8 @@ or exits with status 1 (``"fail"``).
 
 Per batch the node records (`RECORD_COLUMNS`, nanoseconds on the host's monotonic clock):
 arrival of the first and the last input (their difference is the wait for the slower child),
-compute, encode and decode time (wall, and CPU of the node's thread), time blocked in send, bytes and transport latency (sender's
-``t_send_ns`` to receipt) of each input edge, bytes out.
+compute, encode and decode time (wall, and CPU of the node's thread), time blocked in send,
+bytes and transport latency (sender's ``t_send_ns`` to receipt) of each input edge, bytes out.
 """
 
 from __future__ import annotations
