@@ -821,27 +821,35 @@ sys.path.insert(0, sys.argv[1])
 from conftest import observe, ring_rig, spread_points
 from distmocap.plan.affinity import make_plan
 from distmocap.reconstruct.centralized import centroids_from_frame
+from distmocap.reconstruct.frame import concat_centroids
 from distmocap.reconstruct.node import NodeOutput
 from distmocap.reconstruct.params import ReconstructionParams
 from distmocap.reconstruct.tree import TreeReconstructor
 from distmocap.runtime import wire
-def relay(out):
-    msg = wire.decode(wire.encode_node_output(out.cent, out.hyp, (0,), 0))
-    return NodeOutput(wire.message_centroids(msg), wire.message_hypotheses(msg))
+from distmocap.runtime.node import child_input
+def relay(out):  # as the runtime hands a node's output to its parent
+    frames = tuple(np.unique(np.concatenate([out.cent.frame, out.hyp.frame])).tolist())
+    msg = wire.decode(wire.encode_node_output(out.cent, out.hyp, frames or (0,), 0))
+    return NodeOutput(*child_input(msg))
 rng = np.random.default_rng(3)
-rig = ring_rig(8)
-cam, uv, _, _ = observe(rig, spread_points(rng, 40, [-1, -1, 0.2], [1, 1, 1.8]), 0.5, rng)
-tree = TreeReconstructor(rig, make_plan(rig, "affinity"), ReconstructionParams(camera_error_px=0.5))
-outputs, _ = tree.run_nodes(centroids_from_frame(0, cam, uv, rig), relay=relay)
-assert len(outputs[-1].hyp) > 30, len(outputs[-1].hyp)
+rig = ring_rig(12)
+tables, gid = [], 0
+for frame in range(3):
+    X = spread_points(rng, 80, [-1, -1, 0.2], [1, 1, 1.8], min_sep=0.02)
+    cam, uv, _, _ = observe(rig, X, 1.0, rng)
+    tables.append(centroids_from_frame(frame, cam, uv, rig, gid))
+    gid += len(cam)
+tree = TreeReconstructor(rig, make_plan(rig, "affinity"), ReconstructionParams(camera_error_px=1.0))
+outputs, _ = tree.run_nodes(concat_centroids(tables), relay=relay)
+assert len(outputs[-1].hyp) > 200, len(outputs[-1].hyp)
 print({k: (before.get(k), n) for k, n in compiled().items() if n != before.get(k)})
 """
 
 
 def test_warm_kernels_compiles_what_a_node_runs():
-    # a node's inputs are read-only views of the received message, for which numba compiles
-    # other versions of the kernels: the fork server must compile them before it forks, or
-    # every node compiles them itself on a cold cache (a 255-node tree stalled for minutes)
+    # whatever a node compiles after the fork, every node compiles on a cold cache (a 255-node
+    # tree stalled for minutes): the fork server's warm-up must cover the kernels and argument
+    # types of a node's work, its inputs as the runtime hands them over included
     out = subprocess.run([sys.executable, "-c", WARM_CHECK, str(Path(__file__).parent)],
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]

@@ -107,40 +107,57 @@ def rig_from_npz(path):
 
 
 def warm_kernels() -> float:
-    """Import the reconstruction kernels and run them once on a tiny scene (numba compiles or
+    """Import the reconstruction kernels and run them once on a small scene (numba compiles or
     loads its cache now, once, instead of in every node). Returns the seconds it took.
 
-    The scene goes through the centralized reconstructor and through the tree with every node's
-    output relayed over the wire as in the distributed runtime: numba compiles a kernel anew for
-    read-only arrays (what a node decodes), and 255 nodes compiling on a cold cache each would
-    stall a run for minutes."""
+    The scene (8 cameras, 40 markers, split blobs and spurious centroids, two frames in one
+    batch, noise)
+    goes through the centralized reconstructor and through the tree with every node's output
+    relayed over the wire as in the distributed runtime (`distmocap.runtime.node.child_input`),
+    so that the kernels a node runs are compiled before the fork: on a cold cache 255 nodes
+    each compiling them stalled a run for minutes."""
     t0 = time.perf_counter()
     from ..geometry.camera import Rig, look_at
-    from ..geometry.triangulate import triangulate
     from ..plan.affinity import make_plan
-    from ..reconstruct import kernels  # noqa: F401  (compiled kernels)
     from ..reconstruct.centralized import CentralizedReconstructor, centroids_from_frame
+    from ..reconstruct.frame import concat_centroids
     from ..reconstruct.node import NodeOutput
+    from ..reconstruct.params import ReconstructionParams
     from ..reconstruct.tree import TreeReconstructor
     from . import wire
+    from .node import child_input
 
-    def relay(out):  # a node's output as its parent decodes it
-        msg = wire.decode(wire.encode_node_output(out.cent, out.hyp, (0,), 0))
-        return NodeOutput(wire.message_centroids(msg), wire.message_hypotheses(msg))
+    def relay(out):  # a node's output as its parent takes it
+        frames = tuple(np.unique(np.concatenate([out.cent.frame, out.hyp.frame])).tolist())
+        msg = wire.decode(wire.encode_node_output(out.cent, out.hyp, frames or (0,), 0))
+        return NodeOutput(*child_input(msg))
 
-    a = np.linspace(0.0, 2.0 * np.pi, 4, endpoint=False)
-    pos = np.stack([4.0 * np.cos(a), 4.0 * np.sin(a), np.full(4, 2.5)], axis=1)
-    R, t = look_at(pos, np.tile([0.0, 0.0, 1.0], (4, 1)))
+    C = 8
+    a = np.linspace(0.0, 2.0 * np.pi, C, endpoint=False)
+    pos = np.stack([4.0 * np.cos(a), 4.0 * np.sin(a), np.full(C, 2.5)], axis=1)
+    R, t = look_at(pos, np.tile([0.0, 0.0, 1.0], (C, 1)))
     K = np.array([[1000.0, 0.0, 1024.0], [0.0, 1000.0, 1024.0], [0.0, 0.0, 1.0]])
-    rig = Rig(tuple(f"warm{i}" for i in range(4)), np.tile([2048, 2048], (4, 1)),
-              np.tile(K, (4, 1, 1)), np.zeros((4, 5)), R, t)
-    X = np.array([[0.0, 0.0, 1.0], [0.3, 0.2, 1.2], [-0.2, 0.1, 0.8]])
-    uv, _ = rig.project(X)
-    cam = np.repeat(np.arange(4), len(X))
-    triangulate(rig.P, np.array([0, 4]), np.arange(4), uv[:, 0])
-    cent = centroids_from_frame(0, cam, uv.reshape(-1, 2), rig)
-    CentralizedReconstructor(rig).reconstruct(cent)
-    TreeReconstructor(rig, make_plan(rig, "affinity")).run_nodes(cent, relay=relay)
+    rig = Rig(tuple(f"warm{i}" for i in range(C)), np.tile([2048, 2048], (C, 1)),
+              np.tile(K, (C, 1, 1)), np.zeros((C, 5)), R, t)
+    rng = np.random.default_rng(0)
+    params = ReconstructionParams(camera_error_px=0.5)
+    tables, gid = [], 0
+    for frame in range(2):
+        X = rng.uniform([-1.0, -1.0, 0.3], [1.0, 1.0, 1.7], (40, 3))
+        uv, _ = rig.project(X)
+        cam = np.repeat(np.arange(C), len(X))
+        uv = uv.reshape(-1, 2) + rng.normal(0.0, 0.5, (C * len(X), 2))
+        seen = rng.random(len(cam)) < 0.8  # occlusions: markers seen by some cameras only
+        cam, uv = cam[seen], uv[seen]
+        split = rng.choice(len(cam), 12, replace=False)  # blobs seen twice, 0.3 px apart
+        cam = np.concatenate([cam, cam[split], rng.integers(0, C, 12)])
+        uv = np.concatenate([uv, uv[split] + [0.3, 0.0], rng.uniform(0.0, 2048.0, (12, 2))])
+        tables.append(centroids_from_frame(frame, cam, uv, rig, gid))
+        gid += len(cam)
+    CentralizedReconstructor(rig, params).reconstruct(tables[0])
+    tree = TreeReconstructor(rig, make_plan(rig, "affinity"), params)
+    tree.run_nodes(tables[0], relay=relay)
+    tree.run_nodes(concat_centroids(tables), relay=relay)
     return time.perf_counter() - t0
 
 

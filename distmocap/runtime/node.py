@@ -67,6 +67,7 @@ __all__ = [
     "EXIT_PARENT_GONE",
     "EXIT_STOPPED",
     "RECORD_COLUMNS",
+    "child_input",
     "ConcatProgram",
     "FaultProgram",
     "JoinEvent",
@@ -101,6 +102,22 @@ RECORD_COLUMNS = ("key", "n_frames", "t_first_ns", "t_ready_ns", "t_start_ns", "
 ``compute_ns``, ``encode_ns`` and ``decode_ns`` are wall time; the ``*_cpu_ns`` columns the CPU
 time of the node's thread over the same spans (with hundreds of nodes per core the wall time also
 counts the time the node waited for a core)."""
+
+def child_input(msg: "wire.Message", n_cameras: int | None = None) -> tuple:
+    """A child's ``node_output`` message as the step takes it: (Centroids, Hypotheses) in
+    writable arrays copied out of the message.
+
+    The decoded arrays are read-only views of the received parts; numba compiles every kernel
+    anew for read-only arguments, so each node would compile its own versions on a cold cache
+    (255 of them at once stalled a run). One copy of the message (a memcpy of its bytes) keeps
+    the nodes on the kernels the fork server compiled, the ones every other mode runs.
+    """
+    c = wire.message_centroids(msg, n_cameras)
+    h = wire.message_hypotheses(msg, n_cameras)
+    return (Centroids._raw(c.frame.copy(), c.cam.copy(), c.uv.copy(), c.gid.copy()),
+            Hypotheses._raw(h.frame.copy(), h.X.copy(), h.rms_px.copy(), h.ray_ptr.copy(),
+                            h.ray_gid.copy(), h.ray_cam.copy(), h.ray_uv.copy()))
+
 
 _EMPTY_INPUT = None  # built lazily: (Centroids.empty(), Hypotheses.empty())
 
@@ -875,7 +892,7 @@ class NodeProcess:
             if msg.kind != "node_output":
                 raise wire.RejectedMessage(f"a child node sends node_output, not {msg.kind}",
                                            sender, msg.kind)
-            item.payload = (wire.message_centroids(msg, n), wire.message_hypotheses(msg, n))
+            item.payload = child_input(msg, n)
         return item
 
     def _sides(self, inputs) -> list:
