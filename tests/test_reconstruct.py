@@ -742,3 +742,13 @@ def test_one_ray_per_camera_keeps_the_nearest_ray_of_each_camera():
                 want.append(hyp.ray_gid[r])
         assert out.ray_gid[out.ray_ptr[h]:out.ray_ptr[h + 1]].tolist() == want
     assert len(out.ray_gid) < len(hyp.ray_gid)
+
+
+def test_take_accepts_negative_indices_as_numpy_does():
+    h = Hypotheses(np.zeros(3, np.int64), np.arange(9.0).reshape(3, 3), np.zeros(3),
+                   np.array([0, 2, 3, 5]), np.arange(5), np.zeros(5, np.int32), np.zeros((5, 2)))
+    t = h.take(np.array([-1, 0]))
+    assert t.ray_ptr.tolist() == [0, 2, 4] and t.ray_gid.tolist() == [3, 4, 0, 1]
+    assert t.X[:, 0].tolist() == [6.0, 0.0]
+    with pytest.raises(IndexError):
+        h.take(np.array([3]))

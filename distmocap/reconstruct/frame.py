@@ -156,6 +156,8 @@ class Hypotheses:
         index = np.flatnonzero(index) if index.dtype == bool else index.astype(np.int64,
                                                                                 copy=False)
         frame = self.frame[index]  # IndexError here, before the compiled part
+        if len(index) and index.min() < 0:  # numpy's negative indices, for the compiled part
+            index = np.where(index < 0, index + len(self), index)
         ptr, gid, cam, uv = _take_rays(self.ray_ptr, index, self.ray_gid, self.ray_cam,
                                        self.ray_uv)
         return Hypotheses._raw(frame, self.X[index], self.rms_px[index], ptr, gid, cam, uv)
