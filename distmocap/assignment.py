@@ -16,7 +16,22 @@ import numpy as np
 from numba import njit
 from scipy.optimize import linear_sum_assignment
 
-__all__ = ["sparse_assignment"]
+__all__ = ["sparse_assignment", "union"]
+
+
+@njit(cache=True, nogil=True)
+def union(parent, a, b):  # pragma: no cover
+    """Union-find: join the sets of nodes `a` and `b` in the forest `parent` (N,) int64 (in
+    place, halving the paths it walks); the smaller root becomes the root of both. Compiled,
+    for the compiled kernels."""
+    while parent[a] != a:
+        parent[a] = parent[parent[a]]
+        a = parent[a]
+    while parent[b] != b:
+        parent[b] = parent[parent[b]]
+        b = parent[b]
+    if a != b:
+        parent[max(a, b)] = min(a, b)
 
 
 @njit(cache=True, nogil=True)
@@ -33,15 +48,7 @@ def _components(rows, cols, n_rows, n_cols):  # pragma: no cover
     N = n_rows + n_cols
     parent = np.arange(N)
     for e in range(E):
-        a, b = rows[e], n_rows + cols[e]
-        while parent[a] != a:
-            parent[a] = parent[parent[a]]
-            a = parent[a]
-        while parent[b] != b:
-            parent[b] = parent[parent[b]]
-            b = parent[b]
-        if a != b:
-            parent[max(a, b)] = min(a, b)
+        union(parent, rows[e], n_rows + cols[e])
     root = np.empty(E, np.int64)
     n_edges = np.zeros(N, np.int64)
     n_rn = np.zeros(N, np.int64)  # distinct rows and columns per root: each node counted once

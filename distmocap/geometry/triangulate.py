@@ -285,6 +285,24 @@ def _solve3(a00, a01, a02, a11, a12, a22, b0, b1, b2):  # pragma: no cover
             (c02 * b0 + c12 * b1 + c22 * b2) / det)
 
 
+def _check_rays(P, ray_ptr, ray_cam, ray_uv):
+    """The arguments of `triangulate` checked and converted: (P, ray_ptr, ray_cam, ray_uv)."""
+    P = _check_P(P)
+    ray_ptr = _as_index(ray_ptr, "ray_ptr", "(H + 1,)")
+    ray_cam = _as_index(ray_cam, "ray_cam", "(R,)")
+    ray_uv = np.asarray(ray_uv, dtype=float)
+    R = len(ray_cam)
+    if ray_uv.shape != (R, 2):
+        raise ValueError(f"ray_uv must be ({R}, 2), got {ray_uv.shape}")
+    if len(ray_ptr) < 1 or ray_ptr[0] != 0 or ray_ptr[-1] != R or np.any(np.diff(ray_ptr) < 0):
+        raise ValueError(f"ray_ptr must be non-decreasing from 0 to {R} (number of rays), "
+                         f"got {ray_ptr[:1]}..{ray_ptr[-1:]}")
+    if R and (ray_cam.min() < 0 or ray_cam.max() >= len(P)):
+        raise ValueError(f"ray_cam must index cameras 0..{len(P) - 1}, "
+                         f"got {ray_cam.min()}..{ray_cam.max()}")
+    return P, ray_ptr, ray_cam, ray_uv
+
+
 def triangulate(P, ray_ptr, ray_cam, ray_uv, refine=1, min_angle_deg=MIN_ANGLE_DEG):
     """Triangulate H points, each from its own rays (CSR), in one vectorized pass.
 
@@ -305,19 +323,7 @@ def triangulate(P, ray_ptr, ray_cam, ray_uv, refine=1, min_angle_deg=MIN_ANGLE_D
     residual_px : (R,) ndarray, reprojection error of each ray, ideal pixels; NaN for the rays of
         NaN points
     """
-    P = _check_P(P)
-    ray_ptr = _as_index(ray_ptr, "ray_ptr", "(H + 1,)")
-    ray_cam = _as_index(ray_cam, "ray_cam", "(R,)")
-    ray_uv = np.asarray(ray_uv, dtype=float)
-    R = len(ray_cam)
-    if ray_uv.shape != (R, 2):
-        raise ValueError(f"ray_uv must be ({R}, 2), got {ray_uv.shape}")
-    if len(ray_ptr) < 1 or ray_ptr[0] != 0 or ray_ptr[-1] != R or np.any(np.diff(ray_ptr) < 0):
-        raise ValueError(f"ray_ptr must be non-decreasing from 0 to {R} (number of rays), "
-                         f"got {ray_ptr[:1]}..{ray_ptr[-1:]}")
-    if R and (ray_cam.min() < 0 or ray_cam.max() >= len(P)):
-        raise ValueError(f"ray_cam must index cameras 0..{len(P) - 1}, "
-                         f"got {ray_cam.min()}..{ray_cam.max()}")
+    P, ray_ptr, ray_cam, ray_uv = _check_rays(P, ray_ptr, ray_cam, ray_uv)
     refine = _check_refine(refine)
     return _triangulate_csr(_rig_table(P), ray_ptr.astype(np.int64),
                             ray_cam.astype(np.int64), np.ascontiguousarray(ray_uv), refine,
@@ -391,19 +397,7 @@ def triangulate_dropping(P, ray_ptr, ray_cam, ray_uv, outlier_px, max_drop, fit_
         dropped rays keep the value they had when dropped
     keep : (R,) bool, False for the dropped rays
     """
-    P = _check_P(P)
-    ray_ptr = _as_index(ray_ptr, "ray_ptr", "(H + 1,)")
-    ray_cam = _as_index(ray_cam, "ray_cam", "(R,)")
-    ray_uv = np.asarray(ray_uv, dtype=float)
-    R = len(ray_cam)
-    if ray_uv.shape != (R, 2):
-        raise ValueError(f"ray_uv must be ({R}, 2), got {ray_uv.shape}")
-    if len(ray_ptr) < 1 or ray_ptr[0] != 0 or ray_ptr[-1] != R or np.any(np.diff(ray_ptr) < 0):
-        raise ValueError(f"ray_ptr must be non-decreasing from 0 to {R} (number of rays), "
-                         f"got {ray_ptr[:1]}..{ray_ptr[-1:]}")
-    if R and (ray_cam.min() < 0 or ray_cam.max() >= len(P)):
-        raise ValueError(f"ray_cam must index cameras 0..{len(P) - 1}, "
-                         f"got {ray_cam.min()}..{ray_cam.max()}")
+    P, ray_ptr, ray_cam, ray_uv = _check_rays(P, ray_ptr, ray_cam, ray_uv)
     fit_limit = np.zeros(0) if fit_limit is None else np.asarray(fit_limit, dtype=float)
     if len(fit_limit) and len(ray_ptr) > 1 and np.diff(ray_ptr).max() >= len(fit_limit):
         raise ValueError(f"fit_limit must cover {np.diff(ray_ptr).max()} rays, "

@@ -28,7 +28,7 @@ from numba import njit
 from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
-from ..assignment import sparse_assignment
+from ..assignment import sparse_assignment, union
 from ..geometry.triangulate import (MIN_ANGLE_DEG, _ray_lines, _rcond, _rig_table,
                                     _solve_point, rms_residual, triangulate,
                                     triangulate_dropping)
@@ -454,15 +454,7 @@ def _close_components(Y, order, slot, radius, priority):  # pragma: no cover
                 break
             dx, dy, dz = Y[i, 0] - Y[j, 0], Y[i, 1] - Y[j, 1], Y[i, 2] - Y[j, 2]
             if dx * dx + dy * dy + dz * dz <= r2:
-                ri, rj = i, j
-                while parent[ri] != ri:
-                    parent[ri] = parent[parent[ri]]
-                    ri = parent[ri]
-                while parent[rj] != rj:
-                    parent[rj] = parent[parent[rj]]
-                    rj = parent[rj]
-                if ri != rj:
-                    parent[max(ri, rj)] = min(ri, rj)
+                union(parent, i, j)
     best = np.full(H, -1, np.int64)
     for i in range(H):
         r = i
