@@ -174,8 +174,7 @@ class CentralizedReconstructor:
         points, stats["borrowed"] = borrow(points, cent, self.rig, p, self.pairs, self.F,
                                            self.grid)
         if p.rays_out < p.min_rays and small:
-            extra, _, _ = resolve(concat_hypotheses(small), self.P, p.rays_out, points.ray_gid,
-                                  outlier_px=p.distance2d3d)
+            extra, _, _ = resolve(concat_hypotheses(small), self.P, p.rays_out, points.ray_gid)
             points = concat_hypotheses([points, extra])
         points = points.take(points.n_rays >= p.rays_out)
         free = np.ones(K, dtype=bool)
@@ -215,8 +214,7 @@ class CentralizedReconstructor:
             if len(hyp) == 0:
                 continue
             big = hyp.n_rays >= p.min_rays
-            acc, demoted, claimed = resolve(hyp.take(big), self.P, p.min_rays, claimed,
-                                            outlier_px=p.distance2d3d)
+            acc, demoted, claimed = resolve(hyp.take(big), self.P, p.min_rays, claimed)
             accepted.append(acc)
             if p.rays_out < p.min_rays:
                 small.append(hyp.take(~big))

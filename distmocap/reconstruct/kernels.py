@@ -565,7 +565,7 @@ def absorb(hyp: Hypotheses, cent: Centroids, rig, radius_px, min_rays, grid=None
     hyp = _unique_rays(hyp)
     hyp = _one_ray_per_camera(hyp, rig.P, refine_passes)
     hyp = refine(hyp, rig.P, radius_px, max_drop=max_outlier_drops, refine_passes=refine_passes)
-    points, _, _ = resolve(hyp, rig.P, min_rays, outlier_px=radius_px, refine_passes=refine_passes)
+    points, _, _ = resolve(hyp, rig.P, min_rays, refine_passes=refine_passes)
     return points
 
 
@@ -985,8 +985,7 @@ _RESOLVE_SLACK, _RESOLVE_FLOOR = 64, 65536
 that size costs less to clear and scan than compacting the gids."""
 
 
-def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, outlier_px=np.inf,
-            max_passes=64, refine_passes=1):
+def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, max_passes=64, refine_passes=1):
     """Give every centroid to at most one hypothesis, best score first (thesis function C.2).
 
     Hypotheses are taken best score first. One whose rays are all free is accepted and claims

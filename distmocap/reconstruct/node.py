@@ -324,16 +324,15 @@ def node_step(left: NodeOutput, right: NodeOutput, rig: Rig, params: Reconstruct
                                      refine(hyp.take(changed), P, p.distance2d3d,
                                             max_drop=p.max_outlier_drops)])
     # claims: every centroid to at most one BIG hypothesis, best first
-    big1, small, claimed = _resolve(hyp, P, p.min_rays, None, p.distance2d3d)
+    big1, small, claimed = _resolve(hyp, P, p.min_rays, None)
     alive = _without(alive_in, claimed)
 
     # 2D+2D: epipolar pairs across the children over the centroids still alive
     cand, n_candidates = round_candidates(alive, rig, p, pairs, F, grid)
-    big2, small, claimed = _resolve(concat_hypotheses([cand, small]), P, p.min_rays, claimed,
-                                    p.distance2d3d)
+    big2, small, claimed = _resolve(concat_hypotheses([cand, small]), P, p.min_rays, claimed)
     # SMALL hypotheses lose the rays BIG ones claimed and are made one-to-one too (best residual
     # first); their centroids stay alive
-    small, _, _ = _resolve(small, P, 2, claimed, p.distance2d3d)
+    small, _, _ = _resolve(small, P, 2, claimed)
     big = concat_hypotheses([big1, big2])
 
     if is_root:
@@ -379,8 +378,7 @@ def _finish(big, small, pool, rig, p, grid, recovery_data):
             break
         more, _ = round_candidates(free, rig, p, recovery_data[0], recovery_data[1], grid)
         strong = more.n_rays >= p.min_rays
-        acc, demoted, _ = _resolve(more.take(strong), rig.P, p.min_rays, big.ray_gid,
-                                   p.distance2d3d)
+        acc, demoted, _ = _resolve(more.take(strong), rig.P, p.min_rays, big.ray_gid)
         smalls += [more.take(~strong), demoted]
         if len(acc) == 0:
             break
@@ -388,7 +386,7 @@ def _finish(big, small, pool, rig, p, grid, recovery_data):
     big, _ = borrow(big, pool, rig, p, recovery_data[0], recovery_data[1], grid)
     small = concat_hypotheses(smalls)
     if p.rays_out < p.min_rays and len(small):
-        extra, _, _ = resolve(small, rig.P, p.rays_out, big.ray_gid, outlier_px=p.distance2d3d)
+        extra, _, _ = resolve(small, rig.P, p.rays_out, big.ray_gid)
         big = concat_hypotheses([big, extra])
     return big, small
 
@@ -407,12 +405,12 @@ def _camera_mask(cameras, n_cameras, name):
     return mask
 
 
-def _resolve(hyp, P, min_rays, claimed, outlier_px):
+def _resolve(hyp, P, min_rays, claimed):
     """`resolve`, without its set-up cost for no hypotheses (most level-1 nodes)."""
     if len(hyp) == 0:
         done = intsets.unique(np.asarray(claimed if claimed is not None else [], np.int64))
         return hyp, hyp, done
-    return resolve(hyp, P, min_rays, claimed, outlier_px=outlier_px)
+    return resolve(hyp, P, min_rays, claimed)
 
 
 def _pool(alive: Centroids, hyp: Hypotheses) -> Centroids:

@@ -195,8 +195,7 @@ def borrow(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
     cand = add_rays(cand, owner, cent, rows)
     cand = refine(cand, rig.P, p.distance2d3d, max_drop=p.max_outlier_drops,
                   sigma_px=p.camera_error_px)
-    cand, _, _ = resolve(cand.take(cand.n_rays >= p.min_rays), rig.P, p.min_rays,
-                         outlier_px=p.distance2d3d)
+    cand, _, _ = resolve(cand.take(cand.n_rays >= p.min_rays), rig.P, p.min_rays)
     if len(cand) == 0:
         return points, 0
     # which point holds each ray of the candidates (-1: a free centroid)
