@@ -400,6 +400,14 @@ def test_refine_only_flagged_equals_refine_of_all(seed):
         got = refine(h, rig.P, 5.0, max_drop=2, only=mask)
         for name in ("frame", "X", "rms_px", "ray_ptr", "ray_gid", "ray_cam", "ray_uv"):
             np.testing.assert_array_equal(getattr(got, name), getattr(ref, name), err_msg=name)
+        # return_kept names the input hypotheses that the output holds, in order: the ones
+        # that refined alone do not vanish, each keeping a subset of its own rays
+        got, kept = refine(h, rig.P, 5.0, max_drop=2, only=mask, return_kept=True)
+        alone = np.array([len(refine(h.take([k]), rig.P, 5.0, max_drop=2)) for k in range(H)])
+        np.testing.assert_array_equal(kept, alone == 1)
+        for i, k in enumerate(np.flatnonzero(kept)):
+            assert set(got.ray_gid[got.ray_ptr[i]:got.ray_ptr[i + 1]]) <= \
+                set(h.ray_gid[h.ray_ptr[k]:h.ray_ptr[k + 1]])
     assert refine(done, rig.P, 5.0, only=np.zeros(len(done), bool)) is done
 
 
@@ -547,6 +555,8 @@ def test_thesis_scene_marker_whose_centroid_a_neighbour_took():
     # does not see marker 21, whose projection there falls within 0.75 px of marker 15's
     # centroid, so marker 21's point (seven rays) takes it and marker 15 stays with two free
     # centroids. `borrow` gives it back: every reconstructable marker is found, no ghost.
+    # (With rounds of 200 000 centroid combinations, marker 21's point is accepted before marker
+    # 15 is tried; with the smaller default rounds marker 15 is found first.)
     from pathlib import Path
 
     from distmocap.scene.scenarios import generate_scene, load_scene_config
@@ -556,7 +566,7 @@ def test_thesis_scene_marker_whose_centroid_a_neighbour_took():
                                                       "detection": {"noise_px": 0.25}}))
     fr = scene.frame(0)
     assert fr.n_views[15] == 3
-    res = run_centralized(scene.rig, fr.cam, fr.uv, camera_error_px=0.25)
+    res = run_centralized(scene.rig, fr.cam, fr.uv, camera_error_px=0.25, pair_budget=200_000)
     assert res.stats["borrowed"] >= 1
     found, missed, ghosts = score(res.points.X, fr.X, fr.n_views)
     assert (missed, ghosts) == (0, 0)
@@ -623,6 +633,11 @@ def test_gather_rays_equals_brute_force(seed):
         assert len(ref) > 0
         assert list(zip(owner.tolist(), rows.tolist())) == [(h, r) for h, r, _ in ref]
         np.testing.assert_allclose(dist, [d for _, _, d in ref], rtol=1e-9, atol=1e-9)
+        # `only`: the hits of the flagged hypotheses, nothing of the others
+        only = rng.random(len(Xh)) < 0.5
+        o2, r2, _ = gather_rays(hyp, table, rig, radius, skip_held=skip_held, nearest=nearest,
+                                cameras=cameras, only=only)
+        assert list(zip(o2.tolist(), r2.tolist())) == [(h, r) for h, r, _ in ref if only[h]]
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])

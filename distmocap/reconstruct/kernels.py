@@ -23,6 +23,8 @@ Shape letters: C cameras, K centroids, H hypotheses, R rays, P camera pairs.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 from numba import njit
 from scipy.spatial import cKDTree
@@ -202,11 +204,12 @@ def _grow(out_q, out_r, out_d):  # pragma: no cover
 
 
 @njit(cache=True, nogil=True)
-def _project_search(X, hslot, ray_ptr, ray_cam, skip_held, cam_ok, lo, voxel_m, shape, indptr,
-                    indices, P, centers, d_min, d_max, n_cameras, uv, box, dims, cell_ptr,
+def _project_search(X, active, hslot, ray_ptr, ray_cam, skip_held, cam_ok, lo, voxel_m, shape,
+                    indptr, indices, P, centers, d_min, d_max, n_cameras, uv, box, dims, cell_ptr,
                     cell_row, cell_uv, radius, nearest):  # pragma: no cover
-    """Compiled body of `gather_rays`: project every hypothesis ``h`` into each camera ``c`` of
-    its voxel's row of the visibility grid (``indices[indptr[v]:indptr[v + 1]]``, v =
+    """Compiled body of `gather_rays`: project every hypothesis ``h`` with ``active[h]`` into
+    each camera ``c`` of its voxel's row of the visibility grid (``indices[indptr[v]:indptr[v +
+    1]]``, v =
     `voxel_index`) with ``cam_ok[c]``, skipping the cameras of its rays (CSR `ray_ptr`,
     `ray_cam`) when `skip_held`; if it is in front and within the camera's range, search that
     camera's centroids (frame slot ``hslot[h]``; the `_cell_grid` of `CentroidIndex`) within
@@ -228,6 +231,8 @@ def _project_search(X, hslot, ray_ptr, ray_cam, skip_held, cam_ok, lo, voxel_m, 
     n = 0
     r2 = radius * radius
     for h in range(H):
+        if not active[h]:
+            continue
         if skip_held:
             for k in range(ray_ptr[h], ray_ptr[h + 1]):
                 held[ray_cam[k]] = True
@@ -611,7 +616,7 @@ def reassociate(hyp: Hypotheses, cent: Centroids, rig, radius_px, min_rays, grid
 
 
 def gather_rays(hyp: Hypotheses, cent: Centroids, rig, radius_px, grid=None, cameras=None,
-                skip_held=True, nearest=True, index=None):
+                skip_held=True, nearest=True, index=None, only=None):
     """Back-project hypotheses and find, per camera, the free centroids within a radius.
 
     A hypothesis is projected into every camera that may see it: the visibility grid's cameras
@@ -631,6 +636,7 @@ def gather_rays(hyp: Hypotheses, cent: Centroids, rig, radius_px, grid=None, cam
         search them too, e.g. to find a better centroid than the one it holds)
     nearest : bool, only the nearest centroid per (hypothesis, camera); False: all within radius
     index : CentroidIndex of `cent`, or None to build it here
+    only : (H,) bool or None, back-project only the flagged hypotheses (None: all)
 
     Returns
     -------
@@ -652,8 +658,11 @@ def gather_rays(hyp: Hypotheses, cent: Centroids, rig, radius_px, grid=None, cam
     index = index if index is not None else CentroidIndex(cent, C)
     hslot = np.searchsorted(index.frames, hyp.frame)
     hslot = np.minimum(hslot, max(len(index.frames) - 1, 0))
+    active = np.ones(len(hyp), dtype=bool) if only is None else np.asarray(only, dtype=bool)
+    if active.shape != (len(hyp),):
+        raise ValueError(f"only must be ({len(hyp)},), got {active.shape}")
     owner, row, dist = _project_search(
-        np.ascontiguousarray(hyp.X), hslot, hyp.ray_ptr, hyp.ray_cam, bool(skip_held), cam_ok,
+        np.ascontiguousarray(hyp.X), active, hslot, hyp.ray_ptr, hyp.ray_cam, bool(skip_held), cam_ok,
         np.asarray(lo, dtype=float), voxel_m, shape, indptr, indices, rig.P, rig.centers,
         rig.d_min, rig.d_max, C, index.uv, index.box, index.dims, index.cell_ptr,
         index.cell_row, index.cell_uv, float(radius_px), bool(nearest))
@@ -711,7 +720,7 @@ def drop_rays(hyp: Hypotheses, drop) -> Hypotheses:
 
 
 def refine(hyp: Hypotheses, P, outlier_px, max_drop=2, refine_passes=1, sigma_px=None,
-           fit_quantile=FIT_QUANTILE, only=None):
+           fit_quantile=FIT_QUANTILE, only=None, return_kept=False):
     """Re-triangulate every hypothesis from all its rays, dropping outlier rays.
 
     While a hypothesis has more than two rays and its worst ray's reprojection error exceeds
@@ -728,38 +737,42 @@ def refine(hyp: Hypotheses, P, outlier_px, max_drop=2, refine_passes=1, sigma_px
 
     Returns
     -------
-    Hypotheses with updated X and rms_px
+    Hypotheses with updated X and rms_px, in input order; with `return_kept` also kept, (H,)
+    bool: which input hypotheses they are
     """
+    out = _refine_kept(hyp, P, outlier_px, max_drop, refine_passes, sigma_px, fit_quantile, only)
+    ok = np.all(np.isfinite(out.X), axis=1)
+    if not ok.all():
+        out = out.take(ok)
+    return (out, ok) if return_kept else out
+
+
+def _refine_kept(hyp, P, outlier_px, max_drop, refine_passes, sigma_px, fit_quantile, only):
+    """`refine` without the removal of the points that cannot be triangulated (NaN rows)."""
     if len(hyp) == 0:
         return hyp
-    if only is not None and not np.all(only):
-        idx = np.flatnonzero(only)
-        if len(idx) == 0:
-            return hyp
-        part = hyp.take(idx)
-        done = _refine_all(part, P, outlier_px, max_drop, refine_passes, sigma_px, fit_quantile)
-        if done.ray_ptr[-1] == part.ray_ptr[-1]:  # no ray dropped: same CSR, new positions
-            X, rms = hyp.X.copy(), hyp.rms_px.copy()
-            X[idx], rms[idx] = done.X, done.rms_px
-            out = Hypotheses._raw(hyp.frame, X, rms, hyp.ray_ptr, hyp.ray_gid, hyp.ray_cam,
-                                  hyp.ray_uv)
-        else:
-            rest = np.flatnonzero(~np.asarray(only, dtype=bool))
-            out = concat_hypotheses([hyp.take(rest), done]).take(
-                np.argsort(np.concatenate([rest, idx]), kind="stable"))
-        ok = np.all(np.isfinite(out.X), axis=1)
-        return out if ok.all() else out.take(ok)
-    out = _refine_all(hyp, P, outlier_px, max_drop, refine_passes, sigma_px, fit_quantile)
-    ok = np.all(np.isfinite(out.X), axis=1)
-    return out if ok.all() else out.take(ok)
+    if only is None or np.all(only):
+        return _refine_all(hyp, P, outlier_px, max_drop, refine_passes, sigma_px, fit_quantile)
+    idx = np.flatnonzero(only)
+    if len(idx) == 0:
+        return hyp
+    part = hyp.take(idx)
+    done = _refine_all(part, P, outlier_px, max_drop, refine_passes, sigma_px, fit_quantile)
+    if done.ray_ptr[-1] == part.ray_ptr[-1]:  # no ray dropped: same CSR, new positions
+        X, rms = hyp.X.copy(), hyp.rms_px.copy()
+        X[idx], rms[idx] = done.X, done.rms_px
+        return Hypotheses._raw(hyp.frame, X, rms, hyp.ray_ptr, hyp.ray_gid, hyp.ray_cam,
+                               hyp.ray_uv)
+    rest = np.flatnonzero(~np.asarray(only, dtype=bool))
+    return concat_hypotheses([hyp.take(rest), done]).take(
+        np.argsort(np.concatenate([rest, idx]), kind="stable"))
 
 
 def _refine_all(hyp, P, outlier_px, max_drop, refine_passes, sigma_px, fit_quantile):
-    """`refine` without the removal of the points that cannot be triangulated (NaN rows)."""
+    """`_refine_kept` of every hypothesis."""
     fit_limit = None
     if sigma_px is not None:
-        n = np.arange(int(hyp.n_rays.max()) + 1)
-        fit_limit = sigma_px ** 2 * chi2.ppf(fit_quantile, np.maximum(2 * n - 3, 1))
+        fit_limit = _fit_limit(float(sigma_px), float(fit_quantile), int(hyp.n_rays.max()))
     X, res, keep = triangulate_dropping(P, hyp.ray_ptr, hyp.ray_cam, hyp.ray_uv, outlier_px,
                                         max_drop, fit_limit, refine=refine_passes)
     if not keep.all():
@@ -767,6 +780,15 @@ def _refine_all(hyp, P, outlier_px, max_drop, refine_passes, sigma_px, fit_quant
         res = res[keep]
     rms = rms_residual(res, hyp.ray_ptr)
     return Hypotheses._raw(hyp.frame, X, rms, hyp.ray_ptr, hyp.ray_gid, hyp.ray_cam, hyp.ray_uv)
+
+
+@functools.lru_cache(maxsize=64)
+def _fit_limit(sigma_px, fit_quantile, max_rays):
+    """Largest sum of squared residuals (px**2) of one marker seen by n = 0..max_rays rays:
+    the `fit_quantile` quantile of sigma_px**2 times a chi-square with 2n - 3 degrees of
+    freedom. Cached (the quantiles cost about 75 us a call): callers must not modify it."""
+    n = np.arange(max_rays + 1)
+    return sigma_px ** 2 * chi2.ppf(fit_quantile, np.maximum(2 * n - 3, 1))
 
 
 def score_order(hyp: Hypotheses) -> np.ndarray:

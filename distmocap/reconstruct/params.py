@@ -40,7 +40,7 @@ class ReconstructionParams(StrictModel):
     min_rays_out: int | None = Field(
         None, ge=2, description="Fewest rays of an output point. Default min_rays.")
     pair_budget: int = Field(
-        200_000, ge=1, description="Centroid combinations tested per round of camera pairs "
+        75_000, ge=1, description="Centroid combinations tested per round of camera pairs "
         "(centralized): larger rounds mean fewer passes, smaller ones earlier claims.")
     voxel_m: float = Field(
         0.25, gt=0, description="Voxel edge of the visibility grid that orders camera pairs and "

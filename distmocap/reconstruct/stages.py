@@ -88,20 +88,26 @@ def round_candidates(alive: Centroids, rig: Rig, p: ReconstructionParams, pairs,
     # in both: back-projection finds nothing
     search = np.count_nonzero(counts) > 2
     index = CentroidIndex(alive, C) if search else None
+    # a pass back-projects the candidates that moved since the last one: a candidate that
+    # gained nothing keeps its position and rays, and the next, smaller radius finds nothing
+    moved = None
     for gather_pass in range(GATHER_PASSES):
         radius = p.distance2d3d * (FIRST_GATHER_FACTOR if gather_pass == 0 else 1.0)
         if search:
-            owner, rows, _ = gather_rays(hyp, alive, rig, radius, grid, index=index)
+            owner, rows, _ = gather_rays(hyp, alive, rig, radius, grid, index=index, only=moved)
         else:
             owner = rows = np.zeros(0, np.int64)
         hyp = add_rays(hyp, owner, alive, rows)
         redo = hyp.n_rays > 2  # a point of more rays may drop one more when refined again
         redo[owner] = True
-        hyp = refine(hyp, rig.P, p.distance2d3d, max_drop=p.max_outlier_drops, only=redo)
+        hyp, kept = refine(hyp, rig.P, p.distance2d3d, max_drop=p.max_outlier_drops, only=redo,
+                           return_kept=True)
+        moved = redo[kept]
         if gather_pass == 0:
             rank = np.empty(len(hyp))
             rank[score_order(hyp)] = np.arange(len(hyp))
-            hyp = hyp.take(dedupe_close(hyp, min(p.distance3d, DEDUPE_RADIUS_M), rank))
+            keep = dedupe_close(hyp, min(p.distance3d, DEDUPE_RADIUS_M), rank)
+            hyp, moved = hyp.take(keep), moved[keep]
     return hyp, len(ia)
 
 
