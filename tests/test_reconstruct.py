@@ -640,6 +640,48 @@ def test_gather_rays_equals_brute_force(seed):
         assert list(zip(o2.tolist(), r2.tolist())) == [(h, r) for h, r, _ in ref if only[h]]
 
 
+@pytest.mark.parametrize("seed", [0, 1])
+def test_nearest_and_carried_hits_equal_a_fresh_search(seed):
+    """The nearest hits taken from an all-hits search are what nearest=True finds; hits carried
+    over to moved, dropped and reordered points are what a new search finds."""
+    from distmocap.reconstruct.kernels import _nearest_hits, carry_hits
+
+    rng = np.random.default_rng(seed)
+    rig = ring_rig(6)
+    X = spread_points(rng, 60, [-1.0, -1.0, 0.2], [1.0, 1.0, 1.8])
+    cam, uv, _, _ = observe(rig, X, sigma_px=0.3, rng=rng)
+    cent = centroids_from_frame(0, cam, uv, rig)
+    cent = Centroids(np.zeros(2 * len(cent), np.int64), np.r_[cent.cam, cent.cam],
+                     np.r_[cent.uv, cent.uv + rng.normal(0, 1.0, cent.uv.shape)],
+                     np.arange(2 * len(cent)))  # neighbours within the radius
+    hyp = Hypotheses(np.zeros(len(X), np.int64), X, np.zeros(len(X)), np.zeros(len(X) + 1, int),
+                     np.zeros(0), np.zeros(0, np.int32), np.zeros((0, 2)))
+    radius = 3.0
+    hits = gather_rays(hyp, cent, rig, radius, skip_held=False, nearest=False)
+    near = gather_rays(hyp, cent, rig, radius, skip_held=False, nearest=True)
+    pick = _nearest_hits(hits[0], cent.cam[hits[1]].astype(np.int64), hits[2])
+    assert len(pick) < len(hits[0])  # some cameras hold several hits
+    for a, b in zip(near, hits):
+        np.testing.assert_array_equal(a, b[pick])
+    # after: a permutation of most points, a few moved by 5 mm
+    source = rng.permutation(len(X))[:50]
+    moved = rng.random(50) < 0.3
+    X_after = X[source] + np.where(moved[:, None], 0.005, 0.0)
+    after = Hypotheses(np.zeros(50, np.int64), X_after, np.zeros(50), np.zeros(51, int),
+                       np.zeros(0), np.zeros(0, np.int32), np.zeros((0, 2)))
+    asked = []
+
+    def hits_of(only):
+        asked.append(only.copy())
+        return gather_rays(after, cent, rig, radius, skip_held=False, nearest=False, only=only)
+
+    got = carry_hits(hits, hyp, after, source, hits_of)
+    np.testing.assert_array_equal(asked[0], moved)  # only the moved ones are searched again
+    fresh = gather_rays(after, cent, rig, radius, skip_held=False, nearest=False)
+    for a, b in zip(got, fresh):
+        np.testing.assert_array_equal(a, b)
+
+
 @pytest.mark.parametrize("seed", [0, 1, 2, 3])
 def test_dedupe_close_equals_connected_components(seed):
     """One member per connected component of the "at most radius apart, same frame" graph (the

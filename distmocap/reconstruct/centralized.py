@@ -159,20 +159,22 @@ class CentralizedReconstructor:
         row_of_gid = _row_lookup(cent.gid)
         # C.1 over all camera pairs, then settle the claims, then C.1 again over what the
         # settling set free (centroids a wrong early claim had hidden), and settle once more
-        points, small = self._c1(cent, np.ones(K, dtype=bool), stats)
+        points, small, _ = self._c1(cent, np.ones(K, dtype=bool), stats)
         points = self._settle(points, cent, stats)
+        unchanged = None  # the candidates of a pass that changed nothing: those of the free ones
         for _ in range(RECOVERY_PASSES):
             free = np.ones(K, dtype=bool)
             free[row_of_gid(points.ray_gid)] = False
             if free.sum() < 2:
                 break
-            more, small_more = self._c1(cent, free, stats)
+            more, small_more, unchanged = self._c1(cent, free, stats)
             small += small_more
             if len(more) == 0:
                 break
+            unchanged = None
             points = self._settle(concat_hypotheses([points, more]), cent, stats)
         points, stats["borrowed"] = borrow(points, cent, self.rig, p, self.pairs, self.F,
-                                           self.grid)
+                                           self.grid, candidates=unchanged)
         if p.rays_out < p.min_rays and small:
             extra, _, _ = resolve(concat_hypotheses(small), self.P, p.rays_out, points.ray_gid)
             points = concat_hypotheses([points, extra])
@@ -186,8 +188,9 @@ class CentralizedReconstructor:
     def _c1(self, cent: Centroids, alive, stats):
         """Thesis function C.1 in rounds of camera pairs over the centroids flagged `alive`.
 
-        Returns the BIG points accepted (claims resolved) and, when two-ray output is wanted,
-        the smaller ones for C.2.
+        Returns the BIG points accepted (claims resolved), when two-ray output is wanted the
+        smaller ones for C.2, and the candidates of the round when one round covered every
+        pair (`round_candidates` of the alive centroids over all pairs; else None).
         """
         p = self.params
         C = len(self.rig)
@@ -195,6 +198,7 @@ class CentralizedReconstructor:
         row_of_gid = _row_lookup(cent.gid)
         claimed = cent.gid[~alive]
         accepted, small = [], []
+        whole = None
         start = 0
         cam_counts = np.bincount(cent.cam[alive], minlength=C)
         while start < len(self.pairs):
@@ -210,6 +214,8 @@ class CentralizedReconstructor:
             sub = cent.take(np.flatnonzero(alive))
             hyp, n_candidates = round_candidates(sub, self.rig, p, self.pairs[sel], self.F[sel],
                                                  self.grid)
+            if sel.start == 0 and sel.stop == len(self.pairs):
+                whole = hyp
             stats["candidates"] += n_candidates
             if len(hyp) == 0:
                 continue
@@ -222,7 +228,7 @@ class CentralizedReconstructor:
             if len(acc):
                 alive[row_of_gid(acc.ray_gid)] = False
                 cam_counts = np.bincount(cent.cam[alive], minlength=C)
-        return concat_hypotheses(accepted), small
+        return concat_hypotheses(accepted), small, whole
 
     def _settle(self, points: Hypotheses, cent: Centroids, stats) -> Hypotheses:
         points, n = settle(points, cent, self.rig, self.params, self.grid)

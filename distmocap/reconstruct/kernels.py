@@ -553,7 +553,7 @@ def add_rays(hyp: Hypotheses, owner, cent: Centroids, rows) -> Hypotheses:
 
 
 def absorb(hyp: Hypotheses, cent: Centroids, rig, radius_px, min_rays, grid=None,
-           max_outlier_drops=2, refine_passes=1, index=None):
+           max_outlier_drops=2, refine_passes=1, index=None, hits=None, return_source=False):
     """Let the strongest points take back every centroid near their projections (C.2 again).
 
     Every point proposes, in every camera that may see it (its own cameras included), the
@@ -562,20 +562,93 @@ def absorb(hyp: Hypotheses, cent: Centroids, rig, radius_px, min_rays, grid=None
     loses it, is re-triangulated and disappears below `min_rays`. Fragments of a marker split
     into two points are absorbed by the larger one; a few-ray ghost loses its rays to the markers
     they belong to.
+
+    `hits` (owner, rows, dist_px) may give every centroid within `radius_px` of each point's
+    projections, as ``gather_rays(hyp, cent, ..., skip_held=False, nearest=False)`` finds them
+    (a caller that needs them too); the nearest per camera are taken from them. With
+    `return_source`, also returns (A,) int64: the index in `hyp` each output point came from.
     """
     if len(hyp) == 0:
-        return hyp
-    owner, rows, _ = gather_rays(hyp, cent, rig, radius_px, grid, skip_held=False, index=index)
+        return (hyp, np.zeros(0, np.int64)) if return_source else hyp
+    if hits is None:
+        owner, rows, _ = gather_rays(hyp, cent, rig, radius_px, grid, skip_held=False,
+                                     index=index)
+    else:
+        owner, rows, dist = hits
+        pick = _nearest_hits(owner, cent.cam[rows].astype(np.int64), dist)
+        owner, rows = owner[pick], rows[pick]
     hyp = add_rays(hyp, owner, cent, rows)
     hyp = _unique_rays(hyp)
     hyp = _one_ray_per_camera(hyp, rig.P, refine_passes)
-    hyp = refine(hyp, rig.P, radius_px, max_drop=max_outlier_drops, refine_passes=refine_passes)
-    points, _, _ = resolve(hyp, rig.P, min_rays, refine_passes=refine_passes)
-    return points
+    hyp, kept = refine(hyp, rig.P, radius_px, max_drop=max_outlier_drops,
+                       refine_passes=refine_passes, return_kept=True)
+    points, _, _, ids = resolve(hyp, rig.P, min_rays, refine_passes=refine_passes,
+                                return_ids=True)
+    return (points, np.flatnonzero(kept)[ids]) if return_source else points
+
+
+@njit(cache=True, nogil=True)
+def _nearest_hits(owner, cam, dist):  # pragma: no cover
+    """Indices of the nearest hit per (hypothesis, camera) of an all-hits `gather_rays` output
+    (each query's hits consecutive, in (u, row) order): what ``nearest=True`` finds, the last
+    one among equal distances."""
+    Q = len(owner)
+    pick = np.empty(Q, np.int64)
+    n = 0
+    q = 0
+    while q < Q:
+        best = q
+        e = q + 1
+        while e < Q and owner[e] == owner[q] and cam[e] == cam[q]:
+            if dist[e] <= dist[best]:
+                best = e
+            e += 1
+        pick[n] = best
+        n += 1
+        q = e
+    return pick[:n]
+
+
+def carry_hits(hits, before: Hypotheses, after: Hypotheses, source, hits_of):
+    """The all-hits `gather_rays` output for `after`, reusing the hits of `before`.
+
+    A point of `after` at exactly the position (and frame) of its source point in `before`
+    (``before[source[j]]``) has the same hits; the others are searched again by
+    ``hits_of(only)`` (a `gather_rays` over `after` restricted to the flagged points).
+
+    Parameters
+    ----------
+    hits : (owner, rows, dist_px) of `before`, ordered by owner
+    before, after : Hypotheses
+    source : (len(after),) int64 index into `before`
+    hits_of : callable (H,) bool -> (owner, rows, dist_px) of `after`
+
+    Returns
+    -------
+    (owner, rows, dist_px) of `after`, by point, then as `gather_rays` orders them
+    """
+    owner, rows, dist = hits
+    source = np.asarray(source, dtype=np.int64)
+    same = (np.all(after.X == before.X[source], axis=1)
+            & (after.frame == before.frame[source]))
+    if same.all() and len(after) == len(before) and np.array_equal(source, np.arange(len(after))):
+        return hits
+    fresh_owner, fresh_rows, fresh_dist = hits_of(~same) if not same.all() else (
+        np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0))
+    ptr = np.searchsorted(owner, np.arange(len(before) + 1))
+    take = np.flatnonzero(same)
+    start, count = ptr[source[take]], np.diff(ptr)[source[take]]
+    first = np.cumsum(count) - count  # where each reused block starts in the output
+    idx = np.repeat(start - first, count) + np.arange(count.sum())
+    o = np.concatenate([np.repeat(take, count), fresh_owner])
+    r = np.concatenate([rows[idx], fresh_rows])
+    d = np.concatenate([dist[idx], fresh_dist])
+    order = np.argsort(o, kind="stable")
+    return o[order], r[order], d[order]
 
 
 def reassociate(hyp: Hypotheses, cent: Centroids, rig, radius_px, min_rays, grid=None,
-                max_outlier_drops=2, refine_passes=1, index=None, sigma_px=None):
+                max_outlier_drops=2, refine_passes=1, index=None, sigma_px=None, hits=None):
     """Re-associate finished points with all centroids, each centroid to at most one point.
 
     Every point is back-projected into every camera that may see it, its own cameras included.
@@ -595,6 +668,8 @@ def reassociate(hyp: Hypotheses, cent: Centroids, rig, radius_px, min_rays, grid
     hyp : Hypotheses, accepted points
     cent : Centroids, the whole centroid table of the frame(s)
     rig : Rig
+    hits : (owner, rows, dist_px) or None, ``gather_rays(hyp, cent, ..., skip_held=False,
+        nearest=False)`` when the caller has it (`carry_hits`)
 
     Returns
     -------
@@ -602,8 +677,10 @@ def reassociate(hyp: Hypotheses, cent: Centroids, rig, radius_px, min_rays, grid
     """
     if len(hyp) == 0:
         return hyp
-    owner, rows, dist = gather_rays(hyp, cent, rig, radius_px, grid, skip_held=False,
-                                    nearest=False, index=index)
+    if hits is None:
+        hits = gather_rays(hyp, cent, rig, radius_px, grid, skip_held=False, nearest=False,
+                           index=index)
+    owner, rows, dist = hits
     node = owner * len(rig) + cent.cam[rows]
     unode, node_idx = intsets.unique_inverse(node)
     chosen = sparse_assignment(node_idx, rows, dist ** 2, len(unode), len(cent))
@@ -1007,7 +1084,8 @@ _RESOLVE_SLACK, _RESOLVE_FLOOR = 64, 65536
 that size costs less to clear and scan than compacting the gids."""
 
 
-def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, max_passes=64, refine_passes=1):
+def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, max_passes=64, refine_passes=1,
+            return_ids=False):
     """Give every centroid to at most one hypothesis, best score first (thesis function C.2).
 
     Hypotheses are taken best score first. One whose rays are all free is accepted and claims
@@ -1032,6 +1110,7 @@ def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, max_passes=64, refi
     accepted : Hypotheses
     demoted : Hypotheses (2 <= rays < min_rays after trimming)
     claimed : (G',) int64 sorted gids claimed, including `claimed_gids`
+    accepted_ids : (A,) int64, with `return_ids`: the index in `hyp` of each accepted one
     """
     claimed_in = np.asarray(claimed_gids if claimed_gids is not None else [], np.int64)
     # one id space for every gid involved: masks instead of set operations per pass; the gids
@@ -1061,6 +1140,8 @@ def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, max_passes=64, refi
         return Hypotheses._raw(hyp.frame[ids], X[ids], rms[ids], ptr, gid, cam, uv)
 
     claimed = np.flatnonzero(taken) + lo if all_gids is None else all_gids[taken]
+    if return_ids:
+        return pick(acc_ids), pick(dem_ids), claimed, np.asarray(acc_ids, dtype=np.int64)
     return pick(acc_ids), pick(dem_ids), claimed
 
 

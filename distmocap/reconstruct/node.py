@@ -372,6 +372,7 @@ def _finish(big, small, pool, rig, p, grid, recovery_data):
     """
     big, _ = settle(big, pool, rig, p, grid)
     smalls = [small]
+    unchanged = None  # the candidates of a pass that changed nothing: those of the free centroids
     for _ in range(RECOVERY_PASSES):
         free = _without(pool, big.ray_gid)
         if len(free) < 2:
@@ -381,9 +382,11 @@ def _finish(big, small, pool, rig, p, grid, recovery_data):
         acc, demoted, _ = _resolve(more.take(strong), rig.P, p.min_rays, big.ray_gid)
         smalls += [more.take(~strong), demoted]
         if len(acc) == 0:
+            unchanged = more
             break
         big, _ = settle(concat_hypotheses([big, acc]), pool, rig, p, grid)
-    big, _ = borrow(big, pool, rig, p, recovery_data[0], recovery_data[1], grid)
+    big, _ = borrow(big, pool, rig, p, recovery_data[0], recovery_data[1], grid,
+                    candidates=unchanged)
     small = concat_hypotheses(smalls)
     if p.rays_out < p.min_rays and len(small):
         extra, _, _ = resolve(small, rig.P, p.rays_out, big.ray_gid)

@@ -15,9 +15,9 @@ from ..geometry.camera import Rig, project_ideal
 from ..geometry.triangulate import triangulate
 from . import intsets
 from .frame import Centroids, Hypotheses, concat_hypotheses
-from .kernels import (CentroidIndex, absorb, add_rays, dedupe_close, drop_rays, gather_rays,
-                      match_pairs, merge_close, pair_hypotheses, reassociate, refine, resolve,
-                      score_order)
+from .kernels import (CentroidIndex, absorb, add_rays, carry_hits, dedupe_close, drop_rays,
+                      gather_rays, match_pairs, merge_close, pair_hypotheses, reassociate, refine,
+                      resolve, score_order)
 from .params import ReconstructionParams
 
 __all__ = ["GATHER_PASSES", "FIRST_GATHER_FACTOR", "DEDUPE_RADIUS_M", "RECOVERY_PASSES",
@@ -47,6 +47,7 @@ chi-square with 2 degrees of freedom (and the borrower's projection is nearer). 
 thesis-256 at 1 px, seeds 1-5: without the test 17 of 24 borrowers took a centroid of the
 lender's own marker (markers seen by two cameras took a third ray); with it, 4 of 5 true
 borrowers were kept."""
+_LEND_CHI2 = float(chi2.ppf(LEND_QUANTILE, 2))
 
 
 
@@ -88,9 +89,13 @@ def round_candidates(alive: Centroids, rig: Rig, p: ReconstructionParams, pairs,
     # in both: back-projection finds nothing
     search = np.count_nonzero(counts) > 2
     index = CentroidIndex(alive, C) if search else None
-    # a pass back-projects the candidates that moved since the last one: a candidate that
-    # gained nothing keeps its position and rays, and the next, smaller radius finds nothing
+    # A pass back-projects the candidates that moved since the last one: a candidate that
+    # gained nothing keeps its position and rays, and the next, smaller radius finds nothing.
+    # It re-triangulates the ones that gained rays, and the ones whose last refinement ran out of
+    # drops (max_outlier_drops rays dropped): refining any other again would change nothing, as
+    # `refine` stops at a fit without outliers.
     moved = None
+    unfinished = np.zeros(len(hyp), dtype=bool)
     for gather_pass in range(GATHER_PASSES):
         radius = p.distance2d3d * (FIRST_GATHER_FACTOR if gather_pass == 0 else 1.0)
         if search:
@@ -98,16 +103,18 @@ def round_candidates(alive: Centroids, rig: Rig, p: ReconstructionParams, pairs,
         else:
             owner = rows = np.zeros(0, np.int64)
         hyp = add_rays(hyp, owner, alive, rows)
-        redo = hyp.n_rays > 2  # a point of more rays may drop one more when refined again
+        redo = unfinished.copy()
         redo[owner] = True
+        n_before = hyp.n_rays
         hyp, kept = refine(hyp, rig.P, p.distance2d3d, max_drop=p.max_outlier_drops, only=redo,
                            return_kept=True)
         moved = redo[kept]
+        unfinished = moved & (n_before[kept] - hyp.n_rays >= max(p.max_outlier_drops, 1))
         if gather_pass == 0:
             rank = np.empty(len(hyp))
             rank[score_order(hyp)] = np.arange(len(hyp))
             keep = dedupe_close(hyp, min(p.distance3d, DEDUPE_RADIUS_M), rank)
-            hyp, moved = hyp.take(keep), moved[keep]
+            hyp, moved, unfinished = hyp.take(keep), moved[keep], unfinished[keep]
     return hyp, len(ia)
 
 
@@ -140,10 +147,21 @@ def settle(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
                                 sigma_px=p.camera_error_px)
         n_merged += n
     index = CentroidIndex(cent, len(rig))
-    points = absorb(points, cent, rig, p.distance2d3d, p.min_rays, grid, p.max_outlier_drops,
-                    index=index)
+
+    def hits_of(hyp, only=None):
+        return gather_rays(hyp, cent, rig, p.distance2d3d, grid, skip_held=False, nearest=False,
+                           index=index, only=only)
+
+    # one search serves both: absorb takes the nearest hits, reassociate all of them for the
+    # points absorb left where they were (most), searching again only for those it moved
+    before = points
+    hits = hits_of(before)
+    points, source = absorb(before, cent, rig, p.distance2d3d, p.min_rays, grid,
+                            p.max_outlier_drops, index=index, hits=hits, return_source=True)
+    hits = carry_hits(hits, before, points, source, lambda only: hits_of(points, only))
     points = reassociate(points, cent, rig, p.distance2d3d, p.min_rays, grid,
-                         p.max_outlier_drops, index=index, sigma_px=p.camera_error_px)
+                         p.max_outlier_drops, index=index, sigma_px=p.camera_error_px,
+                         hits=hits)
     if p.merge_duplicates:
         points, n = merge_close(points, rig.P, MERGE_RADIUS_FACTOR * p.distance3d,
                                 max_residual_px=MERGE_RESIDUAL_FACTOR * p.distance2d3d,
@@ -153,7 +171,7 @@ def settle(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
 
 
 def borrow(points: Hypotheses, cent: Centroids, rig: Rig, params: ReconstructionParams, pairs, F,
-           grid=None):
+           grid=None, candidates=None):
     """Markers whose rays a stronger point took: a short candidate borrows the centroids it lacks.
 
     The last step of a frame, after settling and recovery. A marker seen by few cameras whose
@@ -179,6 +197,8 @@ def borrow(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
     pairs : (P, 2) int64 camera pairs to match the free centroids over
     F : (P, 3, 3) fundamental matrices of `pairs`
     grid : VisibilityGrid or None
+    candidates : Hypotheses or None, ``round_candidates`` of the free centroids over `pairs`
+        when the caller has them already (a last recovery pass that found nothing)
 
     Returns
     -------
@@ -189,8 +209,10 @@ def borrow(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
     held = intsets.isin(cent.gid, points.ray_gid)
     if np.count_nonzero(~held) < 2 or len(pairs) == 0:
         return points, 0
-    free = cent.take(np.flatnonzero(~held))
-    cand, _ = round_candidates(free, rig, p, pairs, F, grid)
+    if candidates is None:
+        free = cent.take(np.flatnonzero(~held))
+        candidates, _ = round_candidates(free, rig, p, pairs, F, grid)
+    cand = candidates
     cand = cand.take((cand.n_rays >= 2) & (cand.n_rays < p.min_rays))
     if len(cand) == 0:
         return points, 0
@@ -204,8 +226,12 @@ def borrow(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
     cand, _, _ = resolve(cand.take(cand.n_rays >= p.min_rays), rig.P, p.min_rays)
     if len(cand) == 0:
         return points, 0
-    # which point holds each ray of the candidates (-1: a free centroid)
-    order = np.argsort(points.ray_gid, kind="stable")
+    # which point holds each ray of the candidates (-1: a free centroid; a centroid is in one
+    # point at most, so the rays of the points that hold one are few and unique)
+    held_rays = np.flatnonzero(intsets.isin(points.ray_gid, cand.ray_gid))
+    if len(held_rays) == 0:  # nothing to borrow
+        return points, 0
+    order = held_rays[np.argsort(points.ray_gid[held_rays])]
     sorted_gid = points.ray_gid[order]
     at = np.minimum(np.searchsorted(sorted_gid, cand.ray_gid), len(sorted_gid) - 1)
     is_lent = sorted_gid[at] == cand.ray_gid
@@ -223,7 +249,7 @@ def borrow(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
                                 - cand.ray_uv, axis=1)
     d_lender = np.linalg.norm(project_ideal(X_rest[np.maximum(holder, 0)], rig.P[cand.ray_cam])
                               - cand.ray_uv, axis=1)
-    unlikely = d_lender ** 2 > p.camera_error_px ** 2 * chi2.ppf(LEND_QUANTILE, 2)
+    unlikely = d_lender ** 2 > p.camera_error_px ** 2 * _LEND_CHI2
     misfit = is_lent & ~((d_borrower < d_lender) & unlikely)
     # a holder must keep min_rays; a candidate near its holder is a fragment of that marker
     loss = np.bincount(holder[is_lent], minlength=len(points))
