@@ -142,6 +142,13 @@ def test_match_pairs_equals_brute_force_sampson(rng):
     assert got == want and len(got) > 40
     np.testing.assert_allclose(
         err, [sampson_px(F[p], cent.uv[[i]], cent.uv[[j]])[0, 0] for i, j, p in zip(ia, ib, pair)])
+    # only=: the candidates of those pairs, pair indices into the whole list
+    ia2, ib2, pair2, _ = match_pairs(cent, F, pairs, 2.0, len(rig), only=[2, 0])
+    sel = np.isin(pair, [0, 2])
+    assert len(ia2) < len(ia) and set(zip(ia2.tolist(), ib2.tolist(), pair2.tolist())) == \
+        set(zip(ia[sel].tolist(), ib[sel].tolist(), pair[sel].tolist()))
+    with pytest.raises(ValueError, match="only"):
+        match_pairs(cent, F, pairs, 2.0, len(rig), only=[3])
 
 
 def test_match_pairs_never_crosses_frames(rng):

@@ -205,14 +205,14 @@ def _solve_point(table, d, cen, ok, ray_cam, ray_uv, rays, m, refine, rcond,
         depth = ((x0 - cen[r, 0]) * table[12, c] + (x1 - cen[r, 1]) * table[13, c]
                  + (x2 - cen[r, 2]) * table[14, c])
         if not depth > 0:
+            for q in range(k):
+                res[rays[q]] = np.nan
             return np.nan, np.nan, np.nan
-    for k in range(m):
-        r = rays[k]
-        c = ray_cam[r]
         hx = table[16, c] * x0 + table[17, c] * x1 + table[18, c] * x2 + table[19, c]
         hy = table[20, c] * x0 + table[21, c] * x1 + table[22, c] * x2 + table[23, c]
         hw = table[24, c] * x0 + table[25, c] * x1 + table[26, c] * x2 + table[27, c]
-        res[r] = np.hypot(hx / hw - ray_uv[r, 0], hy / hw - ray_uv[r, 1])
+        eu, ev = hx / hw - ray_uv[r, 0], hy / hw - ray_uv[r, 1]
+        res[r] = np.sqrt(eu * eu + ev * ev)
     return x0, x1, x2
 
 

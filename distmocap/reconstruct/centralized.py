@@ -146,6 +146,8 @@ class CentralizedReconstructor:
             grid = visibility_grid(rig, volume, p.voxel_m)
         self.grid = grid
         self.pairs = pair_order(grid)
+        self._pair_a, self._pair_b = (np.ascontiguousarray(self.pairs[:, 0]),
+                                      np.ascontiguousarray(self.pairs[:, 1]))
         self.F = fundamental_matrices(rig, self.pairs) if len(self.pairs) else np.zeros((0, 3, 3))
         self.P = rig.P
 
@@ -202,7 +204,7 @@ class CentralizedReconstructor:
         start = 0
         cam_counts = np.bincount(cent.cam[alive], minlength=C)
         while start < len(self.pairs):
-            combos = cam_counts[self.pairs[start:, 0]] * cam_counts[self.pairs[start:, 1]]
+            combos = cam_counts[self._pair_a[start:]] * cam_counts[self._pair_b[start:]]
             csum = np.cumsum(combos)
             if csum[-1] == 0:
                 break

@@ -224,9 +224,17 @@ def _project_search(X, active, hslot, ray_ptr, ray_cam, skip_held, cam_ok, lo, v
     camera in the grid row's order.
     """
     H = len(X)
-    out_q = np.empty(4 * H + 16, np.int64)
-    out_r = np.empty(4 * H + 16, np.int64)
-    out_d = np.empty(4 * H + 16, np.float64)
+    vox_of = np.empty(H, np.int64)
+    rows_total = 0
+    for h in range(H):
+        vox_of[h] = voxel_index(X, h, lo, voxel_m, shape)
+        if active[h]:
+            rows_total += indptr[vox_of[h] + 1] - indptr[vox_of[h]]
+    # nearest: at most one hit per camera of a voxel row, so the buffers never grow
+    size = rows_total if nearest else 4 * H + 16
+    out_q = np.empty(size, np.int64)
+    out_r = np.empty(size, np.int64)
+    out_d = np.empty(size, np.float64)
     held = np.zeros(len(cam_ok), np.bool_)
     n = 0
     r2 = radius * radius
@@ -236,14 +244,15 @@ def _project_search(X, active, hslot, ray_ptr, ray_cam, skip_held, cam_ok, lo, v
         if skip_held:
             for k in range(ray_ptr[h], ray_ptr[h + 1]):
                 held[ray_cam[k]] = True
-        vox = voxel_index(X, h, lo, voxel_m, shape)
+        vox = vox_of[h]
         x, y, z = X[h, 0], X[h, 1], X[h, 2]
         for jc in range(indptr[vox], indptr[vox + 1]):
             c = indices[jc]
             if not cam_ok[c] or held[c]:
                 continue
             vc = hslot[h] * n_cameras + c
-            if not box[vc, 0] <= box[vc, 2]:  # no centroid of this camera in this frame
+            bu0, bv0, bu1, bv1 = box[vc, 0], box[vc, 1], box[vc, 2], box[vc, 3]
+            if not bu0 <= bu1:  # no centroid of this camera in this frame
                 continue
             dx, dy, dz = x - centers[c, 0], y - centers[c, 1], z - centers[c, 2]
             rng = np.sqrt(dx * dx + dy * dy + dz * dz)
@@ -257,50 +266,46 @@ def _project_search(X, active, hslot, ray_ptr, ray_cam, skip_held, cam_ok, lo, v
             margin = 1e-6 * (1.0 + abs(u) + abs(v) + radius)  # far above rounding, below a cell
             ua, ub = u - radius - margin, u + radius + margin
             va, vb = v - radius - margin, v + radius + margin
-            if not (ub >= box[vc, 0] and ua <= box[vc, 2] and vb >= box[vc, 1]
-                    and va <= box[vc, 3]):
+            if not (ub >= bu0 and ua <= bu1 and vb >= bv0 and va <= bv1):
                 continue
-            nu = dims[vc, 0]
-            iu0, iu1 = _cell_range(ua, ub, box[vc, 0], box[vc, 4], nu)
-            iv0, iv1 = _cell_range(va, vb, box[vc, 1], box[vc, 4], dims[vc, 1])
+            nu, inv = dims[vc, 0], box[vc, 4]
+            iu0, iu1 = _cell_range(ua, ub, bu0, inv, nu)
+            iv0, iv1 = _cell_range(va, vb, bv0, inv, dims[vc, 1])
             lo_u, hi_u = u - radius, u + radius
             best_d = r2
             best_r = -1
             best_u = 0.0
             first = n
             for iv in range(iv0, iv1 + 1):
-                for iu in range(iu0, iu1 + 1):
-                    cell = dims[vc, 2] + iv * nu + iu
-                    for j in range(cell_ptr[cell], cell_ptr[cell + 1]):
-                        cu = cell_uv[j, 0]
-                        if cu < lo_u or cu > hi_u:
-                            continue
-                        du = cu - u
-                        dv = cell_uv[j, 1] - v
-                        d2 = du * du + dv * dv
-                        if not d2 <= r2:
-                            continue
-                        row = cell_row[j]
-                        if nearest:
-                            if d2 < best_d or (d2 == best_d and (best_r < 0 or cu > best_u or (
-                                    cu == best_u and row > best_r))):
-                                best_d, best_r, best_u = d2, row, cu
-                            continue
-                        if n == len(out_q):
-                            out_q, out_r, out_d = _grow(out_q, out_r, out_d)
-                        t = n  # insert in (u, row) order among this query's hits
-                        while t > first and (uv[out_r[t - 1], 0] > cu or (
-                                uv[out_r[t - 1], 0] == cu and out_r[t - 1] > row)):
-                            out_r[t] = out_r[t - 1]
-                            out_d[t] = out_d[t - 1]
-                            t -= 1
-                        out_q[n] = h
-                        out_r[t] = row
-                        out_d[t] = np.sqrt(d2)
-                        n += 1
+                row_cells = dims[vc, 2] + iv * nu  # cells iu0..iu1 of a row: one run of rows
+                for j in range(cell_ptr[row_cells + iu0], cell_ptr[row_cells + iu1 + 1]):
+                    cu = cell_uv[j, 0]
+                    if cu < lo_u or cu > hi_u:
+                        continue
+                    du = cu - u
+                    dv = cell_uv[j, 1] - v
+                    d2 = du * du + dv * dv
+                    if not d2 <= r2:
+                        continue
+                    row = cell_row[j]
+                    if nearest:
+                        if d2 < best_d or (d2 == best_d and (best_r < 0 or cu > best_u or (
+                                cu == best_u and row > best_r))):
+                            best_d, best_r, best_u = d2, row, cu
+                        continue
+                    if n == len(out_q):
+                        out_q, out_r, out_d = _grow(out_q, out_r, out_d)
+                    t = n  # insert in (u, row) order among this query's hits
+                    while t > first and (uv[out_r[t - 1], 0] > cu or (
+                            uv[out_r[t - 1], 0] == cu and out_r[t - 1] > row)):
+                        out_r[t] = out_r[t - 1]
+                        out_d[t] = out_d[t - 1]
+                        t -= 1
+                    out_q[n] = h
+                    out_r[t] = row
+                    out_d[t] = np.sqrt(d2)
+                    n += 1
             if nearest and best_r >= 0:
-                if n == len(out_q):
-                    out_q, out_r, out_d = _grow(out_q, out_r, out_d)
                 out_q[n] = h
                 out_r[n] = best_r
                 out_d[n] = np.sqrt(best_d)
@@ -350,7 +355,7 @@ def _segments(keys, n_keys):
     return order, start, counts
 
 
-def match_pairs(cent: Centroids, F, pairs, sampson_px, n_cameras):
+def match_pairs(cent: Centroids, F, pairs, sampson_px, n_cameras, only=None):
     """Epipolar candidates between the centroids of camera pairs, every frame of the batch.
 
     For every camera pair ``(a, b)`` and every frame, all combinations of a centroid of ``a``
@@ -363,6 +368,7 @@ def match_pairs(cent: Centroids, F, pairs, sampson_px, n_cameras):
     pairs : (P, 2) int ndarray, camera indices (a, b)
     sampson_px : float, gate on the Sampson error, pixels
     n_cameras : int, C
+    only : (P',) int or None, match only these pairs (indices into `pairs`; None: all)
 
     Returns
     -------
@@ -375,16 +381,19 @@ def match_pairs(cent: Centroids, F, pairs, sampson_px, n_cameras):
     if len(F) != len(pairs):
         raise ValueError(f"F must be ({len(pairs)}, 3, 3), got {F.shape}")
     empty = (np.zeros(0, np.int64),) * 3 + (np.zeros(0),)
-    if len(cent) == 0 or len(pairs) == 0:
+    index = np.arange(len(pairs)) if only is None else np.asarray(only, dtype=np.int64)
+    if len(index) and (index.min() < 0 or index.max() >= len(pairs)):
+        raise ValueError(f"only must index pairs 0..{len(pairs) - 1}")
+    if len(cent) == 0 or len(index) == 0:
         return empty
     C = int(n_cameras)
     frames, (slot,) = frame_slots(cent.frame)
     B = len(frames)
     order, start, counts = _segments(slot * C + cent.cam, B * C)
     # virtual pairs: every pair in every frame slot, kept where both cameras hold centroids
-    va = (np.arange(B)[:, None] * C + pairs[None, :, 0]).ravel()
-    vb = (np.arange(B)[:, None] * C + pairs[None, :, 1]).ravel()
-    vpair = np.tile(np.arange(len(pairs)), B)
+    va = (np.arange(B)[:, None] * C + pairs[index, 0][None, :]).ravel()
+    vb = (np.arange(B)[:, None] * C + pairs[index, 1][None, :]).ravel()
+    vpair = np.tile(index, B)
     keep = (counts[va] > 0) & (counts[vb] > 0)
     va, vb, vpair = va[keep], vb[keep], vpair[keep]
     if len(va) == 0:

@@ -64,18 +64,17 @@ def round_candidates(alive: Centroids, rig: Rig, p: ReconstructionParams, pairs,
         return Hypotheses.empty(), 0
     counts = np.bincount(alive.cam, minlength=C)
     combos = counts[pairs[:, 0]] * counts[pairs[:, 1]]
-    use = combos > 0
-    if not use.any():
+    use = np.flatnonzero(combos)
+    if len(use) == 0:
         return Hypotheses.empty(), 0
-    pairs, F, combos = pairs[use], F[use], combos[use]
     # the candidate buffers hold every combination: bound them by pair_budget per call
-    csum = np.concatenate([[0], np.cumsum(combos)])
+    csum = np.concatenate([[0], np.cumsum(combos[use])])
     ia, ib = [], []
     start = 0
-    while start < len(pairs):
+    while start < len(use):
         end = max(start + 1, int(np.searchsorted(csum, csum[start] + p.pair_budget,
                                                  side="right")) - 1)
-        a, b, _, _ = match_pairs(alive, F[start:end], pairs[start:end], p.sampson, C)
+        a, b, _, _ = match_pairs(alive, F, pairs, p.sampson, C, only=use[start:end])
         ia.append(a)
         ib.append(b)
         start = end
