@@ -11,9 +11,11 @@ plots to ``docs/bench/*.png``:
   thesis-256, thesis-512 and thesis-1024 at sigma = 0.25 px, pinned to one CPU
   (``os.sched_setaffinity``, where the platform has it). Per scenario: setup (visibility
   grid, camera-pair order, fundamental matrices) timed once; one warm-up call (compiles or loads
-  the numba kernels, builds caches) timed and reported apart; then ``--reps`` repetitions over
-  the first ``--frames`` frames, each call = undistortion + reconstruction of one frame; median
-  and min per frame. Target (issue 3): thesis-256 in at most 30 ms per frame on one core.
+  the numba kernels, builds caches) timed and reported apart; then at least ``--reps``
+  repetitions over the first ``--frames`` frames, more until ``--seconds`` of calls have passed
+  (this VM's speed drifts by about a third over seconds), each call = undistortion +
+  reconstruction of one frame; median, 10-90 % range and min per frame. Target (issue 3):
+  thesis-256 in at most 30 ms per frame (median) on one core.
 - ``modes`` (section ``bench-modes``): on every core this process may use (not pinned), four
   ways to reconstruct the same frames, in one run: the centralized reconstructor in one
   process; the centralized reconstructor frame-parallel on ``--workers`` processes (each with
@@ -108,8 +110,12 @@ def _one_frame(reconstructor, rig, fr):
     return reconstructor.reconstruct(cent)
 
 
-def time_centralized(scenario, n_frames, reps, sigma_px=SIGMA_PX):
-    """Time the centralized reconstructor on one scenario; returns a record (dict)."""
+def time_centralized(scenario, n_frames, reps, sigma_px=SIGMA_PX, seconds=0.0):
+    """Time the centralized reconstructor on one scenario; returns a record (dict).
+
+    `reps` repetitions over the frames, more until `seconds` of timed calls have passed (the
+    VM's speed drifts by a third over seconds: a window of many seconds gives the typical
+    figure, its percentiles the spread)."""
     prep = _prepare(scenario, n_frames, sigma_px)
     rec, rig, frames = prep["reconstructor"], prep["scene"].rig, prep["frames"]
     t0 = time.perf_counter()
@@ -117,12 +123,14 @@ def time_centralized(scenario, n_frames, reps, sigma_px=SIGMA_PX):
     warm_s = time.perf_counter() - t0
     times = []
     results = {}
-    for _ in range(reps):
+    done = 0
+    while done < reps or sum(times) < seconds:
         for fr in frames:
             t0 = time.perf_counter()
             res = _one_frame(rec, rig, fr)
             times.append(time.perf_counter() - t0)
             results[fr.frame] = res
+        done += 1
     missed = ghosts = points = 0
     for fr in frames:
         pts = results[fr.frame].points
@@ -134,9 +142,10 @@ def time_centralized(scenario, n_frames, reps, sigma_px=SIGMA_PX):
     return {"scenario": prep["name"], "cameras": len(rig), "camera_pairs": len(rec.pairs),
                 "markers": float(np.mean([len(fr.X) for fr in frames])),
                 "centroids": float(np.mean([len(fr.cam) for fr in frames])),
-                "frames": len(frames), "reps": reps, "calls": len(times), "setup_s": prep["setup_s"],
+                "frames": len(frames), "reps": done, "calls": len(times), "setup_s": prep["setup_s"],
                 "warm_s": warm_s, "median_ms": float(np.median(ms)), "min_ms": float(ms.min()),
-                "max_ms": float(ms.max()), "points": points / len(frames),
+                "max_ms": float(ms.max()), "p10_ms": float(np.percentile(ms, 10)),
+                "p90_ms": float(np.percentile(ms, 90)), "timed_s": float(sum(times)), "points": points / len(frames),
                 "missed": missed / len(frames), "ghosts": ghosts / len(frames), "sigma_px": sigma_px}
 
 
@@ -145,8 +154,9 @@ def bench_centralized(args):
     scenarios = args.scenarios or ((TARGET_SCENARIO,) if args.quick else CENTRALIZED_SCENARIOS)
     records = []
     for name in scenarios:
-        common.log(f"centralized: {name}, {args.frames} frame(s) x {args.reps} reps ...")
-        r = time_centralized(name, args.frames, args.reps)
+        common.log(f"centralized: {name}, {args.frames} frame(s) x {args.reps} reps, at least "
+                   f"{args.seconds:g} s ...")
+        r = time_centralized(name, args.frames, args.reps, seconds=args.seconds)
         common.log(f"  setup {r['setup_s']:.2f} s, first call {r['warm_s']:.2f} s, "
                    f"median {r['median_ms']:.1f} ms, min {r['min_ms']:.1f} ms per frame "
                    f"({r['centroids']:.0f} centroids)")
@@ -162,13 +172,13 @@ def bench_centralized(args):
             target = f"{'pass' if r['median_ms'] <= TARGET_MS else 'FAIL'} (<= {TARGET_MS:g} ms)"
         rows.append([r["scenario"], r["cameras"], r["camera_pairs"], num(r["markers"]),
                      num(r["centroids"]), f"{r['setup_s']:.2f}", f"{r['warm_s']:.2f}",
-                     f"{r['median_ms']:.1f}", f"{r['min_ms']:.1f}", num(r["points"]),
-                     f"{num(r['missed'])} / {num(r['ghosts'])}", target])
+                     r["calls"], f"{r['median_ms']:.1f}",
+                     f"{r['p10_ms']:.1f} - {r['p90_ms']:.1f}", f"{r['min_ms']:.1f}",
+                     num(r["points"]), f"{num(r['missed'])} / {num(r['ghosts'])}", target])
     table = common.md_table(
         ["scenario", "cameras", "camera pairs", "markers", "centroids / frame", "setup s",
-         "first call s", "median ms / frame", "min ms / frame", "points", "missed / ghosts",
-         "target"], rows)
-    reps = records[0]["reps"] if records else args.reps
+         "first call s", "calls", "median ms / frame", "10-90 % ms", "min ms", "points",
+         "missed / ghosts", "target"], rows)
     frames = records[0]["frames"] if records else args.frames
     body = "\n".join([
         "## Centralized reconstructor: speed, one core" + (" (quick run)" if args.quick else ""),
@@ -180,8 +190,10 @@ def bench_centralized(args):
         f"scenario seeds as in their configs. Per scenario: setup = building the "
         "reconstructor (visibility grid, camera-pair order, fundamental matrices), timed once; "
         "first call = the warm-up frame (numba compilation or cache load, caches), not counted "
-        f"below; then {reps} repetitions over the first {frames} frame(s), "
-        f"{reps * frames} calls; a call = undistortion + reconstruction of one frame (scene "
+        f"below; then repetitions over the first {frames} frame(s): at least {args.reps}, "
+        f"and more until {args.seconds:g} s of calls have passed (the VM's speed drifts by about "
+        "a third over seconds; the 10-90 % column is that spread); a call = undistortion + "
+        "reconstruction of one frame (scene "
         "generation excluded). camera pairs = pairs that share volume (the ones C.1 may try). "
         "missed / ghosts: per frame, 15 mm tolerance, reconstructable = seen by >= 3 cameras "
         f"(accuracy: the `centralized-accuracy` section). Target (issue 3): "
@@ -1571,6 +1583,9 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="First frames timed per scenario (default 3; --quick 1).")
     g.add_argument("--reps", type=int, default=None,
                    help="Repetitions over those frames (default 5; --quick 3).")
+    g.add_argument("--seconds", type=float, default=None,
+                   help="Keep repeating until this many seconds of calls per scenario "
+                        "(default 20; --quick 2).")
     g.add_argument("--cpu", type=int, default=None,
                    help="CPU to pin to (default the lowest this process may use).")
     g.add_argument("--profile", action="store_true",
@@ -1607,8 +1622,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     args = ap.parse_args(argv)
     args.frames = args.frames if args.frames is not None else (1 if args.quick else 3)
     args.reps = args.reps if args.reps is not None else (3 if args.quick else 5)
+    args.seconds = args.seconds if args.seconds is not None else (2.0 if args.quick else 20.0)
     if args.frames < 1 or args.reps < 1:
         ap.error("--frames and --reps must be >= 1")
+    if not args.seconds >= 0:
+        ap.error("--seconds must be >= 0")
     if args.workers < 1 or args.batch_frames < 1 or args.batches_in_flight < 1:
         ap.error("--workers, --batch-frames and --batches-in-flight must be >= 1")
     if args.stream_frames is not None and args.stream_frames < 2:
