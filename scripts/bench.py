@@ -140,13 +140,14 @@ def time_centralized(scenario, n_frames, reps, sigma_px=SIGMA_PX, seconds=0.0):
         points += len(pts)
     ms = np.asarray(times) * 1000.0
     return {"scenario": prep["name"], "cameras": len(rig), "camera_pairs": len(rec.pairs),
-                "markers": float(np.mean([len(fr.X) for fr in frames])),
-                "centroids": float(np.mean([len(fr.cam) for fr in frames])),
-                "frames": len(frames), "reps": done, "calls": len(times), "setup_s": prep["setup_s"],
-                "warm_s": warm_s, "median_ms": float(np.median(ms)), "min_ms": float(ms.min()),
-                "max_ms": float(ms.max()), "p10_ms": float(np.percentile(ms, 10)),
-                "p90_ms": float(np.percentile(ms, 90)), "timed_s": float(sum(times)), "points": points / len(frames),
-                "missed": missed / len(frames), "ghosts": ghosts / len(frames), "sigma_px": sigma_px}
+            "markers": float(np.mean([len(fr.X) for fr in frames])),
+            "centroids": float(np.mean([len(fr.cam) for fr in frames])),
+            "frames": len(frames), "reps": done, "calls": len(times), "setup_s": prep["setup_s"],
+            "warm_s": warm_s, "median_ms": float(np.median(ms)), "min_ms": float(ms.min()),
+            "max_ms": float(ms.max()), "p10_ms": float(np.percentile(ms, 10)),
+            "p90_ms": float(np.percentile(ms, 90)), "timed_s": float(sum(times)),
+            "points": points / len(frames), "missed": missed / len(frames),
+            "ghosts": ghosts / len(frames), "sigma_px": sigma_px}
 
 
 def bench_centralized(args):

@@ -209,8 +209,7 @@ def _project_search(X, active, hslot, ray_ptr, ray_cam, skip_held, cam_ok, lo, v
                     cell_row, cell_uv, radius, nearest):  # pragma: no cover
     """Compiled body of `gather_rays`: project every hypothesis ``h`` with ``active[h]`` into
     each camera ``c`` of its voxel's row of the visibility grid (``indices[indptr[v]:indptr[v +
-    1]]``, v =
-    `voxel_index`) with ``cam_ok[c]``, skipping the cameras of its rays (CSR `ray_ptr`,
+    1]]``, v = `voxel_index`) with ``cam_ok[c]``, skipping the cameras of its rays (CSR `ray_ptr`,
     `ray_cam`) when `skip_held`; if it is in front and within the camera's range, search that
     camera's centroids (frame slot ``hslot[h]``; the `_cell_grid` of `CentroidIndex`) within
     `radius` — the nearest one, or all (`nearest` False).
@@ -600,7 +599,8 @@ def absorb(hyp: Hypotheses, cent: Centroids, rig, radius_px, min_rays, grid=None
 def _nearest_hits(owner, cam, dist):  # pragma: no cover
     """Indices of the nearest hit per (hypothesis, camera) of an all-hits `gather_rays` output
     (each query's hits consecutive, in (u, row) order): what ``nearest=True`` finds, the last
-    one among equal distances."""
+    one among equal distances (compared in pixels as returned: two squared distances one
+    rounding step apart may tie here)."""
     Q = len(owner)
     pick = np.empty(Q, np.int64)
     n = 0
@@ -748,8 +748,8 @@ def gather_rays(hyp: Hypotheses, cent: Centroids, rig, radius_px, grid=None, cam
     if active.shape != (len(hyp),):
         raise ValueError(f"only must be ({len(hyp)},), got {active.shape}")
     owner, row, dist = _project_search(
-        np.ascontiguousarray(hyp.X), active, hslot, hyp.ray_ptr, hyp.ray_cam, bool(skip_held), cam_ok,
-        np.asarray(lo, dtype=float), voxel_m, shape, indptr, indices, rig.P, rig.centers,
+        np.ascontiguousarray(hyp.X), active, hslot, hyp.ray_ptr, hyp.ray_cam, bool(skip_held),
+        cam_ok, np.asarray(lo, dtype=float), voxel_m, shape, indptr, indices, rig.P, rig.centers,
         rig.d_min, rig.d_max, C, index.uv, index.box, index.dims, index.cell_ptr,
         index.cell_row, index.cell_uv, float(radius_px), bool(nearest))
     # a hypothesis frame the centroids do not hold maps onto a neighbouring slot: reject

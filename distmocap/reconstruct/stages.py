@@ -47,8 +47,7 @@ chi-square with 2 degrees of freedom (and the borrower's projection is nearer). 
 thesis-256 at 1 px, seeds 1-5: without the test 17 of 24 borrowers took a centroid of the
 lender's own marker (markers seen by two cameras took a third ray); with it, 4 of 5 true
 borrowers were kept."""
-_LEND_CHI2 = float(chi2.ppf(LEND_QUANTILE, 2))
-
+_LEND_CHI2 = float(chi2.ppf(LEND_QUANTILE, 2))  # the quantile itself (scipy: ~75 us a call)
 
 
 def round_candidates(alive: Centroids, rig: Rig, p: ReconstructionParams, pairs, F, grid):
@@ -81,8 +80,8 @@ def round_candidates(alive: Centroids, rig: Rig, p: ReconstructionParams, pairs,
     ia, ib = np.concatenate(ia), np.concatenate(ib)
     if len(ia) == 0:
         return Hypotheses.empty(), 0
-    # two-ray points as `refine` leaves them: only the ones that gain rays (or may still drop
-    # one) are re-triangulated below; refining the others again would give the same result
+    # two-ray points as `refine` leaves them: only the ones that gain rays are re-triangulated
+    # below; refining the others again would give the same result
     hyp, _ = pair_hypotheses(alive, ia, ib, rig.P, with_rms=True)
     # with centroids in two cameras only (a node over two cameras), every candidate holds a ray
     # in both: back-projection finds nothing
@@ -211,8 +210,7 @@ def borrow(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
     if candidates is None:
         free = cent.take(np.flatnonzero(~held))
         candidates, _ = round_candidates(free, rig, p, pairs, F, grid)
-    cand = candidates
-    cand = cand.take((cand.n_rays >= 2) & (cand.n_rays < p.min_rays))
+    cand = candidates.take((candidates.n_rays >= 2) & (candidates.n_rays < p.min_rays))
     if len(cand) == 0:
         return points, 0
     owner, rows, _ = gather_rays(cand, cent, rig, p.distance2d3d, grid)
