@@ -21,7 +21,7 @@ import pytest
 from conftest import observe, ring_rig
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from test_runtime import CONCAT, frames_of, seq_plan
+from test_runtime import CONCAT, FAULT, frames_of, seq_plan
 
 from distmocap.errors import ConfigError, NodeFailed
 from distmocap.runtime import wire
@@ -383,6 +383,34 @@ def test_a_killed_worker_is_named_its_frames_lost_and_nothing_is_left(workers):
     assert wait_until(lambda: gone(w2_family), 10)
     assert wait_until(lambda: not w1.descendants(), 10)  # w1 ended its share of the run
     assert w1.proc.poll() is None
+
+
+def test_a_hung_node_on_a_live_worker_is_named_not_its_worker(workers):
+    # the node stops (SIGSTOP: alive, silent) while its worker keeps beating: the node is hung,
+    # and its host, heard from all along, is not taken for cut off
+    w1, w2 = workers(), workers()
+    plan = seq_plan(4)
+    cfg = remote_config([w1.endpoint, w2.endpoint], len(plan.nodes), heartbeat_interval_s=0.1,
+                        heartbeat_timeout_s=0.6)
+    victim = None
+    t0 = time.monotonic()
+    try:
+        with Coordinator(ring_rig(4), plan, (FAULT, {"node": 0, "at_frame": 5,
+                                                     "action": "sigstop"}), cfg) as coord:
+            victim = coord.pids[0]
+            host = next(p.host for p in coord.topology.nodes if p.id == 0)
+            with pytest.raises(NodeFailed) as err:
+                list(coord.run(frames_of(4, 40)))
+    finally:
+        if victim is not None and not gone([victim]):  # never leave a stopped process behind
+            os.kill(victim, signal.SIGCONT)
+            os.kill(victim, signal.SIGKILL)
+    text = str(err.value)
+    assert re.search(rf"node 0 \(pid \d+, level \d+, on worker {host}\) is hung: no heartbeat "
+                     r"for [\d.]+ s", text), text
+    assert "cut off" not in text
+    assert time.monotonic() - t0 < 10.0
+    assert w1.proc.poll() is None and w2.proc.poll() is None
 
 
 def test_a_silent_coordinator_makes_the_worker_end_the_run(workers, tmp_path):

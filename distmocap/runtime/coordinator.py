@@ -568,10 +568,14 @@ class Coordinator:
         for state in self._nodes.values():
             if state.phase in ("ready", "running") and now - state.last_seen > timeout:
                 host = self.spawners.get(state.place.host)
-                if isinstance(host, RemoteHost) and \
-                        host.silent_s() > 1.5 * self.config.heartbeat_interval_s:
-                    # its host has gone quiet too: a cut cable, not a hung node. The host is
-                    # judged (lost after heartbeat_timeout_s of silence) rather than the node
+                if isinstance(host, RemoteHost) and (
+                        host.silent_s() > 1.5 * self.config.heartbeat_interval_s
+                        or host.last_heard - state.last_seen < timeout):
+                    # its host has gone quiet too, or has not yet been heard from for a whole
+                    # timeout after the node fell silent (their last messages may be read far
+                    # apart on a loaded machine): a cut cable, not a hung node until the host
+                    # proves alive. The host is judged (lost after heartbeat_timeout_s of
+                    # silence) rather than the node
                     continue
                 self._failed(state, f"is hung: no heartbeat for {now - state.last_seen:.1f} s "
                              "(killed)", None)
