@@ -1191,35 +1191,35 @@ def _sweep_nearest(Y, order, slot, side, use_side, radius, k):  # pragma: no cov
     reach = radius * (1.0 + 1e-9) + 1e-300  # the sweep may only be wider than the test
     for a in range(H):
         i = order[a]
+        # the window: positions lo..hi-1 of `order` in i's frame within `reach` of it in x
+        lo = a
+        while lo > 0 and slot[order[lo - 1]] == slot[i] and \
+                abs(Y[order[lo - 1], 0] - Y[i, 0]) <= reach:
+            lo -= 1
+        hi = a + 1
+        while hi < H and slot[order[hi]] == slot[i] and abs(Y[order[hi], 0] - Y[i, 0]) <= reach:
+            hi += 1
         best_j, best_d = -1, np.inf
-        for step in (-1, 1):
-            b = a + step
-            while 0 <= b < H:
-                j = order[b]
-                if slot[j] != slot[i] or abs(Y[j, 0] - Y[i, 0]) > reach:
-                    break
-                b += step
-                if use_side and side[j] == side[i]:
-                    continue
-                dx, dy, dz = Y[i, 0] - Y[j, 0], Y[i, 1] - Y[j, 1], Y[i, 2] - Y[j, 2]
-                d2 = dx * dx + dy * dy + dz * dz
-                if d2 < r2 and (d2 < best_d or (d2 == best_d and j < best_j)):
-                    best_j, best_d = j, d2
+        for b in range(lo, hi):
+            j = order[b]
+            if b == a or (use_side and side[j] == side[i]):
+                continue
+            dx, dy, dz = Y[i, 0] - Y[j, 0], Y[i, 1] - Y[j, 1], Y[i, 2] - Y[j, 2]
+            d2 = dx * dx + dy * dy + dz * dz
+            if d2 < r2 and (d2 < best_d or (d2 == best_d and j < best_j)):
+                best_j, best_d = j, d2
         if best_j < 0:
             continue
         if k - 1 < H - 1:  # is it among the k nearest? count the points nearer than it
             nearer = 0
-            for step in (-1, 1):
-                b = a + step
-                while 0 <= b < H:
-                    j = order[b]
-                    if slot[j] != slot[i] or abs(Y[j, 0] - Y[i, 0]) > reach:
-                        break
-                    b += step
-                    dx, dy, dz = Y[i, 0] - Y[j, 0], Y[i, 1] - Y[j, 1], Y[i, 2] - Y[j, 2]
-                    d2 = dx * dx + dy * dy + dz * dz
-                    if d2 < best_d or (d2 == best_d and j < best_j):
-                        nearer += 1
+            for b in range(lo, hi):
+                j = order[b]
+                if b == a:
+                    continue
+                dx, dy, dz = Y[i, 0] - Y[j, 0], Y[i, 1] - Y[j, 1], Y[i, 2] - Y[j, 2]
+                d2 = dx * dx + dy * dy + dz * dz
+                if d2 < best_d or (d2 == best_d and j < best_j):
+                    nearer += 1
             if nearer + 1 >= k:  # itself and `nearer` points fill the k
                 continue
         nn[i] = best_j
