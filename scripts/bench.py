@@ -1523,8 +1523,139 @@ def plot_modes(records, variants, summary, out_dir, workers) -> list:
     return paths
 
 
+# --------------------------------------------------------------------------------------------
+# floor: the distributed runtime with a program that computes nothing
+# --------------------------------------------------------------------------------------------
+
+FLOOR_BATCHES, QUICK_FLOOR_BATCHES = (1, 2, 4, 8, 16, 32), (8,)
+FLOOR_FRAMES, QUICK_FLOOR_FRAMES = 400, 64
+FLOOR_DISTINCT_FRAMES = 8
+"""The floor streams this many generated thesis-256 frames over and over (renumbered): the
+program ignores their content, the wire carries their real sizes."""
+
+
+def _proc_cpu_s(pids) -> float | None:
+    """User + system CPU seconds of these processes (all their threads) so far, from /proc;
+    None where /proc is not there. A process that is gone counts nothing."""
+    if not os.path.isdir("/proc/self"):
+        return None
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0
+    for pid in pids:
+        try:
+            with open(f"/proc/{pid}/stat") as fh:
+                fields = fh.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += int(fields[11]) + int(fields[12])
+    return total / tick
+
+
+def time_floor(batch: int, n_frames: int, tables, rig, plan, batches_in_flight: int) -> dict:
+    """Stream `n_frames` frames (the centroid `tables`, renumbered) through the runtime with
+    `EmptyProgram`, `batch` frames per message; returns a record (dict)."""
+    from distmocap.reconstruct.frame import Centroids
+    from distmocap.runtime.coordinator import Coordinator
+    from distmocap.runtime.topology import RuntimeConfig
+
+    config = RuntimeConfig(batch_frames=batch, credit_window=batch * batches_in_flight,
+                           **RUNTIME_TIMEOUTS)
+
+    def source():
+        for f in range(n_frames):
+            c = tables[f % len(tables)]
+            yield f, Centroids._raw(np.full(len(c), f, np.int64), c.cam, c.uv, c.gid)
+
+    t0 = time.perf_counter()
+    lost = 0
+    with Coordinator(rig, plan, "distmocap.runtime.node:EmptyProgram", config) as coord:
+        startup_s = time.perf_counter() - t0
+        pids = list(coord.pids.values())
+        nodes0, self0 = _proc_cpu_s(pids), _cpu_self()
+        for outcome in coord.run(source()):
+            lost += not outcome.ok
+        nodes1, self1 = _proc_cpu_s(pids), _cpu_self()
+    m = coord.metrics
+    wall = (m.t_last_ns - m.t_first_ns) * 1e-9
+    lat = np.asarray([x for x, ok in zip(m.frames["latency_s"], m.frames["ok"]) if ok]) * 1e3
+    cpu = m.cpu_s()
+    stream_nodes = nodes1 - nodes0 if nodes0 is not None else cpu["nodes"]
+    per = 1e3 / n_frames
+    return {"batch_frames": batch, "credit_window": config.credit_window, "frames": n_frames,
+            "lost": int(lost), "nodes": len(pids), "startup_s": startup_s, "wall_s": wall,
+            "fps": n_frames / wall if wall > 0 else float("nan"),
+            "latency_ms": {"mean": float(lat.mean()) if len(lat) else None,
+                           "p50": float(np.median(lat)) if len(lat) else None,
+                           "p95": float(np.percentile(lat, 95)) if len(lat) else None},
+            "cpu_ms_per_frame": {
+                "nodes_stream": stream_nodes * per,
+                "nodes_step": cpu["nodes_step"] * per,
+                "nodes_wire": cpu["nodes_wire"] * per,
+                "coordinator_stream": (self1 - self0) * per},
+            "stream_cpu_from_proc": nodes0 is not None}
+
+
+def bench_floor(args):
+    """Section ``runtime-floor``: returns (markdown body, JSON payload)."""
+    batches = args.floor_batches or (QUICK_FLOOR_BATCHES if args.quick else FLOOR_BATCHES)
+    n_frames = args.floor_frames or (QUICK_FLOOR_FRAMES if args.quick else FLOOR_FRAMES)
+    t_start = time.perf_counter()
+    prep = _prepare("thesis-256", FLOOR_DISTINCT_FRAMES, SIGMA_PX)
+    rig = prep["scene"].rig
+    params = ReconstructionParams(camera_error_px=SIGMA_PX)
+    plan = make_plan(rig, "affinity", seed=0, grid=_grid(rig, params))
+    tables = [centroids_from_frame(fr.frame, fr.cam, fr.uv, rig) for fr in prep["frames"]]
+    per_frame = float(np.mean([len(t) for t in tables]))
+    records = []
+    for b in batches:
+        if b > n_frames // 2:
+            common.log(f"floor: batch {b} skipped (more than half of {n_frames} frames)")
+            continue
+        rec = time_floor(b, n_frames, tables, rig, plan, args.batches_in_flight)
+        records.append(rec)
+        c = rec["cpu_ms_per_frame"]
+        common.log(f"[floor] batch {b}: {rec['fps']:.1f} frames/s, latency "
+                   f"{_num(rec['latency_ms']['mean'], 0)} ms, node CPU "
+                   f"{c['nodes_stream']:.1f} ms/frame, coordinator {c['coordinator_stream']:.1f}")
+    rows = []
+    for r in records:
+        c, lat = r["cpu_ms_per_frame"], r["latency_ms"]
+        rest = c["nodes_stream"] - c["nodes_step"] - c["nodes_wire"]
+        rows.append((r["batch_frames"], r["credit_window"], f"{r['frames'] - r['lost']} / "
+                     f"{r['frames']}", _num(r["fps"], 1), _num(lat["mean"], 0), _num(lat["p95"], 0),
+                     _num(c["nodes_stream"], 1), _num(c["nodes_wire"], 1), _num(c["nodes_step"], 1),
+                     _num(rest, 1), _num(c["coordinator_stream"], 1),
+                     _num(c["nodes_stream"] + c["coordinator_stream"], 1),
+                     _num(2000.0 / (c["nodes_stream"] + c["coordinator_stream"]), 0)))
+    body = "\n".join([
+        "## Distributed runtime floor: thesis-256 with a program that computes nothing", "",
+        common.provenance(), "",
+        f"The plan of thesis-256 (affinity, {records[0]['nodes'] if records else 255} node "
+        f"processes) streams {n_frames} frames through `EmptyProgram` (`distmocap.runtime.node`):"
+        " every node joins its children's messages, decodes them, steps (nothing), encodes and "
+        "sends an empty output; heartbeats and stats run as in any run. The source sends real "
+        f"centroids ({FLOOR_DISTINCT_FRAMES} generated frames at sigma {SIGMA_PX} px, "
+        f"{per_frame:.0f} centroids per frame, undistorted once before the stream and renumbered"
+        "), so the 128 level-1 nodes decode full centroid messages. What a run costs here is "
+        "what the runtime costs before any reconstruction: a ceiling for every program on this "
+        "tree and machine. credit_window = batch x --batches-in-flight "
+        f"({args.batches_in_flight}). CPU per frame over the stream only (start-up excluded): "
+        "node processes from /proc (all threads: loop, heartbeat thread, ZeroMQ I/O), of it the "
+        "wire (encode + decode) and the step on the node's thread; coordinator = this process "
+        "(source, sink, watchdog). ceiling = 2 cores / all CPU per frame.", "",
+        common.md_table(("batch frames", "credit window", "frames ok", "frames/s", "latency ms",
+                         "p95 ms", "node CPU ms / frame", "of it wire", "of it step",
+                         "of it rest", "coordinator CPU ms / frame", "all CPU ms / frame",
+                         "2-core ceiling frames/s"), rows),
+        "", f"_{time.perf_counter() - t_start:.0f} s in all._"])
+    return body, {"machine": common.machine(), "scenario": "thesis-256",
+                  "centroids_per_frame": per_frame, "runtime_timeouts": RUNTIME_TIMEOUTS,
+                  "records": records}
+
+
 BENCHMARKS = {"centralized": (bench_centralized, "centralized-speed", profile_centralized, True),
-              "modes": (bench_modes, "bench-modes", None, False)}
+              "modes": (bench_modes, "bench-modes", None, False),
+              "floor": (bench_floor, "runtime-floor", None, False)}
 """Section name -> (benchmark, results.md section, profiler or None, pinned to one CPU)."""
 
 
@@ -1618,6 +1749,15 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="Measure a (scenario, mode) again when other programs used more than "
                         f"this many cores meanwhile (default {BUSY_RETRY_CORES:g}; "
                         "negative: never).")
+    g = ap.add_argument_group("floor section")
+    g.add_argument("--floor-batches", nargs="+", type=int, default=None,
+                   help="Batch sizes of the floor section (default "
+                        f"{' '.join(map(str, FLOOR_BATCHES))}; --quick "
+                        f"{' '.join(map(str, QUICK_FLOOR_BATCHES))}).")
+    g.add_argument("--floor-frames", type=int, default=None,
+                   help=f"Frames streamed per batch size (default {FLOOR_FRAMES}; --quick "
+                        f"{QUICK_FLOOR_FRAMES}).")
+    g = ap.add_argument_group("modes section (plots)")
     g.add_argument("--no-plots", action="store_true",
                    help="Do not draw the PNG plots (no matplotlib needed).")
     args = ap.parse_args(argv)

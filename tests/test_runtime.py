@@ -388,6 +388,23 @@ def test_tree_over_ipc_every_frame_in_order(tmp_path, n_cameras, batch, bind):
     assert f"{m.n_ok} ok, {m.n_lost} lost" in table
 
 
+def test_empty_program_outputs_nothing_and_every_node_sees_its_input(tmp_path):
+    """The floor program: no points, no centroids at the root, every frame ok; each node took
+    in every centroid of its camera children (its stats count them)."""
+    n_cameras = 6
+    rig, plan = ring_rig(n_cameras), seq_plan(n_cameras)
+    frames = frames_of(n_cameras, 12)
+    with Coordinator(rig, plan, "distmocap.runtime.node:EmptyProgram",
+                     config(tmp_path, batch_frames=4, credit_window=8)) as coord:
+        out = list(coord.run(frames))
+    assert [o.frame for o in out] == list(range(12))
+    assert all(o.ok and len(o.hypotheses) == 0 and len(o.centroids) == 0 for o in out)
+    m = coord.metrics
+    taken = {n.id: m.nodes[n.id].stats["program.centroids_in"] for n in plan.nodes}
+    assert all(taken[n.id] == 12 * PER_CAMERA * sum(k == "camera" for k, _ in n.children)
+               for n in plan.nodes)
+
+
 def test_source_items_are_checked(tmp_path):
     rig = ring_rig(1)
     plan = seq_plan(1)

@@ -69,6 +69,7 @@ __all__ = [
     "RECORD_COLUMNS",
     "child_input",
     "ConcatProgram",
+    "EmptyProgram",
     "FaultProgram",
     "JoinEvent",
     "Joiner",
@@ -309,6 +310,22 @@ class ConcatProgram:
                           np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros((0, 2)))
         hyp = concat_hypotheses([left[1], right[1], tags])
         return (cent, hyp), {"centroids": len(cent), "tags": len(tags)}
+
+
+class EmptyProgram:
+    """A program that computes nothing: every step outputs no centroids and no hypotheses.
+
+    A run with it costs only what the runtime itself costs per batch (joining, decoding the
+    children's messages, encoding and sending the empty output, heartbeats, stats): the floor
+    under any reconstruction program on the same tree (``scripts/bench.py --sections floor``).
+    Level-1 nodes still decode the source's centroid messages in full.
+    """
+
+    def setup(self, spec: NodeSpec):
+        return None
+
+    def step(self, state, left, right):
+        return _empty_pair(), {"centroids_in": len(left[0]) + len(right[0])}
 
 
 class ReconstructProgram:
