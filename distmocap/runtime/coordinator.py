@@ -69,6 +69,7 @@ from .topology import (
     scaled_for,
 )
 from .worker import RemoteHost
+from .zmqio import recv_parts, send_parts
 
 __all__ = ["Coordinator", "FrameOutcome"]
 
@@ -347,7 +348,7 @@ class Coordinator:
 
     def _to_node(self, node_id, parts):
         try:
-            self.ctrl.send_multipart([identity_of(node_id), *parts], flags=zmq.NOBLOCK)
+            send_parts(self.ctrl, [identity_of(node_id), *parts])
         except zmq.Again:
             logger.warning("control queue to node %d full; message dropped", node_id)
 
@@ -399,7 +400,7 @@ class Coordinator:
     def _drain_control(self, budget=10000):
         for _ in range(budget):
             try:
-                frames = self.ctrl.recv_multipart(flags=zmq.NOBLOCK)
+                frames = recv_parts(self.ctrl)
             except zmq.Again:
                 return
             node, beat = node_of_identity(frames[0])
@@ -785,7 +786,7 @@ class Coordinator:
             if frames[0] not in self._inflight or self._fatal is not None:
                 return False
             try:
-                sock.send_multipart(parts, flags=zmq.NOBLOCK, copy=False)
+                send_parts(sock, parts, copy=False)
                 return True
             except zmq.Again:
                 self._pump(0.005)
@@ -793,7 +794,7 @@ class Coordinator:
     def _drain_sink(self, budget=256):
         for _ in range(budget):
             try:
-                parts = self.sink.recv_multipart(flags=zmq.NOBLOCK)
+                parts = recv_parts(self.sink)
             except zmq.Again:
                 return
             t_out = wire.clock_ns()

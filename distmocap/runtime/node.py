@@ -60,6 +60,7 @@ from ..reconstruct.frame import (
 )
 from . import wire
 from .topology import SOURCE, NodePlace, RuntimeConfig
+from .zmqio import recv_parts, send_parts
 
 __all__ = [
     "EXIT_COORDINATOR_GONE",
@@ -644,8 +645,7 @@ class _Heartbeat(threading.Thread):
             interval = p.config.heartbeat_interval_s
             while True:
                 try:
-                    sock.send_multipart(wire.encode_control("heartbeat", p.node, seq=p.progress),
-                                        flags=zmq.NOBLOCK)
+                    send_parts(sock, wire.encode_control("heartbeat", p.node, seq=p.progress))
                     self.sent += 1
                 except zmq.Again:
                     pass
@@ -757,8 +757,7 @@ class NodeProcess:
     def _control(self, kind, **fields):
         """Send a control message to the coordinator (dropped if its queue is full)."""
         try:
-            self.ctrl.send_multipart(wire.encode_control(kind, self.node, **fields),
-                                     flags=zmq.NOBLOCK)
+            send_parts(self.ctrl, wire.encode_control(kind, self.node, **fields))
         except zmq.Again:
             logger.warning("node %d: control queue full, %s message dropped", self.node, kind)
 
@@ -814,7 +813,7 @@ class NodeProcess:
     def _handle_control(self):
         while True:
             try:
-                parts = self.ctrl.recv_multipart(flags=zmq.NOBLOCK)
+                parts = recv_parts(self.ctrl)
             except zmq.Again:
                 return
             try:
@@ -871,7 +870,7 @@ class NodeProcess:
             if time.monotonic() > until:
                 return
             try:
-                parts = self.din.recv_multipart(flags=zmq.NOBLOCK)
+                parts = recv_parts(self.din)
             except zmq.Again:
                 return
             t_recv = wire.clock_ns()
@@ -1007,7 +1006,7 @@ class NodeProcess:
         the node keeps serving control and heartbeats. Returns (sent, ns spent)."""
         t0 = time.perf_counter_ns()
         try:
-            self.dout.send_multipart(parts, flags=zmq.NOBLOCK, copy=False)
+            send_parts(self.dout, parts, copy=False)
             return True, time.perf_counter_ns() - t0
         except zmq.Again:
             pass
@@ -1036,7 +1035,7 @@ class NodeProcess:
                 self._handle_control()
             self._tick(time.monotonic())
             try:
-                self.dout.send_multipart(parts, flags=zmq.NOBLOCK, copy=False)
+                send_parts(self.dout, parts, copy=False)
                 return True, time.perf_counter_ns() - t0
             except zmq.Again:
                 pass

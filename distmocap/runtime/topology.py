@@ -149,8 +149,8 @@ class RuntimeConfig(StrictModel):
     max_message_bytes: int = Field(16 * 2**20, ge=1024, description="Largest message a socket "
                                    "accepts (ZMQ_MAXMSGSIZE) and the decoder's size limit, "
                                    "bytes.")
-    stats_interval_s: float = Field(1.0, gt=0, description="How often nodes send their timing "
-                                    "records to the coordinator, seconds.")
+    stats_interval_s: float = Field(5.0, gt=0, description="How often nodes send their timing "
+                                    "records to the coordinator, seconds (and at STOP).")
 
     node_nice: int = Field(10, ge=0, le=19, description="Niceness added to every node process, "
                            "so that the coordinator (source, sink, watchdog) keeps its share "

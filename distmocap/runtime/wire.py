@@ -438,9 +438,84 @@ _ROW_LIMITS = (("K", "max_centroids", "centroids"), ("H", "max_hypotheses", "hyp
                ("R", "max_rays", "rays"))
 
 
+_LAYOUTS: dict = {}
+"""(kind, name and dtype of every array in order) -> that layout's checks, ``((name, dtype, dims,
+itemsize), ...)``, stored once a message of the layout passed `_check_specs` in full. A sender
+repeats one layout (a node's output always has the same 11 arrays), so that later messages check
+only their shapes against the limits; anything else goes through the full check."""
+_MAX_LAYOUTS = 64
+
+
+def _layout_of(kind, specs):
+    """The layout key of `specs` (see `_LAYOUTS`), or None when they are not maps of exactly a
+    string name, a string dtype and a shape."""
+    key = [kind]
+    for spec in specs:
+        if type(spec) is not dict or len(spec) != 3 or "shape" not in spec:
+            return None
+        name, dtype = spec.get("name"), spec.get("dtype")
+        if type(name) is not str or type(dtype) is not str:
+            return None
+        key.append(name)
+        key.append(dtype)
+    return tuple(key)
+
+
 def _check_specs(kind, specs, limits):
     """Validate array descriptions; returns [(name, dtype str, shape tuple, nbytes)] and the
     sizes of the shape symbols (K centroids, H hypotheses, R rays, N table rows)."""
+    if type(specs) is not list:
+        return _check_specs_full(kind, specs, limits)
+    layout = _layout_of(kind, specs)
+    checks = _LAYOUTS.get(layout) if layout is not None else None
+    if checks is not None:
+        checked = _check_shapes(checks, specs, limits)
+        if checked is not None:
+            return checked
+        return _check_specs_full(kind, specs, limits)  # raises, naming what is wrong
+    out, sizes = _check_specs_full(kind, specs, limits)
+    if layout is not None and len(_LAYOUTS) < _MAX_LAYOUTS:
+        schema = _COMPILED.get(kind)
+        _LAYOUTS[layout] = tuple(
+            (name, dtype, (schema[name] if schema is not None else _TABLE_SCHEMA)[2],
+             _DTYPES[dtype].itemsize) for name, dtype, _, _ in out)
+    return out, sizes
+
+
+def _check_shapes(checks, specs, limits):
+    """`_check_specs` for a known layout: the shapes only. Returns what it returns, or None
+    where any rule is broken (the full check then names it)."""
+    out = []
+    sizes = {}
+    max_elements = limits.max_elements
+    for (name, dtype, dims, itemsize), spec in zip(checks, specs):
+        shape = spec["shape"]
+        if type(shape) is not list or len(shape) != len(dims):
+            return None
+        elements = 1
+        for d, (sym, n) in zip(shape, dims):
+            if type(d) is not int or not 0 <= d <= max_elements:
+                return None
+            if sym is None:
+                if d != n:
+                    return None
+            else:
+                rows = d - n
+                if rows < 0 or sizes.setdefault(sym, rows) != rows:
+                    return None
+            elements *= d
+        nbytes = elements * itemsize
+        if elements > max_elements or nbytes > limits.max_array_bytes:
+            return None
+        out.append((name, dtype, shape, nbytes))
+    for sym, limit, _ in _ROW_LIMITS:
+        if sizes.get(sym, 0) > getattr(limits, limit):
+            return None
+    return out, sizes
+
+
+def _check_specs_full(kind, specs, limits):
+    """`_check_specs`, every rule."""
     schema = _COMPILED.get(kind)
     out = []
     sizes = {}
