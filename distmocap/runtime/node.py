@@ -114,11 +114,8 @@ def child_input(msg: "wire.Message", n_cameras: int | None = None) -> tuple:
     (255 of them at once stalled a run). One copy of the message (a memcpy of its bytes) keeps
     the nodes on the kernels the fork server compiled, the ones every other mode runs.
     """
-    c = wire.message_centroids(msg, n_cameras)
-    h = wire.message_hypotheses(msg, n_cameras)
-    return (Centroids._raw(c.frame.copy(), c.cam.copy(), c.uv.copy(), c.gid.copy()),
-            Hypotheses._raw(h.frame.copy(), h.X.copy(), h.rms_px.copy(), h.ray_ptr.copy(),
-                            h.ray_gid.copy(), h.ray_cam.copy(), h.ray_uv.copy()))
+    return (wire.message_centroids(msg, n_cameras, copy=True),
+            wire.message_hypotheses(msg, n_cameras, copy=True))
 
 
 _EMPTY_INPUT = None  # built lazily: (Centroids.empty(), Hypotheses.empty())

@@ -772,8 +772,11 @@ def _decode(parts, limits, who):
         if view.nbytes != size:
             raise _Bad(f"array {name!r} of shape {list(shape)} and dtype {dtype} needs {size} "
                        f"bytes, its part has {view.nbytes}")
-        a = np.frombuffer(view, dtype=_DTYPES[dtype]).reshape(shape)
-        a.flags.writeable = False
+        a = np.frombuffer(view, dtype=_DTYPES[dtype])
+        if len(shape) != 1:
+            a = a.reshape(shape)
+        if not view.readonly:  # a view of bytes is read-only already
+            a.flags.writeable = False
         arrays[name] = a
     _check_content(kind, arrays, frames, fields, sizes)
     return Message(kind, SCHEMA_VERSION, node, frames, t_send_ns, fields, arrays, nbytes)
@@ -969,7 +972,8 @@ def _check_cameras(msg: Message, n_cameras, name):
         raise RejectedMessage(str(e), msg.node, msg.kind) from None
 
 
-def message_centroids(msg: Message, n_cameras: int | None = None) -> Centroids:
+def message_centroids(msg: Message, n_cameras: int | None = None,
+                      copy: bool = False) -> Centroids:
     """The centroid table of a decoded ``centroids`` or ``node_output`` message (no copy when the
     dtypes are canonical; the arrays stay read-only).
 
@@ -977,22 +981,34 @@ def message_centroids(msg: Message, n_cameras: int | None = None) -> Centroids:
     ----------
     msg : Message from `decode`
     n_cameras : int, rig size: every camera index must be below it (RejectedMessage otherwise)
+    copy : bool, instead: writable arrays of the canonical dtypes that own their data (one copy
+        of each), without the table constructor's shape checks (`decode` made them)
     """
     if "c.cam" not in msg.arrays:
         raise RejectedMessage("carries no centroids", msg.node, msg.kind)
     _check_cameras(msg, n_cameras, "c.cam")
     a = msg.arrays
+    if copy:
+        return Centroids._raw(np.array(a["c.frame"], np.int64), np.array(a["c.cam"], np.int32),
+                              np.array(a["c.uv"], np.float64), np.array(a["c.gid"], np.int64))
     return Centroids(_readonly(a["c.frame"], np.int64), _readonly(a["c.cam"], np.int32),
                      a["c.uv"], _readonly(a["c.gid"], np.int64))
 
 
-def message_hypotheses(msg: Message, n_cameras: int | None = None) -> Hypotheses:
+def message_hypotheses(msg: Message, n_cameras: int | None = None,
+                       copy: bool = False) -> Hypotheses:
     """The hypotheses of a decoded ``node_output`` or ``points`` message (see
     `message_centroids`)."""
     if "h.X" not in msg.arrays:
         raise RejectedMessage("carries no hypotheses", msg.node, msg.kind)
     _check_cameras(msg, n_cameras, "h.ray_cam")
     a = msg.arrays
+    if copy:
+        return Hypotheses._raw(
+            np.array(a["h.frame"], np.int64), np.array(a["h.X"], np.float64),
+            np.array(a["h.rms_px"], np.float64), np.array(a["h.ray_ptr"], np.int64),
+            np.array(a["h.ray_gid"], np.int64), np.array(a["h.ray_cam"], np.int32),
+            np.array(a["h.ray_uv"], np.float64))
     return Hypotheses(_readonly(a["h.frame"], np.int64), a["h.X"], a["h.rms_px"],
                       _readonly(a["h.ray_ptr"], np.int64), _readonly(a["h.ray_gid"], np.int64),
                       _readonly(a["h.ray_cam"], np.int32), a["h.ray_uv"])
