@@ -1,4 +1,4 @@
-"""Speed benchmarks (issues 3 and 6), into docs/results.md.
+"""Speed benchmarks (issues 3, 5 and 6), into docs/results.md.
 
 Every process runs single-threaded (OMP/OPENBLAS/MKL/NUMBA_NUM_THREADS=1, set before numpy is
 imported and inherited by every child process).
@@ -28,6 +28,12 @@ plots to ``docs/bench/*.png``:
   peak memory and CPU are its own), one after the other. Reported per frame: compute,
   communication, end-to-end latency, throughput, CPU, memory; per level of the distributed
   runtime the communication share of the latency; growth of time with cameras and markers.
+- ``floor`` (section ``runtime-floor``): the distributed runtime on the thesis-256 plan (255 node
+  processes) with ``EmptyProgram``, a program that computes nothing, at ``--floor-batches``
+  frames per message (default 1 2 4 8 16 32), ``--floor-frames`` frames each (real centroids
+  from the source, 8 generated frames renumbered): frames/s, latency and the CPU per frame of
+  the node processes (over the stream, from /proc) and of the coordinator. What the runtime
+  costs before any reconstruction (issue 5's per-node overhead x 255 nodes).
 
 Usage::
 
@@ -36,6 +42,7 @@ Usage::
     python scripts/bench.py --quick              # about a minute: thesis-128/256, m141, few frames
     python scripts/bench.py --sections modes --groups cameras markers --write
     python scripts/bench.py --sections modes --variants thesis-256 --stream-frames 400
+    python scripts/bench.py --sections floor --floor-batches 1 8 --floor-frames 200
     python scripts/bench.py --profile            # cProfile top 25 by tottime on thesis-256
     python scripts/bench.py --scenarios thesis-256 thesis-512 --reps 10 --frames 2
 
