@@ -538,6 +538,14 @@ def _run_parallel(job, scene, params, make_frames):
                        "footprint_mb": footprint}}
 
 
+def _stream_wall_and_latencies(m):
+    """(wall seconds from the first frame in to the last one out, or NaN without frames;
+    end-to-end latencies in seconds of the frames that came back ok) of a run's RunMetrics."""
+    wall = (m.t_last_ns - m.t_first_ns) * 1e-9 if m.t_first_ns is not None else float("nan")
+    lat = [float(x) for x, ok in zip(m.frames["latency_s"], m.frames["ok"]) if ok]
+    return wall, lat
+
+
 def _run_distributed(job, scene, params, make_frames):
     from distmocap.runtime.coordinator import Coordinator
     from distmocap.runtime.topology import RuntimeConfig
@@ -573,14 +581,12 @@ def _run_distributed(job, scene, params, make_frames):
         t_close = time.perf_counter()
     close_s = time.perf_counter() - t_close
     m = coord.metrics
-    fr_m = m.frames
-    lat = [float(x) for x, ok in zip(fr_m["latency_s"], fr_m["ok"]) if ok]
+    wall, lat = _stream_wall_and_latencies(m)
     cpu = m.cpu_s()
     mem = m.memory_mb()
     me = _memory_kb()
     fs_rss = m.forkserver.get("maxrss_kb", 0) / 1024.0
     levels = m.level_summary()
-    wall = (m.t_last_ns - m.t_first_ns) * 1e-9 if m.t_first_ns is not None else float("nan")
     return {"plan_s": plan_s, "setup_s": setup_s, "startup_s": m.startup_s,
             "startup_phases": dict(m.startup_phases), "close_s": close_s, "warm_s": 0.0,
             "wall_s": wall, "latency_s": lat, "eq31_s": m.eq31_compute_s(),
@@ -1583,8 +1589,8 @@ def time_floor(batch: int, n_frames: int, tables, rig, plan, batches_in_flight: 
             lost += not outcome.ok
         nodes1, self1 = _proc_cpu_s(pids), _cpu_self()
     m = coord.metrics
-    wall = (m.t_last_ns - m.t_first_ns) * 1e-9
-    lat = np.asarray([x for x, ok in zip(m.frames["latency_s"], m.frames["ok"]) if ok]) * 1e3
+    wall, lat = _stream_wall_and_latencies(m)
+    lat = np.asarray(lat) * 1e3
     cpu = m.cpu_s()
     stream_nodes = nodes1 - nodes0 if nodes0 is not None else cpu["nodes"]
     per = 1e3 / n_frames
