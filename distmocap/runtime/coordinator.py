@@ -1020,7 +1020,7 @@ class Coordinator:
         if self.sink in events:
             while True:  # results after the end: dropped
                 try:
-                    self.sink.recv_multipart(flags=zmq.NOBLOCK)
+                    recv_parts(self.sink)
                 except zmq.Again:
                     break
         if self.spawners:

@@ -52,6 +52,7 @@ import zmq
 from ..errors import ConfigError, NodeFailed
 from . import wire
 from .forkserver import ForkServer, rig_to_npz
+from .zmqio import recv_parts, send_parts
 
 __all__ = ["CLOCK_SAMPLES", "RemoteHost", "Worker"]
 
@@ -66,7 +67,7 @@ SETUP_TIMEOUT_S = 60.0
 
 def _send(sock, parts, ident=None):
     try:
-        sock.send_multipart(([ident] if ident is not None else []) + parts, flags=zmq.NOBLOCK)
+        send_parts(sock, ([ident] if ident is not None else []) + parts)
         return True
     except zmq.Again:
         return False
@@ -170,7 +171,7 @@ class Worker:
     def _drain(self, budget=1000):
         for _ in range(budget):
             try:
-                frames = self.sock.recv_multipart(flags=zmq.NOBLOCK)
+                frames = recv_parts(self.sock)
             except zmq.Again:
                 return
             ident, parts = frames[0], frames[1:]
@@ -494,7 +495,7 @@ class RemoteHost:
     def _read(self):
         while self.sock is not None:
             try:
-                parts = self.sock.recv_multipart(flags=zmq.NOBLOCK)
+                parts = recv_parts(self.sock)
             except zmq.Again:
                 return
             try:
