@@ -226,8 +226,8 @@ def _project_search(X, active, hslot, ray_ptr, ray_cam, skip_held, cam_ok, lo, v
     vox_of = np.empty(H, np.int64)
     rows_total = 0
     for h in range(H):
-        vox_of[h] = voxel_index(X, h, lo, voxel_m, shape)
         if active[h]:
+            vox_of[h] = voxel_index(X, h, lo, voxel_m, shape)
             rows_total += indptr[vox_of[h] + 1] - indptr[vox_of[h]]
     # nearest: at most one hit per camera of a voxel row, so the buffers never grow
     size = rows_total if nearest else 4 * H + 16
