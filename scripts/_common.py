@@ -71,6 +71,41 @@ _ORIGINAL_AFFINITY: dict = {}
 """How many CPUs the process could use before `pin_to_one_cpu` (for `machine`)."""
 
 
+def proc_cpu_s(pids) -> float | None:
+    """CPU seconds (user + system) of these processes (all their threads) so far, from /proc;
+    None where /proc is not there. A process that is gone counts nothing.
+
+    Read from each thread's ``/proc/PID/task/TID/schedstat`` (time on a CPU, in ns) where the
+    kernel has it: ``/proc/PID/stat`` counts whole clock ticks (10 ms), too coarse for
+    hundreds of processes that each run a few ms during a measurement.
+    """
+    if not os.path.isdir("/proc/self"):
+        return None
+    tick = os.sysconf("SC_CLK_TCK")
+    total = 0.0
+    for pid in pids:
+        try:
+            tids = os.listdir(f"/proc/{pid}/task")
+        except OSError:
+            continue
+        try:
+            ns = 0
+            for tid in tids:
+                with open(f"/proc/{pid}/task/{tid}/schedstat") as fh:
+                    ns += int(fh.read().split()[0])
+            total += ns * 1e-9
+            continue
+        except (OSError, ValueError, IndexError):
+            pass
+        try:
+            with open(f"/proc/{pid}/stat") as fh:
+                fields = fh.read().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += (int(fields[11]) + int(fields[12])) / tick
+    return total
+
+
 def cpu_model() -> str:
     """CPU model name from /proc/cpuinfo (platform.processor() elsewhere)."""
     try:

@@ -170,3 +170,62 @@ def test_floor_streams_every_frame_and_splits_the_cpu():
     assert c["nodes_stream"] >= 0 and c["coordinator_stream"] > 0
     assert c["nodes_wire"] > 0 and c["nodes_step"] >= 0
     assert rec["latency_ms"]["p50"] <= rec["latency_ms"]["p95"]
+
+
+def _ring8_tables():
+    import numpy as np
+    from conftest import ring_rig
+
+    from distmocap.plan.affinity import make_plan
+    from distmocap.reconstruct.frame import Centroids
+
+    rig = ring_rig(8)
+    plan = make_plan(rig, "affinity", seed=0)
+    rng = np.random.default_rng(3)
+    cam = np.repeat(np.arange(8, dtype=np.int32), 5)
+    tables = [Centroids(np.zeros(40, np.int64), cam, rng.uniform(0, 1000, (40, 2)),
+                        np.arange(40)) for _ in range(2)]
+    return rig, plan, tables
+
+
+def test_bare_relay_carries_every_batch_and_leaves_no_process():
+    """The floor section's bare relay (scripts/_relay.py) on the 7 nodes of a ring of 8."""
+    import _relay
+
+    from distmocap.runtime.topology import RuntimeConfig, Topology
+
+    rig, plan, tables = _ring8_tables()
+    topology = Topology.from_plan(plan, RuntimeConfig())
+    try:
+        payloads, up = bench.relay_payloads(tables, topology)
+        assert set(payloads) == {leaf.id for leaf in topology.leaves}
+        # a leaf's payloads: its real centroid message of each table, every part joined
+        assert all(len(p) == 2 and all(m.startswith(b"DMC/1") for m in p)
+                   for p in payloads.values())
+        before = set(os.listdir("/proc"))
+        rec = _relay.time_relay(topology, payloads, up, 22, 4, batches_in_flight=2)
+    finally:
+        topology.remove()
+    assert rec["frames"] == 24 and rec["batch_frames"] == 4 and rec["nodes"] == 7
+    assert rec["fps"] > 0 and rec["up_bytes"] == up
+    assert rec["latency_ms"]["p50"] <= rec["latency_ms"]["p95"]
+    assert rec["cpu_ms_per_frame"]["nodes"] > 0 and rec["cpu_ms_per_frame"]["source_sink"] > 0
+    # every relay node was killed and reaped: no process it forked is left
+    left = [p for p in set(os.listdir("/proc")) - before if p.isdigit()
+            and os.path.exists(f"/proc/{p}/status")
+            and f"PPid:\t{os.getpid()}\n" in open(f"/proc/{p}/status").read()]
+    assert left == []
+
+
+def test_tree_compute_batches_frames_as_the_runtime_does():
+    import numpy as np
+
+    from distmocap.reconstruct.tree import TreeReconstructor
+
+    rig, plan, tables = _ring8_tables()
+    cent = bench._batched(tables, 3, 4)
+    assert np.array_equal(np.unique(cent.frame), [3, 4, 5, 6])
+    assert len(np.unique(cent.gid)) == len(cent) == 4 * 40  # gids shifted frame after frame
+    rec = bench.time_tree_compute(TreeReconstructor(rig, plan), tables, 4, 8)
+    assert rec["frames"] == 8 and rec["batch_frames"] == 4
+    assert rec["cpu_ms_per_frame"] > 0 and rec["wall_ms_per_frame"] > 0
