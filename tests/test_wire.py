@@ -480,6 +480,24 @@ def test_parts_themselves():
     rejected([PROTOCOL] + [b""] * 40, r"message has 41 parts, limit 32")
 
 
+def test_a_header_other_than_ours_packs_it_is_decoded_the_same():
+    """Another encoder may pick wider msgpack formats than ``packb`` (the canonical one the
+    decoder checks in C first): the same header decodes to the same message."""
+    parts = as_bytes(SAMPLES["node_output"])
+    header = header_of(SAMPLES["node_output"])
+    assert header["node"] < 128 and header["v"] < 128
+    wide = bytearray(b"\xdf" + len(header).to_bytes(4, "big"))  # map32 instead of a fixmap
+    for key, value in header.items():
+        wide += b"\xd9" + len(key).to_bytes(1, "big") + key.encode()  # str8, not fixstr
+        wide += (b"\xd3" + value.to_bytes(8, "big", signed=True)) if type(value) is int \
+            else msgpack.packb(value)  # ints as int64
+    assert bytes(wide) != parts[1]
+    a, b = decode(parts), decode([parts[0], bytes(wide), *parts[2:]])
+    assert (a.kind, a.node, a.frames, a.t_send_ns, a.fields) == \
+        (b.kind, b.node, b.frames, b.t_send_ns, b.fields)
+    assert all(np.array_equal(a.arrays[k], b.arrays[k]) for k in a.arrays)
+
+
 def test_header_must_be_one_msgpack_map():
     rejected([PROTOCOL, msgpack.packb([1, 2])], r"header must be a map, got list")
     rejected([PROTOCOL, b""], r"header is not valid msgpack")
@@ -494,6 +512,15 @@ def test_header_must_be_one_msgpack_map():
     packed = msgpack.packb(start)
     twice = bytes([packed[0] + 1]) + packed[1:] + msgpack.packb("node") + msgpack.packb(4)
     rejected([PROTOCOL, twice], r"repeated key")
+    # ... also inside a nested map (an array description)
+    out = header_of(SAMPLES["node_output"])
+    spec = msgpack.packb(out["arrays"][0])
+    nested = bytes([spec[0] + 1]) + spec[1:] + msgpack.packb("dtype") + msgpack.packb("<f8")
+    packed = msgpack.packb(out)
+    at = packed.index(spec)
+    parts = list(as_bytes(SAMPLES["node_output"]))
+    parts[1] = packed[:at] + nested + packed[at + len(spec):]
+    rejected(parts, r"repeated key")
     # a msgpack timestamp is not an int
     rejected(with_header(SAMPLES["start"], put(t_send_ns=msgpack.Timestamp(1, 0))),
              r"t_send_ns must be an int")

@@ -462,8 +462,9 @@ def _layout_of(kind, specs):
 
 
 def _check_specs(kind, specs, limits):
-    """Validate array descriptions; returns [(name, dtype str, shape tuple, nbytes)] and the
-    sizes of the shape symbols (K centroids, H hypotheses, R rays, N table rows)."""
+    """Validate array descriptions; returns [(name, dtype, shape, nbytes)] (dtype a numpy
+    dtype) and the sizes of the shape symbols (K centroids, H hypotheses, R rays, N table
+    rows)."""
     if type(specs) is not list:
         return _check_specs_full(kind, specs, limits)
     layout = _layout_of(kind, specs)
@@ -478,7 +479,7 @@ def _check_specs(kind, specs, limits):
         schema = _COMPILED.get(kind)
         _LAYOUTS[layout] = tuple(
             (name, dtype, (schema[name] if schema is not None else _TABLE_SCHEMA)[2],
-             _DTYPES[dtype].itemsize) for name, dtype, _, _ in out)
+             dtype.itemsize) for name, dtype, _, _ in out)
     return out, sizes
 
 
@@ -488,6 +489,7 @@ def _check_shapes(checks, specs, limits):
     out = []
     sizes = {}
     max_elements = limits.max_elements
+    max_array_bytes = limits.max_array_bytes
     for (name, dtype, dims, itemsize), spec in zip(checks, specs):
         shape = spec["shape"]
         if type(shape) is not list or len(shape) != len(dims):
@@ -505,7 +507,7 @@ def _check_shapes(checks, specs, limits):
                     return None
             elements *= d
         nbytes = elements * itemsize
-        if elements > max_elements or nbytes > limits.max_array_bytes:
+        if elements > max_elements or nbytes > max_array_bytes:
             return None
         out.append((name, dtype, shape, nbytes))
     for sym, limit, _ in _ROW_LIMITS:
@@ -565,7 +567,7 @@ def _check_specs_full(kind, specs, limits):
         nbytes = elements * _DTYPES[dtype].itemsize
         if nbytes > limits.max_array_bytes:
             raise _Bad(f"array {name!r} has {nbytes} bytes, limit {limits.max_array_bytes}")
-        out.append((name, dtype, shape, nbytes))
+        out.append((name, _DTYPES[dtype], shape, nbytes))
     names = [o[0] for o in out]
     if len(set(names)) != len(names):
         twice = next(n for n in names if names.count(n) > 1)
@@ -587,7 +589,7 @@ def _template(template) -> str:
 # --- content checks ----------------------------------------------------------------------------
 
 def _finite(name, a):
-    if not np.isfinite(a).all():
+    if a.size and not np.isfinite(a).all():
         raise _Bad(f"array {name!r} holds non-finite values")
 
 
@@ -673,8 +675,25 @@ def _unique_keys(pairs):
 
 
 def _unpack(view):
+    """The msgpack object of a header part: maps with a repeated key and extension types are
+    refused (`_Bad`).
+
+    A map with a repeated key would decode to a dict that silently keeps one of its values, so
+    every map goes through `_unique_keys` (a Python call per map) -- unless the part is exactly
+    what ``packb`` makes of the object it decodes to: then it is the canonical encoding of an
+    object made of dicts, which cannot repeat a key. Every header this runtime writes is
+    canonical (one ``packb``), so the check in C is the common case; any other encoder's
+    header takes the checked path.
+    """
+    obj = _unpackb(view, None)
+    if msgpack.packb(obj, use_bin_type=True) == view:
+        return obj
+    return _unpackb(view, _unique_keys)
+
+
+def _unpackb(view, pairs_hook):
     return msgpack.unpackb(view, raw=False, strict_map_key=True, ext_hook=_ext_refused,
-                           object_pairs_hook=_unique_keys, use_list=True)
+                           object_pairs_hook=pairs_hook, use_list=True)
 
 
 def _as_view(part, i):
@@ -748,7 +767,7 @@ def _decode(parts, limits, who):
                    "least 2 (protocol, header)")
     if len(parts) > limits.max_parts:
         raise _Bad(f"message has {len(parts)} parts, limit {limits.max_parts}")
-    views = [_as_view(p, i) for i, p in enumerate(parts)]
+    views = [memoryview(p) if type(p) is bytes else _as_view(p, i) for i, p in enumerate(parts)]
     nbytes = sum(v.nbytes for v in views)
     if nbytes > limits.max_message_bytes:
         raise _Bad(f"message has {nbytes} bytes, limit {limits.max_message_bytes}")
@@ -770,9 +789,9 @@ def _decode(parts, limits, who):
     arrays = {}
     for (name, dtype, shape, size), view in zip(specs, views[2:]):
         if view.nbytes != size:
-            raise _Bad(f"array {name!r} of shape {list(shape)} and dtype {dtype} needs {size} "
-                       f"bytes, its part has {view.nbytes}")
-        a = np.frombuffer(view, dtype=_DTYPES[dtype])
+            raise _Bad(f"array {name!r} of shape {list(shape)} and dtype {dtype.str} needs "
+                       f"{size} bytes, its part has {view.nbytes}")
+        a = np.frombuffer(view, dtype=dtype)
         if len(shape) != 1:
             a = a.reshape(shape)
         if not view.readonly:  # a view of bytes is read-only already
