@@ -3,9 +3,10 @@
 `time_relay` forks one process per tree node of a `Topology`, with the sockets of the
 distributed runtime's nodes (a bound PULL, a PUSH to the parent or to the sink, ipc) and
 nothing else: no schema, no decoding or validation, no timing records, no heartbeats, no control
-socket, no step. A message is one part: an 8-byte batch key, then payload bytes. A node blocks
-in ``recv`` until each of its senders has sent a key, then pushes the key and `up_bytes` bytes
-to its parent. The source (this process) sends every leaf node, per batch, the bytes of that
+socket, no step. A message is one part: an 8-byte batch key, then payload bytes (or, with
+``parts`` > 1, the key and the payload cut into ``parts - 1`` more parts of one multipart
+message, as many parts as the runtime's messages have). A node blocks in ``recv`` until each of
+its senders has sent a key, then pushes the key and `up_bytes` bytes to its parent. The source (this process) sends every leaf node, per batch, the bytes of that
 leaf's real centroid messages; the sink (this process too) takes the root's messages.
 
 What such a run costs is what any runtime with one Python process per tree node costs on this
@@ -26,7 +27,15 @@ import _common as common
 _KEY_BYTES = 8
 
 
-def _node_main(place, endpoint_up: str, up_bytes: int) -> None:
+def _cut(key: bytes, body: bytes, parts: int) -> list:
+    """One message: [key + body] with one part, else the key and `body` in parts - 1 pieces."""
+    if parts == 1:
+        return [key + body]
+    n = -(-len(body) // (parts - 1))
+    return [key] + [body[i * n:(i + 1) * n] for i in range(parts - 1)]
+
+
+def _node_main(place, endpoint_up: str, up_bytes: int, parts: int) -> None:
     """The loop of one relay node (in a forked child; never returns)."""
     import zmq
 
@@ -44,18 +53,21 @@ def _node_main(place, endpoint_up: str, up_bytes: int) -> None:
     expected = len(place.senders)
     pad = b"\0" * up_bytes
     seen: dict = {}
+    single = parts == 1  # then plain recv and send: no multipart loop in Python
     while True:
-        msg = pull.recv()
-        key = msg[:_KEY_BYTES]
+        key = (pull.recv() if single else pull.recv_multipart()[0])[:_KEY_BYTES]
         n = seen.get(key, 0) + 1
         if n < expected:
             seen[key] = n
             continue
         seen.pop(key, None)
-        push.send(key + pad)
+        if single:
+            push.send(key + pad)
+        else:
+            push.send_multipart(_cut(key, pad, parts))
 
 
-def _fork_nodes(topology, up_bytes: int) -> list:
+def _fork_nodes(topology, up_bytes: int, parts: int) -> list:
     pids = []
     for place in topology.nodes:
         up = topology.sink_endpoint if place.parent < 0 else topology.node(place.parent).endpoint
@@ -63,7 +75,7 @@ def _fork_nodes(topology, up_bytes: int) -> list:
         if pid == 0:  # the child: relay until killed, never back into the caller's code
             code = 0
             try:
-                _node_main(place, up, up_bytes)
+                _node_main(place, up, up_bytes, parts)
             except BaseException:  # noqa: BLE001 - a child must not unwind into the bench
                 code = 1
             os._exit(code)
@@ -85,7 +97,7 @@ def _kill(pids) -> None:
 
 
 def time_relay(topology, leaf_payloads: dict, up_bytes: int, n_frames: int, batch: int,
-               batches_in_flight: int = 1, warmup_batches: int = 4) -> dict:
+               batches_in_flight: int = 1, warmup_batches: int = 4, parts: int = 1) -> dict:
     """Stream `n_frames` frames, `batch` per message, through a bare relay of `topology`.
 
     Parameters
@@ -98,6 +110,7 @@ def time_relay(topology, leaf_payloads: dict, up_bytes: int, n_frames: int, batc
     n_frames : int, frames measured (after `warmup_batches` batches that are not)
     batch : int, frames per message
     batches_in_flight : int, batches sent before the first of them has come out of the root
+    parts : int >= 1, ZeroMQ parts per message
 
     Returns
     -------
@@ -108,11 +121,13 @@ def time_relay(topology, leaf_payloads: dict, up_bytes: int, n_frames: int, batc
     import numpy as np
     import zmq
 
+    if parts < 1:
+        raise ValueError(f"parts must be >= 1, got {parts}")
     if topology.bind != "receiver" or topology.sink_endpoint is None:
         raise ValueError("time_relay needs a topology with bind = 'receiver' (a sink endpoint)")
     n_batches = -(-n_frames // batch)
     t0 = time.perf_counter()
-    pids = _fork_nodes(topology, up_bytes)  # before this process has a context to inherit
+    pids = _fork_nodes(topology, up_bytes, parts)  # before this process has a context to inherit
     ctx = zmq.Context()
     ctx.linger = 0
     try:
@@ -133,12 +148,16 @@ def time_relay(topology, leaf_payloads: dict, up_bytes: int, n_frames: int, batc
                 frames = leaf_payloads[leaf]
                 body = b"".join(frames[(counters[leaf] + i) % len(frames)] for i in range(batch))
                 counters[leaf] += batch
-                sock.send(key + body)
+                if parts == 1:
+                    sock.send(key + body)
+                else:
+                    sock.send_multipart(_cut(key, body, parts))
 
         def receive(timeout_s=60.0):
             if not sink.poll(int(timeout_s * 1000)):
                 raise RuntimeError(f"relay: no batch out of the root for {timeout_s:.0f} s")
-            return int.from_bytes(sink.recv()[:_KEY_BYTES], "little")
+            first = sink.recv() if parts == 1 else sink.recv_multipart()[0]
+            return int.from_bytes(first[:_KEY_BYTES], "little")
 
         for w in range(warmup_batches):  # every node connected and its code warm
             send(w)
@@ -166,6 +185,7 @@ def time_relay(topology, leaf_payloads: dict, up_bytes: int, n_frames: int, batc
     lat = np.asarray(latency) * 1e3
     self_s = (self1.ru_utime + self1.ru_stime) - (self0.ru_utime + self0.ru_stime)
     return {"frames": frames, "batch_frames": batch, "batches_in_flight": batches_in_flight,
+            "parts": parts,
             "nodes": len(pids), "up_bytes": up_bytes, "startup_s": startup_s, "wall_s": wall,
             "fps": frames / wall if wall > 0 else float("nan"),
             "latency_ms": {"mean": float(lat.mean()), "p50": float(np.median(lat)),

@@ -33,7 +33,13 @@ plots to ``docs/bench/*.png``:
   frames per message (default 1 2 4 8 16 32), ``--floor-frames`` frames each (real centroids
   from the source, 8 generated frames renumbered): frames/s, latency and the CPU per frame of
   the node processes (over the stream, from /proc) and of the coordinator. What the runtime
-  costs before any reconstruction (issue 5's per-node overhead x 255 nodes).
+  costs before any reconstruction (issue 5's per-node overhead x 255 nodes). Next to it, at the
+  same batch sizes: a bare ZeroMQ relay of the same 255-process tree (``scripts/_relay.py``: the
+  same sockets and bytes, nothing else: what any one-Python-process-per-node runtime costs
+  here; then with 13 parts per message, the runtime's framing), and the reconstruction alone
+  (``TreeReconstructor.run_nodes`` in this process, batches of 1 4 8 32 and the floor's batch
+  sizes, 64 frames): together, what issue 5's target (60 frames/s under 100 ms on 2 cores)
+  needs at each batch size.
 
 Usage::
 
@@ -1639,6 +1645,8 @@ def relay_payloads(tables, topology):
     return payloads, up
 
 
+NODE_OUTPUT_PARTS = 13
+"""ZeroMQ parts of a `node_output` message: protocol, header and its 11 arrays."""
 TARGET_FPS, TARGET_LATENCY_MS = 60.0, 100.0
 """Issue 5's target for thesis-256 streaming on 2 cores."""
 COMPUTE_BATCHES, COMPUTE_FRAMES = (1, 4, 8, 32), 64
@@ -1674,13 +1682,15 @@ def bench_floor(args):
     topology = Topology.from_plan(plan, RuntimeConfig())
     try:
         payloads, up_bytes = relay_payloads(tables, topology)
-        for b in batches:
-            rec = _relay.time_relay(topology, payloads, up_bytes, n_frames, b,
-                                    args.batches_in_flight)
-            relays.append(rec)
-            common.log(f"[floor] bare relay, batch {b}: {rec['fps']:.1f} frames/s, latency "
-                       f"{rec['latency_ms']['mean']:.1f} ms, node CPU "
-                       f"{rec['cpu_ms_per_frame']['nodes']:.1f} ms/frame")
+        for n_parts in (1, NODE_OUTPUT_PARTS):
+            for b in batches:
+                rec = _relay.time_relay(topology, payloads, up_bytes, n_frames, b,
+                                        args.batches_in_flight, parts=n_parts)
+                relays.append(rec)
+                common.log(f"[floor] bare relay, {n_parts} part(s), batch {b}: "
+                           f"{rec['fps']:.1f} frames/s, latency "
+                           f"{rec['latency_ms']['mean']:.1f} ms, node CPU "
+                           f"{rec['cpu_ms_per_frame']['nodes']:.1f} ms/frame")
     finally:
         topology.remove()
     tree = TreeReconstructor(rig, plan, params, grid)
@@ -1705,13 +1715,13 @@ def bench_floor(args):
     for r in relays:
         c = r["cpu_ms_per_frame"]
         all_cpu = (c["nodes"] or 0.0) + c["source_sink"]
-        relay_rows.append((r["batch_frames"], r["frames"], _num(r["fps"], 1),
+        relay_rows.append((r["parts"], r["batch_frames"], r["frames"], _num(r["fps"], 1),
                            _num(r["latency_ms"]["mean"], 1), _num(r["latency_ms"]["p95"], 1),
                            _num(c["nodes"], 2), _num(c["source_sink"], 2), _num(all_cpu, 2),
                            _num(2000.0 / all_cpu, 0) if all_cpu > 0 else "-"))
     budget = 2000.0 / TARGET_FPS
     floor_of = {r["batch_frames"]: r["cpu_ms_per_frame"] for r in records}
-    relay_of = {r["batch_frames"]: r["cpu_ms_per_frame"] for r in relays}
+    relay_of = {r["batch_frames"]: r["cpu_ms_per_frame"] for r in relays if r["parts"] == 1}
     budget_rows = []
     for r in computes:
         b, comp = r["batch_frames"], r["cpu_ms_per_frame"]
@@ -1756,8 +1766,11 @@ def bench_floor(args):
         "message, no schema, no decoding, no validation, no timing records, no heartbeats, no "
         "control socket, no step. A node blocks in `recv` until each of its senders sent the "
         "batch's key, then pushes it up. What any one-Python-process-per-node runtime costs on "
-        "this machine before it does anything of its own.", "",
-        common.md_table(("batch frames", "frames", "frames/s", "latency ms", "p95 ms",
+        "this machine before it does anything of its own. Then the same bytes cut into "
+        f"{NODE_OUTPUT_PARTS} parts per message, as many as the runtime's `node_output` messages "
+        "have (protocol, header, 11 arrays): what the multipart framing alone costs.", "",
+        common.md_table(("parts per message", "batch frames", "frames", "frames/s",
+                         "latency ms", "p95 ms",
                          "node CPU ms / frame", "source + sink CPU ms / frame",
                          "all CPU ms / frame", "2-core ceiling frames/s"), relay_rows),
         "", "### The reconstruction alone, and what the target needs", "",

@@ -204,8 +204,16 @@ def test_bare_relay_carries_every_batch_and_leaves_no_process():
                    for p in payloads.values())
         before = set(os.listdir("/proc"))
         rec = _relay.time_relay(topology, payloads, up, 22, 4, batches_in_flight=2)
+        multi = _relay.time_relay(topology, payloads, up, 8, 2, parts=bench.NODE_OUTPUT_PARTS)
+        with pytest.raises(ValueError, match="parts must be >= 1"):
+            _relay.time_relay(topology, payloads, up, 8, 2, parts=0)
     finally:
         topology.remove()
+    from distmocap.reconstruct.frame import Centroids, Hypotheses
+    from distmocap.runtime import wire
+    assert bench.NODE_OUTPUT_PARTS == len(wire.encode_node_output(
+        Centroids.empty(), Hypotheses.empty(), (0,), 0))
+    assert multi["parts"] == 13 and multi["frames"] == 8 and multi["nodes"] == 7
     assert rec["frames"] == 24 and rec["batch_frames"] == 4 and rec["nodes"] == 7
     assert rec["fps"] > 0 and rec["up_bytes"] == up
     assert rec["latency_ms"]["p50"] <= rec["latency_ms"]["p95"]

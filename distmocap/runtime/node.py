@@ -1099,7 +1099,7 @@ def _check_output(cent, hyp):
                         f"({type(cent).__name__}, {type(hyp).__name__})")
     for name, a in (("centroid uv", cent.uv), ("hypothesis X", hyp.X),
                     ("hypothesis rms_px", hyp.rms_px), ("ray uv", hyp.ray_uv)):
-        if not np.isfinite(a).all():
+        if a.size and not np.isfinite(a).all():
             raise ValueError(f"program output holds non-finite {name}")
 
 
