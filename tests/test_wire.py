@@ -521,6 +521,8 @@ def test_header_must_be_one_msgpack_map():
     parts = list(as_bytes(SAMPLES["node_output"]))
     parts[1] = packed[:at] + nested + packed[at + len(spec):]
     rejected(parts, r"repeated key")
+    # nested deeper than msgpack packs (its re-pack check fails): judged by the schema
+    rejected([PROTOCOL, b"\x81\xa1v" + b"\x91" * 700 + b"\x01"], r"speaks schema v")
     # a msgpack timestamp is not an int
     rejected(with_header(SAMPLES["start"], put(t_send_ns=msgpack.Timestamp(1, 0))),
              r"t_send_ns must be an int")

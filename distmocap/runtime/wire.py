@@ -686,9 +686,11 @@ def _unpack(view):
     header takes the checked path.
     """
     obj = _unpackb(view, None)
-    if msgpack.packb(obj, use_bin_type=True) == view:
-        return obj
-    return _unpackb(view, _unique_keys)
+    try:
+        canonical = msgpack.packb(obj, use_bin_type=True) == view
+    except (ValueError, TypeError, OverflowError):  # e.g. nested deeper than packb goes
+        canonical = False
+    return obj if canonical else _unpackb(view, _unique_keys)
 
 
 def _unpackb(view, pairs_hook):
