@@ -1556,7 +1556,6 @@ program ignores their content, the wire carries their real sizes."""
 def time_floor(batch: int, n_frames: int, tables, rig, plan, batches_in_flight: int) -> dict:
     """Stream `n_frames` frames (the centroid `tables`, renumbered) through the runtime with
     `EmptyProgram`, `batch` frames per message; returns a record (dict)."""
-    from distmocap.reconstruct.frame import Centroids
     from distmocap.runtime.coordinator import Coordinator
     from distmocap.runtime.topology import RuntimeConfig
 
@@ -1565,8 +1564,7 @@ def time_floor(batch: int, n_frames: int, tables, rig, plan, batches_in_flight: 
 
     def source():
         for f in range(n_frames):
-            c = tables[f % len(tables)]
-            yield f, Centroids._raw(np.full(len(c), f, np.int64), c.cam, c.uv, c.gid)
+            yield f, _frame_table(tables, f)
 
     t0 = time.perf_counter()
     lost = 0
@@ -1597,17 +1595,20 @@ def time_floor(batch: int, n_frames: int, tables, rig, plan, batches_in_flight: 
             "stream_cpu_from_proc": nodes0 is not None}
 
 
-def _batched(tables, start: int, batch: int):
-    """Frames start .. start+batch-1 as one centroid table: `tables` in turn, renumbered, each
-    frame's gids shifted past the previous frame's (as the coordinator batches them)."""
-    from distmocap.reconstruct.frame import Centroids, concat_centroids
+def _frame_table(tables, f: int):
+    """Frame `f` of a stream that repeats `tables`: table f mod len(tables), renumbered f."""
+    from distmocap.reconstruct.frame import Centroids
 
-    parts, offset = [], 0
-    for f in range(start, start + batch):
-        c = tables[f % len(tables)]
-        parts.append(Centroids._raw(np.full(len(c), f, np.int64), c.cam, c.uv, c.gid + offset))
-        offset += int(c.gid.max()) + 1 if len(c) else 0
-    return concat_centroids(parts)
+    c = tables[f % len(tables)]
+    return Centroids._raw(np.full(len(c), f, np.int64), c.cam, c.uv, c.gid)
+
+
+def _batched(tables, start: int, batch: int):
+    """Frames start .. start+batch-1 of that stream as one centroid table, batched as the
+    coordinator batches them (`stack_frames`: each frame's gids past the previous frame's)."""
+    from distmocap.reconstruct.frame import stack_frames
+
+    return stack_frames([_frame_table(tables, f) for f in range(start, start + batch)])[0]
 
 
 def time_tree_compute(tree, tables, batch: int, n_frames: int) -> dict:

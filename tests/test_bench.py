@@ -148,30 +148,6 @@ def test_growth_exponent():
     assert bench._slope([1, 2], [None, 4]) is None
 
 
-def test_floor_streams_every_frame_and_splits_the_cpu():
-    """The floor section's measurement on a ring of 8 cameras (7 node processes)."""
-    import numpy as np
-    from conftest import ring_rig
-
-    from distmocap.plan.affinity import make_plan
-    from distmocap.reconstruct.frame import Centroids
-
-    rig = ring_rig(8)
-    plan = make_plan(rig, "affinity", seed=0)
-    rng = np.random.default_rng(3)
-    cam = np.repeat(np.arange(8, dtype=np.int32), 5)
-    tables = [Centroids(np.zeros(40, np.int64), cam, rng.uniform(0, 1000, (40, 2)),
-                        np.arange(40)) for _ in range(2)]
-    rec = bench.time_floor(4, 24, tables, rig, plan, batches_in_flight=2)
-    assert rec["lost"] == 0 and rec["frames"] == 24 and rec["nodes"] == 7
-    assert rec["credit_window"] == 8 and rec["fps"] > 0
-    c = rec["cpu_ms_per_frame"]
-    # node CPU from /proc counts whole clock ticks: a short run of 7 nodes may show few of them
-    assert c["nodes_stream"] >= 0 and c["coordinator_stream"] > 0
-    assert c["nodes_wire"] > 0 and c["nodes_step"] >= 0
-    assert rec["latency_ms"]["p50"] <= rec["latency_ms"]["p95"]
-
-
 def _ring8_tables():
     import numpy as np
     from conftest import ring_rig
@@ -186,6 +162,18 @@ def _ring8_tables():
     tables = [Centroids(np.zeros(40, np.int64), cam, rng.uniform(0, 1000, (40, 2)),
                         np.arange(40)) for _ in range(2)]
     return rig, plan, tables
+
+
+def test_floor_streams_every_frame_and_splits_the_cpu():
+    """The floor section's measurement on a ring of 8 cameras (7 node processes)."""
+    rig, plan, tables = _ring8_tables()
+    rec = bench.time_floor(4, 24, tables, rig, plan, batches_in_flight=2)
+    assert rec["lost"] == 0 and rec["frames"] == 24 and rec["nodes"] == 7
+    assert rec["credit_window"] == 8 and rec["fps"] > 0
+    c = rec["cpu_ms_per_frame"]
+    assert c["nodes_stream"] >= 0 and c["coordinator_stream"] > 0
+    assert c["nodes_wire"] > 0 and c["nodes_step"] >= 0
+    assert rec["latency_ms"]["p50"] <= rec["latency_ms"]["p95"]
 
 
 def test_bare_relay_carries_every_batch_and_leaves_no_process():

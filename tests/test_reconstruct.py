@@ -8,7 +8,8 @@ from scipy.spatial import cKDTree
 
 from distmocap.geometry.epipolar import fundamental_matrices, sampson_px
 from distmocap.reconstruct.centralized import (CentralizedReconstructor, centroids_from_frame)
-from distmocap.reconstruct.frame import Centroids, Hypotheses, concat_hypotheses
+from distmocap.reconstruct.frame import (Centroids, Hypotheses, concat_hypotheses,
+                                         stack_frames)
 from distmocap.reconstruct.kernels import (gather_rays, match_pairs, merge_close, refine,
                                            resolve, score_order)
 from distmocap.reconstruct.params import ReconstructionParams
@@ -338,6 +339,17 @@ def test_score_order_rays_then_residual():
                    np.array([0, 3, 6, 10]), np.arange(10), np.arange(10, dtype=np.int32) % 4,
                    np.zeros((10, 2)))
     assert score_order(h).tolist() == [2, 1, 0]
+
+
+def test_stack_frames_keeps_every_gid_apart_and_says_by_how_much():
+    a = Centroids(np.full(3, 7), np.array([0, 1, 2], np.int32), np.zeros((3, 2)), [0, 5, 2])
+    empty = Centroids.empty()
+    b = Centroids(np.full(2, 9), np.array([1, 1], np.int32), np.ones((2, 2)), [0, 1])
+    cent, offsets = stack_frames([a, empty, b])
+    assert offsets == [0, 6, 6]  # an empty frame shifts nothing
+    assert cent.frame.tolist() == [7, 7, 7, 9, 9] and cent.gid.tolist() == [0, 5, 2, 6, 7]
+    assert np.array_equal(cent.uv[3:], b.uv)
+    assert stack_frames([])[1] == [] and len(stack_frames([empty])[0]) == 0
 
 
 def test_concat_and_take_keep_rays_with_their_points():

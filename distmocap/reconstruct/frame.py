@@ -21,7 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-__all__ = ["Centroids", "Hypotheses", "concat_hypotheses", "concat_centroids"]
+__all__ = ["Centroids", "Hypotheses", "concat_hypotheses", "concat_centroids",
+           "stack_frames"]
 
 _I4, _I8, _F8 = np.dtype(np.int32), np.dtype(np.int64), np.dtype(np.float64)
 
@@ -220,3 +221,29 @@ def concat_centroids(parts) -> Centroids:
                           np.concatenate([p.cam for p in parts]),
                           np.concatenate([p.uv for p in parts]),
                           np.concatenate([p.gid for p in parts]))
+
+
+def stack_frames(tables) -> tuple:
+    """Several frames' centroid tables as one table (a batch), gids made unique across them.
+
+    Each table's gids are shifted past those of the tables before it (by the running sum of
+    ``max(gid) + 1`` of the non-empty ones), so that a batch keeps every centroid's identity
+    and a consumer can shift them back.
+
+    Parameters
+    ----------
+    tables : sequence of Centroids, one per frame, in batch order
+
+    Returns
+    -------
+    cent : Centroids, the rows of every table in order
+    offsets : list of int, per table the shift added to its gids
+    """
+    parts, offsets, offset = [], [], 0
+    for cent in tables:
+        offsets.append(offset)
+        if len(cent):
+            parts.append(Centroids(cent.frame, cent.cam, cent.uv, cent.gid + offset)
+                         if offset else cent)
+            offset += int(cent.gid.max()) + 1
+    return concat_centroids(parts), offsets

@@ -53,7 +53,7 @@ import zmq
 
 from .. import interrupt
 from ..errors import ConfigError, NodeFailed
-from ..reconstruct.frame import Centroids, Hypotheses, concat_centroids
+from ..reconstruct.frame import Centroids, Hypotheses, stack_frames
 from . import wire
 from .forkserver import ForkServer
 from .forkserver import exit_text as _exit_text
@@ -753,15 +753,10 @@ class Coordinator:
         key = frames[0]
         if not self._inflight:
             self._last_sink = time.monotonic()  # the stall clock starts with the first frame
-        parts, offset = [], 0
-        for f, cent, t_in in batch:
+        cent, offsets = stack_frames([c for _, c, _ in batch])
+        for (f, _, t_in), offset in zip(batch, offsets):
             self._inflight[f] = _Frame(f, t_in, key, offset)
-            if len(cent):
-                parts.append(Centroids(cent.frame, cent.cam, cent.uv, cent.gid + offset)
-                             if offset else cent)
-                offset += int(cent.gid.max()) + 1
         self.metrics.max_in_flight = max(self.metrics.max_in_flight, len(self._inflight))
-        cent = concat_centroids(parts)
         leaf = self._leaf_of_camera[cent.cam] if len(cent) else np.zeros(0, np.int64)
         order = np.argsort(leaf, kind="stable")
         bounds = np.searchsorted(leaf[order], np.arange(len(self._leaves) + 1))
