@@ -103,6 +103,14 @@ def main(debug, verbose):
     level = logging.WARNING - 10 * verbose
     logging.basicConfig(level=max(level, logging.DEBUG), stream=sys.stderr,
                         format="%(levelname)s %(name)s: %(message)s")
+    # what a user waits for (a first run's kernel compile): plain lines, at every verbosity
+    status = logging.getLogger("distmocap.status")
+    if not status.handlers:
+        handler = logging.StreamHandler(sys.stderr)
+        handler.setFormatter(logging.Formatter("      %(message)s"))
+        status.addHandler(handler)
+    status.setLevel(logging.INFO)
+    status.propagate = False
 
 
 @main.command()
@@ -296,6 +304,7 @@ def _reconstruct_distributed(rig, params, centroids_path, out_path, plan_path, c
     from .config import load_toml, parse_model
     from .io._tables import write_json
     from .jobs import plan_for
+    from .errors import NodeFailed
     from .pipeline import reconstruct_file_distributed
     from .runtime.topology import RuntimeConfig
 
@@ -305,17 +314,26 @@ def _reconstruct_distributed(rig, params, centroids_path, out_path, plan_path, c
         runtime = parse_model(doc.get("runtime", {}), RuntimeConfig, source=str(config_path),
                               prefix="runtime.")
     plan = plan_for(rig, _existing_file(plan_path, "plan") if plan_path else None)
-    summary, metrics = reconstruct_file_distributed(rig, centroids_path, out_path, plan, params,
-                                                    runtime, rate_hz=rate_hz,
-                                                    progress=not quiet and not as_json)
-    if metrics_path is not None:
+    failure = None
+    try:
+        summary, metrics = reconstruct_file_distributed(rig, centroids_path, out_path, plan,
+                                                        params, runtime, rate_hz=rate_hz,
+                                                        progress=not quiet and not as_json)
+    except NodeFailed as exc:  # the frames done are written: report them, then fail
+        if getattr(exc, "summary", None) is None:
+            raise
+        failure, summary, metrics = exc, exc.summary, exc.metrics
+    if metrics_path is not None and metrics is not None:
         write_json(metrics_path, metrics.to_dict())
     if as_json:
         click.echo(json.dumps(summary.to_dict()))
     elif not quiet:
         click.echo(summary.format())
-        click.echo(metrics.summary_table())
+        if metrics is not None:
+            click.echo(metrics.summary_table())
         click.echo(f"wrote {out_path}")
+    if failure is not None:
+        raise failure
 
 
 def _make_reconstructor(mode, rig, params, plan_path):

@@ -209,6 +209,7 @@ def run_job(path, echo=print, progress=True) -> dict:
         raise ConfigError(f"{path}: run.out_dir: cannot create {out_dir}: "
                           f"{exc.strerror or exc}") from None
     summary = {"config": str(path), "mode": job.run.mode, "out_dir": str(out_dir)}
+    failure = None
     t0 = time.perf_counter()
     if scene is not None:
         from .scene.scenarios import write_scene
@@ -244,14 +245,22 @@ def run_job(path, echo=print, progress=True) -> dict:
     if job.run.mode == "tree":
         levels = LevelStats()
     if job.run.mode == "distributed":
+        from .errors import NodeFailed
         from .pipeline import reconstruct_file_distributed
-        run, metrics = reconstruct_file_distributed(rig, centroids, recon_path, plan,
-                                                    job.reconstruction, job.runtime,
-                                                    rate_hz=rate_hz, progress=progress)
+        try:
+            run, metrics = reconstruct_file_distributed(rig, centroids, recon_path, plan,
+                                                        job.reconstruction, job.runtime,
+                                                        rate_hz=rate_hz, progress=progress)
+        except NodeFailed as exc:  # the frames done are written: report them, then fail
+            if getattr(exc, "summary", None) is None:
+                raise
+            failure = exc
+            run, metrics = exc.summary, exc.metrics
         summary["setup_s"] = time.perf_counter() - t_setup
         echo("      " + run.format().replace("\n", "\n      "))
-        echo("      " + metrics.summary_table().replace("\n", "\n      "))
-        write_json(out_dir / "metrics.json", metrics.to_dict())
+        if metrics is not None:
+            echo("      " + metrics.summary_table().replace("\n", "\n      "))
+            write_json(out_dir / "metrics.json", metrics.to_dict())
         summary["reconstruction"] = run.to_dict()
     else:
         reconstructor = _reconstructor(job.run.mode, rig, job.reconstruction, plan)
@@ -276,6 +285,10 @@ def run_job(path, echo=print, progress=True) -> dict:
     else:
         echo("[3/3] evaluate: no truth, skipped")
     summary["wall_s"] = time.perf_counter() - t0
+    if failure is not None:
+        summary["failure"] = str(failure).splitlines()[0]
     write_json(out_dir / "summary.json", summary, indent=2)
     echo(f"wrote {out_dir}/ (recon, frame log, evaluation, summary.json)")
+    if failure is not None:
+        raise failure  # a non-zero exit: the run ended early (its output says what it did)
     return summary

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from . import interrupt
-from .errors import DistmocapError
+from .errors import DistmocapError, NodeFailed
 from .geometry.camera import Rig
 from .io.centroids import count_frames, iter_centroids
 from .io.recon import ReconFrame, ReconWriter
@@ -138,6 +138,7 @@ class RunSummary:
     compute_s: float = 0.0
     wall_s: float = 0.0
     lost_frames: list = field(default_factory=list)
+    failure: str | None = None  # why a distributed run ended early (its frames: lost)
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -152,6 +153,8 @@ class RunSummary:
                  f"compute: {per:.1f} ms per frame, wall {self.wall_s:.1f} s"]
         if self.dropped_centroids:
             lines.append(f"dropped centroids (not undistortable): {self.dropped_centroids}")
+        if self.failure:
+            lines.append(f"ended early: {self.failure}")
         if self.lost_frames:
             lines.append("lost: " + ", ".join(f"{f} ({r})" for f, r in self.lost_frames[:5]) +
                          (" ..." if len(self.lost_frames) > 5 else ""))
@@ -308,33 +311,57 @@ def reconstruct_file_distributed(rig: Rig, centroids_path, out_path, plan, param
 
     program = ("distmocap.runtime.node:ReconstructProgram",
                {"params": params.model_dump(mode="json")})
+    failure = None
+    coord = None
     with _outputs(out_path, rig, rate_hz, summary, total if progress else None) as out:
-        with Coordinator(rig, plan, program, runtime) as coord:
-            for outcome in coord.run(source()):
-                interrupt.check()
-                f = outcome.frame
-                out.next_frame(f)
-                k, dropped = n_in.pop(f, (0, 0))
-                summary.frames += 1
-                summary.centroids += k
-                summary.dropped_centroids += dropped
-                if outcome.ok:
-                    points = outcome.hypotheses
-                    points = points.take(points.n_rays >= params.rays_out)
-                    out.writer.write(recon_frame(f, points, rig))
-                    out.flog.write(f, "ok", k, len(points), 1000.0 * (outcome.latency_s or 0.0))
-                    summary.ok += 1
-                    summary.points += len(points)
-                else:
-                    reason = (outcome.reason or "lost").splitlines()[0]
-                    out.writer.write(recon_frame(f, Hypotheses.empty(), rig))
-                    out.flog.write(f, "lost", k, 0, 0.0, reason)
-                    summary.lost += 1
-                    summary.lost_frames.append((f, reason))
-                if on_outcome is not None:
-                    on_outcome(outcome)
+
+        def lost(f, reason, k=0, dropped=0):
+            out.writer.write(recon_frame(f, Hypotheses.empty(), rig))
+            out.flog.write(f, "lost", k, 0, 0.0, reason)
+            summary.frames += 1
+            summary.centroids += k
+            summary.dropped_centroids += dropped
+            summary.lost += 1
+            summary.lost_frames.append((f, reason))
+
+        try:
+            coord = Coordinator(rig, plan, program, runtime)
+            with coord:
+                for outcome in coord.run(source()):
+                    interrupt.check()
+                    f = outcome.frame
+                    out.next_frame(f)
+                    k, dropped = n_in.pop(f, (0, 0))
+                    if outcome.ok:
+                        points = outcome.hypotheses
+                        points = points.take(points.n_rays >= params.rays_out)
+                        out.writer.write(recon_frame(f, points, rig))
+                        out.flog.write(f, "ok", k, len(points),
+                                       1000.0 * (outcome.latency_s or 0.0))
+                        summary.frames += 1
+                        summary.centroids += k
+                        summary.dropped_centroids += dropped
+                        summary.ok += 1
+                        summary.points += len(points)
+                    else:
+                        lost(f, (outcome.reason or "lost").splitlines()[0], k, dropped)
+                    if on_outcome is not None:
+                        on_outcome(outcome)
+                    out.tick()
+        except NodeFailed as exc:
+            # the frames done before the failure are kept; the frames the run never reached
+            # are written empty and logged lost, so that every frame is accounted for
+            failure = exc
+            reason = f"not reconstructed: the run ended early ({str(exc).splitlines()[0]})"
+            for cf in frames:
+                out.next_frame(cf.frame)
+                lost(cf.frame, reason, len(cf.cam))
                 out.tick()
-        metrics = coord.metrics
+    metrics = coord.metrics if coord is not None else None
     summary.wall_s = time.perf_counter() - t_start
     summary.compute_s = summary.wall_s
+    if failure is not None:
+        summary.failure = str(failure).splitlines()[0]
+        failure.summary, failure.metrics = summary, metrics  # for the caller's reports
+        raise failure
     return summary, metrics

@@ -131,6 +131,7 @@ def reconstruction_scene(n_cameras=8, n_frames=6, seed=11):
 
 def remote_config(worker_endpoints, n_nodes, **kw):
     kw.setdefault("preload_kernels", False)
+    kw.setdefault("max_restarts", 0)  # a failure ends the run (the tests of failures)
     return RuntimeConfig(transport="tcp", port_base=free_port_base(n_nodes),
                          workers=[WorkerConfig(address=e) for e in worker_endpoints], **kw)
 

@@ -112,6 +112,7 @@ def frames_of(n_cameras, n_frames, seed=5, start=0):
 def config(tmp_path, **kw):
     kw.setdefault("preload_kernels", False)
     kw.setdefault("ipc_dir", str(tmp_path))
+    kw.setdefault("max_restarts", 0)  # a failure ends the run (the tests of failures)
     return RuntimeConfig(**kw)
 
 
@@ -620,7 +621,7 @@ def test_hung_node_is_detected_and_killed(tmp_path):
     t0 = time.monotonic()
     pid = None
     try:
-        with pytest.raises(NodeFailed, match=r"node 0 .* is hung: no heartbeat for"):
+        with pytest.raises(NodeFailed, match=r"node 0 .* is hung: stopped \(state T\), no heartbeat for"):
             with Coordinator(rig, plan, (FAULT, fault), cfg) as coord:
                 pid = coord.pids[0]
                 list(coord.run(frames_of(4, 30)))

@@ -9,9 +9,11 @@ a temporary name and rename it onto the final name only once it is complete.
 
 from __future__ import annotations
 
+import fcntl
 import functools
 import operator
 import os
+import re
 import secrets
 from pathlib import Path
 from typing import Callable, Iterator, NamedTuple
@@ -424,6 +426,64 @@ def _readonly(a: np.ndarray) -> np.ndarray:
 # ------------------------------------------------------------------------------------------------
 # Shared: atomic writing
 
+TEMP_KINDS = ("tmp", "spool", "frames")
+"""Suffixes of the temporary files a writer of ``path`` makes next to it, named
+``.NAME.TOKEN.KIND``: one TOKEN per writer."""
+
+
+def create_temp(path: Path, token: str, kind: str, lock: bool = True) -> int:
+    """Create ``.NAME.TOKEN.KIND`` next to `path` (mode 0666 less the umask, like the final
+    file) and return its descriptor, write-only; with `lock`, an exclusive ``flock`` held while
+    the descriptor is open marks the writer alive (`remove_stale_temps`)."""
+    tmp = path.with_name(f".{path.name}.{token}.{kind}")
+    fd = os.open(tmp, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o666)
+    if lock:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    return fd
+
+
+def remove_stale_temps(path) -> list:
+    """Remove the temporary files that killed writers of `path` left (a SIGKILL leaves them
+    for good): every ``.NAME.TOKEN.KIND`` of a TOKEN none of whose files is locked by a live
+    writer. Returns the paths removed."""
+    path = Path(path)
+    pattern = re.compile(rf"\.{re.escape(path.name)}\.([0-9a-f]+)\.({'|'.join(TEMP_KINDS)})")
+    groups: dict = {}
+    try:
+        names = os.listdir(path.parent if str(path.parent) else ".")
+    except OSError:
+        return []
+    for name in names:
+        m = pattern.fullmatch(name)
+        if m:
+            groups.setdefault(m[1], []).append(path.with_name(name))
+    removed = []
+    for files in groups.values():
+        if any(_locked(f) for f in files):
+            continue
+        for f in files:
+            try:
+                os.unlink(f)
+                removed.append(f)
+            except OSError:
+                pass
+    return removed
+
+
+def _locked(path) -> bool:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        return False
+    except OSError:
+        return True
+    finally:
+        os.close(fd)
+
+
 class _AtomicFile:
     """A binary file written under a temporary name next to `path`, renamed onto `path` by
     `commit` and removed by `abort`: no half-written file ever carries the final name.
@@ -438,9 +498,11 @@ class _AtomicFile:
         self._done = True
         if self.path.is_dir():
             raise DistmocapError(f"{self.path}: cannot write: is a directory")
-        self._tmp = self.path.with_name(f".{self.path.name}.{secrets.token_hex(6)}.tmp")
+        token = secrets.token_hex(6)
+        self._tmp = self.path.with_name(f".{self.path.name}.{token}.tmp")
         try:
-            fd = os.open(self._tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666)
+            remove_stale_temps(self.path)
+            fd = create_temp(self.path, token, "tmp")
         except OSError as e:
             raise DistmocapError(f"{self.path}: cannot write: {e.strerror}") from None
         self._f = os.fdopen(fd, "wb", buffering=1 << 20)

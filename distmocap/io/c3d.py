@@ -44,8 +44,9 @@ from __future__ import annotations
 import array
 import logging
 import math
+import fcntl
 import os
-import tempfile
+import secrets
 import warnings
 import weakref
 from dataclasses import dataclass
@@ -58,6 +59,7 @@ import numpy as np
 
 from distmocap import __version__
 from distmocap.errors import C3DFormatError, DistmocapError
+from distmocap.io._tables import create_temp, remove_stale_temps
 from distmocap.io.recon import ReconFrame
 
 __all__ = ["C3DReconWriter", "C3DPoints", "read_c3d_points", "iter_recon_c3d", "MAX_MASK_CAMERAS"]
@@ -138,14 +140,20 @@ class C3DReconWriter:
         self._max_residual_px = 0.0
         self._non_finite = 0
         self._closed = False
+        # temporary files .NAME.TOKEN.{spool,frames,tmp}; a lock on the spool, held until the
+        # writer is done, tells a later run that they are not stale (`remove_stale_temps`)
+        self._token = secrets.token_hex(6)
         try:
-            fd, spool = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.",
-                                         suffix=".spool")
+            remove_stale_temps(self.path)
+            fd = create_temp(self.path, self._token, "spool", lock=False)
+            lock_fd = os.open(self._temp("spool"), os.O_RDONLY)
+            fcntl.flock(lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as e:
             raise DistmocapError(f"{self.path}: cannot write here: {e.strerror}") from None
+        spool = self._temp("spool")
         self._spool_path = spool
         self._spool = os.fdopen(fd, "wb")
-        self._finalizer = weakref.finalize(self, _cleanup, self._spool, spool)
+        self._finalizer = weakref.finalize(self, _cleanup, self._spool, spool, lock_fd)
 
     # -- context manager ---------------------------------------------------------------------
     def __enter__(self) -> "C3DReconWriter":
@@ -280,13 +288,12 @@ class C3DReconWriter:
                 log.warning("%s: %d point(s) with non-finite coordinates written as invalid",
                             self.path, self._non_finite)
 
-            fd, dense_path = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.",
-                                              suffix=".frames")
-            os.close(fd)
+            os.close(create_temp(self.path, self._token, "frames", lock=False))
+            dense_path = self._temp("frames")
             dense = self._dense(dense_path, first, n_frames, n_points, scale)
 
-            fd, tmp = tempfile.mkstemp(dir=self.path.parent, prefix=f".{self.path.name}.",
-                                       suffix=".tmp")
+            fd = create_temp(self.path, self._token, "tmp", lock=False)  # 0666 less the umask
+            tmp = self._temp("tmp")
             with os.fdopen(fd, "wb") as handle:
                 data_block = self._write_pyc3d(handle, dense, first, n_points, scale)
             del dense
@@ -304,6 +311,9 @@ class C3DReconWriter:
             _remove(tmp)
             _remove(dense_path)
             self._finalizer()
+
+    def _temp(self, kind: str) -> str:
+        return str(self.path.with_name(f".{self.path.name}.{self._token}.{kind}"))
 
     def _dense(self, dense_path, first: int, n_frames: int, n_points: int, scale: float):
         """Scatter the spooled records into a (T, N, 5) float32 memmap in py-c3d's point layout:
@@ -378,11 +388,12 @@ class C3DReconWriter:
         del data
 
 
-def _cleanup(handle, spool_path) -> None:
+def _cleanup(handle, spool_path, lock_fd) -> None:
     try:
         handle.close()
     finally:
         _remove(spool_path)
+        os.close(lock_fd)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -43,6 +43,7 @@ a bounded linger. Nothing is left running.
 from __future__ import annotations
 
 import logging
+import os
 import resource
 import time
 from collections import OrderedDict, deque
@@ -56,6 +57,7 @@ from ..errors import ConfigError, NodeFailed
 from ..reconstruct.frame import Centroids, Hypotheses, stack_frames
 from . import wire
 from .forkserver import ForkServer
+from .liveness import NodeLiveness, read_proc_sample
 from .forkserver import exit_text as _exit_text
 from .metrics import NodeFailure, RunMetrics
 from .node import NodeSpec, ProgramRef, identity_of, limits_of, node_of_identity
@@ -72,6 +74,10 @@ from .worker import RemoteHost
 from .zmqio import recv_parts, send_parts
 
 __all__ = ["Coordinator", "FrameOutcome"]
+
+PUMP_INTERVAL_S = 0.02
+"""Longest time the coordinator's own work (reading and encoding frames) keeps its sockets
+unserved."""
 
 logger = logging.getLogger(__name__)
 
@@ -110,14 +116,12 @@ class _Node:
     phase: str = "new"  # new, spawning, ready, running, dying, stopping, exited
     pid: int | None = None
     attempt: int = 0
-    last_seen: float = 0.0
+    live: NodeLiveness | None = None  # heard / progress / the OS's view (liveness.py)
     last_words: str | None = None
     returncode: int | None = None
     failure: NodeFailure | None = None
     t_spawn: float = 0.0
     t_dying: float = 0.0
-    last_progress: float = 0.0
-    progress: int | None = None
 
 
 @dataclass
@@ -176,6 +180,8 @@ class Coordinator:
         self._all_started = False
         self._purge_floor = -1
         self._keeping_alive = False
+        self._later_failures = 0  # failures after the one that ended the run (one line)
+        self._last_pump = 0.0
 
     # -- public ------------------------------------------------------------------------------
 
@@ -344,6 +350,8 @@ class Coordinator:
         state.returncode = None
         state.last_words = None
         state.t_spawn = time.monotonic()
+        state.live = NodeLiveness(self.config.heartbeat_timeout_s, self.config.step_timeout_s,
+                                  state.t_spawn)
         self.spawners[state.place.host].spawn(self._spec(state))
 
     def _to_node(self, node_id, parts):
@@ -358,6 +366,7 @@ class Coordinator:
         """Serve every socket once (waiting up to `timeout_s`), then heartbeats and liveness."""
         interrupt.check()
         events = dict(self.poller.poll(max(0, int(timeout_s * 1000))))
+        self._last_pump = time.monotonic()
         if self.ctrl in events:
             self._drain_control()
         if self.sink in events:
@@ -370,6 +379,14 @@ class Coordinator:
         self._next_liveness = now + min(0.05, self.config.heartbeat_timeout_s / 10)
         self._heartbeats(now)
         self._check_liveness(now)
+
+    def _serve_meanwhile(self):
+        """Between the frames that the source reads and the messages `_send_batch` encodes:
+        serve the sockets (heartbeats to the nodes, their messages, exit notices) whenever the
+        last pump is a few ms old. Filling a credit window of a big rig from a file, or on a
+        loaded machine, takes seconds; the nodes must go on hearing from their coordinator."""
+        if time.monotonic() - self._last_pump > PUMP_INTERVAL_S:
+            self._pump(0.0)
 
     def _heartbeats(self, now):
         if now < self._next_heartbeat:
@@ -418,14 +435,14 @@ class Coordinator:
                 self._bad_control(state, exc)
                 continue
             now = time.monotonic()
-            state.last_seen = now
-            if beat:  # the heartbeat thread: alive, and how far the node loop got
-                seq = msg.fields.get("seq")
-                if msg.kind == "heartbeat" and seq != state.progress:
-                    state.progress = seq
-                    state.last_progress = now
+            if state.live is not None:
+                if beat:  # the heartbeat thread: alive, and how far the node loop got
+                    state.live.heard(now, msg.fields.get("seq") if msg.kind == "heartbeat"
+                                     else None)
+                    continue
+                state.live.heard(now, loop=True)
+            elif beat:
                 continue
-            state.last_progress = now
             handler = self._control_handlers.get(msg.kind)
             if handler is None:
                 self._bad_control(state, f"unexpected control message {msg.kind!r}")
@@ -501,7 +518,12 @@ class Coordinator:
         return [(h, note) for h, spawner in self.spawners.items() for note in spawner.notices()]
 
     def _drain_notices(self):
-        for host, note in self._notices():
+        notes = self._notices()
+        if any("exit" in note and note.get("returncode", 0) > 0 for _, note in notes):
+            # the last words of a node that exited with an error may still be on their way:
+            # wait for them once (not once per node: when the run ends, hundreds exit at once)
+            self._drain_control_for(0.2)
+        for host, note in notes:
             if "spawned" in note:
                 state = self._nodes.get(note["spawned"])
                 if state is not None and state.phase == "spawning":
@@ -534,8 +556,6 @@ class Coordinator:
                 state.failure.returncode = rc
             self._after_death(state)
             return
-        if rc > 0 and state.last_words is None:
-            self._drain_control_for(0.2)  # its last words may still be on their way
         if phase in ("spawning", "new"):
             state.phase = "exited"
             self._die(state, f"{_exit_text(rc)} before it was ready")
@@ -565,26 +585,38 @@ class Coordinator:
             self._lose(lost, reason)
             self._broadcast_lost(lost, reason)
             self._last_sink = now
-        timeout = self.config.heartbeat_timeout_s
+        load = None
+        hung = []
         for state in self._nodes.values():
-            if state.phase in ("ready", "running") and now - state.last_seen > timeout:
-                host = self.spawners.get(state.place.host)
-                if isinstance(host, RemoteHost) and (
-                        host.silent_s() > 1.5 * self.config.heartbeat_interval_s
-                        or host.last_heard - state.last_seen < timeout):
+            if state.phase not in ("ready", "running"):
+                continue
+            live = state.live
+            host = self.spawners.get(state.place.host)
+            if not live.overdue(now):
+                why = live.verdict(now)
+            elif isinstance(host, RemoteHost):
+                if host.silent_s() > 1.5 * self.config.heartbeat_interval_s \
+                        or host.last_heard - live.last_seen < self.config.heartbeat_timeout_s:
                     # its host has gone quiet too, or has not yet been heard from for a whole
                     # timeout after the node fell silent (their last messages may be read far
                     # apart on a loaded machine): a cut cable, not a hung node until the host
                     # proves alive. The host is judged (lost after heartbeat_timeout_s of
                     # silence) rather than the node
                     continue
-                self._failed(state, f"is hung: no heartbeat for {now - state.last_seen:.1f} s "
-                             "(killed)", None)
-            elif state.phase in ("ready", "running") and \
-                    now - state.last_progress > self.config.step_timeout_s:
-                self._failed(state, f"is stuck: its loop has not moved for "
-                             f"{now - state.last_progress:.1f} s (killed)", None)
-            elif state.phase == "spawning" and self._all_started and \
+                if load is None:
+                    load = _load_factor()
+                why = live.verdict(now, None, load)
+            else:  # a node of this host: ask the OS whether it runs
+                sample = read_proc_sample(state.pid) if state.pid else None
+                if sample is None and state.pid:
+                    continue  # gone: its exit notice is on its way
+                why = live.verdict(now, sample)
+            if why is not None:
+                hung.append((state, why))
+        if hung:
+            self._fail_hung(hung)
+        for state in self._nodes.values():
+            if state.phase == "spawning" and self._all_started and \
                     now - state.t_spawn > self.config.ready_timeout_s:
                 self._die(state, f"never became ready again within "
                           f"{self.config.ready_timeout_s:g} s after its restart")
@@ -592,6 +624,20 @@ class Coordinator:
                 # its exit notice never came: give up on it
                 state.phase = "exited"
                 self._after_death(state)
+
+    def _fail_hung(self, hung):
+        """Nodes judged hung in one look: one line for all of them (with what to change when
+        they were only slow), then each is failed like a dead node."""
+        if len(hung) > 1:
+            ids = [s.place.id for s, _ in hung]
+            nodes = ", ".join(map(str, ids[:8])) + (f" and {len(ids) - 8} more" if len(ids) > 8
+                                                    else "")
+            logger.error("%d nodes judged hung at once (nodes %s; node %d %s): every node "
+                         "stopped or starved together points at the machine, not the nodes; "
+                         "if they were only slow, raise runtime.heartbeat_timeout_s and "
+                         "runtime.step_timeout_s", len(hung), nodes, ids[0], hung[0][1])
+        for state, why in hung:
+            self._failed(state, why, None, quiet=len(hung) > 1)
 
     def _wait_ready(self, ids, timeout_s):
         deadline = time.monotonic() + timeout_s
@@ -602,7 +648,7 @@ class Coordinator:
             if not waiting:
                 now = time.monotonic()
                 for n in ids:
-                    self._nodes[n].last_seen = self._nodes[n].last_progress = now
+                    self._nodes[n].live.reset(now)
                 return
             left = deadline - time.monotonic()
             if left <= 0:
@@ -640,8 +686,12 @@ class Coordinator:
         self._fatal = NodeFailed(f"{text} (nodes {nodes}); {len(lost)} frames in flight lost"
                                  if gone else text)
 
-    def _failed(self, state, what, returncode):
-        """A running node died or hung: name it, lose the frames in flight, restart or end."""
+    def _failed(self, state, what, returncode, quiet=False):
+        """A running node died or hung: name it, lose the frames in flight, restart or end.
+
+        The first failure that ends the run is logged; failures after it (nodes that exit
+        because the run ends, or judged with others in one line: `quiet`) are counted and said
+        in one line when the run ends."""
         p = state.place
         if not self._all_started:
             state.returncode = returncode
@@ -653,7 +703,11 @@ class Coordinator:
         state.failure = failure
         self.metrics.failures.append(failure)
         text = failure.describe()
-        logger.error("%s; %d frames in flight lost", text, len(lost))
+        if quiet or self._fatal is not None:
+            self._later_failures += 1
+            logger.debug("%s; %d frames in flight lost", text, len(lost))
+        else:
+            logger.error("%s; %d frames in flight lost", text, len(lost))
         if lost:
             self._lose(lost, text)
             self._broadcast_lost(lost, text, lost_node=p.id)
@@ -700,7 +754,7 @@ class Coordinator:
                         reason="lost before the restart", lost_node=n))
                 self._to_node(n, wire.encode_control("start", SOURCE))
                 state.phase = "running"
-                state.last_seen = state.last_progress = time.monotonic()
+                state.live.reset(time.monotonic())
             elif state.phase in ("spawning", "dying"):
                 waiting = True
         return waiting
@@ -761,6 +815,10 @@ class Coordinator:
         order = np.argsort(leaf, kind="stable")
         bounds = np.searchsorted(leaf[order], np.arange(len(self._leaves) + 1))
         for i, place in enumerate(self._leaves):
+            if i:
+                self._serve_meanwhile()
+                if key not in self._inflight or self._fatal is not None:
+                    return  # lost meanwhile
             rows = order[bounds[i]:bounds[i + 1]]
             msg = wire.encode_centroids(cent.take(rows), frames, SOURCE,
                                         cams=place.camera_children)
@@ -898,6 +956,9 @@ class Coordinator:
                         room = window - len(self._inflight) - len(batch)
                         if room <= 0 and c.policy == "every_frame":
                             break
+                        self._serve_meanwhile()
+                        if self._order and self._order[0] in self._resolved:
+                            break  # results came back meanwhile: hand them out first
                         try:
                             item = next(src)
                         except StopIteration:
@@ -950,6 +1011,9 @@ class Coordinator:
         if self._closed:
             return
         self._closed = True
+        if self._later_failures:
+            logger.error("%d more node failures after the first (every one is in the run's "
+                         "metrics, failures)", self._later_failures)
         try:
             if self.spawners and self.ctx is not None:
                 self._stop_nodes()
@@ -1032,3 +1096,16 @@ class Coordinator:
                             state.failure.returncode = note["returncode"]
                 elif "bye" in note and host == LOCAL:
                     self.metrics.forkserver.update(note)
+
+
+def _load_factor() -> float:
+    """Runnable processes per core over the last minute (>= 1): how much longer than on a quiet
+    machine a process may wait for a core."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:
+        cores = os.cpu_count() or 1
+    try:
+        return max(1.0, os.getloadavg()[0] / max(cores, 1))
+    except OSError:
+        return 1.0

@@ -45,6 +45,7 @@ import traceback
 import numpy as np
 
 from ..errors import NodeFailed
+from .liveness import NodeLiveness, read_proc_sample
 
 __all__ = [
     "ForkServer",
@@ -56,6 +57,14 @@ __all__ = [
 ]
 
 logger = logging.getLogger(__name__)
+status = logging.getLogger("distmocap.status")
+"""What a user waits for (shown by the command line; silent for library users)."""
+
+STARTUP_LIMIT_S = 900.0
+"""Longest start-up (and setup) of a fork server that keeps working, seconds."""
+WARM_NOTICE_S = 3.0
+"""Warming longer than this is a compile (loading cached kernels takes about a second): the
+user is told."""
 
 _PR_SET_PDEATHSIG = 1
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS",
@@ -157,7 +166,21 @@ def warm_kernels() -> float:
     CentralizedReconstructor(rig, params).reconstruct(tables[0])
     tree = TreeReconstructor(rig, make_plan(rig, "affinity"), params)
     tree.run_nodes(tables[0], relay=relay)
-    tree.run_nodes(concat_centroids(tables), relay=relay)
+    outputs, _ = tree.run_nodes(concat_centroids(tables), relay=relay)
+    # the root's result as the coordinator reads it at the sink (read-only views of the
+    # message: numba compiles a kernel anew for read-only arrays, and one compile holds the
+    # interpreter for seconds on a loaded machine), split per frame and filtered as the
+    # coordinator and the pipeline do
+    root = outputs[-1]
+    for msg in (wire.decode(wire.encode_points(root.hyp, (0, 1), 0)),
+                wire.decode(wire.encode_node_output(root.cent, root.hyp, (0, 1), 0))):
+        hyp = wire.message_hypotheses(msg)
+        for f in (0, 1):
+            part = hyp.take(np.flatnonzero(hyp.frame == f))
+            part.take(part.n_rays >= 2)
+        if msg.kind == "node_output":
+            cent = wire.message_centroids(msg)
+            cent.take(np.flatnonzero(cent.frame == 0))
     return time.perf_counter() - t0
 
 
@@ -203,6 +226,8 @@ class _Server:
         from . import node as _node  # noqa: F401
         from . import wire
 
+        if self.preload_kernels:
+            self.write({"warming": os.getpid()})
         warm_s = warm_kernels() if self.preload_kernels else 0.0
         self.alive_r, self.alive_w = os.pipe()
         self.wake_r, self.wake_w = os.pipe()
@@ -364,6 +389,7 @@ class ForkServer:
         self.bye: dict = {}
         self._buf = b""
         self._queue: list = []
+        self._warming_since: float | None = None
         self.on_wait = None
         """Called while a command waits for room in the server's pipe (the server is busy
         forking): the coordinator keeps its nodes' heartbeats going meanwhile."""
@@ -499,20 +525,40 @@ class ForkServer:
         return out
 
     def _wait_for(self, key, timeout_s):
-        deadline = time.monotonic() + timeout_s
+        """Wait for the notice `key`, as long as the server works towards it: it fails when
+        the server made no progress (neither ran nor gained CPU time) for `timeout_s`, or after
+        `STARTUP_LIMIT_S` in all. A cold compile of the kernels takes 20 s on a quiet 2-core
+        machine and minutes on a loaded one: a fixed limit failed a new user's first run."""
+        t0 = time.monotonic()
+        progress = NodeLiveness(timeout_s, STARTUP_LIMIT_S, t0)
+        said = False
         while True:
             self._read()
+            if any("warming" in note for note in self._queue):
+                self._warming_since = time.monotonic()
+                self._queue = [note for note in self._queue if "warming" not in note]
             for i, note in enumerate(self._queue):
                 if key in note:
                     return self._queue.pop(i)
             if not self.alive():
                 raise NodeFailed(f"the fork server (pid {self.pid}) exited with status "
                                  f"{self.proc.returncode} before it answered {key!r}")
-            left = deadline - time.monotonic()
-            if left <= 0:
+            now = time.monotonic()
+            if not said and self._warming_since is not None and \
+                    now - self._warming_since > WARM_NOTICE_S:
+                said = True
+                status.info("compiling the reconstruction kernels (the first run after an "
+                            "install only: about 20 s on a quiet machine, longer on a busy "
+                            "one) ...")
+            if now - t0 > STARTUP_LIMIT_S:
                 raise NodeFailed(f"the fork server (pid {self.pid}) did not answer {key!r} "
-                                 f"within {timeout_s:g} s")
-            select.select([self.fileno()], [], [], min(left, 0.5))
+                                 f"within {STARTUP_LIMIT_S:g} s")
+            why = progress.verdict(now, read_proc_sample(self.pid)) \
+                if progress.overdue(now) else None
+            if why is not None:
+                raise NodeFailed(f"the fork server (pid {self.pid}) did not answer {key!r}: it "
+                                 f"{why.removesuffix(' (killed)')}")
+            select.select([self.fileno()], [], [], 0.5)
 
     # -- end ---------------------------------------------------------------------------------
 

@@ -125,15 +125,20 @@ class RuntimeConfig(StrictModel):
     on_step_error: Literal["fail", "lose_frames"] = Field(
         "fail", description="A node whose step raises: fail (its last words end the run or "
         "restart it) or lose_frames (the batch is reported lost and the node goes on).")
-    max_restarts: int = Field(0, ge=0, description="Node restarts allowed per run before a "
-                              "failure ends it with NodeFailed.")
+    max_restarts: int = Field(3, ge=0, description="Node restarts allowed per run before a "
+                              "failure ends it with NodeFailed (the frames in flight when a "
+                              "node fails are reported lost either way).")
     heartbeat_interval_s: float = Field(0.25, gt=0, description="Heartbeat period of nodes and "
                                         "coordinator, seconds.")
     heartbeat_timeout_s: float = Field(1.0, gt=0, description="A node process without a "
-                                       "heartbeat this long is hung (treated as dead), seconds.")
+                                       "heartbeat this long is hung (treated as dead) if it is "
+                                       "stopped, or neither runs nor gains CPU time for as long "
+                                       "again; one that runs (starved of CPU, compiling) is "
+                                       "given step_timeout_s (docs/runtime.md, Liveness), "
+                                       "seconds.")
     step_timeout_s: float = Field(60.0, gt=0, description="A node whose loop has not moved "
-                                  "this long (one step that never ends) is treated as hung, "
-                                  "seconds.")
+                                  "this long (one step that never ends), or that runs without "
+                                  "a heartbeat this long, is treated as hung, seconds.")
     stall_timeout_s: float = Field(30.0, gt=0, description="Frames in flight with no result "
                                    "or lost notice at the sink for this long are reported lost "
                                    "(a last resort: the run never hangs), seconds.")
