@@ -62,9 +62,10 @@ status = logging.getLogger("distmocap.status")
 
 STARTUP_LIMIT_S = 900.0
 """Longest start-up (and setup) of a fork server that keeps working, seconds."""
-WARM_NOTICE_S = 3.0
-"""Warming longer than this is a compile (loading cached kernels takes about a second): the
-user is told."""
+WARM_NOTICE_S = 20.0
+"""Where the server cannot tell whether the kernels are cached: warming longer than this is a
+compile (loading cached kernels takes about a second, a few on a loaded machine), and the user
+is told."""
 
 _PR_SET_PDEATHSIG = 1
 THREAD_ENV = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMBA_NUM_THREADS",
@@ -113,6 +114,35 @@ def rig_from_npz(path):
     with np.load(path, allow_pickle=False) as z:
         return Rig(tuple(str(n) for n in z["names"]), z["size"], z["K"], z["dist"], z["R"],
                    z["t"], z["d_min"], z["d_max"])
+
+
+RECONSTRUCTION_MODULES = ("distmocap.reconstruct.", "distmocap.geometry.", "distmocap.assignment")
+"""Where the kernels of a node step live (their cache says whether a run compiles)."""
+
+
+def kernel_cache_missing() -> bool | None:
+    """Whether the compiled kernels of distmocap will be compiled now rather than loaded
+    from numba's cache (the first run after an install): True when some cached kernel has no
+    cache index yet, None when that cannot be told (numba's cache layout is not public)."""
+    try:
+        from numba.core.registry import CPUDispatcher
+
+        from ..reconstruct import kernels  # noqa: F401  (imports every kernel module)
+        found = False
+        for name, module in list(sys.modules.items()):
+            if module is None or not name.startswith(RECONSTRUCTION_MODULES):
+                continue
+            for obj in list(vars(module).values()):
+                cache = getattr(obj, "_cache", None) if isinstance(obj, CPUDispatcher) else None
+                index = getattr(getattr(cache, "_cache_file", None), "_index_path", None)
+                if index is None:
+                    continue
+                found = True
+                if not os.path.exists(index):
+                    return True
+        return False if found else None
+    except Exception:  # noqa: BLE001 - a hint for the user, never a reason to fail
+        return None
 
 
 def warm_kernels() -> float:
@@ -227,7 +257,7 @@ class _Server:
         from . import wire
 
         if self.preload_kernels:
-            self.write({"warming": os.getpid()})
+            self.write({"warming": os.getpid(), "cold": kernel_cache_missing()})
         warm_s = warm_kernels() if self.preload_kernels else 0.0
         self.alive_r, self.alive_w = os.pipe()
         self.wake_r, self.wake_w = os.pipe()
@@ -390,6 +420,8 @@ class ForkServer:
         self._buf = b""
         self._queue: list = []
         self._warming_since: float | None = None
+        self._cold: bool | None = None  # the server found no compiled kernels in the cache
+        self._said_compiling = False
         self.on_wait = None
         """Called while a command waits for room in the server's pipe (the server is busy
         forking): the coordinator keeps its nodes' heartbeats going meanwhile."""
@@ -531,12 +563,12 @@ class ForkServer:
         machine and minutes on a loaded one: a fixed limit failed a new user's first run."""
         t0 = time.monotonic()
         progress = NodeLiveness(timeout_s, STARTUP_LIMIT_S, t0)
-        said = False
         while True:
             self._read()
-            if any("warming" in note for note in self._queue):
+            for note in [note for note in self._queue if "warming" in note]:
                 self._warming_since = time.monotonic()
-                self._queue = [note for note in self._queue if "warming" not in note]
+                self._cold = note.get("cold")
+                self._queue.remove(note)
             for i, note in enumerate(self._queue):
                 if key in note:
                     return self._queue.pop(i)
@@ -544,9 +576,10 @@ class ForkServer:
                 raise NodeFailed(f"the fork server (pid {self.pid}) exited with status "
                                  f"{self.proc.returncode} before it answered {key!r}")
             now = time.monotonic()
-            if not said and self._warming_since is not None and \
-                    now - self._warming_since > WARM_NOTICE_S:
-                said = True
+            if not self._said_compiling and self._warming_since is not None and (
+                    self._cold or (self._cold is None and
+                                   now - self._warming_since > WARM_NOTICE_S)):
+                self._said_compiling = True
                 status.info("compiling the reconstruction kernels (the first run after an "
                             "install only: about 20 s on a quiet machine, longer on a busy "
                             "one) ...")

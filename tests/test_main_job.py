@@ -1,0 +1,221 @@
+"""The main job as a new user runs it: from a cold kernel cache and on a machine that is doing
+something else, a node killed without restarts, outputs left behind by killed runs."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+from click.testing import CliRunner
+
+from distmocap.cli import main
+from distmocap.errors import NodeFailed
+from distmocap.io._tables import remove_stale_temps
+from distmocap.io.calibration import read_calibration
+from distmocap.jobs import plan_for
+from distmocap.pipeline import reconstruct_file_distributed
+from distmocap.reconstruct.params import ReconstructionParams
+from distmocap.runtime.topology import RuntimeConfig
+
+REPO = Path(__file__).resolve().parents[1]
+DISTMOCAP = [sys.executable, "-m", "distmocap.cli"]
+
+
+def demo_config(tmp_path: Path, frames: int) -> Path:
+    """configs/demo.toml as it is, with fewer frames and its output in `tmp_path`."""
+    text = (REPO / "configs" / "demo.toml").read_text()
+    assert "\nframes = 400\n" in text and "\n[run]\n" in text
+    text = text.replace("\nframes = 400\n", f"\nframes = {frames}\n")
+    text = text.replace("\n[run]\n", f'\n[run]\nout_dir = "{(tmp_path / "out").as_posix()}"\n')
+    path = tmp_path / "demo.toml"
+    path.write_text(text)
+    return path
+
+
+def cache_entries(cache: Path) -> dict:
+    """Every numba cache file and its size: a new compile adds or grows one."""
+    return {str(p.relative_to(cache)): p.stat().st_size for p in cache.rglob("*.nb[ic]")}
+
+
+class CpuHogs:
+    """Two CPU-bound loops on the machine's cores for at most `limit_s` (they end by
+    themselves if the test dies)."""
+
+    def __init__(self, n: int = 2, limit_s: float = 400.0):
+        code = f"import time\nend = time.monotonic() + {limit_s}\nwhile time.monotonic() < end: pass"
+        self.procs = [subprocess.Popen([sys.executable, "-c", code]) for _ in range(n)]
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        for p in self.procs:
+            p.kill()
+            p.wait(10)
+
+
+@pytest.mark.timeout(900)
+def test_demo_succeeds_from_a_cold_cache_and_warm_while_two_cpu_hogs_run(tmp_path):
+    cfg = demo_config(tmp_path, frames=40)
+    cache = tmp_path / "numba-cache"
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache))
+    runs = []
+    with CpuHogs(2):
+        for what in ("cold", "warm"):
+            before = cache_entries(cache) if cache.exists() else {}
+            t0 = time.monotonic()
+            proc = subprocess.run([*DISTMOCAP, "run", "--config", str(cfg)], env=env,
+                                  capture_output=True, text=True, timeout=800, cwd=tmp_path)
+            runs.append((what, time.monotonic() - t0, proc))
+            assert proc.returncode == 0, f"{what} run: {proc.stderr[-3000:]}"
+            assert "hung" not in proc.stderr and "no message from the coordinator" \
+                not in proc.stderr, proc.stderr[-3000:]
+            log = (tmp_path / "out" / "recon.frames.csv").read_text().splitlines()
+            assert len(log) == 41 and all(",ok," in row for row in log[1:]), log[:3]
+            if what == "cold":
+                assert "compiling the reconstruction kernels" in proc.stderr
+            else:
+                # nothing was compiled anywhere in the warm run: the fork server's warm-up
+                # covers every kernel signature the nodes and the coordinator use
+                assert cache_entries(cache) == before
+                assert "compiling" not in proc.stderr
+    print({what: round(s, 1) for what, s, _ in runs})
+
+
+def tiny_capture(tmp_path: Path, frames: int = 12):
+    scene = tmp_path / "scene.toml"
+    scene.write_text(f"""seed = 3
+frames = {frames}
+rate_hz = 100.0
+[room]
+size = [5.0, 5.0, 3.0]
+[cameras]
+focal_px = 1000.0
+resolution = [2048, 2048]
+d_min = 0.3
+[[rigs]]
+kind = "wall_ring"
+count = 8
+height = 2.5
+inset = 0.2
+aim = [0.0, 0.0, 1.0]
+[[subjects]]
+kind = "people"
+count = 1
+motion = {{ kind = "sway" }}
+[detection]
+noise_px = 0.0
+""")
+    out = tmp_path / "gen"
+    result = CliRunner().invoke(main, ["generate", "--config", str(scene), "--out", str(out),
+                                       "--quiet"])
+    assert result.exit_code == 0, result.output
+    return out
+
+
+def test_a_killed_node_without_restarts_keeps_the_finished_frames_and_logs_every_frame(
+        tmp_path):
+    cap = tiny_capture(tmp_path, frames=12)
+    rig = read_calibration(cap / "calibration.toml")
+    plan = plan_for(rig)
+    runtime = RuntimeConfig(max_restarts=0, credit_window=2, ipc_dir=str(tmp_path))
+    killed = []
+
+    def kill_a_node(outcome):
+        if outcome.frame == 3 and not killed:
+            server = next(p for p in psutil.Process().children()
+                          if "forkserver" in " ".join(p.cmdline()))
+            victim = server.children()[0]
+            victim.kill()
+            killed.append(victim.pid)
+            time.sleep(0.5)  # its exit notice arrives before the next frames are sent
+
+    out = tmp_path / "recon.csv"
+    with pytest.raises(NodeFailed, match=r"was killed by SIGKILL") as err:
+        reconstruct_file_distributed(rig, cap / "centroids.csv", out, plan,
+                                     ReconstructionParams(), runtime, progress=False,
+                                     on_outcome=kill_a_node)
+    assert killed
+    summary = err.value.summary
+    assert summary.frames == 12 and 4 <= summary.ok < 12 and summary.lost == 12 - summary.ok
+    assert summary.failure and "SIGKILL" in summary.failure
+    # the output and the frame log are written: the frames done before the failure with their
+    # points, every other frame lost with its reason
+    rows = out.read_text().splitlines()
+    assert len(rows) > 1
+    log = [row.split(",") for row in (tmp_path / "recon.frames.csv").read_text().splitlines()]
+    header, log = log[0], log[1:]
+    status = [dict(zip(header, row))["status"] for row in log]
+    assert [int(dict(zip(header, row))["frame"]) for row in log] == list(range(12))
+    n_ok = status.count("ok")
+    assert n_ok >= 4 and status == ["ok"] * n_ok + ["lost"] * (12 - n_ok)
+    reasons = {dict(zip(header, row))["reason"] for row in log[n_ok:]}
+    assert reasons and all("SIGKILL" in r for r in reasons), reasons
+    assert not list(tmp_path.glob(".recon.csv.*"))
+
+
+def test_one_killed_node_does_not_end_a_run_at_the_default_restarts(tmp_path):
+    cap = tiny_capture(tmp_path, frames=12)
+    rig = read_calibration(cap / "calibration.toml")
+    runtime = RuntimeConfig(credit_window=2, ipc_dir=str(tmp_path))
+    assert runtime.max_restarts >= 1
+    killed = []
+
+    def kill_a_node(outcome):
+        if outcome.frame == 3 and not killed:
+            server = next(p for p in psutil.Process().children()
+                          if "forkserver" in " ".join(p.cmdline()))
+            victim = server.children()[0]
+            victim.kill()
+            killed.append(victim.pid)
+
+    summary, metrics = reconstruct_file_distributed(
+        rig, cap / "centroids.csv", tmp_path / "recon.csv", plan_for(rig),
+        ReconstructionParams(), runtime, progress=False, on_outcome=kill_a_node)
+    assert killed and summary.frames == 12 and summary.ok + summary.lost == 12
+    assert summary.ok >= 10 and summary.failure is None
+    assert [f.restarted for f in metrics.failures] == [True]
+
+
+def test_stale_temporary_outputs_of_a_killed_run_are_removed_and_live_ones_kept(tmp_path):
+    out = tmp_path / "recon.csv"
+    stale = [tmp_path / ".recon.csv.0123456789ab.tmp", tmp_path / ".recon.csv.aabbccddeeff.spool",
+             tmp_path / ".recon.csv.aabbccddeeff.frames"]
+    for p in stale:
+        p.write_bytes(b"left by a SIGKILLed run")
+    other = tmp_path / ".other.csv.0123456789ab.tmp"
+    other.write_bytes(b"not ours")
+    # a writer that is alive holds a lock on its temporary file: kept
+    from distmocap.io._tables import create_temp
+    fd = create_temp(out, "feedfacecafe", "tmp")
+    try:
+        removed = remove_stale_temps(out)
+        assert sorted(removed) == sorted(stale)
+        assert (tmp_path / ".recon.csv.feedfacecafe.tmp").exists() and other.exists()
+    finally:
+        os.close(fd)
+    assert remove_stale_temps(out) == [tmp_path / ".recon.csv.feedfacecafe.tmp"]
+
+
+@pytest.mark.parametrize("fmt", ["csv", "c3d"])
+def test_outputs_are_written_with_the_umask_and_clean_up_after_a_killed_run(tmp_path, fmt):
+    cap = tiny_capture(tmp_path, frames=3)
+    out = tmp_path / f"recon.{fmt}"
+    (tmp_path / f".recon.{fmt}.0123456789ab.tmp").write_bytes(b"stale")
+    old = os.umask(0o022)
+    try:
+        result = CliRunner().invoke(main, ["reconstruct", "--calibration",
+                                           str(cap / "calibration.toml"), "--centroids",
+                                           str(cap / "centroids.csv"), "--out", str(out),
+                                           "--quiet"])
+    finally:
+        os.umask(old)
+    assert result.exit_code == 0, result.output
+    assert out.stat().st_mode & 0o777 == 0o644
+    assert (tmp_path / f"recon.frames.csv").stat().st_mode & 0o777 == 0o644
+    assert not list(tmp_path.glob(f".recon.{fmt}.*")), list(tmp_path.iterdir())
