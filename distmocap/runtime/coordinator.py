@@ -57,8 +57,8 @@ from ..errors import ConfigError, NodeFailed
 from ..reconstruct.frame import Centroids, Hypotheses, stack_frames
 from . import wire
 from .forkserver import ForkServer
-from .liveness import NodeLiveness, read_proc_sample
 from .forkserver import exit_text as _exit_text
+from .liveness import NodeLiveness, read_proc_sample
 from .metrics import NodeFailure, RunMetrics
 from .node import NodeSpec, ProgramRef, identity_of, limits_of, node_of_identity
 from .topology import (

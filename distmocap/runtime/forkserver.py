@@ -420,7 +420,7 @@ class ForkServer:
         self._buf = b""
         self._queue: list = []
         self._warming_since: float | None = None
-        self._cold: bool | None = None  # the server found no compiled kernels in the cache
+        self._cold: bool | None = None  # a reconstruction kernel had no cache yet
         self._said_compiling = False
         self.on_wait = None
         """Called while a command waits for room in the server's pipe (the server is busy
