@@ -581,7 +581,7 @@ class ForkServer:
                                    now - self._warming_since > WARM_NOTICE_S)):
                 self._said_compiling = True
                 status.info("compiling the reconstruction kernels (the first run after an "
-                            "install only: about 20 s on a quiet machine, longer on a busy "
+                            "install only: 30-40 s on a quiet 2-core machine, longer on a busy "
                             "one) ...")
             if now - t0 > STARTUP_LIMIT_S:
                 raise NodeFailed(f"the fork server (pid {self.pid}) did not answer {key!r} "
