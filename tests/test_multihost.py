@@ -634,7 +634,12 @@ def test_cutting_a_host_off_mid_stream_is_reported_like_a_dead_node(lab, demo_ca
                      r"[\d.]+ s: its nodes are lost \(nodes [\d, ]+", lines[0]), lines[0]
     assert "frames in flight lost" in lines[0]
     assert detected < 10, detected
-    assert not out.exists()
+    # the frames done before the cut are written, every other frame is logged lost with why
+    log = (tmp_path / "hosts.frames.csv").read_text().splitlines()[1:]
+    status = [row.split(",")[1] for row in log]
+    n_ok = status.count("ok")
+    assert out.exists() and status == ["ok"] * n_ok + ["lost"] * (len(status) - n_ok)
+    assert n_ok < len(status) and all("cut off" in row for row in log[n_ok:]), log[n_ok:][:3]
     # the cut-off host ends its share by itself (its coordinator went silent), and so does the
     # host that saw the run end
     assert wait_until(lambda: not ws[2].descendants(), 20), ws[2].log.read_text()
