@@ -1,0 +1,304 @@
+"""Trajectories: each frame's points linked to the live tracks, streaming, with a bounded lag.
+
+A pure state machine (frames in, finished frames out; no clock, no file):
+
+``push(frame, X)``
+    predicts every live track to ``frame`` (`kalman.predict`, constant velocity), finds the
+    candidate (track, point) pairs inside the gate (a k-d tree over the points, radius from each
+    track's innovation covariance), links them one-to-one at the least summed squared
+    Mahalanobis distance (`distmocap.assignment.sparse_assignment`: Hungarian per connected
+    component), corrects the linked tracks (`kalman.update`), starts a track at every point left
+    over and ends the tracks missing for more than ``max_gap_frames``. A track found again after
+    a gap of at most ``max_gap_frames`` keeps its id, and the frames it missed get *bridged*
+    samples (linear interpolation between the samples around the gap), flagged as such.
+    Returns the frames that are now final: frame ``frame - lag_frames`` and any older ones.
+
+``flush()``
+    returns every frame still held (end of the stream).
+
+A frame is final ``lag_frames = max(max_gap_frames, min_track_frames - 1)`` frames after it
+arrived: by then every gap that ends within the bridge limit has been bridged, and a point's
+track has had ``min_track_frames`` chances to show it is a marker. A point whose track has fewer
+than ``min_track_frames`` samples by then is *rejected* (a short-lived ghost): its track id is
+-1 and ``rejected`` says so. Its track may still grow later; its later samples are then kept.
+
+The point error of the filter (``point_error_mm``) is re-estimated from the data as the run goes:
+over the last ``FIT_SAMPLES`` consecutive samples of every track that has them, the residuals of
+a least-squares quadratic in time (one per axis: a marker's acceleration changes little within
+50 ms at 100 Hz) have ``FIT_SAMPLES - 3`` degrees of freedom per axis; the median over tracks of
+their mean square, scaled to the mean, smoothed over frames, is the point variance. Never below
+``MIN_POINT_ERROR_M``. (The innovations would not do: their expected size includes the
+prediction's variance, which the filter computes from the very point error it estimates.)
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..assignment import sparse_assignment
+from . import kalman
+
+__all__ = ["MIN_POINT_ERROR_M", "TrackedFrame", "Tracker"]
+
+MIN_POINT_ERROR_M = 0.0002
+"""Smallest point error the filter assumes (0.2 mm), metres."""
+CHI2_3_999 = 16.266
+"""Chi-square quantile, 3 degrees of freedom, p = 0.999: the gate."""
+CANDIDATES = 3
+"""Points each track considers (its nearest, inside its gate): two markers and a ghost near
+one prediction at once are the most the assignment needs to resolve."""
+FIT_SAMPLES = 5
+"""Consecutive samples of a track whose quadratic fit measures the point error."""
+LEARN_EVERY_FRAMES = 5
+"""How often the point error is re-estimated, frames."""
+
+
+def _fit_residual_operator(n: int) -> np.ndarray:
+    """(n, n) matrix taking n equally spaced samples to the residuals of their least-squares
+    quadratic."""
+    t = np.arange(n) - (n - 1) / 2.0
+    A = np.stack([np.ones(n), t, t * t], axis=1)
+    return np.eye(n) - A @ np.linalg.solve(A.T @ A, A.T)
+
+
+_FIT_RESIDUAL = _fit_residual_operator(FIT_SAMPLES)
+_CHI2_6_MEDIAN_OVER_MEAN = 0.8909  # median of chi-square(6) / 6
+
+
+@dataclass(frozen=True, eq=False)
+class TrackedFrame:
+    """One final frame.
+
+    Attributes
+    ----------
+    frame : int
+    track : (N,) int64, track id of each of the frame's points, in the order they were pushed;
+        -1 for a rejected point
+    rejected : (N,) bool, the point's track was too short-lived (a ghost, most likely)
+    bridged_X : (M, 3) float64, positions of the bridged samples of this frame, metres
+    bridged_track : (M,) int64, their track ids
+    """
+
+    frame: int
+    track: np.ndarray
+    rejected: np.ndarray
+    bridged_X: np.ndarray
+    bridged_track: np.ndarray
+
+
+class _Pending:
+    """A frame not final yet: its points, the track of each, the bridged samples so far."""
+
+    __slots__ = ("frame", "X", "track", "bridged")
+
+    def __init__(self, frame, X, track):
+        self.frame = frame
+        self.X = X
+        self.track = track
+        self.bridged: list = []  # (track id, position (3,))
+
+
+class Tracker:
+    """The tracker (see the module docstring).
+
+    Parameters
+    ----------
+    rate_hz : float, frames per second of the capture
+    max_gap_frames : int >= 0, longest gap a track survives and bridges, frames
+    min_track_frames : int >= 1, samples a track needs by the time a frame is final for its
+        points to be kept
+    point_error_mm : float > 0, the points' error the filter starts from, millimetres
+    accel_m_s2 : float > 0, the unmodelled acceleration of a marker (one standard deviation)
+    birth_speed_m_s : float > 0, how fast a new track may move (one standard deviation)
+    """
+
+    def __init__(self, rate_hz: float, max_gap_frames: int = 2, min_track_frames: int = 3,
+                 point_error_mm: float = 2.0, accel_m_s2: float = 50.0,
+                 birth_speed_m_s: float = 2.0):
+        if not rate_hz > 0:
+            raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+        self.rate_hz = float(rate_hz)
+        self.max_gap_frames = int(max_gap_frames)
+        self.min_track_frames = int(min_track_frames)
+        self.lag_frames = max(self.max_gap_frames, self.min_track_frames - 1)
+        self.point_error_m = max(float(point_error_mm) / 1000.0, MIN_POINT_ERROR_M)
+        self.accel_m_s2 = float(accel_m_s2)
+        self.birth_speed_m_s = float(birth_speed_m_s)
+        # the live tracks, struct of arrays
+        self._id = np.zeros(0, np.int64)
+        self._p = np.zeros((0, 3))
+        self._v = np.zeros((0, 3))
+        self._P = np.zeros((0, 2, 2))
+        self._last = np.zeros(0, np.int64)   # frame of the last sample
+        self._xl = np.zeros((0, 3))          # the last sample, metres
+        self._hist = np.zeros((0, FIT_SAMPLES, 3))  # the last samples, oldest first
+        self._run = np.zeros(0, np.int64)    # consecutive samples up to the last one
+        self._n = np.zeros(0, np.int64)      # samples so far
+        self._next_id = 0
+        self._dead: dict = {}                # ended track id -> (samples, last frame)
+        self._pending: deque = deque()
+        self._last_frame: int | None = None
+        self.tracks_started = 0
+
+    # -- the stream --------------------------------------------------------------------------
+
+    def push(self, frame: int, X) -> list:
+        """Add the points `X` (N, 3) (metres) of `frame` (increasing); returns the frames that
+        became final (a list of `TrackedFrame`, oldest first)."""
+        frame = int(frame)
+        if self._last_frame is not None and frame <= self._last_frame:
+            raise ValueError(f"frames must increase: {frame} after {self._last_frame}")
+        self._last_frame = frame
+        X = np.asarray(X, dtype=float).reshape(-1, 3)
+        track = self._link(frame, X)
+        self._pending.append(_Pending(frame, X, track))
+        out = []
+        while self._pending and self._pending[0].frame <= frame - self.lag_frames:
+            out.append(self._final(self._pending.popleft()))
+        return out
+
+    def flush(self) -> list:
+        """Every frame still held, final now (the end of the stream)."""
+        out = [self._final(p) for p in self._pending]
+        self._pending.clear()
+        return out
+
+    # -- linking -----------------------------------------------------------------------------
+
+    def _link(self, frame, X) -> np.ndarray:
+        gap = frame - self._last
+        alive = gap <= self.max_gap_frames + 1
+        self._keep(alive)
+        gap = gap[alive]
+        N, T = len(X), len(self._id)
+        track = np.full(N, -1, np.int64)
+        matched_t = np.zeros(0, np.int64)
+        matched_x = np.zeros(0, np.int64)
+        if T and N:
+            p, _, P = kalman.predict(self._p, self._v, self._P, gap / self.rate_hz,
+                                     self.accel_m_s2)
+            S = P[:, 0, 0] + self.point_error_m ** 2
+            # the CANDIDATES nearest points of each prediction within the widest gate, then
+            # each track's own gate
+            k = min(CANDIDATES, N)
+            dist, near = cKDTree(X).query(p, k=k, distance_upper_bound=float(
+                np.sqrt(CHI2_3_999 * S.max())))
+            dist, near = dist.reshape(T, k), near.reshape(T, k)
+            inside = dist ** 2 <= (CHI2_3_999 * S)[:, None]
+            rows = np.repeat(np.arange(T), k)[inside.ravel()]
+            cols = near.ravel()[inside.ravel()]
+            if len(rows):
+                d2 = dist.ravel()[inside.ravel()] ** 2 / S[rows]
+                chosen = sparse_assignment(rows, cols, d2, T, N)
+                matched_t, matched_x = rows[chosen], cols[chosen]
+            if len(matched_t):
+                self._bridge(matched_t, X[matched_x], frame)
+                p2, v2, P2 = kalman.update(p[matched_t], self._v[matched_t], P[matched_t],
+                                           X[matched_x], self.point_error_m)
+                self._p[matched_t], self._v[matched_t], self._P[matched_t] = p2, v2, P2
+                consecutive = self._last[matched_t] == frame - 1
+                self._run[matched_t] = np.where(consecutive, self._run[matched_t] + 1, 1)
+                self._hist[matched_t, :-1] = self._hist[matched_t, 1:]
+                self._hist[matched_t, -1] = X[matched_x]
+                if frame % LEARN_EVERY_FRAMES == 0:
+                    self._learn_point_error(matched_t[self._run[matched_t] >= FIT_SAMPLES])
+                self._last[matched_t] = frame
+                self._xl[matched_t] = X[matched_x]
+                self._n[matched_t] += 1
+                track[matched_x] = self._id[matched_t]
+        born = np.setdiff1d(np.arange(N), matched_x, assume_unique=True)
+        if len(born):
+            ids = np.arange(self._next_id, self._next_id + len(born))
+            self._next_id += len(born)
+            self.tracks_started += len(born)
+            self._id = np.concatenate([self._id, ids])
+            self._p = np.concatenate([self._p, X[born]])
+            self._v = np.concatenate([self._v, np.zeros((len(born), 3))])
+            self._P = np.concatenate([self._P, kalman.initial_covariance(
+                len(born), self.point_error_m, self.birth_speed_m_s)])
+            self._last = np.concatenate([self._last, np.full(len(born), frame)])
+            self._xl = np.concatenate([self._xl, X[born]])
+            hist = np.zeros((len(born), FIT_SAMPLES, 3))
+            hist[:, -1] = X[born]
+            self._hist = np.concatenate([self._hist, hist])
+            self._run = np.concatenate([self._run, np.ones(len(born), np.int64)])
+            self._n = np.concatenate([self._n, np.ones(len(born), np.int64)])
+            track[born] = ids
+        return track
+
+    def _keep(self, alive):
+        """Keep the tracks `alive`; the others end (their sample counts are kept while a frame
+        that holds them may be pending)."""
+        if self._dead and self._pending:
+            oldest = self._pending[0].frame
+            self._dead = {t: v for t, v in self._dead.items() if v[1] >= oldest}
+        if alive.all():
+            return
+        for t, n, last in zip(self._id[~alive].tolist(), self._n[~alive].tolist(),
+                              self._last[~alive].tolist()):
+            self._dead[t] = (n, last)
+        self._id, self._p, self._v = self._id[alive], self._p[alive], self._v[alive]
+        self._P, self._last, self._n = self._P[alive], self._last[alive], self._n[alive]
+        self._xl, self._hist, self._run = self._xl[alive], self._hist[alive], self._run[alive]
+
+    def _bridge(self, rows, X, frame):
+        """Bridged samples for the tracks `rows` found again at `frame` after a gap."""
+        last = self._last[rows]
+        gap = np.flatnonzero(frame - last > 1)
+        for r, x, f0 in zip(rows[gap].tolist(), X[gap], last[gap].tolist()):
+            x0 = self._xl[r]
+            for f in range(f0 + 1, frame):
+                w = (f - f0) / (frame - f0)
+                pending = self._pending_of(f)
+                if pending is not None:
+                    pending.bridged.append((int(self._id[r]), (1.0 - w) * x0 + w * x))
+
+    def _pending_of(self, frame):
+        for p in reversed(self._pending):
+            if p.frame == frame:
+                return p
+            if p.frame < frame:
+                return None
+        return None
+
+    def _learn_point_error(self, rows):
+        """Re-estimate the point error from the tracks `rows`, each with `FIT_SAMPLES`
+        consecutive samples (module docstring)."""
+        if len(rows) < 8:
+            return
+        r = _FIT_RESIDUAL @ self._hist[rows]
+        ms = (r * r).sum(axis=(1, 2)) / (3.0 * (FIT_SAMPLES - 3))
+        estimate = max(float(np.median(ms)) / _CHI2_6_MEDIAN_OVER_MEAN, MIN_POINT_ERROR_M ** 2)
+        self.point_error_m = float(np.sqrt(0.7 * self.point_error_m ** 2 + 0.3 * estimate))
+
+    # -- final frames ------------------------------------------------------------------------
+
+    def _final(self, pending: _Pending) -> TrackedFrame:
+        track = pending.track.copy()
+        n = self._samples_of(track)
+        rejected = n < self.min_track_frames
+        track[rejected] = -1
+        bt, bx = np.zeros(0, np.int64), np.zeros((0, 3))
+        if pending.bridged:
+            bt = np.array([t for t, _ in pending.bridged], np.int64)
+            bx = np.array([x for _, x in pending.bridged], float).reshape(-1, 3)
+            kept = self._samples_of(bt) >= self.min_track_frames
+            bt, bx = bt[kept], bx[kept]
+        return TrackedFrame(pending.frame, track, rejected, bx, bt)
+
+    def _samples_of(self, track) -> np.ndarray:
+        """Samples so far of each track id (those no longer live: their final count)."""
+        if not len(track):
+            return np.zeros(0, np.int64)
+        # live ids are ascending (new ids are appended, ends keep the order)
+        pos = np.minimum(np.searchsorted(self._id, track), max(len(self._id) - 1, 0))
+        n = np.zeros(len(track), np.int64)
+        hit = self._id[pos] == track if len(self._id) else np.zeros(len(track), bool)
+        n[hit] = self._n[pos[hit]]
+        for i in np.flatnonzero(~hit):
+            n[i] = self._dead.get(int(track[i]), (0, 0))[0]
+        return n

@@ -1,0 +1,122 @@
+"""Tracking (distmocap.track): the Kalman bank and the streaming tracker, on made-up motion."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+
+from distmocap.track import Tracker
+from distmocap.track import kalman
+
+RATE = 100.0
+
+
+def markers(n, frames, rng, speed=1.5):
+    """`n` markers on smooth paths (sums of sines, up to `speed` m/s), (frames, n, 3) metres,
+    at least 5 cm apart at every frame."""
+    t = np.arange(frames)[:, None] / RATE
+    base = rng.uniform(-2, 2, (n, 3)) * [1, 1, 0] + [0, 0, 1.0]
+    amp = rng.uniform(0.05, speed / 6, (n, 3))
+    freq = rng.uniform(0.3, 1.5, (n, 3))
+    phase = rng.uniform(0, 2 * np.pi, (n, 3))
+    X = base[None] + amp[None] * np.sin(2 * np.pi * freq[None] * t[..., None] + phase[None])
+    return X
+
+
+def test_kalman_predict_and_update_follow_a_constant_velocity():
+    p = np.zeros((1, 3))
+    v = np.zeros((1, 3))
+    P = kalman.initial_covariance(1, 0.001, 2.0)
+    truth_v = np.array([1.0, -0.5, 0.2])
+    for k in range(1, 30):
+        p, v, P = kalman.predict(p, v, P, 0.01, 10.0)
+        p, v, P = kalman.update(p, v, P, (truth_v * k * 0.01)[None], 0.001)
+    np.testing.assert_allclose(v[0], truth_v, atol=0.05)
+    assert P[0, 0, 0] < 0.001 ** 2 and np.all(np.linalg.eigvalsh(P[0]) > 0)
+
+
+def test_every_marker_keeps_one_track_ghosts_are_rejected_and_gaps_bridged():
+    rng = np.random.default_rng(1)
+    F, M = 200, 60
+    X = markers(M, F, rng)
+    tracker = Tracker(RATE, max_gap_frames=2, min_track_frames=3, point_error_mm=1.0)
+    assert tracker.lag_frames == 2
+    seen = rng.random((F, M)) > 0.03           # 3 % dropouts: gaps of 1-2 frames
+    seen[:, 0] = True
+    seen[50:52, 0] = False                      # marker 0 missing for 2 frames
+    out, rows = [], []
+    for f in range(F):
+        pts = X[f, seen[f]] + rng.normal(0, 0.001, (seen[f].sum(), 3))
+        ghosts = rng.uniform([-2, -2, 0], [2, 2, 2], (3, 3))  # one-frame ghosts
+        rows.append(np.concatenate([np.flatnonzero(seen[f]), np.full(3, -1)]))
+        done = tracker.push(f, np.concatenate([pts, ghosts]))
+        assert all(d.frame == f - 2 for d in done) and len(done) == (1 if f >= 2 else 0)
+        out += done
+    out += tracker.flush()
+    assert [d.frame for d in out] == list(range(F))
+    ghost_kept = sum(int((d.track[r < 0] >= 0).sum()) for d, r in zip(out, rows))
+    ghost_total = sum(int((r < 0).sum()) for r in rows)
+    assert ghost_kept <= 0.01 * ghost_total, (ghost_kept, ghost_total)
+    # each marker: its majority track holds >= 98 % of its frames, identity switches rare
+    switches = 0
+    for m in range(M):
+        ids = np.concatenate([d.track[r == m] for d, r in zip(out, rows)])
+        ids = ids[ids >= 0]
+        _, counts = np.unique(ids, return_counts=True)
+        assert counts.max() >= 0.98 * seen[:, m].sum(), (m, counts)
+        switches += int((np.diff(ids) != 0).sum())
+    assert switches <= 2, switches
+    # marker 0's gap is bridged at frames 50 and 51 with its own track, between its neighbours
+    track0 = out[49].track[rows[49] == 0][0]
+    for f in (50, 51):
+        b = out[f].bridged_track == track0
+        assert b.sum() == 1
+        np.testing.assert_allclose(out[f].bridged_X[b][0], X[f, 0], atol=0.01)
+
+
+def test_a_long_gap_ends_the_track_and_a_new_one_starts():
+    X = np.array([[0.0, 0.0, 1.0]])
+    tracker = Tracker(RATE, max_gap_frames=2, min_track_frames=3)
+    out = []
+    for f in range(10):
+        out += tracker.push(f, X + [0.001 * f, 0, 0])
+    for f in range(14, 24):  # missing frames 10-13: longer than max_gap_frames
+        out += tracker.push(f, X + [0.001 * f, 0, 0])
+    out += tracker.flush()
+    first = {int(d.track[0]) for d in out if d.frame < 10}
+    second = {int(d.track[0]) for d in out if d.frame >= 14}
+    assert len(first) == len(second) == 1 and first != second
+    assert not any(len(d.bridged_track) for d in out)
+
+
+def test_frames_must_increase():
+    tracker = Tracker(RATE)
+    tracker.push(3, np.zeros((1, 3)))
+    with pytest.raises(ValueError, match="frames must increase"):
+        tracker.push(3, np.zeros((1, 3)))
+
+
+def test_the_point_error_is_learned_from_the_data():
+    rng = np.random.default_rng(2)
+    X = markers(80, 150, rng)
+    tracker = Tracker(RATE, point_error_mm=5.0)
+    for f in range(150):
+        tracker.push(f, X[f] + rng.normal(0, 0.001, (80, 3)))
+    # 1 mm of noise: the filter's point error moves from the 5 mm it was told to about 1 mm
+    assert 0.00085 < tracker.point_error_m < 0.0012, tracker.point_error_m
+
+
+def test_tracking_846_markers_costs_little_per_frame():
+    rng = np.random.default_rng(3)
+    X = markers(846, 60, rng, speed=1.0)
+    tracker = Tracker(RATE, point_error_mm=1.0)
+    t = []
+    for f in range(60):
+        pts = X[f] + rng.normal(0, 0.001, X[f].shape)
+        t0 = time.perf_counter()
+        tracker.push(f, pts)
+        t.append(time.perf_counter() - t0)
+    # a loose bound for a shared CI machine; scripts/results.py measures the figure
+    assert np.median(t[10:]) < 0.05, np.median(t[10:])
