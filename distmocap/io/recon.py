@@ -1,9 +1,12 @@
 """Reconstruction CSV: the 3D markers distmocap found, frame by frame (see docs/formats.md).
 
-Header ``frame,x,y,z,n_rays,residual_px`` and optionally a ``cameras`` column: one row per
-reconstructed point, world coordinates in metres (z up), ``n_rays`` = number of camera rays that
-made the point, ``residual_px`` = RMS reprojection error of those rays in pixels, ``cameras`` =
-the names of the contributing cameras separated by semicolons. A frame with no point has no rows.
+Header ``frame,x,y,z,n_rays,residual_px`` and optionally a ``cameras`` and a ``track`` column:
+one row per reconstructed point, world coordinates in metres (z up), ``n_rays`` = number of camera
+rays that made the point, ``residual_px`` = RMS reprojection error of those rays in pixels,
+``cameras`` = the names of the contributing cameras separated by semicolons, ``track`` = the
+trajectory the point belongs to (an integer; -1 untracked). A *bridged* sample of a trajectory
+(interpolated over a short gap, made by no ray) has ``n_rays`` 0 and ``residual_px`` 0. A frame
+with no point has no rows.
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ __all__ = ["ReconFrame", "iter_recon", "ReconWriter"]
 
 _COLUMNS = ("frame", "x", "y", "z", "n_rays", "residual_px")
 _CAMERAS = "cameras"
+_TRACK = "track"
 
 
 @dataclass(frozen=True, eq=False)
@@ -36,6 +40,8 @@ class ReconFrame:
     residual_px : (N,) float64 ndarray, RMS reprojection error of each point's rays, pixels
     cameras : tuple of N tuples of str, or None
         Names of the cameras of each point's rays (None when unknown / not written).
+    track : (N,) int64 ndarray or None
+        Trajectory of each point (-1: untracked), None when the points are not tracked.
     """
 
     frame: int
@@ -43,6 +49,7 @@ class ReconFrame:
     n_rays: np.ndarray
     residual_px: np.ndarray
     cameras: tuple | None = None
+    track: np.ndarray | None = None
 
     def __post_init__(self):
         frame = operator.index(self.frame)
@@ -72,6 +79,14 @@ class ReconFrame:
         object.__setattr__(self, "n_rays", n_rays.astype(np.int64, copy=False))
         object.__setattr__(self, "residual_px", residual)
         object.__setattr__(self, "cameras", cameras)
+        if self.track is not None:
+            track = np.asarray(self.track)
+            if track.shape != (N,) or (N and track.dtype.kind not in "iu"):
+                raise ValueError(f"track must be ({N},) integers, got {track.shape} "
+                                 f"{track.dtype}")
+            if N and track.min() < -1:
+                raise ValueError(f"track ids must be >= -1, got {int(track.min())}")
+            object.__setattr__(self, "track", track.astype(np.int64, copy=False))
 
     def __len__(self):
         return len(self.X)
@@ -101,10 +116,23 @@ def _convert(cols):
         bad_r = _first_bad(bad_r, _Bad(i, f"residual_px must be >= 0, got {residual[i]!r}"))
     arrays = {"x": xyz[0][0], "y": xyz[1][0], "z": xyz[2][0], "n_rays": n_rays,
               "residual_px": residual}
-    bad_c = None
+    bad_c = bad_t = None
     if _CAMERAS in cols:
         arrays[_CAMERAS], bad_c = _cameras_column(cols[_CAMERAS])
-    return arrays, _first_bad(*(b for _, b in xyz), bad_n, bad_r, bad_c)
+    if _TRACK in cols:
+        arrays[_TRACK], bad_t = _track_column(cols[_TRACK])
+    return arrays, _first_bad(*(b for _, b in xyz), bad_n, bad_r, bad_c, bad_t)
+
+
+def _track_column(col):
+    """Track ids: integers >= -1, (n,) int64 and the first bad row."""
+    shifted = [str(int(raw) + 1).encode() if raw.strip().lstrip(b"-").isdigit() else raw
+               for raw in col]
+    values, bad = _count_column(shifted, _TRACK)
+    if bad is not None:
+        return values - 1, _Bad(bad.row, f"track must be an integer >= -1, got "
+                                         f"{col[bad.row][:40]!r}")
+    return values - 1, None
 
 
 def iter_recon(path) -> Iterator[ReconFrame]:
@@ -124,7 +152,7 @@ def iter_recon(path) -> Iterator[ReconFrame]:
     """
     f = _open_read(path)
     try:
-        table = _FrameTable(path, f, _COLUMNS, optional=(_CAMERAS,))
+        table = _FrameTable(path, f, _COLUMNS, optional=(_CAMERAS, _TRACK))
     except BaseException:
         f.close()
         raise
@@ -135,8 +163,9 @@ def _iter(table):
     for frame, a, _ in table.frames(_convert):
         X = np.column_stack([a["x"], a["y"], a["z"]])
         cameras = tuple(a[_CAMERAS].tolist()) if _CAMERAS in a else None
+        track = _readonly(a[_TRACK]) if _TRACK in a else None
         yield ReconFrame(frame, _readonly(X), _readonly(a["n_rays"]),
-                         _readonly(a["residual_px"]), cameras)
+                         _readonly(a["residual_px"]), cameras, track)
 
 
 class ReconWriter(_FrameWriter):
@@ -146,15 +175,18 @@ class ReconWriter(_FrameWriter):
     ----------
     path : str or Path
     with_cameras : bool, also write the ``cameras`` column (every frame must then carry cameras)
+    with_tracks : bool, also write the ``track`` column (every frame must then carry tracks)
 
     Coordinates and residuals are written with Python's shortest round-trip text (bit-exact on
     reading). A frame without points writes no rows.
     """
 
-    def __init__(self, path, with_cameras: bool = False):
+    def __init__(self, path, with_cameras: bool = False, with_tracks: bool = False):
         super().__init__(path)
         self.with_cameras = bool(with_cameras)
-        header = _COLUMNS + ((_CAMERAS,) if self.with_cameras else ())
+        self.with_tracks = bool(with_tracks)
+        header = _COLUMNS + ((_CAMERAS,) if self.with_cameras else ()) + \
+            ((_TRACK,) if self.with_tracks else ())
         self._out.write((",".join(header) + "\n").encode())
 
     def write(self, recon: ReconFrame):
@@ -177,6 +209,10 @@ class ReconWriter(_FrameWriter):
                     if problem:
                         raise ValueError(f"camera name {problem}")
             columns.append([";".join(row) for row in recon.cameras])
+        if self.with_tracks:
+            if recon.track is None:
+                raise ValueError(f"frame {recon.frame} has no tracks, but the writer writes them")
+            columns.append(list(map(str, recon.track.tolist())))
         frame = self._begin_frame(recon.frame)
         if len(recon):
             self._out.write(_csv_rows([[str(frame)] * len(recon)] + columns))
