@@ -303,7 +303,7 @@ def _reconstruct_distributed(rig, params, centroids_path, out_path, plan_path, c
     if config_path:
         doc = load_toml(config_path)
         runtime = parse_model(doc.get("runtime", {}), RuntimeConfig, source=str(config_path),
-                              prefix="runtime.")
+                              prefix="runtime.").relative_to(Path(config_path).parent)
     plan = plan_for(rig, _existing_file(plan_path, "plan") if plan_path else None)
     summary, metrics = reconstruct_file_distributed(rig, centroids_path, out_path, plan, params,
                                                     runtime, rate_hz=rate_hz,
@@ -347,21 +347,44 @@ def run(config_path, quiet):
     run_job(_existing_file(config_path, "run config"), echo=click.echo, progress=not quiet)
 
 
+def _port_range(ctx, param, value):
+    lo, sep, hi = (value or "").partition("-")
+    if not sep or not lo.isdigit() or not hi.isdigit() or not 1 <= int(lo) <= int(hi) <= 65535:
+        raise click.BadParameter(f"{value!r} is not LO-HI, two tcp ports (e.g. 5600-5999)")
+    return int(lo), int(hi)
+
+
 @main.command()
 @click.option("--listen", default="tcp://0.0.0.0:7100", show_default=True,
               metavar="tcp://ADDR:PORT", help="Where coordinators reach this worker (the "
-              "address of a [[runtime.workers]] entry).")
+              "address of a [[runtime.workers]] entry). Beyond loopback it needs --secret-key "
+              "and --authorized, or --insecure.")
+@click.option("--secret-key", type=click.Path(dir_okay=False), metavar="FILE",
+              help="This worker's key file (NAME.key_secret of `distmocap keys`): every socket "
+                   "of its share of a run is encrypted and authenticated (CURVE).")
+@click.option("--authorized", type=click.Path(file_okay=False), metavar="DIR",
+              help="Folder of the public keys (*.key) of the coordinators this worker serves; "
+                   "no other peer completes a handshake.")
+@click.option("--insecure", is_flag=True, help="Listen beyond loopback without keys (anyone "
+              "who reaches the port can run distmocap's node programs here): a trusted "
+              "network only.")
 @click.option("--bind-host", default="*", show_default=True, metavar="ADDR",
               help="Address the nodes here bind their data sockets to (* = every interface).")
+@click.option("--ports", default="1024-65535", show_default=True, metavar="LO-HI",
+              callback=_port_range, help="The tcp ports the nodes here may bind (a run's node "
+              "i binds runtime.port_base + i).")
+@click.option("--max-nodes", type=click.IntRange(min=1), default=4096, show_default=True,
+              help="Most nodes of a run alive at once here; further spawns are refused.")
 @click.option("--once", is_flag=True, help="Exit after one run.")
-@click.option("--allow-program", "allow_programs", multiple=True, metavar="PREFIX",
-              help="Also build node programs from modules starting with PREFIX (repeatable; "
-                   "default: only distmocap's own).")
+@click.option("--allow-program", "allow_programs", multiple=True, metavar="NAME",
+              help="Also run this registered node program (repeatable; default: reconstruct, "
+                   "concat, empty; `fault` injects faults, for tests).")
 @click.option("--clock-skew-ms", type=float, default=0.0, show_default=True,
               help="Pretend this host's clock is off by this much (tests the coordinator's "
                    "clock offset estimate).")
 @_report_errors
-def worker(listen, bind_host, once, allow_programs, clock_skew_ms):
+def worker(listen, secret_key, authorized, insecure, bind_host, ports, max_nodes, once,
+           allow_programs, clock_skew_ms):
     """Host a share of a distributed run's tree nodes on this machine.
 
     Waits for a coordinator (a run whose [runtime] lists this worker in [[runtime.workers]]),
@@ -369,24 +392,63 @@ def worker(listen, bind_host, once, allow_programs, clock_skew_ms):
     run's processes when the coordinator says so or goes silent. One run at a time; it then
     waits for the next (or exits with --once). SIGTERM or Ctrl-C stop it (exit 0).
 
-    The worker protocol has no authentication: run workers on a trusted network only. They
-    build only distmocap's own node programs unless --allow-program says otherwise.
+    With --secret-key and --authorized only the listed coordinators are served and every
+    socket between hosts is encrypted (docs/runtime.md, "Several hosts"). Without keys it
+    listens on loopback only, unless --insecure. Every message is checked before use; a bad
+    one is refused with one logged line and the worker goes on.
+
+    \b
+    Example:
+      distmocap keys --name worker1 --out keys
+      distmocap worker --listen tcp://0.0.0.0:7100 \\
+          --secret-key keys/worker1.key_secret --authorized keys/coordinators
     """
     import signal as _signal
 
     from .runtime import wire
+    from .runtime.node import DEFAULT_WORKER_PROGRAMS
     from .runtime.worker import Worker
 
     if clock_skew_ms:
         wire.set_host_clock_skew(int(clock_skew_ms * 1e6))
     logging.getLogger("distmocap.runtime.worker").setLevel(logging.INFO)
-    w = Worker(listen, bind_host=bind_host, once=once,
-               allow_programs=("distmocap.", *allow_programs))
+    programs = tuple(dict.fromkeys(DEFAULT_WORKER_PROGRAMS + tuple(allow_programs)))
+    w = Worker(listen, bind_host=bind_host, once=once, programs=programs,
+               secret_key=secret_key, authorized=authorized, insecure=insecure,
+               max_nodes=max_nodes, ports=ports)
     for sig in (_signal.SIGTERM, _signal.SIGINT):
         _signal.signal(sig, w.request_stop)
     w.serve(ready=lambda ep: click.echo(f"distmocap worker: listening on {ep} (pid "
-                                        f"{os.getpid()})", err=True))
+                                        f"{os.getpid()}{', CURVE keys' if w.keys else ''})",
+                                        err=True))
     click.echo(f"distmocap worker: stopped after {w.runs} run(s)", err=True)
+
+
+@main.command()
+@click.option("--name", required=True, metavar="NAME", help="The key pair's name: "
+              "NAME.key (public) and NAME.key_secret (secret).")
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False),
+              metavar="DIR", help="Folder to write them to (made if missing).")
+@click.option("--force", is_flag=True, help="Replace existing key files of that name.")
+@_report_errors
+def keys(name, out_dir, force):
+    """Make a CURVE key pair for a coordinator or a worker of a distributed run.
+
+    Writes DIR/NAME.key (the public key: give it to the peers) and DIR/NAME.key_secret (the
+    secret key, mode 0600: it stays on its host). A coordinator names its secret file in
+    [runtime] secret_key and each worker's public file in [[runtime.workers]] public_key; a
+    worker takes its own secret file (--secret-key) and a folder of the coordinators' public
+    files (--authorized).
+
+    \b
+    Example:
+      distmocap keys --name coordinator --out keys
+      distmocap keys --name worker1 --out keys
+    """
+    from .runtime.keys import make_keys
+
+    public, secret = make_keys(name, out_dir, force=force)
+    click.echo(f"wrote {public} (public) and {secret} (secret, mode 0600)")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -246,7 +246,8 @@ def run_job(path, echo=print, progress=True) -> dict:
     if job.run.mode == "distributed":
         from .pipeline import reconstruct_file_distributed
         run, metrics = reconstruct_file_distributed(rig, centroids, recon_path, plan,
-                                                    job.reconstruction, job.runtime,
+                                                    job.reconstruction,
+                                                    job.runtime.relative_to(path.parent),
                                                     rate_hz=rate_hz, progress=progress)
         summary["setup_s"] = time.perf_counter() - t_setup
         echo("      " + run.format().replace("\n", "\n      "))

@@ -306,7 +306,7 @@ def reconstruct_file_distributed(rig: Rig, centroids_path, out_path, plan, param
             n_in[cf.frame] = (len(cf.cam), len(cf.cam) - len(cent))
             yield cf.frame, cent
 
-    program = ("distmocap.runtime.node:ReconstructProgram",
+    program = ("reconstruct",
                {"params": params.model_dump(mode="json")})
     with _outputs(out_path, rig, rate_hz, summary, total if progress else None) as out:
         with Coordinator(rig, plan, program, runtime) as coord:

@@ -565,7 +565,7 @@ def _run_distributed(job, scene, params, make_frames):
     B = job["batch_frames"]
     config = RuntimeConfig(batch_frames=B, credit_window=B * job["batches_in_flight"],
                            **RUNTIME_TIMEOUTS)
-    program = ("distmocap.runtime.node:ReconstructProgram",
+    program = ("reconstruct",
                {"params": params.model_dump(mode="json")})
 
     def source():
@@ -1568,7 +1568,7 @@ def time_floor(batch: int, n_frames: int, tables, rig, plan, batches_in_flight: 
 
     t0 = time.perf_counter()
     lost = 0
-    with Coordinator(rig, plan, "distmocap.runtime.node:EmptyProgram", config) as coord:
+    with Coordinator(rig, plan, "empty", config) as coord:
         startup_s = time.perf_counter() - t0
         pids = list(coord.pids.values())
         nodes0, self0 = common.proc_cpu_s(pids), _cpu_self()

@@ -289,7 +289,7 @@ def test_two_workers_give_the_tree_and_measure_their_clocks(workers):
     w1 = workers()
     w2 = workers("--clock-skew-ms", "5000")  # a host whose clock is 5 s ahead
     params = {"camera_error_px": 0.05}
-    program = ("distmocap.runtime.node:ReconstructProgram", {"params": params})
+    program = ("reconstruct", {"params": params})
     cfg = remote_config([w1.endpoint, w2.endpoint], len(plan.nodes), batch_frames=2)
     with Coordinator(rig, plan, program, cfg) as coord:
         out = list(coord.run(frames))

@@ -44,8 +44,8 @@ from distmocap.runtime.topology import SINK, SOURCE, NodePlace, RuntimeConfig, T
 pytestmark = pytest.mark.timeout(60)
 
 TESTS = Path(__file__).resolve().parent
-CONCAT = "distmocap.runtime.node:ConcatProgram"
-FAULT = "distmocap.runtime.node:FaultProgram"
+CONCAT = "concat"
+FAULT = "fault"
 PER_CAMERA = 3
 
 
@@ -195,14 +195,32 @@ def test_topology_errors_name_the_key(tmp_path):
             RuntimeConfig(**bad)
 
 
-def test_program_ref_builds_by_name():
+def test_program_ref_builds_by_name_from_the_registry_only(tmp_path):
     prog = ProgramRef(CONCAT, {"work_s": 0.0}).build()
     assert isinstance(prog, ConcatProgram)
     assert ProgramRef.coerce((FAULT, {"node": 1})).params == {"node": 1}
-    with pytest.raises(ValueError, match="module:attribute"):
-        ProgramRef("no_colon")
-    with pytest.raises(TypeError, match="no setup"):
-        ProgramRef("collections:OrderedDict").build()
+    # distmocap's own import paths are exact aliases of the names; nothing else is looked up
+    assert ProgramRef("distmocap.runtime.node:ConcatProgram").name == "concat"
+    assert ProgramRef.from_dict(ProgramRef("empty").to_dict()) == ProgramRef("empty")
+    for bad in ("no_colon", "collections:OrderedDict", "distmocap.runtime.forkserver:subprocess.run",
+                "distmocap.runtime.node:ProgramRef", "Concat", " concat"):
+        with pytest.raises(ValueError, match="unknown program .*a program is one of concat, "
+                                             "empty, fault, reconstruct"):
+            ProgramRef(bad)
+    for params, match in (({"nope": 1}, "takes no parameter 'nope'"),
+                          ({"work_s": float("nan")}, "finite"),
+                          ({"work_s": [[[[[[[1]]]]]]]}, "nest deeper"),
+                          ({"work_s": list(range(300))}, "more than 256 values"),
+                          ({"work_s": "x" * 2000}, "2000 characters"),
+                          ({"work_s": b"bytes"}, "not a JSON value")):
+        with pytest.raises(ValueError, match=match):
+            ProgramRef(CONCAT, params)
+    with pytest.raises(ValueError, match="program .concat.: could not convert"):  # one line
+        ProgramRef(CONCAT, {"work_s": "slow"}).build()
+    with pytest.raises(ValueError, match="cannot wrap another fault"):
+        ProgramRef(FAULT, {"inner": "fault"}).build()
+    with pytest.raises(ValueError, match="unknown program"):
+        ProgramRef(FAULT, {"inner": "os:system"}).build()
 
 
 # ------------------------------------------------------------------------------------------------
@@ -394,7 +412,7 @@ def test_empty_program_outputs_nothing_and_every_node_sees_its_input(tmp_path):
     n_cameras = 6
     rig, plan = ring_rig(n_cameras), seq_plan(n_cameras)
     frames = frames_of(n_cameras, 12)
-    with Coordinator(rig, plan, "distmocap.runtime.node:EmptyProgram",
+    with Coordinator(rig, plan, "empty",
                      config(tmp_path, batch_frames=4, credit_window=8)) as coord:
         out = list(coord.run(frames))
     assert [o.frame for o in out] == list(range(12))
@@ -485,7 +503,7 @@ def test_distributed_equals_the_in_process_tree(tmp_path):
         cam, uv, _, _ = observe(rig, X, sigma_px=0.1, rng=rng)
         frames.append((f, centroids_from_frame(f, cam, uv, rig)))
     tree = TreeReconstructor(rig, plan, ReconstructionParams(**params))
-    program = ("distmocap.runtime.node:ReconstructProgram", {"params": params})
+    program = ("reconstruct", {"params": params})
     for batch in (1, 3):
         with Coordinator(rig, plan, program, config(tmp_path, preload_kernels=True,
                                                     batch_frames=batch)) as coord:

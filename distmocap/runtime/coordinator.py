@@ -2,7 +2,7 @@
 
 ::
 
-    with Coordinator(rig, plan, "distmocap.runtime.node:ConcatProgram", RuntimeConfig()) as coord:
+    with Coordinator(rig, plan, "concat", RuntimeConfig()) as coord:
         for result in coord.run(frames):       # FrameOutcome per frame, in frame order
             ...
     print(coord.metrics.summary_table())
@@ -135,7 +135,8 @@ class Coordinator:
     ----------
     rig : Rig (checked against the plan; every node gets it)
     plan : Plan
-    program : ProgramRef, "module:attribute" or (target, params): what every node computes
+    program : ProgramRef, a program name or (name, params): what every node computes
+        (`node.PROGRAMS`)
     config : RuntimeConfig or None for the defaults
     hosts : dict node id -> host, or None (every node local)
     """
@@ -158,6 +159,9 @@ class Coordinator:
         self.forkserver: ForkServer | None = None
         self.spawners: dict = {}  # host name -> ForkServer ("local") or RemoteHost
         self.ctx = None
+        self.keys = None  # the coordinator's CurveKeys with runtime.secret_key (tcp)
+        self.host_keys: dict = {}  # host name -> its public key (with keys)
+        self._auth = None
         self._socks: list = []
         self._nodes: dict = {}
         self._started = False
@@ -213,11 +217,13 @@ class Coordinator:
             self.topology = Topology.from_plan(self.plan, self.config, self.hosts)
             self.metrics = RunMetrics(self.topology)
             self._nodes = {p.id: _Node(p) for p in self.topology.nodes}
+            self._load_keys()
             self._open_sockets()
             remote = [h for h in self.topology.hosts if h != LOCAL]
             workers = dict(zip(self.config.worker_names, self.config.workers))
             for h in remote:  # say hello to every worker first: they answer in parallel
-                self.spawners[h] = RemoteHost(self.ctx, h, workers[h], self.config)
+                self.spawners[h] = RemoteHost(self.ctx, h, workers[h], self.config, self.keys,
+                                              self.host_keys.get(h))
                 self.spawners[h].connect()
             siblings = tuple(self.spawners.values())
             for host in siblings:
@@ -237,7 +243,8 @@ class Coordinator:
                 self.poller.register(spawner.pollable, zmq.POLLIN)
             t1 = time.monotonic()
             if self.forkserver is not None:
-                self.forkserver.setup(self.rig, self.plan, self.program)
+                self.forkserver.setup(self.rig, self.plan, self.program,
+                                      self.config.secret_key if self.keys else None)
             for h in remote:
                 self.spawners[h].wait_setup()
                 self.metrics.hosts[h] = self._host_record(self.spawners[h])
@@ -271,10 +278,31 @@ class Coordinator:
                 "clock_rtt_ns": host.clock_rtt_ns, "preload_s": host.hello.get("preload_s"),
                 "warm_s": host.hello.get("warm_s")}
 
-    def _socket(self, kind):
+    def _load_keys(self):
+        """The run's CURVE keys (`distmocap.runtime.keys`): this coordinator's pair and every
+        worker's public key; one-line ConfigError naming a missing or malformed file."""
+        from .keys import load_public, load_secret
+
+        c = self.config
+        if c.secret_key is None or c.transport != "tcp":
+            return
+        self.keys = load_secret(c.secret_key, "runtime.secret_key")
+        self.host_keys = {LOCAL: self.keys.public}
+        for name, w in zip(c.worker_names, c.workers):
+            self.host_keys[name] = load_public(w.public_key,
+                                               f"runtime.workers ({name}): public_key")
+
+    def _socket(self, kind, server=False, peer=None):
+        """A socket of the run; with keys a CURVE server (it binds) or a client of host
+        `peer` (it connects there)."""
         s = self.ctx.socket(kind)
         s.linger = self.config.linger_ms
         self._socks.append(s)
+        if self.keys is not None:
+            if server:
+                self.keys.server(s)
+            elif peer is not None:
+                self.keys.client(s, self.host_keys[peer])
         return s
 
     def _bind(self, sock, endpoint, what) -> str:
@@ -294,12 +322,16 @@ class Coordinator:
         top = self.topology
         self.ctx = zmq.Context(io_threads=1)
         self.ctx.linger = c.linger_ms
-        self.ctrl = self._socket(zmq.ROUTER)
+        if self.keys is not None:  # the ZAP handler first: it admits the run's hosts only
+            from .keys import Authenticator
+
+            self._auth = Authenticator(self.ctx, sorted(set(self.host_keys.values())))
+        self.ctrl = self._socket(zmq.ROUTER, server=True)
         self.ctrl.setsockopt(zmq.ROUTER_HANDOVER, 1)
         self.ctrl.rcvhwm = 0
         self.ctrl.sndhwm = 100000
         self.control_endpoint = self._bind(self.ctrl, top.control_endpoint, "control")
-        self.sink = self._socket(zmq.PULL)
+        self.sink = self._socket(zmq.PULL, server=top.bind == "receiver", peer=top.root.host)
         self.sink.rcvhwm = c.hwm
         self.sink.setsockopt(zmq.MAXMSGSIZE, c.max_message_bytes)
         if top.bind == "receiver":
@@ -310,7 +342,7 @@ class Coordinator:
         self.sources = {}
         self.source_endpoints = {}
         for leaf in top.leaves:
-            s = self._socket(zmq.PUSH)
+            s = self._socket(zmq.PUSH, server=top.bind == "sender", peer=leaf.host)
             s.sndhwm = c.hwm
             if top.bind == "receiver":
                 s.connect(leaf.endpoint)
@@ -335,8 +367,18 @@ class Coordinator:
         else:
             connect = ((self.source_endpoints[p.id],) if p.id in self.source_endpoints else ()) \
                 + tuple(self.topology.node(c).endpoint for c in p.node_children)
+        curve = None
+        if self.keys is not None:  # who binds each endpoint it connects to
+            if self.topology.bind == "receiver":
+                binders = (self.topology.node(p.parent).host if p.parent != SINK else LOCAL,)
+            else:
+                binders = ((LOCAL,) if p.id in self.source_endpoints else ()) + \
+                    tuple(self.topology.node(c).host for c in p.node_children)
+            servers = {self.control_endpoint: self.keys.public}
+            servers.update((ep, self.host_keys[h]) for ep, h in zip(connect, binders))
+            curve = {"allowed": sorted(set(self.host_keys.values())), "servers": servers}
         return NodeSpec(p, self.config, self.control_endpoint, connect, self.topology.n_cameras,
-                        state.attempt, self.spawners[p.host].clock_offset_ns)
+                        state.attempt, self.spawners[p.host].clock_offset_ns, curve)
 
     def _spawn(self, state: _Node):
         state.phase = "spawning"
@@ -976,6 +1018,8 @@ class Coordinator:
             finally:
                 for s in self._socks:
                     s.close(linger=self.config.linger_ms)
+                if self._auth is not None:
+                    self._auth.stop()
                 if self.ctx is not None:
                     self.ctx.term()
                 if self.topology is not None:

@@ -21,7 +21,8 @@ Nobody outlives the coordinator:
 - and a node that hears nothing from its coordinator for ``coordinator_timeout_s`` exits.
 
 Protocol (JSON lines; the command pipe is the server's stdin, notices come on its stdout):
-``{"op": "setup", "rig": path.npz, "plan": path.json, "program": {...}}`` -> ``{"setup": ...}``;
+``{"op": "setup", "rig": path.npz, "plan": path.json, "program": {"name", "params"},
+"secret_key": path or null}`` -> ``{"setup": ...}``;
 ``{"op": "spawn", "spec": {...}}`` -> ``{"spawned": node, "pid": pid}``; whenever a node exits:
 ``{"exit": node, "pid": pid, "returncode": rc}`` (negative: killed by signal -rc); on end-of-file
 the server kills what is left and says ``{"bye": pid, "cpu_s": ...}``.
@@ -170,6 +171,7 @@ class _Server:
         self.preload_kernels = preload_kernels
         self.children: dict = {}
         self.program = None
+        self.keys = None
         self.rig = None
         self.plan = None
 
@@ -258,8 +260,11 @@ class _Server:
 
         self.rig = rig_from_npz(cmd["rig"]) if cmd.get("rig") else None
         self.plan = Plan.read(cmd["plan"]) if cmd.get("plan") else None
-        ref = cmd["program"]
-        self.program = ProgramRef(ref["target"], ref.get("params", {})).build()
+        self.program = ProgramRef.from_dict(cmd["program"]).build()
+        if cmd.get("secret_key"):  # this host's key pair (read here: secrets never travel)
+            from .keys import load_secret
+
+            self.keys = load_secret(cmd["secret_key"], "secret_key")
         prepare = getattr(self.program, "prepare", None)
         if prepare is not None:
             prepare(self.rig, self.plan)
@@ -269,10 +274,16 @@ class _Server:
     def _spawn(self, spec_dict):
         from .node import NodeProcess, NodeSpec
 
-        node = spec_dict["place"]["id"]
+        place = spec_dict.get("place") if isinstance(spec_dict, dict) else None
+        node = place.get("id", -1) if isinstance(place, dict) else -1
         if self.program is None:
             self.write({"exit": node, "pid": 0, "returncode": 1,
                         "error": "spawn before setup"})
+            return
+        try:
+            spec = NodeSpec.from_dict(spec_dict, self.rig, self.plan, self.keys)
+        except ValueError as exc:
+            self.write({"exit": node, "pid": 0, "returncode": 1, "error": str(exc)})
             return
         server_pid = os.getpid()
         pid = os.fork()
@@ -287,7 +298,6 @@ class _Server:
                 set_parent_death_signal(signal.SIGKILL)
                 if os.getppid() != server_pid:
                     os._exit(3)
-                spec = NodeSpec.from_dict(spec_dict, self.rig, self.plan)
                 if spec.config.node_nice:
                     os.nice(spec.config.node_nice)
                 code = NodeProcess(spec, self.program, self.alive_r).run()
@@ -417,8 +427,9 @@ class ForkServer:
                                  f"(exit status {self.proc.poll()})") from None
             data = data[n:]
 
-    def setup(self, rig, plan, program) -> None:
-        """Hand the run's rig, plan and program (a ProgramRef) to the server."""
+    def setup(self, rig, plan, program, secret_key=None) -> None:
+        """Hand the run's rig, plan and program (a ProgramRef) to the server; `secret_key`,
+        the key file of this host's CURVE pair when the run has keys."""
         with tempfile.TemporaryDirectory(prefix="dmc-setup-") as tmp:
             rig_path = plan_path = None
             if rig is not None:
@@ -427,15 +438,17 @@ class ForkServer:
             if plan is not None:
                 plan_path = os.path.join(tmp, "plan.json")
                 plan.write(plan_path)
-            self.setup_files(rig_path, plan_path, program.to_dict())
+            self.setup_files(rig_path, plan_path, program.to_dict(), secret_key)
 
-    def setup_files(self, rig_path, plan_path, program: dict) -> None:
+    def setup_files(self, rig_path, plan_path, program: dict, secret_key=None) -> None:
         """`setup` from files: a rig saved by `rig_to_npz`, a plan JSON (either may be None), a
-        program reference as a dict (``ProgramRef.to_dict``)."""
-        self._send({"op": "setup", "rig": rig_path, "plan": plan_path, "program": program})
+        program reference as a dict (``ProgramRef.to_dict``), this host's CURVE key file (or
+        None)."""
+        self._send({"op": "setup", "rig": rig_path, "plan": plan_path, "program": program,
+                    "secret_key": None if secret_key is None else str(secret_key)})
         reply = self._wait_for("setup", self.start_timeout_s)
         if not reply["setup"]:
-            raise NodeFailed(f"the fork server cannot build program {program.get('target')}: "
+            raise NodeFailed(f"the fork server cannot build program {program.get('name')}: "
                              f"{reply.get('error')}")
 
     def spawn(self, spec) -> None:

@@ -4,8 +4,8 @@ The node's computation is a pluggable *program* (`NodeProgram`): ``setup(spec) -
 once in the node process after the fork, ``step(state, left, right) -> (output, stats)`` once per
 batch of frames, where `left`, `right` and `output` are ``(Centroids, Hypotheses)`` pairs (a camera
 child gives its centroids and no hypotheses; a node with one child gets an empty `right`). A
-program is named by an importable dotted name and JSON-able parameters (`ProgramRef`), so that a
-fork-server child builds it without pickling code.
+program is named by its exact name in a registry (`PROGRAMS`) and JSON parameters (`ProgramRef`),
+so that a fork-server child builds it without pickling or importing code anyone names.
 
 The node loop (`NodeProcess.run`)::
 
@@ -36,8 +36,9 @@ bytes and transport latency (sender's ``t_send_ns`` to receipt) of each input ed
 
 from __future__ import annotations
 
-import importlib
+import inspect
 import logging
+import math
 import os
 import resource
 import signal
@@ -59,7 +60,7 @@ from ..reconstruct.frame import (
     concat_hypotheses,
 )
 from . import wire
-from .topology import SOURCE, NodePlace, RuntimeConfig
+from .topology import LOCAL, SOURCE, NodePlace, RuntimeConfig
 from .zmqio import recv_parts, send_parts
 
 __all__ = [
@@ -77,7 +78,11 @@ __all__ = [
     "NodeProcess",
     "NodeProgram",
     "NodeSpec",
+    "DEFAULT_WORKER_PROGRAMS",
+    "PROGRAMS",
+    "PROGRAM_ALIASES",
     "ProgramRef",
+    "check_params",
     "ReconstructProgram",
     "identity_of",
     "limits_of",
@@ -180,47 +185,172 @@ class NodeProgram(Protocol):
     def step(self, state: Any, left: tuple, right: tuple) -> tuple: ...
 
 
+PROGRAM_PARAMS_MAX_ITEMS = 256
+"""Most values (map entries, list items, scalars) in a program's params."""
+PROGRAM_PARAMS_MAX_DEPTH = 6
+"""Deepest nesting of maps and lists in a program's params."""
+PROGRAM_PARAMS_MAX_TEXT = 1024
+"""Longest string in a program's params."""
+
+
+def check_params(params, what: str = "program params") -> dict:
+    """`params` if it is a map of JSON values within the bounds above (str keys; str, finite
+    number, bool, None, lists and maps of them); ValueError with a one-line reason otherwise."""
+    if type(params) is not dict:
+        raise ValueError(f"{what} must be a map, got {type(params).__name__}")
+    count = 0
+    todo = [(params, 1)]
+    while todo:
+        value, depth = todo.pop()
+        count += 1
+        if count > PROGRAM_PARAMS_MAX_ITEMS:
+            raise ValueError(f"{what} hold more than {PROGRAM_PARAMS_MAX_ITEMS} values")
+        if depth > PROGRAM_PARAMS_MAX_DEPTH:
+            raise ValueError(f"{what} nest deeper than {PROGRAM_PARAMS_MAX_DEPTH} levels")
+        kind = type(value)
+        if kind is dict:
+            for k, v in value.items():
+                if type(k) is not str or len(k) > PROGRAM_PARAMS_MAX_TEXT:
+                    raise ValueError(f"{what}: keys must be strings of at most "
+                                     f"{PROGRAM_PARAMS_MAX_TEXT} characters")
+                todo.append((v, depth + 1))
+        elif kind in (list, tuple):
+            todo.extend((v, depth + 1) for v in value)
+        elif kind is str:
+            if len(value) > PROGRAM_PARAMS_MAX_TEXT:
+                raise ValueError(f"{what}: a string has {len(value)} characters, limit "
+                                 f"{PROGRAM_PARAMS_MAX_TEXT}")
+        elif kind is float:
+            if not math.isfinite(value):
+                raise ValueError(f"{what}: numbers must be finite, got {value}")
+        elif kind is int:
+            if abs(value) > 2 ** 63:
+                raise ValueError(f"{what}: integer {value} out of range")
+        elif value is not None and kind is not bool:
+            raise ValueError(f"{what}: {kind.__name__} is not a JSON value")
+    return params
+
+
 @dataclass(frozen=True)
 class ProgramRef:
-    """A program by name: ``target`` is ``"package.module:attribute"``, called with ``**params``
-    to build the program (a class or a factory); params must be JSON-able."""
+    """A node program by its registry name (`PROGRAMS`: ``"reconstruct"``, ``"concat"``,
+    ``"empty"``, ``"fault"``) and JSON parameters, the keyword arguments of its class.
 
-    target: str
+    Nothing is imported or called to check a name: only the names of `PROGRAMS` exist. The
+    import paths of distmocap's own programs (``"distmocap.runtime.node:ConcatProgram"``) are
+    accepted as exact aliases of their names (`PROGRAM_ALIASES`).
+    """
+
+    name: str
     params: dict = field(default_factory=dict)
 
     def __post_init__(self):
-        if not isinstance(self.target, str) or self.target.count(":") != 1:
-            raise ValueError(f"program target must be 'package.module:attribute', got "
-                             f"{self.target!r}")
-        object.__setattr__(self, "params", dict(self.params))
+        name = PROGRAM_ALIASES.get(self.name, self.name) if isinstance(self.name, str) \
+            else self.name
+        if not isinstance(name, str) or name not in PROGRAMS:
+            raise ValueError(f"unknown program {self.name!r}: a program is one of "
+                             f"{', '.join(sorted(PROGRAMS))}")
+        object.__setattr__(self, "name", name)
+        object.__setattr__(self, "params", dict(check_params(self.params)))
+        factory = PROGRAMS[name]
+        accepted = inspect.signature(factory).parameters
+        unknown = sorted(set(self.params) - set(accepted))
+        if unknown:
+            raise ValueError(f"program {name!r} takes no parameter {unknown[0]!r} (it takes "
+                             f"{', '.join(accepted) or 'none'})")
 
     @classmethod
     def coerce(cls, program) -> ProgramRef:
-        """A ProgramRef from a ProgramRef, a target string or a (target, params) pair."""
+        """A ProgramRef from a ProgramRef, a name or a (name, params) pair."""
         if isinstance(program, ProgramRef):
             return program
         if isinstance(program, str):
             return cls(program)
         if isinstance(program, (tuple, list)) and len(program) == 2:
             return cls(program[0], program[1])
-        raise ValueError(f"a program is a ProgramRef, 'module:attribute' or (target, params), "
-                         f"got {program!r}")
+        raise ValueError(f"a program is a ProgramRef, a name ({', '.join(sorted(PROGRAMS))}) "
+                         f"or (name, params), got {program!r}")
+
+    @classmethod
+    def from_dict(cls, d) -> ProgramRef:
+        """The ProgramRef of `to_dict` (ValueError, one line, for anything else)."""
+        if type(d) is not dict or set(d) - {"name", "params"} or "name" not in d:
+            raise ValueError("a program is a map {name, params}")
+        return cls(d["name"], d.get("params", {}))
 
     def build(self) -> NodeProgram:
-        """Import the target and call it with the params."""
-        module_name, _, attr = self.target.partition(":")
-        module = importlib.import_module(module_name)
-        factory = module
-        for part in attr.split("."):
-            factory = getattr(factory, part)
-        program = factory(**self.params)
-        if not isinstance(program, NodeProgram):
-            raise TypeError(f"{self.target} built {type(program).__name__}, which has no "
-                            "setup(spec) and step(state, left, right)")
-        return program
+        """Call the registered class with the params."""
+        try:
+            return PROGRAMS[self.name](**self.params)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"program {self.name!r}: {exc}") from None
 
     def to_dict(self) -> dict:
-        return {"target": self.target, "params": self.params}
+        return {"name": self.name, "params": self.params}
+
+
+SPEC_MAX_TEXT = 256
+"""Longest endpoint or host name in a node spec."""
+SPEC_MAX_CAMERAS = 4096
+SPEC_MAX_KEYS = 1024
+"""Most public keys (hosts of a run) a spec lists."""
+_PLACE_FIELDS = ("id", "level", "children", "cameras", "parent", "endpoint", "source_endpoint",
+                 "host", "bind_endpoint")
+_SPEC_FIELDS = ("place", "config", "control_endpoint", "connect_endpoints", "n_cameras",
+                "attempt", "clock_offset_ns", "curve")
+
+
+def _int(d, key, lo, hi, where):
+    v = d.get(key)
+    if type(v) is not int or not lo <= v <= hi:
+        raise ValueError(f"{where}.{key} must be an integer in [{lo}, {hi}], got {_brief(v)}")
+    return v
+
+
+def _text(d, key, where, optional=False):
+    v = d.get(key)
+    if v is None and optional:
+        return None
+    if type(v) is not str or not 0 < len(v) <= SPEC_MAX_TEXT:
+        raise ValueError(f"{where}.{key} must be a string of 1 to {SPEC_MAX_TEXT} characters, "
+                         f"got {_brief(v)}")
+    return v
+
+
+def _brief(v) -> str:
+    text = repr(v)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def _fields(d, allowed, required, where) -> dict:
+    if type(d) is not dict:
+        raise ValueError(f"{where} must be a map, got {type(d).__name__}")
+    unknown = [k for k in d if k not in allowed]
+    if unknown:
+        raise ValueError(f"{where} has no field {_brief(unknown[0])}")
+    missing = [k for k in required if k not in d]
+    if missing:
+        raise ValueError(f"{where} lacks {', '.join(missing)}")
+    return d
+
+
+def _curve_of(d):
+    """The ``curve`` entry of a spec: ``{"allowed": [public keys], "servers": {endpoint: public
+    key}}`` or None."""
+    if d is None:
+        return None
+    from .keys import valid_key
+
+    _fields(d, ("allowed", "servers"), ("allowed", "servers"), "spec.curve")
+    allowed, servers = d["allowed"], d["servers"]
+    if type(allowed) is not list or not 0 < len(allowed) <= SPEC_MAX_KEYS or \
+            not all(type(k) is str and valid_key(k) for k in allowed):
+        raise ValueError(f"spec.curve.allowed must list 1 to {SPEC_MAX_KEYS} CURVE public keys")
+    if type(servers) is not dict or len(servers) > SPEC_MAX_KEYS or not all(
+            type(e) is str and len(e) <= SPEC_MAX_TEXT and type(k) is str and valid_key(k)
+            for e, k in servers.items()):
+        raise ValueError("spec.curve.servers must map endpoints to CURVE public keys")
+    return {"allowed": list(allowed), "servers": dict(servers)}
 
 
 @dataclass(frozen=True)
@@ -239,6 +369,10 @@ class NodeSpec:
     attempt : int, 0 for the first start, n for the n-th restart
     clock_offset_ns : int, the node's host clock minus the coordinator's (0 on its host): the
         node's timestamps are on the coordinator's clock (`wire.clock_ns`)
+    curve : dict or None, with CURVE keys (`distmocap.runtime.keys`): ``allowed``, the public
+        keys of the run's hosts (the only clients its bound socket admits), and ``servers``,
+        endpoint -> public key of the host that binds it (for every endpoint it connects to)
+    keys : CurveKeys or None, the key pair of the node's host (set on that host, never sent)
     rig, plan : the run's Rig and Plan (set in the fork server, not sent per node)
     """
 
@@ -249,6 +383,8 @@ class NodeSpec:
     n_cameras: int
     attempt: int = 0
     clock_offset_ns: int = 0
+    curve: dict | None = None
+    keys: Any = None
     rig: Any = None
     plan: Any = None
 
@@ -257,24 +393,63 @@ class NodeSpec:
         return self.place.id
 
     def to_dict(self) -> dict:
-        """JSON-able form (without rig and plan)."""
+        """JSON-able form (without keys, rig and plan)."""
         p = self.place
-        return {"place": {"id": p.id, "level": p.level, "children": [list(c) for c in p.children],
-                          "cameras": list(p.cameras), "parent": p.parent, "endpoint": p.endpoint,
-                          "source_endpoint": p.source_endpoint, "host": p.host,
-                          "bind_endpoint": p.bind_endpoint},
-                "config": self.config.model_dump(), "control_endpoint": self.control_endpoint,
-                "connect_endpoints": list(self.connect_endpoints), "n_cameras": self.n_cameras,
-                "attempt": self.attempt, "clock_offset_ns": self.clock_offset_ns}
+        d = {"place": {"id": p.id, "level": p.level, "children": [list(c) for c in p.children],
+                       "cameras": list(p.cameras), "parent": p.parent, "endpoint": p.endpoint,
+                       "source_endpoint": p.source_endpoint, "host": p.host,
+                       "bind_endpoint": p.bind_endpoint},
+             "config": self.config.model_dump(), "control_endpoint": self.control_endpoint,
+             "connect_endpoints": list(self.connect_endpoints), "n_cameras": self.n_cameras,
+             "attempt": self.attempt, "clock_offset_ns": self.clock_offset_ns}
+        if self.curve is not None:
+            d["curve"] = self.curve
+        return d
 
     @classmethod
-    def from_dict(cls, d: dict, rig=None, plan=None) -> NodeSpec:
-        p = dict(d["place"])
-        p["children"] = tuple((str(k), int(r)) for k, r in p["children"])
-        p["cameras"] = tuple(p["cameras"])
-        return cls(NodePlace(**p), RuntimeConfig.model_validate(d["config"]),
-                   d["control_endpoint"], tuple(d["connect_endpoints"]), int(d["n_cameras"]),
-                   int(d.get("attempt", 0)), int(d.get("clock_offset_ns", 0)), rig, plan)
+    def from_dict(cls, d: dict, rig=None, plan=None, keys=None) -> NodeSpec:
+        """The spec of `to_dict`, every field type- and range-checked first (a spec may come
+        from the network): ValueError with a one-line reason for anything else."""
+        _fields(d, _SPEC_FIELDS, _SPEC_FIELDS[:5], "spec")
+        p = _fields(d["place"], _PLACE_FIELDS, _PLACE_FIELDS[:6], "spec.place")
+        children = p["children"]
+        if type(children) is not list or not 1 <= len(children) <= 2 or not all(
+                type(c) is list and len(c) == 2 and c[0] in ("camera", "node")
+                and type(c[1]) is int and 0 <= c[1] < 2 ** 31 for c in children):
+            raise ValueError("spec.place.children must list 1 or 2 [\"camera\" or \"node\", "
+                             "id] pairs")
+        cameras = p["cameras"]
+        if type(cameras) is not list or len(cameras) > SPEC_MAX_CAMERAS or not all(
+                type(c) is int and 0 <= c < SPEC_MAX_CAMERAS for c in cameras):
+            raise ValueError(f"spec.place.cameras must list at most {SPEC_MAX_CAMERAS} camera "
+                             "indices")
+        place = NodePlace(
+            id=_int(p, "id", 0, 2 ** 31 - 1, "spec.place"),
+            level=_int(p, "level", 1, 64, "spec.place"),
+            children=tuple((str(k), int(r)) for k, r in children), cameras=tuple(cameras),
+            parent=_int(p, "parent", -1, 2 ** 31 - 1, "spec.place"),
+            endpoint=_text(p, "endpoint", "spec.place"),
+            source_endpoint=_text(p, "source_endpoint", "spec.place", optional=True),
+            host=_text(p, "host", "spec.place") if "host" in p else LOCAL,
+            bind_endpoint=_text(p, "bind_endpoint", "spec.place", optional=True))
+        if type(d["config"]) is not dict:
+            raise ValueError("spec.config must be a map")
+        try:
+            config = RuntimeConfig.model_validate(d["config"])
+        except ValueError as exc:
+            first = str(exc).splitlines()
+            raise ValueError(f"spec.config: {first[1].strip() if len(first) > 1 else exc}") \
+                from None
+        connect = d["connect_endpoints"]
+        if type(connect) is not list or len(connect) > 3 or not all(
+                type(e) is str and 0 < len(e) <= SPEC_MAX_TEXT for e in connect):
+            raise ValueError("spec.connect_endpoints must list at most 3 endpoints")
+        return cls(place, config, _text(d, "control_endpoint", "spec"), tuple(connect),
+                   _int(d, "n_cameras", 1, SPEC_MAX_CAMERAS, "spec"),
+                   _int(d, "attempt", 0, 2 ** 31 - 1, "spec") if "attempt" in d else 0,
+                   _int(d, "clock_offset_ns", -2 ** 62, 2 ** 62, "spec")
+                   if "clock_offset_ns" in d else 0,
+                   _curve_of(d.get("curve")), keys, rig, plan)
 
 
 class ConcatProgram:
@@ -378,7 +553,7 @@ class FaultProgram:
 
     Parameters
     ----------
-    inner : str, target of the wrapped program (default `ConcatProgram`)
+    inner : str, registry name of the wrapped program (default ``"concat"``; not ``"fault"``)
     inner_params : dict, its params
     node : int or None, the node the faults apply to (None: every node)
     at_frame : int or None, the frame whose step triggers `action`
@@ -394,14 +569,17 @@ class FaultProgram:
     exit_code : int, for the "exit" action
     """
 
-    def __init__(self, inner: str = "distmocap.runtime.node:ConcatProgram",
+    def __init__(self, inner: str = "concat",
                  inner_params: dict | None = None, node: int | None = None,
                  at_frame: int | None = None, action: str = "raise", sleep_s: float = 0.0,
                  slow_s: float = 0.0, setup_delay_s: float = 0.0, setup_error: str | None = None,
                  protocol: str | None = None, exit_code: int = 7):
         if action not in FAULT_ACTIONS:
             raise ValueError(f"action must be one of {', '.join(FAULT_ACTIONS)}, got {action!r}")
-        self.inner = ProgramRef(inner, inner_params or {}).build()
+        ref = ProgramRef(inner, inner_params or {})
+        if ref.name == "fault":
+            raise ValueError("a fault program cannot wrap another fault program")
+        self.inner = ref.build()
         self.node = node
         self.at_frame = at_frame
         self.action = action
@@ -459,6 +637,17 @@ class FaultProgram:
             os._exit(self.exit_code)
         elif self.action == "sleep":
             time.sleep(self.sleep_s)
+
+
+PROGRAMS = {"reconstruct": ReconstructProgram, "concat": ConcatProgram, "empty": EmptyProgram,
+            "fault": FaultProgram}
+"""The node programs there are, by exact name (`ProgramRef`). ``"fault"`` injects faults
+(tests); a worker runs it only when started with ``--allow-program fault``."""
+PROGRAM_ALIASES = {f"distmocap.runtime.node:{cls.__name__}": name
+                   for name, cls in PROGRAMS.items()}
+"""The import paths of the registered programs, accepted as their names."""
+DEFAULT_WORKER_PROGRAMS = ("reconstruct", "concat", "empty")
+"""What a worker runs unless ``--allow-program`` names others."""
 
 
 # ------------------------------------------------------------------------------------------------
@@ -637,7 +826,7 @@ class _Heartbeat(threading.Thread):
         sock.linger = 0
         sock.setsockopt(zmq.ROUTING_ID, identity_of(p.node, heartbeat=True))
         sock.sndhwm = 16
-        sock.connect(p.spec.control_endpoint)
+        p._connect(sock, p.spec.control_endpoint)
         try:
             interval = p.config.heartbeat_interval_s
             while True:
@@ -692,6 +881,8 @@ class NodeProcess:
         self.poll_ms = int(max(spec.config.heartbeat_interval_s, 0.5) * 1000)
         self.socks: list = []
         self.ctx = None
+        self.ctrl = None
+        self.auth = None
         self.heartbeat: _Heartbeat | None = None
 
     # -- sockets -----------------------------------------------------------------------------
@@ -712,26 +903,42 @@ class NodeProcess:
             raise BindError(f"cannot bind {endpoint}: {zmq.strerror(exc.errno)}") \
                 from None
 
+    def _connect(self, sock, endpoint):
+        """Connect `sock`, a CURVE client of the endpoint's host when the run has keys."""
+        curve = self.spec.curve
+        if curve is not None:
+            server = curve["servers"].get(endpoint)
+            if server is None:
+                raise BindError(f"no public key for {endpoint} in the spec (spec.curve.servers)")
+            self.spec.keys.client(sock, server)
+        sock.connect(endpoint)
+
     def _open(self):
         c = self.config
         self.ctx = zmq.Context(io_threads=1)
         self.ctx.linger = c.linger_ms
+        if self.spec.curve is not None:
+            if self.spec.keys is None:
+                raise BindError("the run has CURVE keys but this host has no key pair")
+            from .keys import Authenticator
+
+            # before any socket binds: without a ZAP handler a CURVE server admits any key
+            self.auth = Authenticator(self.ctx, self.spec.curve["allowed"])
         self.ctrl = self._socket(zmq.DEALER)
         self.ctrl.setsockopt(zmq.ROUTING_ID, identity_of(self.node))
         self.ctrl.rcvhwm = 0
         self.ctrl.sndhwm = 10000
-        self.ctrl.connect(self.spec.control_endpoint)
+        self._connect(self.ctrl, self.spec.control_endpoint)
         self.din = self._socket(zmq.PULL, c.hwm)
         self.din.setsockopt(zmq.MAXMSGSIZE, c.max_message_bytes)
         self.dout = self._socket(zmq.PUSH, c.hwm)
-        if c.bind == "receiver":
-            self._bind(self.din, self.place.binds)
-            for ep in self.spec.connect_endpoints:
-                self.dout.connect(ep)
-        else:
-            self._bind(self.dout, self.place.binds)
-            for ep in self.spec.connect_endpoints:
-                self.din.connect(ep)
+        bound, connecting = (self.din, self.dout) if c.bind == "receiver" else \
+            (self.dout, self.din)
+        if self.spec.curve is not None:
+            self.spec.keys.server(bound)
+        self._bind(bound, self.place.binds)
+        for ep in self.spec.connect_endpoints:
+            self._connect(connecting, ep)
         self.poller = zmq.Poller()
         self.poller.register(self.ctrl, zmq.POLLIN)
         if self.alive_fd is not None:
@@ -746,6 +953,8 @@ class NodeProcess:
                 s.close(linger=self.config.linger_ms)
             except zmq.ZMQError:
                 pass
+        if self.auth is not None:
+            self.auth.stop()
         if self.ctx is not None:
             self.ctx.term()
 
@@ -753,6 +962,8 @@ class NodeProcess:
 
     def _control(self, kind, **fields):
         """Send a control message to the coordinator (dropped if its queue is full)."""
+        if self.ctrl is None:  # failed before it could connect: the exit status says it
+            return
         try:
             send_parts(self.ctrl, wire.encode_control(kind, self.node, **fields))
         except zmq.Again:

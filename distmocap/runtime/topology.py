@@ -35,6 +35,7 @@ import os
 import re
 import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Literal
 
 from pydantic import Field, model_validator
@@ -68,6 +69,9 @@ class WorkerConfig(StrictModel):
                                      "address).")
     nodes: list[int] = Field(default_factory=list, description="Plan node ids placed on this "
                              "worker (the others are placed by runtime.placement).")
+    public_key: str | None = Field(None, min_length=1, description="The worker's public key "
+                                   "file (NAME.key of `distmocap keys`; relative to the config "
+                                   "file); required when runtime.secret_key is set.")
 
     @model_validator(mode="after")
     def _address(self):
@@ -127,7 +131,7 @@ class RuntimeConfig(StrictModel):
         "restart it) or lose_frames (the batch is reported lost and the node goes on).")
     max_restarts: int = Field(0, ge=0, description="Node restarts allowed per run before a "
                               "failure ends it with NodeFailed.")
-    heartbeat_interval_s: float = Field(0.25, gt=0, description="Heartbeat period of nodes and "
+    heartbeat_interval_s: float = Field(0.25, gt=0, le=3600, description="Heartbeat period of nodes and "
                                         "coordinator, seconds.")
     heartbeat_timeout_s: float = Field(1.0, gt=0, description="A node process without a "
                                        "heartbeat this long is hung (treated as dead), seconds.")
@@ -137,7 +141,7 @@ class RuntimeConfig(StrictModel):
     stall_timeout_s: float = Field(30.0, gt=0, description="Frames in flight with no result "
                                    "or lost notice at the sink for this long are reported lost "
                                    "(a last resort: the run never hangs), seconds.")
-    coordinator_timeout_s: float = Field(10.0, gt=0, description="A node that hears nothing "
+    coordinator_timeout_s: float = Field(10.0, gt=0, le=3600, description="A node that hears nothing "
                                          "from its coordinator this long exits, seconds.")
     ready_timeout_s: float = Field(30.0, gt=0, description="Time for every node to report "
                                    "READY, seconds.")
@@ -158,6 +162,11 @@ class RuntimeConfig(StrictModel):
     preload_kernels: bool = Field(True, description="Import and warm (compile) the "
                                   "reconstruction kernels in the fork server before it forks "
                                   "nodes.")
+    secret_key: str | None = Field(None, min_length=1, description="The coordinator's key "
+                                   "file (NAME.key_secret of `distmocap keys`; relative to the "
+                                   "config file): every tcp socket of the run is encrypted and "
+                                   "authenticated with CURVE (docs/runtime.md, \"Several "
+                                   "hosts\"). Needs public_key on every worker.")
 
     @model_validator(mode="after")
     def _consistent(self):
@@ -176,6 +185,18 @@ class RuntimeConfig(StrictModel):
             if self.connect_host in ("0.0.0.0", "*", "::"):
                 raise invalid(f"host = {self.host!r} binds every interface: set advertise to "
                               "the address the workers reach this machine at")
+        keyed = [n for n, w in zip(self.worker_names, self.workers) if w.public_key]
+        if self.secret_key is not None:
+            if self.transport != "tcp":
+                raise invalid("secret_key encrypts tcp sockets: set transport = \"tcp\" (ipc "
+                              "sockets stay on this host, in a folder only this user reads)")
+            bare = [n for n, w in zip(self.worker_names, self.workers) if not w.public_key]
+            if bare:
+                raise invalid(f"secret_key is set but worker {bare[0]!r} has no public_key: "
+                              "give every worker its public key file")
+        elif keyed:
+            raise invalid(f"worker {keyed[0]!r} has a public_key but secret_key (the "
+                          "coordinator's key file) is not set")
         if self.heartbeat_timeout_s <= self.heartbeat_interval_s:
             raise invalid(f"heartbeat_timeout_s ({self.heartbeat_timeout_s}) must be > "
                           f"heartbeat_interval_s ({self.heartbeat_interval_s})")
@@ -185,6 +206,19 @@ class RuntimeConfig(StrictModel):
     def connect_host(self) -> str:
         """What nodes connect to for the coordinator's sockets."""
         return self.advertise or self.host
+
+    def relative_to(self, folder) -> RuntimeConfig:
+        """This config with its key files (``secret_key``, each worker's ``public_key``) taken
+        relative to `folder` (the config file's), as the other paths of a config are."""
+        base = Path(folder)
+
+        def at(p):
+            return None if p is None else str(base / p)
+
+        if self.secret_key is None and not any(w.public_key for w in self.workers):
+            return self
+        workers = [w.model_copy(update={"public_key": at(w.public_key)}) for w in self.workers]
+        return self.model_copy(update={"secret_key": at(self.secret_key), "workers": workers})
 
     @property
     def worker_names(self) -> tuple:

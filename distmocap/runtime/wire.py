@@ -44,7 +44,7 @@ __all__ = [
     "DEFAULT_LIMITS", "Message", "RejectedMessage", "encode_message", "encode_centroids",
     "encode_node_output", "encode_points", "encode_control", "decode", "message_centroids",
     "message_hypotheses", "parts_nbytes", "WireError", "clock_ns", "set_clock_offset",
-    "WORKER_OPS", "WorkerMessage", "encode_worker", "decode_worker",
+    "MAX_TIMEOUT_S", "WORKER_OPS", "WORKER_SCHEMA_VERSION", "WorkerMessage", "encode_worker", "decode_worker",
 ]
 
 log = logging.getLogger(__name__)
@@ -1051,20 +1051,31 @@ def _readonly(a, dtype):
 # `Limits.max_array_bytes` each. docs/wire.md lists the ops.
 
 WORKER_TAG = b"W"
+WORKER_SCHEMA_VERSION = 2
+"""Version of the worker messages (``v`` of their header), apart from the node messages' own:
+2 names programs by registry name and bounds every field; a v1 message is refused naming both."""
+MAX_TIMEOUT_S = 3600.0
+"""Longest heartbeat interval or coordinator timeout a worker accepts, seconds."""
 _ANY_MAP = dict
-# op -> (required {field: type}, optional {field: type}, number of blobs)
+_SECONDS = (float, 0.0, MAX_TIMEOUT_S)  # > 0 and <= MAX_TIMEOUT_S
+_PID = (int, 1, 2 ** 31 - 1)
+_NAME = (str, 64)
+# op -> (required {field: kind}, optional {field: kind}, number of blobs); a kind is a type, or
+# (int, lo, hi) inclusive, (float, lo, hi) for lo < x <= hi, (str, most characters)
 _WORKER_SCHEMA = {
-    "hello": ({"run": str}, {}, 0),                                       # coordinator -> worker
-    "welcome": ({"pid": int, "host": str, "cpus": int, "protocol": str}, {}, 0),  # reply
+    "hello": ({"run": _NAME}, {}, 0),                                     # coordinator -> worker
+    "welcome": ({"pid": _PID, "host": str, "cpus": (int, 1, 2 ** 20), "protocol": _NAME}, {},
+                0),                                                       # reply
     "busy": ({"reason": str}, {}, 0),                                     # reply: refused
+    "refused": ({"reason": str}, {}, 0),                # reply: a message refused, run ended
     "clock": ({"t0_ns": int}, {"t_host_ns": int}, 0),                     # both ways
-    "setup": ({"program": _ANY_MAP, "preload_kernels": bool, "heartbeat_interval_s": float,
-               "coordinator_timeout_s": float},
+    "setup": ({"program": _ANY_MAP, "preload_kernels": bool, "heartbeat_interval_s": _SECONDS,
+               "coordinator_timeout_s": _SECONDS},
               {}, 2),                                                     # blobs: rig npz, plan
     "ready": ({"ok": bool}, {"error": str, "preload_s": float, "warm_s": float}, 0),
     "spawn": ({"spec": _ANY_MAP}, {}, 0),
     "notice": ({"note": _ANY_MAP}, {}, 0),                                # spawned / exit / bye
-    "kill": ({"pid": int}, {}, 0),
+    "kill": ({"pid": _PID}, {}, 0),
     "beat": ({}, {}, 0),                                                  # both ways
     "close": ({}, {"reason": str}, 0),
     "bye": ({}, {"cpu_user_s": float, "cpu_sys_s": float, "maxrss_kb": int}, 0),
@@ -1084,7 +1095,7 @@ class WorkerMessage:
 def encode_worker(op: str, blobs=(), **fields) -> list:
     """Encode a worker message (see the section comment); ValueError if the schema forbids it."""
     blobs = tuple(blobs)
-    header = {"v": SCHEMA_VERSION, "op": op, **fields}
+    header = {"v": WORKER_SCHEMA_VERSION, "op": op, **fields}
     try:
         _check_worker(header, len(blobs), _UNLIMITED)
     except _Bad as e:
@@ -1128,10 +1139,12 @@ def decode_worker(parts, limits: Limits = DEFAULT_LIMITS) -> WorkerMessage:
 def _check_worker(header, n_blobs, limits):
     if type(header) is not dict:
         raise _Bad(f"header must be a map, got {type(header).__name__}")
-    if header.get("v") != SCHEMA_VERSION:
-        raise _Bad(f"speaks schema v{_show(header.get('v'))}, expected v{SCHEMA_VERSION}")
+    v = header.get("v")
+    if v != WORKER_SCHEMA_VERSION or type(v) is not int:
+        raise _Bad(f"speaks worker protocol v{_show(v)}, expected v{WORKER_SCHEMA_VERSION} "
+                   "(coordinator and worker run different distmocap versions)")
     op = header.get("op")
-    if op not in _WORKER_SCHEMA:
+    if type(op) is not str or op not in _WORKER_SCHEMA:
         raise _Bad(f"unknown worker op {_show(op)}, expected one of {', '.join(WORKER_OPS)}")
     required, optional, blobs = _WORKER_SCHEMA[op]
     missing = [k for k in required if k not in header]
@@ -1140,16 +1153,32 @@ def _check_worker(header, n_blobs, limits):
     for key, value in header.items():
         if key in ("v", "op"):
             continue
-        want = required.get(key) or optional.get(key)
+        want = required.get(key) or optional.get(key) if type(key) is str else None
         if want is None:
             raise _Bad(f"unknown field {_show(key)} in a worker {op} message")
-        ok = type(value) is want or (want is float and type(value) is int)
-        if want is int and type(value) is int:
-            ok = -_INT64_MAX - 1 <= value <= _INT64_MAX
-        if not ok:
-            raise _Bad(f"worker {op}: {key} must be {want.__name__}, got {_show(value)}")
-        if want is str and len(value) > limits.max_text:
-            raise _Bad(f"worker {op}: {key} has {len(value)} characters, limit "
-                       f"{limits.max_text}")
+        _check_worker_field(op, key, value, want, limits)
     if n_blobs != blobs:
         raise _Bad(f"a worker {op} message carries {blobs} blobs, got {n_blobs}")
+
+
+def _check_worker_field(op, key, value, want, limits):
+    kind, bounds = (want[0], want[1:]) if type(want) is tuple else (want, ())
+    ok = type(value) is kind or (kind is float and type(value) is int)
+    if kind is int and type(value) is int:
+        lo, hi = bounds or (-_INT64_MAX - 1, _INT64_MAX)
+        ok = lo <= value <= hi
+        if not ok:
+            raise _Bad(f"worker {op}: {key} must be an integer in [{lo}, {hi}], got "
+                       f"{_show(value)}")
+    if not ok:
+        raise _Bad(f"worker {op}: {key} must be {kind.__name__}, got {_show(value)}")
+    if kind is float:
+        if not isfinite(value):
+            raise _Bad(f"worker {op}: {key} must be finite, got {_show(value)}")
+        if bounds and not bounds[0] < value <= bounds[1]:
+            raise _Bad(f"worker {op}: {key} must be > {bounds[0]:g} and <= {bounds[1]:g}, "
+                       f"got {_show(value)}")
+    if kind is str:
+        most = min(bounds[0], limits.max_text) if bounds else limits.max_text
+        if len(value) > most:
+            raise _Bad(f"worker {op}: {key} has {len(value)} characters, limit {most}")

@@ -41,6 +41,7 @@ import io
 import json
 import logging
 import os
+import re
 import shutil
 import socket
 import tempfile
@@ -52,6 +53,8 @@ import zmq
 from ..errors import ConfigError, NodeFailed
 from . import wire
 from .forkserver import ForkServer, rig_to_npz
+from .keys import Authenticator, is_loopback, load_authorized, load_secret
+from .node import DEFAULT_WORKER_PROGRAMS, PROGRAMS, NodeSpec, ProgramRef
 from .zmqio import recv_parts, send_parts
 
 __all__ = ["CLOCK_SAMPLES", "RemoteHost", "Worker"]
@@ -63,6 +66,10 @@ CLOCK_SAMPLES = 16
 SETUP_TIMEOUT_S = 60.0
 """How long a worker waits for a coordinator that said hello but has not set the run up yet
 (the coordinator may be busy starting other hosts)."""
+MAX_NODES = 4096
+"""Default most nodes of a run alive at once on one worker (``--max-nodes``)."""
+DEFAULT_PORTS = (1024, 65535)
+"""Default tcp ports a worker's nodes may bind (``--ports``): any unprivileged port."""
 
 
 def _send(sock, parts, ident=None):
@@ -79,16 +86,56 @@ def _send(sock, parts, ident=None):
 class _Session:
     """One coordinator's run on this worker."""
 
-    def __init__(self, ident: bytes, run: str):
+    def __init__(self, ident: bytes, run: str, setup_timeout_s: float):
         self.ident = ident
         self.run = run
         self.last_heard = time.monotonic()
         self.server: ForkServer | None = None
         self.tmp: str | None = None
         self.pids: set = set()
+        self.live = 0  # spawns accepted whose exit was not reported yet
         self.heartbeat_interval_s = 0.25
-        self.coordinator_timeout_s = SETUP_TIMEOUT_S  # the run's own value once it is set up
+        self.coordinator_timeout_s = setup_timeout_s  # the run's own value once it is set up
         self.next_beat = 0.0
+
+
+class _Refusals:
+    """Refused messages, logged one line each, at most `per_s` lines a second; the rest are
+    counted and summed up in one line when the second is over."""
+
+    def __init__(self, per_s: int = 5):
+        self.per_s = per_s
+        self.total = 0
+        self._window = 0.0
+        self._logged = 0
+        self._hidden = 0
+
+    def __call__(self, reason: str) -> None:
+        self.total += 1
+        now = time.monotonic()
+        self.flush(now)
+        if self._logged < self.per_s:
+            self._logged += 1
+            logger.warning("worker: refused %s", reason)
+        else:
+            self._hidden += 1
+
+    def flush(self, now: float) -> None:
+        if now - self._window < 1.0:
+            return
+        if self._hidden:
+            logger.warning("worker: %d more messages refused in the last %.0f s (not logged "
+                           "one by one)", self._hidden, now - self._window)
+        self._window, self._logged, self._hidden = now, 0, 0
+
+
+def _port_of(endpoint: str) -> int | None:
+    m = _TCP.fullmatch(endpoint)
+    return int(m["port"]) if m else None
+
+
+_TCP = re.compile(r"tcp://(?P<host>\*|[A-Za-z0-9_.\-]{1,253}|\[[0-9A-Fa-f:.]{2,45}\]):"
+                  r"(?P<port>\d{1,5})")
 
 
 class Worker:
@@ -99,23 +146,71 @@ class Worker:
     listen : str, the ROUTER endpoint, e.g. ``tcp://0.0.0.0:7100``
     bind_host : str, the address nodes bind their data sockets to (``*``: every interface)
     once : bool, exit after one run
-    allow_programs : tuple of str, module prefixes whose node programs this worker builds
-        (default: distmocap's own). A program is code the worker imports and runs on a
-        coordinator's word: the protocol has no authentication, so a worker belongs on a trusted
-        network (a compose network, a lab VLAN) and builds only programs it was told to trust.
+    programs : tuple of str, names of the node programs (`node.PROGRAMS`) this worker runs
+    secret_key : path or None, this worker's key file (``NAME.key_secret`` of ``distmocap
+        keys``): its ROUTER and its nodes' sockets are CURVE servers, and only the
+        coordinators of `authorized` complete a handshake
+    authorized : path or None, a folder of the public keys (``*.key``) of the coordinators
+        this worker serves (with `secret_key`)
+    insecure : bool, listen beyond loopback without keys (a trusted network only)
+    max_nodes : int, most nodes of one run alive at once on this worker
+    ports : (lo, hi), the tcp ports its nodes may bind (inclusive)
+    setup_timeout_s : float, how long a coordinator that said hello may stay silent before
+        it sets the run up (then the run's ``coordinator_timeout_s`` applies)
+
+    Every message is checked against the worker protocol's schema and the spec of each node
+    against `NodeSpec.from_dict` and this worker's limits before it is used; a message that
+    fails is refused with one logged line (rate-limited) and, from the run's coordinator, a
+    ``refused`` reply that ends its run. Nothing a peer sends stops the daemon.
     """
 
     def __init__(self, listen: str, bind_host: str = "*", once: bool = False,
-                 allow_programs: tuple = ("distmocap.",)):
+                 programs: tuple = DEFAULT_WORKER_PROGRAMS, secret_key=None, authorized=None,
+                 insecure: bool = False, max_nodes: int = MAX_NODES,
+                 ports: tuple = DEFAULT_PORTS, setup_timeout_s: float = SETUP_TIMEOUT_S):
+        unknown = [p for p in programs if p not in PROGRAMS]
+        if unknown:
+            raise ConfigError(f"worker --allow-program: no program {unknown[0]!r} (there are "
+                              f"{', '.join(sorted(PROGRAMS))})")
+        if (secret_key is None) != (authorized is None):
+            raise ConfigError("worker: --secret-key and --authorized go together (this "
+                              "worker's key file and the folder of the coordinators' public "
+                              "keys)")
+        lo, hi = ports
+        if not 1 <= lo <= hi <= 65535:
+            raise ConfigError(f"worker --ports: {lo}-{hi} is not a range of tcp ports")
+        if max_nodes < 1:
+            raise ConfigError(f"worker --max-nodes must be >= 1, got {max_nodes}")
+        self.keys = self.authorized = None
+        if secret_key is not None:
+            self.keys = load_secret(secret_key, "worker --secret-key")
+            self.authorized = load_authorized(authorized, "worker --authorized")
+        elif not is_loopback(listen) and not insecure:
+            raise ConfigError(
+                f"worker --listen {listen}: other hosts can reach it and it has no keys; make "
+                "them with `distmocap keys --name worker --out keys` (and `distmocap keys "
+                "--name coordinator --out keys`), then start it with --secret-key "
+                "keys/worker.key_secret --authorized DIR (holding coordinator.key), or give "
+                "--insecure on a network you trust")
+        self.secret_key = None if secret_key is None else str(secret_key)
+        self.insecure = insecure and self.keys is None
         self.listen = listen
         self.bind_host = bind_host
         self.once = once
-        self.allow_programs = tuple(allow_programs)
+        self.programs = tuple(programs)
+        self.max_nodes = int(max_nodes)
+        self.ports = (int(lo), int(hi))
+        self.setup_timeout_s = float(setup_timeout_s)
         self.session: _Session | None = None
         self.runs = 0
-        self.bad_messages = 0
+        self.refuse = _Refusals()
         self._stop = False
         self.endpoint: str | None = None
+
+    @property
+    def bad_messages(self) -> int:
+        """Messages refused so far."""
+        return self.refuse.total
 
     def request_stop(self, *_):
         self._stop = True
@@ -126,21 +221,31 @@ class Worker:
         `ready`, if given, is called with the bound endpoint once the worker listens.
         """
         ctx = zmq.Context(io_threads=1)
+        auth = None
+        if self.keys is not None:  # the ZAP handler before the socket binds
+            auth = Authenticator(ctx, self.authorized)
         sock = ctx.socket(zmq.ROUTER)
         sock.linger = 100
         sock.setsockopt(zmq.ROUTER_HANDOVER, 1)
         sock.setsockopt(zmq.MAXMSGSIZE, wire.DEFAULT_LIMITS.max_message_bytes)
+        if self.keys is not None:
+            self.keys.server(sock)
         try:
             sock.bind(self.listen)
         except zmq.ZMQError as exc:
             sock.close(0)
+            if auth is not None:
+                auth.stop()
             ctx.term()
             raise ConfigError(f"worker --listen: cannot bind {self.listen}: "
                               f"{zmq.strerror(exc.errno)}") from None
         self.endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
         self.sock = sock
+        if self.insecure:
+            logger.warning("worker: --insecure: listening on %s without keys; anyone who "
+                           "reaches it can run distmocap's node programs here", self.endpoint)
         logger.debug("worker %s (pid %d) listening on %s", socket.gethostname(), os.getpid(),
-                    self.endpoint)
+                     self.endpoint)
         if ready is not None:
             ready(self.endpoint)
         poller = zmq.Poller()
@@ -158,11 +263,14 @@ class Worker:
                     self._forward(server)
                     poller.unregister(fd)
                 self._tick()
+                self.refuse.flush(time.monotonic())
                 if self.once and self.runs and self.session is None:
                     break
         finally:
             self._end_session("the worker stops")
             sock.close(100)
+            if auth is not None:
+                auth.stop()
             ctx.term()
         return 0
 
@@ -178,10 +286,23 @@ class Worker:
             try:
                 msg = wire.decode_worker(parts)
             except wire.WireError as exc:
-                self.bad_messages += 1
-                logger.warning("worker: %s", exc)
+                self._refused(ident, None, str(exc))
                 continue
-            self._handle(ident, msg)
+            try:
+                self._handle(ident, msg)
+            except Exception as exc:  # noqa: BLE001 - a bug must not end the daemon either
+                self._refused(ident, msg.op, f"internal error {type(exc).__name__}: {exc}")
+
+    def _refused(self, ident, op, reason):
+        """Refuse a message: one line (rate-limited); the run's own coordinator is told and its
+        run ends (a coordinator of this protocol sends nothing the schema refuses)."""
+        s = self.session
+        mine = s is not None and s.ident == ident
+        self.refuse(f"{op or 'a message'} from {'the run' if mine else 'a peer'}"
+                    f"{f' {s.run}' if mine else ''}: {reason}")
+        if mine:
+            self._reply(ident, "refused", reason=reason[:wire.DEFAULT_LIMITS.max_text])
+            self._end_session(f"refused: {reason}")
 
     def _reply(self, ident, op, blobs=(), **fields):
         _send(self.sock, wire.encode_worker(op, blobs, **fields), ident)
@@ -195,15 +316,17 @@ class Worker:
                     return
                 self._end_session("a new coordinator took over")
             if self.session is None:
-                self.session = _Session(ident, msg.fields["run"])
+                self.session = _Session(ident, msg.fields["run"], self.setup_timeout_s)
                 logger.info("run %s: coordinator connected", msg.fields["run"])
-            self._reply(ident, "welcome", pid=os.getpid(), host=socket.gethostname(),
+            self._reply(ident, "welcome", pid=os.getpid(), host=socket.gethostname()[:64],
                         cpus=os.cpu_count() or 1,
                         protocol=wire.PROTOCOL.decode("ascii"))
             return
         if s is None or s.ident != ident:
-            self.bad_messages += 1
-            logger.warning("worker: %s from a coordinator that did not say hello", msg.op)
+            if msg.op == "close":  # a run that ended here already: nothing is left
+                self._reply(ident, "bye")
+            elif msg.op != "beat":
+                self.refuse(f"{msg.op} from a peer that did not say hello")
             return
         s.last_heard = time.monotonic()
         if msg.op == "clock":
@@ -220,29 +343,27 @@ class Worker:
             bye = self._end_session(msg.fields.get("reason", "end of run"))
             self._reply(ident, "bye", **bye)
         elif msg.op != "beat":
-            self.bad_messages += 1
-            logger.warning("worker: unexpected %s", msg.op)
+            self._refused(ident, msg.op, "not an op a coordinator sends")
 
     def _setup(self, s, msg):
         if s.server is not None:
-            self._reply(s.ident, "ready", ok=False, error="this run was set up already")
+            self._refused(s.ident, "setup", "this run was set up already")
             return
         f = msg.fields
-        rig_blob, plan_blob = msg.blobs
-        s.heartbeat_interval_s = f["heartbeat_interval_s"]
-        timeout_s = f["coordinator_timeout_s"]
-        program = f["program"]
-        target = program.get("target")
-        if not isinstance(target, str) or not target.startswith(self.allow_programs):
-            logger.warning("run %s: program %r refused (allowed: %s)", s.run, target,
-                           ", ".join(self.allow_programs))
-            self._reply(s.ident, "ready", ok=False,
-                        error=f"program {target!r} is not allowed on this worker (allowed "
-                              f"module prefixes: {', '.join(self.allow_programs)}; see "
-                              "distmocap worker --allow-program)")
-            return
         try:
-            s.tmp = tempfile.mkdtemp(prefix="dmc-worker-")
+            ref = ProgramRef.from_dict(f["program"])
+        except ValueError as exc:
+            self._refused(s.ident, "setup", str(exc))
+            return
+        if ref.name not in self.programs:
+            self._refused(s.ident, "setup", f"program {ref.name!r} is not allowed on this "
+                          f"worker (it runs {', '.join(self.programs)}; see distmocap worker "
+                          "--allow-program)")
+            return
+        rig_blob, plan_blob = msg.blobs
+        try:
+            s.tmp = tempfile.mkdtemp(prefix="dmc-worker-")  # 0700: this user only
+            os.mkdir(os.path.join(s.tmp, "ipc"), 0o700)
             rig_path = plan_path = None
             if rig_blob:
                 rig_path = os.path.join(s.tmp, "rig.npz")
@@ -253,32 +374,87 @@ class Worker:
                 with open(plan_path, "wb") as fh:
                     fh.write(plan_blob)
             s.server = ForkServer(f["preload_kernels"], 120.0).start()
-            s.server.setup_files(rig_path, plan_path, program)
-            s.coordinator_timeout_s = timeout_s
+            s.server.setup_files(rig_path, plan_path, ref.to_dict(), self.secret_key)
         except (NodeFailed, OSError) as exc:
             logger.error("run %s: setup failed: %s", s.run, exc)
-            self._reply(s.ident, "ready", ok=False, error=str(exc))
+            self._reply(s.ident, "ready", ok=False, error=str(exc)[:wire.DEFAULT_LIMITS.max_text])
+            self._end_session("its setup failed")
             return
+        s.heartbeat_interval_s = f["heartbeat_interval_s"]  # bounded by the schema
+        s.coordinator_timeout_s = f["coordinator_timeout_s"]
         hello = s.server.hello
         s.last_heard = time.monotonic()
         self._reply(s.ident, "ready", ok=True, preload_s=float(hello.get("preload_s", 0.0)),
                     warm_s=float(hello.get("warm_s", 0.0)))
 
     def _spawn(self, s, spec):
-        if s.server is None:
-            node = spec.get("place", {}).get("id", -1)
+        place = spec.get("place")
+        node = place.get("id") if isinstance(place, dict) else None
+        node = node if type(node) is int and 0 <= node < 2 ** 31 else -1
+        try:
+            if s.server is None:
+                raise ValueError("spawn before setup")
+            if s.live >= self.max_nodes:
+                raise ValueError(f"this worker runs at most {self.max_nodes} nodes at once "
+                                 "(distmocap worker --max-nodes)")
+            parsed = NodeSpec.from_dict(spec)
+            self._check_spec(s, parsed)
+        except ValueError as exc:
+            self.refuse(f"spawn of node {node} in run {s.run}: {exc}")
             self._reply(s.ident, "notice", note={"exit": node, "pid": 0, "returncode": 1,
-                                                 "error": "spawn before setup"})
+                                                 "error": str(exc)[:wire.DEFAULT_LIMITS.max_text]})
             return
-        place = spec.get("place", {})
-        bound = place.get("bind_endpoint")
-        if self.bind_host != "*" and isinstance(bound, str) and bound.startswith("tcp://*:"):
-            place["bind_endpoint"] = f"tcp://{self.bind_host}:{bound.rsplit(':', 1)[1]}"
+        bound = parsed.place.binds
+        if self.bind_host != "*" and bound.startswith("tcp://*:"):
+            spec["place"]["bind_endpoint"] = f"tcp://{self.bind_host}:{_port_of(bound)}"
+        s.live += 1
         try:
             s.server.spawn_dict(spec)
         except NodeFailed as exc:
-            self._reply(s.ident, "notice", note={"exit": place.get("id", -1), "pid": 0,
-                                                 "returncode": 1, "error": str(exc)})
+            s.live -= 1
+            self._reply(s.ident, "notice", note={"exit": node, "pid": 0, "returncode": 1,
+                                                 "error": str(exc)})
+
+    def _check_spec(self, s, spec) -> None:
+        """What this worker lets a node do: bind a tcp port of its range (on every interface
+        or its --bind-host) or an ipc path in the run's private folder; connect only to tcp
+        endpoints; keys exactly when this worker has them. ValueError (one line) otherwise."""
+        if (spec.curve is None) != (self.keys is None):
+            raise ValueError("this worker has CURVE keys: a node spec must carry the run's "
+                             "public keys (runtime.secret_key)" if self.keys is not None else
+                             "the spec carries CURVE keys but this worker has none "
+                             "(--secret-key)")
+        bound = spec.place.binds
+        lo, hi = self.ports
+        if bound.startswith("ipc://"):
+            self._check_ipc(s, bound, new=True)
+        else:
+            m = _TCP.fullmatch(bound)
+            if m is None or m["host"] not in ("*", self.bind_host):
+                raise ValueError(f"a node here binds tcp://*:PORT"
+                                 f"{'' if self.bind_host == '*' else ' or tcp://' + self.bind_host + ':PORT'}"
+                                 f", not {bound[:80]!r}")
+            port = int(m["port"])
+            if not lo <= port <= hi or port == _port_of(self.endpoint or ""):
+                raise ValueError(f"port {port} is outside the ports of this worker's nodes "
+                                 f"({lo}-{hi}, distmocap worker --ports)")
+        for ep in (spec.control_endpoint, *spec.connect_endpoints):
+            if ep.startswith("ipc://"):
+                self._check_ipc(s, ep, new=False)
+            elif _TCP.fullmatch(ep) is None or _port_of(ep) == 0:
+                raise ValueError(f"a node here connects to tcp://host:port endpoints, not "
+                                 f"{ep[:80]!r}")
+
+    @staticmethod
+    def _check_ipc(s, endpoint, new):
+        folder = os.path.realpath(os.path.join(s.tmp, "ipc"))
+        path = endpoint[len("ipc://"):]
+        real = os.path.realpath(path)
+        if os.path.dirname(real) != folder or os.path.basename(real) != os.path.basename(path):
+            raise ValueError(f"ipc endpoints of a node here lie in {folder}, not "
+                             f"{endpoint[:80]!r}")
+        if new and os.path.lexists(real):
+            raise ValueError(f"{endpoint[:80]!r} exists already")
 
     def _forward(self, server):
         s = self.session
@@ -287,6 +463,9 @@ class Worker:
         for note in server.notices():
             if "spawned" in note:
                 s.pids.add(note["pid"])
+            if "exit" in note:
+                s.pids.discard(note.get("pid"))
+                s.live = max(0, s.live - 1)
             if "bye" not in note:
                 self._reply(s.ident, "notice", note=note)
         if not server.alive():
@@ -336,10 +515,14 @@ class RemoteHost:
     name : str, the worker's name in the config
     worker : WorkerConfig
     config : RuntimeConfig
+    keys : CurveKeys or None, the coordinator's key pair (with ``runtime.secret_key``)
+    public_key : str or None, the worker's public key (with `keys`)
     """
 
-    def __init__(self, ctx, name, worker, config):
+    def __init__(self, ctx, name, worker, config, keys=None, public_key=None):
         self.ctx = ctx
+        self.keys = keys
+        self.public_key = public_key
         self.name = name
         self.address = worker.address
         self.config = config
@@ -367,6 +550,8 @@ class RemoteHost:
         self.sock = self.ctx.socket(zmq.DEALER)
         self.sock.linger = self.config.linger_ms
         self.sock.setsockopt(zmq.MAXMSGSIZE, self.config.max_message_bytes)
+        if self.keys is not None:
+            self.keys.client(self.sock, self.public_key)
         try:
             self.sock.connect(self.address)
         except zmq.ZMQError as exc:
@@ -375,7 +560,14 @@ class RemoteHost:
         self._send("hello", run=self.run_id)
 
     def wait_welcome(self) -> None:
-        reply = self._wait_for(("welcome", "busy"), self.config.worker_timeout_s, "hello")
+        try:
+            reply = self._wait_for(("welcome", "busy"), self.config.worker_timeout_s, "hello")
+        except NodeFailed as exc:
+            if self.keys is None:
+                raise
+            raise NodeFailed(f"{exc} (with keys: is it started with --secret-key the pair of "
+                             "this worker's public_key, and does its --authorized folder hold "
+                             "this coordinator's public key?)") from None
         if reply.op == "busy":
             raise NodeFailed(f"{self} refused this run: {reply.fields['reason']}")
         if reply.fields["protocol"] != wire.PROTOCOL.decode("ascii"):
@@ -513,6 +705,9 @@ class RemoteHost:
             elif msg.op != "beat":
                 if msg.op == "bye":
                     self.bye = dict(msg.fields)
+                if msg.op == "refused" and self._lost_why is None:  # it ended the run
+                    self._lost_why = f"refused a message and ended the run " \
+                                     f"({msg.fields['reason']})"
                 self._replies.append(msg)
 
     def _wait_for(self, ops, timeout_s, what):
@@ -522,6 +717,9 @@ class RemoteHost:
             for i, item in enumerate(self._replies):
                 if item.op in ops:
                     return self._replies.pop(i)
+                if item.op == "refused":
+                    self._replies.pop(i)
+                    raise NodeFailed(f"{self} refused {what}: {item.fields['reason']}")
             now = time.monotonic()
             left = deadline - now
             if left <= 0:
