@@ -419,8 +419,8 @@ def worker(listen, secret_key, authorized, insecure, bind_host, ports, max_nodes
     for sig in (_signal.SIGTERM, _signal.SIGINT):
         _signal.signal(sig, w.request_stop)
     w.serve(ready=lambda ep: click.echo(f"distmocap worker: listening on {ep} (pid "
-                                        f"{os.getpid()}{', CURVE keys' if w.keys else ''})",
-                                        err=True))
+                                        f"{os.getpid()})"
+                                        f"{' with CURVE keys' if w.keys else ''}", err=True))
     click.echo(f"distmocap worker: stopped after {w.runs} run(s)", err=True)
 
 

@@ -129,10 +129,45 @@ def reconstruction_scene(n_cameras=8, n_frames=6, seed=11):
     return rig, frames
 
 
-def remote_config(worker_endpoints, n_nodes, **kw):
+def remote_config(worker_endpoints, n_nodes, keys=None, **kw):
+    """A tcp RuntimeConfig over workers at `worker_endpoints` (w1, w2, ...); with `keys`
+    (`run_keys`) CURVE on, the coordinator's and the workers' key files set."""
     kw.setdefault("preload_kernels", False)
-    return RuntimeConfig(transport="tcp", port_base=free_port_base(n_nodes),
-                         workers=[WorkerConfig(address=e) for e in worker_endpoints], **kw)
+    workers = [WorkerConfig(address=e) for e in worker_endpoints]
+    if keys is not None:
+        kw["secret_key"] = str(keys.coordinator)
+        workers = [w.model_copy(update={"public_key": str(keys.public(f"w{i + 1}"))})
+                   for i, w in enumerate(workers)]
+    return RuntimeConfig(transport="tcp", port_base=free_port_base(n_nodes), workers=workers,
+                         **kw)
+
+
+class RunKeys:
+    """Key pairs of a coordinator and workers, made as `distmocap keys` makes them, in
+    `folder`; the coordinator's public key alone in ``folder/authorized`` (the workers'
+    --authorized)."""
+
+    def __init__(self, folder, workers=("w1", "w2")):
+        from distmocap.runtime.keys import make_keys
+
+        self.folder = folder
+        public, self.coordinator = make_keys("coordinator", folder)
+        self.authorized = folder / "authorized"
+        self.authorized.mkdir()
+        shutil.copy(public, self.authorized / "coordinator.key")
+        self.coordinator_public = public
+        for w in workers:
+            make_keys(w, folder)
+
+    def public(self, name) -> Path:
+        return self.folder / f"{name}.key"
+
+    def secret(self, name) -> Path:
+        return self.folder / f"{name}.key_secret"
+
+    def worker_args(self, name) -> tuple:
+        """`distmocap worker` options of worker `name`."""
+        return ("--secret-key", str(self.secret(name)), "--authorized", str(self.authorized))
 
 
 def gone(pids) -> bool:
@@ -241,28 +276,46 @@ def test_worker_config_errors(kw, match):
 
 def test_worker_messages_round_trip_and_bad_ones_are_named():
     timings = {"heartbeat_interval_s": 0.25, "coordinator_timeout_s": 10.0}
-    parts = wire.encode_worker("setup", (b"rig", b"plan"), program={"target": "a:b"},
+    parts = wire.encode_worker("setup", (b"rig", b"plan"), program={"name": "concat"},
                                preload_kernels=False, **timings)
     msg = wire.decode_worker(parts)
     assert (msg.op, msg.blobs) == ("setup", (b"rig", b"plan"))
-    assert msg.fields == {"program": {"target": "a:b"}, "preload_kernels": False, **timings}
+    assert msg.fields == {"program": {"name": "concat"}, "preload_kernels": False, **timings}
     with pytest.raises(ValueError, match="lacks pid"):
         wire.encode_worker("kill")
     with pytest.raises(ValueError, match="lacks heartbeat_interval_s"):
         wire.encode_worker("setup", (b"", b""), program={}, preload_kernels=True)
     with pytest.raises(ValueError, match="2 blobs"):
         wire.encode_worker("setup", program={}, preload_kernels=True, **timings)
-    header = msgpack.packb({"v": 1, "op": "kill", "pid": "7"})
+    v = wire.WORKER_SCHEMA_VERSION
+    header = msgpack.packb({"v": v, "op": "kill", "pid": "7"})
+
+    def packed(**h):
+        return [wire.PROTOCOL, b"W", msgpack.packb({"v": v, **h})]
+
     cases = [
         ([wire.PROTOCOL, b"W", header], "pid must be int"),
         ([b"DMC/2", b"W", header], "speaks DMC/2"),
         ([wire.PROTOCOL, b"X", header], "not a worker message"),
-        ([wire.PROTOCOL, b"W", msgpack.packb({"v": 1, "op": "rm -rf"})], "unknown worker op"),
-        ([wire.PROTOCOL, b"W", msgpack.packb({"v": 2, "op": "beat"})], "schema v2"),
-        ([wire.PROTOCOL, b"W", msgpack.packb({"v": 1, "op": "beat", "x": 1})], "unknown field"),
+        (packed(op="rm -rf"), "unknown worker op"),
+        (packed(op=["hello"]), r"unknown worker op \['hello'\]"),
+        (packed(op={"op": 1}), "unknown worker op"),
+        ([wire.PROTOCOL, b"W", msgpack.packb({"v": 1, "op": "beat"})],
+         "speaks worker protocol v1, expected v2"),
+        (packed(op="beat", x=1), "unknown field"),
         ([wire.PROTOCOL, b"W", b"\xc1"], "not valid msgpack"),
         ([wire.PROTOCOL], "at least 3 parts"),
+        (packed(op="kill", pid=0), r"pid must be an integer in \[1, 2147483647\]"),
+        (packed(op="hello", run="r" * 65), "run has 65 characters, limit 64"),
+        (packed(op="setup", program={}, preload_kernels=False, heartbeat_interval_s=0.25,
+                coordinator_timeout_s=1e300), [b"", b""]),
+        (packed(op="setup", program={}, preload_kernels=False, heartbeat_interval_s=0.0,
+                coordinator_timeout_s=1.0), [b"", b""]),
+        (packed(op="setup", program={}, preload_kernels=False, heartbeat_interval_s=float("nan"),
+                coordinator_timeout_s=1.0), [b"", b""]),
     ]
+    cases = [(parts + match, "must be|finite") if isinstance(match, list) else (parts, match)
+             for parts, match in cases]
     for bad, match in cases:
         with pytest.raises(wire.RejectedMessage, match=match):
             wire.decode_worker(bad)
@@ -331,13 +384,14 @@ def test_a_worker_serves_runs_one_after_another_and_refuses_a_second_coordinator
         assert all(o.ok for o in again.run(frames_of(4, 3)))
 
 
-def test_a_worker_builds_only_programs_it_trusts(workers):
+def test_a_worker_runs_only_the_programs_it_allows(workers):
     w = workers()
     plan = seq_plan(4)
     cfg = remote_config([w.endpoint], len(plan.nodes), worker_timeout_s=10.0)
-    with pytest.raises(NodeFailed, match=r"worker w1 .* cannot set up the run: program "
-                                         r"'json:loads' is not allowed on this worker"):
-        Coordinator(None, plan, "json:loads", cfg).start()
+    with pytest.raises(NodeFailed, match=r"worker w1 .* refused setup: program 'fault' is not "
+                                         r"allowed on this worker \(it runs reconstruct, concat, "
+                                         r"empty; see distmocap worker --allow-program\)"):
+        Coordinator(None, plan, FAULT, cfg).start()
     assert not w.descendants()  # no fork server was started for it
     with Coordinator(None, plan, CONCAT, cfg) as coord:  # and it serves the next run
         assert all(o.ok for o in coord.run(frames_of(4, 3)))
@@ -388,7 +442,7 @@ def test_a_killed_worker_is_named_its_frames_lost_and_nothing_is_left(workers):
 def test_a_hung_node_on_a_live_worker_is_named_not_its_worker(workers):
     # the node stops (SIGSTOP: alive, silent) while its worker keeps beating: the node is hung,
     # and its host, heard from all along, is not taken for cut off
-    w1, w2 = workers(), workers()
+    w1, w2 = workers("--allow-program", "fault"), workers("--allow-program", "fault")
     plan = seq_plan(4)
     cfg = remote_config([w1.endpoint, w2.endpoint], len(plan.nodes), heartbeat_interval_s=0.1,
                         heartbeat_timeout_s=0.6)
@@ -534,14 +588,20 @@ def lab(request):
     assert not any(ns in left for x in made for ns in x.made)
 
 
-def _run_config(path, lab, port_base, **runtime):
+def _run_config(path, lab, port_base, keys=None, **runtime):
+    """The run config of a lab; with `keys` (a `RunKeys` in ``path.parent/"keys"``) the key
+    files are given relative to the config file, as a user writes them."""
     runtime = {"batch_frames": 4, **runtime}
     # as in the compose demo: the coordinator binds every interface and advertises its address
     lines = ["[runtime]", 'transport = "tcp"', 'host = "0.0.0.0"', f'advertise = "{lab.addr[0]}"',
              f"port_base = {port_base}"]
     lines += [f"{k} = {v}" for k, v in runtime.items()]
+    if keys is not None:
+        lines.append(f'secret_key = "{keys.coordinator.relative_to(path.parent)}"')
     for i, addr in enumerate(lab.addr[1:], start=1):
         lines += ["[[runtime.workers]]", f'name = "host{i}"', f'address = "tcp://{addr}:7100"']
+        if keys is not None:
+            lines.append(f'public_key = "{keys.public(f"host{i}").relative_to(path.parent)}"')
     path.write_text("\n".join(lines) + "\n")
     return path
 
@@ -564,9 +624,14 @@ def demo_capture(tmp_path_factory):
 
 def test_hosts_in_namespaces_give_the_one_host_reconstruction(lab, demo_capture, tmp_path):
     net = lab(3)  # the coordinator and two workers, each its own network stack
+    keys = RunKeys(tmp_path / "keys", ("host1", "host2"))  # CURVE on every socket between hosts
     for i in (1, 2):
-        WorkerProc(tmp_path, f"tcp://{net.addr[i]}:7100", netns=net.hosts[i], name=f"host{i}")
-    cfg = _run_config(tmp_path / "hosts.toml", net, 5600)
+        WorkerProc(tmp_path, f"tcp://{net.addr[i]}:7100", netns=net.hosts[i], name=f"host{i}",
+                   extra=keys.worker_args(f"host{i}"))
+    cfg = _run_config(tmp_path / "hosts.toml", net, 5600, keys=keys)
+    # a worker beyond loopback without keys does not start
+    r = _cli("worker", "--listen", f"tcp://{net.addr[1]}:7200", netns=net.hosts[1], timeout=60)
+    assert r.returncode == 1 and "has no keys; make them with `distmocap keys" in r.stderr
     sliced = tmp_path / "centroids.csv"  # 24 frames are enough for an exact comparison
     with open(demo_capture / "centroids.csv") as src, open(sliced, "w") as dst:
         for line in src:
@@ -602,7 +667,8 @@ def test_cutting_a_host_off_mid_stream_is_reported_like_a_dead_node(lab, demo_ca
                                                                     tmp_path):
     net = lab(3)
     ws = {i: WorkerProc(tmp_path, f"tcp://{net.addr[i]}:7100", netns=net.hosts[i],
-                        name=f"host{i}") for i in (1, 2)}
+                        name=f"host{i}", extra=("--insecure",)) for i in (1, 2)}  # no keys
+    assert "--insecure: listening on" in ws[1].log.read_text()
     cfg = _run_config(tmp_path / "hosts.toml", net, 5700, batch_frames=1,
                       coordinator_timeout_s=2.0)
     out = tmp_path / "hosts.csv"
@@ -650,8 +716,9 @@ def test_a_worker_that_cannot_listen_says_so_in_one_line(workers):
                         ("udp://127.0.0.1:7100",
                          "The protocol is not compatible with the socket type"),
                         ("tcp://203.0.113.9:7100", "Cannot assign requested address")):
-        r = subprocess.run([sys.executable, "-m", "distmocap.cli", "worker", "--listen", listen],
-                           capture_output=True, text=True, timeout=60, check=False)
+        r = subprocess.run([sys.executable, "-m", "distmocap.cli", "worker", "--listen", listen,
+                            "--insecure"], capture_output=True, text=True, timeout=60,
+                           check=False)
         assert r.returncode == 1
         assert r.stderr.strip() == (f"distmocap worker: error: worker --listen: cannot bind "
                                     f"{listen}: {why}"), r.stderr

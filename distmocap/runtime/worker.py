@@ -193,7 +193,7 @@ class Worker:
                 "keys/worker.key_secret --authorized DIR (holding coordinator.key), or give "
                 "--insecure on a network you trust")
         self.secret_key = None if secret_key is None else str(secret_key)
-        self.insecure = insecure and self.keys is None
+        self.insecure = insecure and self.keys is None and not is_loopback(listen)
         self.listen = listen
         self.bind_host = bind_host
         self.once = once
