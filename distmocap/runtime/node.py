@@ -52,6 +52,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import zmq
+from pydantic import ValidationError
 
 from ..reconstruct.frame import (
     Centroids,
@@ -436,10 +437,10 @@ class NodeSpec:
             raise ValueError("spec.config must be a map")
         try:
             config = RuntimeConfig.model_validate(d["config"])
-        except ValueError as exc:
-            first = str(exc).splitlines()
-            raise ValueError(f"spec.config: {first[1].strip() if len(first) > 1 else exc}") \
-                from None
+        except ValidationError as exc:
+            e = exc.errors()[0]
+            where = ".".join(str(k) for k in e["loc"])
+            raise ValueError(f"spec.config{'.' + where if where else ''}: {e['msg']}") from None
         connect = d["connect_endpoints"]
         if type(connect) is not list or len(connect) > 3 or not all(
                 type(e) is str and 0 < len(e) <= SPEC_MAX_TEXT for e in connect):

@@ -1,0 +1,489 @@
+"""Issue 14, part 1: what a peer that reaches a worker's port, or a run's sockets, can do.
+
+Each attack of the issue is replayed against a live `distmocap worker` on loopback (a
+subprocess, or a `Worker` in a thread where the test needs its knobs): running a command through
+a program's import path, a malformed spec, an ipc endpoint over an existing file, a fork flood, a
+coordinator that locks the worker out; then CURVE: a client without keys or with an unknown key
+gets no answer at all, a run with keys gives the same result as without, and plaintext injected
+into a keyed run's sockets reaches nobody; and a fuzzed worker protocol never ends the daemon.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import stat
+import threading
+import time
+from contextlib import contextmanager
+
+import msgpack
+import numpy as np
+import pytest
+import zmq
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from test_multihost import (  # noqa: F401  (workers: the fixture)
+    RunKeys,
+    free_port_base,
+    reconstruction_scene,
+    remote_config,
+    wait_until,
+    workers,
+)
+from test_runtime import CONCAT, frames_of, seq_plan
+
+from distmocap.errors import ConfigError, NodeFailed
+from distmocap.runtime import wire
+from distmocap.runtime.coordinator import Coordinator
+from distmocap.runtime.keys import load_public, load_secret, make_keys
+from distmocap.runtime.node import NodeSpec
+from distmocap.runtime.topology import NodePlace, RuntimeConfig, Topology
+from distmocap.runtime.worker import Worker
+
+V = wire.WORKER_SCHEMA_VERSION
+SETUP = {"preload_kernels": False, "heartbeat_interval_s": 0.25, "coordinator_timeout_s": 10.0}
+
+
+@pytest.fixture
+def ctx():
+    c = zmq.Context()
+    yield c
+    c.destroy(linger=0)
+
+
+class Peer:
+    """A raw client of a worker: sends any header, checked by nothing on this side."""
+
+    def __init__(self, ctx, endpoint, keys=None, server_key=None):
+        self.sock = ctx.socket(zmq.DEALER)
+        self.sock.linger = 0
+        if keys is not None:
+            keys.client(self.sock, server_key)
+        self.sock.connect(endpoint)
+
+    def send(self, header, blobs=()):
+        self.sock.send_multipart([wire.PROTOCOL, b"W", msgpack.packb(header, use_bin_type=True),
+                                  *blobs])
+
+    def op(self, op, blobs=(), **fields):
+        self.send({"v": V, "op": op, **fields}, blobs)
+
+    def recv(self, timeout_s=5.0):
+        """The next message other than a beat, or None after `timeout_s`."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0 or not self.sock.poll(int(left * 1000) + 1):
+                return None
+            msg = wire.decode_worker(self.sock.recv_multipart())
+            if msg.op != "beat":
+                return msg
+
+    def wait(self, *ops, timeout_s=10.0):
+        """The next message of one of `ops` (others skipped); fails after `timeout_s`."""
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            msg = self.recv(deadline - time.monotonic())
+            if msg is not None and msg.op in ops:
+                return msg
+        raise AssertionError(f"no {'/'.join(ops)} within {timeout_s} s")
+
+    def hello(self, run="attack"):
+        self.op("hello", run=run)
+        return self.wait("welcome", "busy")
+
+    def set_up(self, program=None, **timings):
+        self.op("setup", (b"", b""), program=program or {"name": "concat"}, **{**SETUP, **timings})
+        return self.wait("ready", "refused", timeout_s=60.0)
+
+    def notices(self, n, timeout_s=20.0) -> list:
+        out = []
+        deadline = time.monotonic() + timeout_s
+        while len(out) < n and time.monotonic() < deadline:
+            msg = self.recv(deadline - time.monotonic())
+            if msg is not None and msg.op == "notice":
+                out.append(msg.fields["note"])
+        return out
+
+
+def node_spec(node_id, port, **place) -> dict:
+    """A valid spec of a leaf node binding tcp://*:`port` whose coordinator is nowhere (the
+    node gives up after a few seconds)."""
+    cfg = RuntimeConfig(transport="tcp", port_base=port - node_id, preload_kernels=False,
+                        coordinator_timeout_s=2.0, ready_timeout_s=1.0)
+    p = NodePlace(id=node_id, level=1, children=(("camera", 0),), cameras=(0,), parent=-1,
+                  endpoint=f"tcp://127.0.0.1:{port}", source_endpoint=None, host="w1",
+                  bind_endpoint=f"tcp://*:{port}")
+    d = NodeSpec(p, cfg, "tcp://127.0.0.1:9", ("tcp://127.0.0.1:9",), 1).to_dict()
+    d["place"].update(place)
+    return d
+
+
+@contextmanager
+def thread_worker(**kw):
+    """A `Worker` serving in a thread of the test (loopback, ephemeral port)."""
+    w = Worker("tcp://127.0.0.1:*", **kw)
+    listening = threading.Event()
+    codes = []
+    t = threading.Thread(target=lambda: codes.append(w.serve(ready=lambda ep: listening.set())),
+                         daemon=True)
+    t.start()
+    assert listening.wait(20)
+    try:
+        yield w, t
+    finally:
+        w.request_stop()
+        t.join(20)
+        assert not t.is_alive() and codes == [0]
+
+
+# --- the attacks of the issue ------------------------------------------------------------------
+
+def test_a_program_named_by_import_path_runs_nothing(workers, ctx, tmp_path):
+    w = workers()
+    marker = tmp_path / "pwned"
+    command = {"args": ["sh", "-c", f"id > {marker}"]}
+    peer = Peer(ctx, w.endpoint)
+    for program in ({"target": "distmocap.runtime.forkserver:subprocess.run", "params": command},
+                    {"name": "distmocap.runtime.forkserver:subprocess.run", "params": command},
+                    {"name": "subprocess.run", "params": command},
+                    {"name": "concat", "params": {"__class__": 1}}):
+        assert peer.hello().op == "welcome"
+        reply = peer.set_up(program)
+        assert reply.op == "refused", reply.fields
+        assert "program" in reply.fields["reason"]
+    time.sleep(0.5)
+    assert not marker.exists()
+    assert not w.descendants()  # not even a fork server was started
+    assert w.proc.poll() is None
+    log = w.log.read_text()
+    assert "Traceback" not in log and log.count("refused setup") == 4, log
+
+
+def test_a_malformed_spec_is_refused_and_the_worker_goes_on(workers, ctx):
+    w = workers()
+    peer = Peer(ctx, w.endpoint)
+    assert peer.hello().op == "welcome"
+    assert peer.set_up().fields["ok"]
+    port = free_port_base(1)
+    good = node_spec(0, port)
+    bad_specs = [
+        ({"place": [1, 2, 3]}, "spec lacks|spec.place must be a map"),
+        ({**good, "place": [1, 2, 3]}, "spec.place must be a map"),
+        ({**good, "place": {**good["place"], "id": "0"}}, r"spec.place.id must be an integer"),
+        ({**good, "place": {**good["place"], "children": [["shell", 0]]}}, "children"),
+        ({**good, "config": {"hwm": -1}}, "spec.config"),
+        ({**good, "config": [1]}, "spec.config must be a map"),
+        ({**good, "curve": {"allowed": ["x"], "servers": {}}}, "spec.curve"),
+        ({**good, "rm": 1}, "spec has no field 'rm'"),
+        ({**good, "connect_endpoints": ["inproc://x"]}, "connects to tcp://host:port"),
+        ({**good, "control_endpoint": "tcp://127.0.0.1:0"}, "connects to tcp://host:port"),
+    ]
+    for spec, match in bad_specs:
+        peer.op("spawn", spec=spec)
+        (note,) = peer.notices(1)
+        assert note["pid"] == 0 and note["returncode"] == 1, note
+        assert re.search(match, note["error"]), (match, note)
+    assert peer.hello().op == "welcome"  # the same run, still served
+    assert w.proc.poll() is None
+    assert len(w.descendants()) == 1  # the fork server; no node was forked
+    assert "Traceback" not in w.log.read_text()
+
+
+def test_a_node_binds_only_its_workers_ports_and_private_folder(workers, ctx, tmp_path):
+    w = workers("--ports", "20000-40000")
+    victim = tmp_path / "victim"
+    victim.write_text("precious")
+    peer = Peer(ctx, w.endpoint)
+    peer.hello()
+    assert peer.set_up().fields["ok"]
+    port = free_port_base(1)
+    bad = [({"bind_endpoint": f"ipc://{victim}"}, "ipc endpoints of a node here lie in"),
+           ({"bind_endpoint": None, "endpoint": f"ipc://{victim}"}, "lie in"),
+           ({"bind_endpoint": f"ipc:///tmp/../{victim}"}, "lie in"),
+           ({"bind_endpoint": "tcp://*:80"}, r"port 80 is outside .*20000-40000"),
+           ({"bind_endpoint": "tcp://*:45000"}, "outside"),
+           ({"bind_endpoint": f"tcp://10.9.9.9:{port}"}, r"binds tcp://\*:PORT"),
+           ({"bind_endpoint": "inproc://x"}, r"binds tcp://\*:PORT")]
+    for place, match in bad:
+        peer.op("spawn", spec=node_spec(0, port, **place))
+        (note,) = peer.notices(1)
+        assert note.get("returncode") == 1 and re.search(match, note["error"]), \
+            (place, note)
+    assert stat.S_ISREG(os.lstat(victim).st_mode) and victim.read_text() == "precious"
+    assert len(w.descendants()) == 1 and w.proc.poll() is None
+
+
+def test_spawns_beyond_the_cap_are_refused(workers, ctx):
+    w = workers("--max-nodes", "4")
+    peer = Peer(ctx, w.endpoint)
+    peer.hello()
+    assert peer.set_up().fields["ok"]
+    base = free_port_base(30)
+    for i in range(30):
+        peer.op("spawn", spec=node_spec(i, base + i))
+    notes = peer.notices(30)
+    spawned = [n for n in notes if "spawned" in n]
+    refused = [n for n in notes if n.get("pid") == 0]
+    assert len(spawned) == 4 and len(refused) == 26, notes
+    assert all("at most 4 nodes at once (distmocap worker --max-nodes)" in n["error"]
+               for n in refused)
+    assert len(w.descendants()) <= 1 + 4
+    peer.op("close")
+    peer.wait("bye", timeout_s=15)
+    assert wait_until(lambda: not w.descendants(), 10)
+    # 26 refusals: a few lines, then one that counts the rest once the second is over
+    assert wait_until(lambda: "more messages refused in the last" in w.log.read_text(), 5)
+    assert w.log.read_text().count("worker: refused") < 26
+
+
+def test_a_silent_coordinator_cannot_lock_the_worker_out(workers, ctx):
+    w = workers()
+    first = Peer(ctx, w.endpoint)
+    assert first.hello().op == "welcome"
+    reply = first.set_up(coordinator_timeout_s=1e300)
+    assert reply.op == "refused"
+    assert "coordinator_timeout_s must be > 0 and <= 3600" in reply.fields["reason"]
+    second = Peer(ctx, w.endpoint)
+    assert second.hello().op == "welcome"  # the refused run ended at once
+    assert second.set_up(coordinator_timeout_s=1.0).fields["ok"]
+    third = Peer(ctx, w.endpoint)
+    assert third.hello().op == "busy"  # while the second is heard from
+    t0 = time.monotonic()
+    while third.hello().op == "busy":  # the second goes silent: released within its timeout
+        assert time.monotonic() - t0 < 5.0
+        time.sleep(0.2)
+    assert 0.3 < time.monotonic() - t0 < 5.0
+    assert w.proc.poll() is None
+
+
+def test_a_coordinator_that_never_sets_up_is_released_after_the_setup_timeout(ctx):
+    with thread_worker(setup_timeout_s=1.0) as (w, _):
+        assert Peer(ctx, w.endpoint).hello().op == "welcome"  # then nothing
+        late = Peer(ctx, w.endpoint)
+        assert late.hello().op == "busy"
+        assert wait_until(lambda: w.session is None, 5)
+        assert late.hello().op == "welcome"
+
+
+# --- CURVE --------------------------------------------------------------------------------------
+
+def test_without_the_right_key_a_client_gets_nothing(workers, ctx, tmp_path):
+    keys = RunKeys(tmp_path / "keys", ("w1",))
+    w = workers(*keys.worker_args("w1"))
+    server = load_public(keys.public("w1"), "w1")
+    plain = Peer(ctx, w.endpoint)
+    plain.op("hello", run="plain")
+    assert plain.recv(1.5) is None
+    make_keys("stranger", tmp_path / "other")
+    stranger = load_secret(tmp_path / "other" / "stranger.key_secret", "stranger")
+    wrong = Peer(ctx, w.endpoint, stranger, server)
+    wrong.op("hello", run="stranger")
+    assert wrong.recv(1.5) is None
+    # a client that has the coordinator's key but the wrong idea of the worker's key: nothing
+    coordinator = load_secret(keys.coordinator, "coordinator")
+    confused = Peer(ctx, w.endpoint, coordinator, load_public(keys.coordinator_public, "c"))
+    confused.op("hello", run="confused")
+    assert confused.recv(1.5) is None
+    good = Peer(ctx, w.endpoint, coordinator, server)
+    assert good.hello("good").op == "welcome"
+    assert w.proc.poll() is None
+    # and a real coordinator with an unknown key is named, with what to check
+    cfg = remote_config([w.endpoint], 3, keys=keys, worker_timeout_s=1.5)
+    cfg = cfg.model_copy(update={"secret_key": str(tmp_path / "other" / "stranger.key_secret")})
+    with pytest.raises(NodeFailed, match=r"did not answer hello within 1.5 s \(with keys: is it "
+                                         r"started with --secret-key"):
+        Coordinator(None, seq_plan(4), CONCAT, cfg).start()
+
+
+def _intrude(endpoints):
+    """Plaintext junk at each endpoint, sent by sockets without keys (each waits up to 2 s to
+    deliver it: where a handshake fails it never does)."""
+    c = zmq.Context()
+    socks = []
+    for ep, kind in endpoints:
+        s = c.socket(kind)
+        s.linger = 2000
+        s.connect(ep)
+        socks.append(s)
+        for _ in range(5):
+            try:
+                s.send_multipart([wire.PROTOCOL, b"junk"], flags=zmq.NOBLOCK)
+            except zmq.Again:
+                pass
+    for s in socks:
+        s.close()
+    c.term()
+    time.sleep(0.3)
+
+
+@pytest.mark.parametrize("with_keys", [True, False], ids=["curve", "plaintext"])
+def test_two_workers_with_keys_give_the_tree_and_plaintext_reaches_no_one(workers, tmp_path,
+                                                                         with_keys):
+    from distmocap.jobs import plan_for
+    from distmocap.reconstruct.params import ReconstructionParams
+    from distmocap.reconstruct.tree import TreeReconstructor
+
+    keys = RunKeys(tmp_path / "keys") if with_keys else None
+    w1 = workers(*(keys.worker_args("w1") if keys else ()))
+    w2 = workers(*(keys.worker_args("w2") if keys else ()))
+    rig, frames = reconstruction_scene()
+    plan = plan_for(rig)
+    params = {"camera_error_px": 0.05}
+    cfg = remote_config([w1.endpoint, w2.endpoint], len(plan.nodes), keys=keys, batch_frames=2)
+    with Coordinator(rig, plan, ("reconstruct", {"params": params}), cfg) as coord:
+        assert (coord.keys is not None) == with_keys
+        first = list(coord.run(frames[:2]))
+        # plaintext at a node's data socket on each worker, and at the coordinator's own
+        targets = [(p.endpoint, zmq.PUSH) for p in coord.topology.nodes]
+        _intrude(targets + [(coord.control_endpoint, zmq.DEALER),
+                            (coord.sink_endpoint, zmq.PUSH)])
+        out = first + list(coord.run(frames[2:]))
+    tree = TreeReconstructor(rig, plan, ReconstructionParams(**params))
+    for o, (f, cent) in zip(out, frames):
+        assert o.ok, o.reason
+        want = tree.run_nodes(cent)[0][plan.root.id]
+        key, ref = np.lexsort(o.hypotheses.X.T), np.lexsort(want.hyp.X.T)
+        np.testing.assert_allclose(o.hypotheses.X[key], want.hyp.X[ref], rtol=0, atol=1e-9)
+    m = coord.metrics
+    node_bad = sum(n.stats.get("bad_messages", 0) for n in m.nodes.values())
+    if with_keys:  # nothing got through a handshake
+        assert node_bad == 0 and m.bad_messages == 0
+    else:  # the same junk, counted by every socket it reached
+        assert node_bad > 0 and m.bad_messages > 0
+
+
+def test_keys_in_the_config_are_checked_at_start(tmp_path):
+    keys = RunKeys(tmp_path / "keys", ("w1",))
+    base = {"transport": "tcp", "port_base": 5600}
+    worker = {"address": "tcp://10.0.0.2:7100"}
+    for kw, match in (
+            ({"secret_key": "c.key_secret", "workers": [worker]},
+             "worker 'w1' has no public_key"),
+            ({"workers": [{**worker, "public_key": "w1.key"}]},
+             "has a public_key but secret_key .* is not set"),
+            ({"transport": "ipc", "port_base": 0, "secret_key": "c.key_secret"},
+             "secret_key encrypts tcp sockets"),
+            ({"secret_key": "c", "workers": [{**worker, "public_key": "w", "nope": 1}]}, "nope")):
+        with pytest.raises(ValueError, match=match):
+            RuntimeConfig(**{**base, **kw})
+    rel = RuntimeConfig(**base, secret_key="keys/coordinator.key_secret",
+                        workers=[{**worker, "public_key": "keys/w1.key"}]).relative_to(tmp_path)
+    assert rel.secret_key == str(keys.coordinator)
+    assert rel.workers[0].public_key == str(keys.public("w1"))
+    (tmp_path / "junk.key").write_text("public-key = \"short\"\n")
+    plan = seq_plan(4)
+    for update, match in (
+            ({"secret_key": str(tmp_path / "none")}, r"runtime.secret_key: .*none: key file "
+                                                     "not found"),
+            ({"secret_key": str(keys.public("w1"))}, "holds no secret key"),
+            ({"workers": [rel.workers[0].model_copy(
+                update={"public_key": str(tmp_path / "junk.key")})]},
+             r"runtime.workers \(w1\): public_key: .*junk.key: ")):
+        with pytest.raises(ConfigError, match=match) as err:
+            Coordinator(None, plan, CONCAT, rel.model_copy(update=update)).start()
+        assert "\n" not in str(err.value)
+
+
+def test_a_one_host_ipc_run_keeps_its_sockets_in_a_private_folder(tmp_path):
+    top = Topology.from_plan(seq_plan(4), RuntimeConfig(ipc_dir=str(tmp_path)))
+    try:
+        assert stat.S_IMODE(os.stat(top.run_dir).st_mode) == 0o700
+        assert all(p.endpoint.startswith("ipc://" + top.run_dir) for p in top.nodes)
+    finally:
+        top.remove()
+
+
+def test_a_local_tcp_run_with_a_key_encrypts_its_sockets(tmp_path):
+    # no workers: the coordinator's own nodes use its key pair on both ends
+    keys = RunKeys(tmp_path / "keys", ())
+    plan = seq_plan(4)
+    cfg = RuntimeConfig(transport="tcp", port_base=free_port_base(len(plan.nodes)),
+                        secret_key=str(keys.coordinator), preload_kernels=False)
+    with Coordinator(None, plan, CONCAT, cfg) as coord:
+        assert coord.keys is not None
+        frames = list(frames_of(4, 6))
+        first = list(coord.run(frames[:3]))
+        _intrude([(p.endpoint, zmq.PUSH) for p in coord.topology.nodes])
+        out = first + list(coord.run(frames[3:]))
+    assert len(out) == 6
+    assert all(o.ok for o in out)
+    assert sum(n.stats.get("bad_messages", 0) for n in coord.metrics.nodes.values()) == 0
+
+
+# --- fuzzing the worker protocol ---------------------------------------------------------------
+
+_SCALARS = (st.none() | st.booleans() | st.integers(-2 ** 63, 2 ** 64 - 1)
+            | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=12)
+            | st.binary(max_size=12))
+_VALUES = st.recursive(_SCALARS, lambda c: st.lists(c, max_size=4)
+                       | st.dictionaries(st.text(max_size=8), c, max_size=4), max_leaves=10)
+_FIELDS = st.sampled_from(["run", "spec", "program", "pid", "t0_ns", "preload_kernels",
+                           "heartbeat_interval_s", "coordinator_timeout_s", "reason", "note",
+                           "ok"]) | st.text(max_size=6)
+
+
+def _mutated(spec, draw):
+    """`spec` with one value somewhere inside replaced by a random one."""
+    path, node = [], spec
+    while isinstance(node, (dict, list)) and node and draw(st.booleans()):
+        key = draw(st.sampled_from(list(node) if isinstance(node, dict) else
+                                   list(range(len(node)))))
+        path.append(key)
+        node = node[key]
+    if not path:
+        return draw(_VALUES)
+    target = spec
+    for key in path[:-1]:
+        target = target[key]
+    target[path[-1]] = draw(_VALUES)
+    return spec
+
+
+@st.composite
+def worker_messages(draw):
+    header = draw(st.dictionaries(_FIELDS, _VALUES, max_size=6))
+    if draw(st.booleans()):
+        header["v"] = V
+    if draw(st.booleans()):
+        header["op"] = draw(st.sampled_from(wire.WORKER_OPS) | _VALUES)
+    if header.get("op") == "spawn" and draw(st.booleans()):
+        header["spec"] = _mutated(node_spec(0, 30000), draw)
+    if draw(st.integers(0, 9)) == 0:
+        header = draw(_VALUES)  # not even a map
+    blobs = draw(st.lists(st.binary(max_size=16), max_size=3))
+    return header, blobs
+
+
+def test_a_fuzzed_worker_protocol_never_ends_the_daemon(ctx, caplog):
+    with thread_worker(setup_timeout_s=5.0) as (w, thread):
+        fuzzer, probe = Peer(ctx, w.endpoint), Peer(ctx, w.endpoint)
+
+        @settings(max_examples=250, deadline=None, database=None,
+                  suppress_health_check=list(HealthCheck))
+        @given(worker_messages())
+        def attack(message):
+            header, blobs = message
+            try:
+                packed = msgpack.packb(header, use_bin_type=True)
+            except (OverflowError, ValueError, TypeError):
+                return
+            fuzzer.sock.send_multipart([wire.PROTOCOL, b"W", packed, *blobs])
+
+        attack()
+        assert thread.is_alive()
+        # the daemon still answers (welcome, or busy while the fuzzer's own run lasts)
+        assert probe.hello("probe").op in ("welcome", "busy")
+        assert w.bad_messages > 0
+    assert not [r for r in caplog.records if r.exc_info], "a traceback was logged"
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.data())
+def test_a_mutated_spec_is_a_spec_or_a_one_line_value_error(data):
+    spec = _mutated(node_spec(0, 30000), data.draw)
+    try:
+        NodeSpec.from_dict(spec)
+    except ValueError as exc:
+        assert "\n" not in str(exc)
