@@ -1129,3 +1129,90 @@ def test_reconstruct_distributed_equals_tree_and_writes_metrics(tiny, tmp_path):
     assert len(log) == 1 + tiny.stats["frames"] and all(",ok," in row for row in log[1:])
     data = json.loads(metrics.read_text())
     assert data and "frames" in data
+
+
+# --------------------------------------------------------------------------------------------
+# keys and the worker's start-up checks
+# --------------------------------------------------------------------------------------------
+
+
+def test_keys_writes_a_pair_zmq_reads_and_keeps_existing_files(tmp_path):
+    import zmq.auth
+
+    out = tmp_path / "keys"
+    r = assert_ok(invoke("keys", "--name", "worker1", "--out", out))
+    public, secret = out / "worker1.key", out / "worker1.key_secret"
+    assert r.output.strip() == (f"wrote {public} (public) and {secret} (secret, mode 0600)")
+    assert oct(secret.stat().st_mode & 0o777) == "0o600"
+    assert oct(public.stat().st_mode & 0o777) == "0o644"
+    pub, sec = zmq.auth.load_certificate(secret)
+    assert zmq.auth.load_certificate(public) == (pub, None) and len(sec) == 40
+    assert sorted(p.name for p in out.iterdir()) == ["worker1.key", "worker1.key_secret"]
+    before = secret.read_bytes()
+    r = invoke("keys", "--name", "worker1", "--out", out)
+    assert r.exit_code == EXIT_USER_ERROR
+    assert stderr_lines(r.output) == [f"distmocap keys: error: keys: {public} exists; give "
+                                      "--force to replace it"]
+    assert secret.read_bytes() == before
+    assert_ok(invoke("keys", "--name", "worker1", "--out", out, "--force"))
+    assert secret.read_bytes() != before
+    for args, words in ((["--name", "../x", "--out", out], "must be a plain file name"),
+                        (["--name", "a", "--out", public / "sub"],
+                         f"keys --out: cannot create {public / 'sub'}: Not a directory")):
+        r = invoke("keys", *args)
+        assert r.exit_code == EXIT_USER_ERROR and words in r.output, r.output
+        assert len(stderr_lines(r.output)) == 1
+    assert_ok(invoke("keys", "--name", "a", "--out", tmp_path / "f" / "g"))  # made on the way
+    assert (tmp_path / "f" / "g" / "a.key_secret").is_file()
+
+
+@pytest.mark.skipif(os.geteuid() == 0, reason="root writes anywhere")
+def test_keys_into_a_read_only_folder_is_one_line(tmp_path):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    ro.chmod(0o500)
+    try:
+        r = invoke("keys", "--name", "a", "--out", ro)
+    finally:
+        ro.chmod(0o700)
+    assert r.exit_code == EXIT_USER_ERROR
+    assert stderr_lines(r.output) == [f"distmocap keys: error: keys --out: cannot write in {ro}: "
+                                      "Permission denied"]
+
+
+def test_worker_beyond_loopback_needs_keys_or_insecure(tmp_path):
+    r = invoke("worker", "--listen", "tcp://0.0.0.0:7100")
+    assert r.exit_code == EXIT_USER_ERROR
+    (line,) = stderr_lines(r.output)
+    assert line.startswith("distmocap worker: error: worker --listen tcp://0.0.0.0:7100: other "
+                           "hosts can reach it and it has no keys; make them with `distmocap "
+                           "keys --name worker --out keys`")
+    assert "--insecure" in line
+    assert_ok(invoke("keys", "--name", "w", "--out", tmp_path))
+    for args, words in (
+            (["--secret-key", tmp_path / "w.key_secret"], "--secret-key and --authorized go "
+                                                          "together"),
+            (["--secret-key", tmp_path / "w.key", "--authorized", tmp_path],
+             f"worker --secret-key: {tmp_path / 'w.key'}: holds no secret key"),
+            (["--secret-key", tmp_path / "none", "--authorized", tmp_path],
+             f"worker --secret-key: {tmp_path / 'none'}: key file not found"),
+            (["--secret-key", tmp_path / "w.key_secret", "--authorized", tmp_path / "empty"],
+             "worker --authorized: "),
+            (["--allow-program", "os.system"], "worker --allow-program: no program "
+                                               "'os.system'")):
+        (tmp_path / "empty").mkdir(exist_ok=True)
+        r = invoke("worker", "--listen", "tcp://127.0.0.1:7100", *args)
+        assert r.exit_code == EXIT_USER_ERROR, r.output
+        (line,) = stderr_lines(r.output)
+        assert words in line, line
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "x.key").write_text("not a certificate\n")
+    r = invoke("worker", "--secret-key", tmp_path / "w.key_secret", "--authorized",
+               tmp_path / "bad")
+    assert r.exit_code == EXIT_USER_ERROR
+    assert stderr_lines(r.output) == [f"distmocap worker: error: worker --authorized: "
+                                      f"{tmp_path / 'bad' / 'x.key'}: not a key file of "
+                                      "`distmocap keys` (No public key found in "
+                                      f"{tmp_path / 'bad' / 'x.key'})"]
+    r = invoke("worker", "--ports", "70000-80000")
+    assert r.exit_code == 2 and "--ports" in r.output

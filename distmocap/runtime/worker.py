@@ -192,7 +192,7 @@ class Worker:
                 "--name coordinator --out keys`), then start it with --secret-key "
                 "keys/worker.key_secret --authorized DIR (holding coordinator.key), or give "
                 "--insecure on a network you trust")
-        self.secret_key = None if secret_key is None else str(secret_key)
+        self.secret_key = None if secret_key is None else os.path.abspath(secret_key)
         self.insecure = insecure and self.keys is None and not is_loopback(listen)
         self.listen = listen
         self.bind_host = bind_host
