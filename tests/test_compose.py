@@ -15,6 +15,9 @@ No Docker engine runs where these tests run, so nothing is built or started. Wha
 - the Dockerfile (python:3.11-slim, package without the test extra, non-root, ENTRYPOINT
   distmocap, configs in the working folder) and what .dockerignore keeps out of the build;
 - configs/compose.toml and configs/workers-local.toml load as run configs;
+- the keys: a one-shot service makes a key pair per host into a volume that the workers and
+  the coordinator mount read-only, and the paths the workers and compose.toml name are the ones
+  it writes (its script is run for real where the tests run as root);
 - the README section.
 """
 
@@ -27,6 +30,7 @@ import re
 import shlex
 import shutil
 import subprocess
+import sys
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path, PurePosixPath
@@ -45,7 +49,7 @@ DOCKERIGNORE = ROOT / ".dockerignore"
 COMPOSE_TOML = ROOT / "configs" / "compose.toml"
 WORKERS_LOCAL = ROOT / "configs" / "workers-local.toml"
 README = ROOT / "README.md"
-SERVICES = {"capture", "worker1", "worker2", "worker3", "coordinator"}
+SERVICES = {"capture", "keys", "worker1", "worker2", "worker3", "coordinator"}
 CAPTURE_FILES = {"calibration", "centroids", "truth"}
 NO_COMPOSE = ("docker-compose is not installed (Debian package `docker-compose`: "
               "apt-get install docker-compose), so `docker-compose config` cannot check "
@@ -223,7 +227,7 @@ def test_docker_compose_config_accepts_the_file(compose_config):
                         "--volumes"], capture_output=True, text=True, cwd=ROOT, timeout=120,
                        check=False)
     assert p.returncode == 0, p.stderr
-    assert p.stdout.split() == ["capture"]
+    assert sorted(p.stdout.split()) == ["capture", "keys"]
 
 
 def test_docker_compose_config_interpolates_the_coordinator_user(compose_config):
@@ -295,6 +299,7 @@ def test_coordinator_runs_compose_toml_after_capture_and_workers(compose, job_do
                   else {n: (d or {}).get("condition", "service_started")
                         for n, d in depends.items()})
     assert conditions.pop("capture") == "service_completed_successfully"
+    assert conditions.pop("keys") == "service_completed_successfully"
     hosts = {urlsplit(w["address"]).hostname for w in workers_in(job_doc)}
     assert set(conditions) == hosts
     assert job_doc["run"]["mode"] == "distributed"
@@ -351,6 +356,79 @@ def test_results_bind_mount_holds_out_dir(compose, job_doc):
     # workers and the capture step write nothing to the host
     for name in SERVICES - {"coordinator"}:
         assert not [m for m in mounts(compose["services"][name]) if m.kind == "bind"], name
+
+
+# --------------------------------------------------------------------------------------------
+# the keys
+# --------------------------------------------------------------------------------------------
+
+
+def keys_made(compose) -> tuple:
+    """(the keys volume's mount point in the keys service, the names `distmocap keys` makes)."""
+    service = compose["services"]["keys"]
+    (m,) = [m for m in mounts(service) if m.kind == "volume" and m.source == "keys"]
+    assert not m.read_only
+    script = argv_list(service["command"])[0]
+    names = re.search(r"for name in ([\w ]+);", script).group(1).split()
+    (argv,) = distmocap_commands(service)
+    assert argv[0] == "keys" and option(argv, "--out") == m.target
+    return m.target, names
+
+
+def test_keys_service_makes_a_pair_per_host_and_the_others_mount_them_read_only(compose,
+                                                                                job_doc):
+    services = compose["services"]
+    assert "keys" in compose.get("volumes", {})
+    folder, names = keys_made(compose)
+    workers = {urlsplit(w["address"]).hostname: w for w in workers_in(job_doc)}
+    assert sorted(names) == sorted(["coordinator", *workers])
+
+    def keys_mount(name):
+        (m,) = [m for m in mounts(services[name]) if m.kind == "volume" and m.source == "keys"]
+        assert m.read_only, name
+        return m.target
+
+    for host, w in workers.items():
+        target = keys_mount(host)
+        (argv,) = distmocap_commands(services[host])
+        secret = PurePosixPath(option(argv, "--secret-key"))
+        assert secret == PurePosixPath(target) / f"{host}.key_secret"
+        assert PurePosixPath(option(argv, "--authorized")) == PurePosixPath(target) / "authorized"
+        assert services[host]["depends_on"]["keys"]["condition"] == \
+            "service_completed_successfully"
+        assert PurePosixPath(w["public_key"]) == PurePosixPath(folder) / f"{host}.key"
+    target = keys_mount("coordinator")
+    assert PurePosixPath(job_doc["runtime"]["secret_key"]) == \
+        PurePosixPath(target) / "coordinator.key_secret"
+    assert target == folder  # one volume, one path: compose.toml's paths hold in every service
+    assert "capture" not in [m.source for m in mounts(services["keys"])]
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="the keys script hands files to user ids: root")
+def test_keys_script_writes_keys_the_run_reads(compose, tmp_path):
+    from distmocap.runtime.keys import load_authorized, load_public, load_secret
+
+    folder, names = keys_made(yaml.safe_load(COMPOSE_FILE.read_text(encoding="utf-8")))
+    raw = argv_list(yaml.safe_load(COMPOSE_FILE.read_text())["services"]["keys"]["command"])[0]
+    script = raw.replace("$$", "$").replace(folder, str(tmp_path))  # as compose hands it over
+    env = {**os.environ, "DISTMOCAP_UID": "1234", "DISTMOCAP_GID": "1234",
+           "PATH": f"{Path(sys.executable).parent}:{os.environ['PATH']}"}
+    for _ in range(2):  # a second `up` keeps the keys it made
+        r = subprocess.run(["sh", "-c", script], capture_output=True, text=True, env=env,
+                           timeout=120, check=False)
+        assert r.returncode == 0, r.stderr
+        if _ == 0:
+            first = (tmp_path / "coordinator.key_secret").read_bytes()
+    assert (tmp_path / "coordinator.key_secret").read_bytes() == first
+    coordinator = load_secret(tmp_path / "coordinator.key_secret", "coordinator")
+    assert load_authorized(tmp_path / "authorized") == (coordinator.public,)
+    for name in names:
+        secret = tmp_path / f"{name}.key_secret"
+        st = secret.stat()
+        assert st.st_mode & 0o777 == 0o600
+        assert st.st_uid == (1234 if name == "coordinator" else 1000), name
+        assert load_secret(secret, name).public == load_public(tmp_path / f"{name}.key", name)
+    assert (tmp_path.stat().st_mode & 0o755) == 0o755
 
 
 # --------------------------------------------------------------------------------------------
@@ -478,6 +556,8 @@ def test_compose_toml_loads_as_a_job_config():
     assert rt.batch_frames == 8
     assert [w.address for w in rt.workers] == [f"tcp://worker{i}:7100" for i in (1, 2, 3)]
     assert [w.name for w in rt.workers] == ["worker1", "worker2", "worker3"]
+    assert rt.secret_key == "/keys/coordinator.key_secret"
+    assert [w.public_key for w in rt.workers] == [f"/keys/worker{i}.key" for i in (1, 2, 3)]
 
 
 def test_workers_local_is_the_demo_over_two_local_workers():
