@@ -264,7 +264,12 @@ def test_a_coordinator_that_never_sets_up_is_released_after_the_setup_timeout(ct
         late = Peer(ctx, w.endpoint)
         assert late.hello().op == "busy"
         assert wait_until(lambda: w.session is None, 5)
-        assert late.hello().op == "welcome"
+        assert late.hello().op == "welcome"  # and it beats, but never sets up either
+        t0 = time.monotonic()
+        while w.session is not None and time.monotonic() - t0 < 5:
+            late.op("beat")
+            time.sleep(0.1)
+        assert w.session is None and time.monotonic() - t0 < 3
 
 
 # --- CURVE --------------------------------------------------------------------------------------

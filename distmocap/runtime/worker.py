@@ -96,6 +96,7 @@ class _Session:
         self.live = 0  # spawns accepted whose exit was not reported yet
         self.heartbeat_interval_s = 0.25
         self.coordinator_timeout_s = setup_timeout_s  # the run's own value once it is set up
+        self.setup_by = self.last_heard + setup_timeout_s  # beats alone do not hold the worker
         self.next_beat = 0.0
 
 
@@ -482,6 +483,11 @@ class Worker:
             logger.warning("run %s: nothing heard from the coordinator for %.1f s: ending the "
                            "run", s.run, now - s.last_heard)
             self._end_session("coordinator silent")
+            return
+        if s.server is None and now > s.setup_by:
+            logger.warning("run %s: not set up within %.1f s of its hello: ending the run",
+                           s.run, self.setup_timeout_s)
+            self._end_session("no setup")
             return
         if now >= s.next_beat:
             self._reply(s.ident, "beat")
