@@ -15,6 +15,7 @@ DEALER to it (`RemoteHost`) and, per run::
     beat  (every heartbeat interval) <->        beat
     kill(pid)                        ->         SIGKILL one of its nodes
     close                            ->         kills what is left, bye(cpu, memory)
+    (a message it refuses)           <-         refused(reason), and that run ends
 
 The nodes on a worker talk to each other, to nodes on other hosts and to the coordinator over
 tcp:// directly; the worker only forks them and reports their exits. Messages are those of
@@ -33,6 +34,15 @@ frames in flight are reported lost and the run ends with `NodeFailed`. A coordin
 silent for ``coordinator_timeout_s`` makes the worker end that run (kill its nodes; they also
 exit by themselves) and wait for the next one. One run at a time: a second coordinator is told
 ``busy`` while the first one is heard from.
+
+Security (issue 14; docs/runtime.md, "Several hosts"): with ``--secret-key`` and
+``--authorized`` the ROUTER is a CURVE server whose ZAP handler admits only the listed
+coordinators' keys (a peer without them gets no answer), and the worker's nodes use CURVE on
+every socket with the run's keys (`distmocap.runtime.keys`); without keys it listens on loopback
+only unless ``--insecure``. Programs come from the registry by exact name (`node.PROGRAMS`,
+limited to ``programs``), every message is checked against the schema and every node spec by
+`NodeSpec.from_dict` and this worker's limits (ports, private ipc folder, node count) before
+use; a refused message is one rate-limited log line and never ends the daemon.
 """
 
 from __future__ import annotations
