@@ -258,6 +258,17 @@ def test_a_silent_coordinator_cannot_lock_the_worker_out(workers, ctx):
     assert w.proc.poll() is None
 
 
+def test_a_peer_of_another_version_is_told_both_versions(ctx):
+    with thread_worker() as (w, _):
+        old = Peer(ctx, w.endpoint)
+        old.send({"v": 1, "op": "hello", "run": "old"})
+        reply = old.wait("refused")
+        assert "speaks worker protocol v1, expected v2" in reply.fields["reason"]
+        old.op("hello", run="bad\nrun id")
+        assert "is not 1 to 64 letters" in old.wait("refused").fields["reason"]
+        assert w.session is None and old.hello().op == "welcome"
+
+
 def test_a_coordinator_that_never_sets_up_is_released_after_the_setup_timeout(ctx):
     with thread_worker(setup_timeout_s=1.0) as (w, _):
         assert Peer(ctx, w.endpoint).hello().op == "welcome"  # then nothing

@@ -145,6 +145,7 @@ def _port_of(endpoint: str) -> int | None:
     return int(m["port"]) if m else None
 
 
+_RUN_ID = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
 _TCP = re.compile(r"tcp://(?P<host>\*|[A-Za-z0-9_.\-]{1,253}|\[[0-9A-Fa-f:.]{2,45}\]):"
                   r"(?P<port>\d{1,5})")
 
@@ -297,22 +298,26 @@ class Worker:
             try:
                 msg = wire.decode_worker(parts)
             except wire.WireError as exc:
-                self._refused(ident, None, str(exc))
+                # a peer of another version is told so (in this version's words) even before
+                # its hello: its log then names both versions
+                self._refused(ident, None, str(exc), tell="worker protocol v" in str(exc))
                 continue
             try:
                 self._handle(ident, msg)
             except Exception as exc:  # noqa: BLE001 - a bug must not end the daemon either
                 self._refused(ident, msg.op, f"internal error {type(exc).__name__}: {exc}")
 
-    def _refused(self, ident, op, reason):
+    def _refused(self, ident, op, reason, tell=False):
         """Refuse a message: one line (rate-limited); the run's own coordinator is told and its
-        run ends (a coordinator of this protocol sends nothing the schema refuses)."""
+        run ends (a coordinator of this protocol sends nothing the schema refuses); another
+        peer is told only when `tell`."""
         s = self.session
         mine = s is not None and s.ident == ident
         self.refuse(f"{op or 'a message'} from {'the run' if mine else 'a peer'}"
                     f"{f' {s.run}' if mine else ''}: {reason}")
-        if mine:
+        if mine or tell:
             self._reply(ident, "refused", reason=reason[:wire.DEFAULT_LIMITS.max_text])
+        if mine:
             self._end_session(f"refused: {reason}")
 
     def _reply(self, ident, op, blobs=(), **fields):
@@ -321,6 +326,10 @@ class Worker:
     def _handle(self, ident, msg):
         s = self.session
         if msg.op == "hello":
+            if _RUN_ID.fullmatch(msg.fields["run"]) is None:
+                self._refused(ident, "hello", f"run id {msg.fields['run']!r} is not 1 to 64 "
+                              "letters, digits, '_', '.' or '-'", tell=True)
+                return
             if s is not None and s.ident != ident:
                 if time.monotonic() - s.last_heard < s.coordinator_timeout_s:
                     self._reply(ident, "busy", reason=f"busy with run {s.run}")
