@@ -411,20 +411,35 @@ def test_a_one_host_ipc_run_keeps_its_sockets_in_a_private_folder(tmp_path):
         top.remove()
 
 
-def test_a_local_tcp_run_with_a_key_encrypts_its_sockets(tmp_path):
+@pytest.mark.parametrize("bind", ["receiver", "sender"])
+def test_a_local_tcp_run_with_a_key_encrypts_its_sockets(tmp_path, bind):
     # no workers: the coordinator's own nodes use its key pair on both ends
     keys = RunKeys(tmp_path / "keys", ())
     plan = seq_plan(4)
-    cfg = RuntimeConfig(transport="tcp", port_base=free_port_base(len(plan.nodes)),
+    cfg = RuntimeConfig(transport="tcp", port_base=free_port_base(len(plan.nodes)), bind=bind,
                         secret_key=str(keys.coordinator), preload_kernels=False)
-    with Coordinator(None, plan, CONCAT, cfg) as coord:
-        assert coord.keys is not None
-        frames = list(frames_of(4, 6))
-        first = list(coord.run(frames[:3]))
-        _intrude([(p.endpoint, zmq.PUSH) for p in coord.topology.nodes])
-        out = first + list(coord.run(frames[3:]))
-    assert len(out) == 6
-    assert all(o.ok for o in out)
+    thief = zmq.Context()
+    try:
+        with Coordinator(None, plan, CONCAT, cfg) as coord:
+            assert coord.keys is not None
+            frames = list(frames_of(4, 6))
+            first = list(coord.run(frames[:3]))
+            if bind == "receiver":  # nodes bind PULL: plaintext pushed at them
+                _intrude([(p.endpoint, zmq.PUSH) for p in coord.topology.nodes])
+            else:  # nodes bind PUSH: a plaintext PULL would take a share of their output
+                pulls = []
+                for p in coord.topology.nodes:
+                    pull = thief.socket(zmq.PULL)
+                    pull.linger = 0
+                    pull.connect(p.endpoint)
+                    pulls.append(pull)
+                time.sleep(0.3)
+            out = first + list(coord.run(frames[3:]))
+        if bind == "sender":
+            assert not any(pull.poll(200) for pull in pulls)
+    finally:
+        thief.destroy(linger=0)
+    assert len(out) == 6 and all(o.ok for o in out)
     assert sum(n.stats.get("bad_messages", 0) for n in coord.metrics.nodes.values()) == 0
 
 
