@@ -215,6 +215,19 @@ def test_a_node_binds_only_its_workers_ports_and_private_folder(workers, ctx, tm
     assert len(w.descendants()) == 1 and w.proc.poll() is None
 
 
+def test_a_run_whose_ports_a_worker_refuses_is_named_at_start(workers):
+    w = workers("--ports", "2000-2100")
+    plan = seq_plan(4)
+    cfg = remote_config([w.endpoint], len(plan.nodes), worker_timeout_s=10.0)
+    with pytest.raises(NodeFailed) as err:
+        Coordinator(None, plan, CONCAT, cfg).start()
+    text = str(err.value)
+    assert re.search(rf"node \d+ .*port {cfg.port_base}\d* is outside the ports of this "
+                     r"worker's nodes \(2000-2100, distmocap worker --ports\)", text), text
+    assert "\n" not in text
+    assert wait_until(lambda: not w.descendants(), 10) and w.proc.poll() is None
+
+
 def test_spawns_beyond_the_cap_are_refused(workers, ctx):
     w = workers("--max-nodes", "4")
     peer = Peer(ctx, w.endpoint)

@@ -580,7 +580,9 @@ class Coordinator:
             self._drain_control_for(0.2)  # its last words may still be on their way
         if phase in ("spawning", "new"):
             state.phase = "exited"
-            self._die(state, f"{_exit_text(rc)} before it was ready")
+            error = note.get("error") if not note.get("pid") else None
+            self._die(state, f"could not be started: {error}" if error  # refused, never forked
+                      else f"{_exit_text(rc)} before it was ready")
             return
         state.phase = "exited"
         self._failed(state, _exit_text(rc), rc)
