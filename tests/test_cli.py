@@ -1216,3 +1216,37 @@ def test_worker_beyond_loopback_needs_keys_or_insecure(tmp_path):
                                       f"{tmp_path / 'bad' / 'x.key'})"]
     r = invoke("worker", "--ports", "70000-80000")
     assert r.exit_code == 2 and "--ports" in r.output
+
+
+def test_run_reads_runtime_keys_relative_to_its_config(tmp_path):
+    from distmocap.runtime.keys import make_keys
+
+    out = tmp_path / "results"
+    make_keys("coordinator", tmp_path / "conf" / "keys")
+    runtime = f"""
+[run]
+mode = "distributed"
+out_dir = "{out.as_posix()}"
+
+[runtime]
+transport = "tcp"
+port_base = {{port}}
+preload_kernels = false
+secret_key = "keys/{{secret}}"
+"""
+    from test_multihost import free_port_base
+
+    port = free_port_base(16)  # the tiny scene's plan has fewer nodes
+    # a missing file is named where the config says it is, in one line
+    cfg = write_config(tmp_path / "conf" / "job.toml",
+                       extra=runtime.format(port=port, secret="none.key_secret"))
+    r = invoke("run", "--config", cfg, "--quiet")
+    assert r.exit_code == EXIT_USER_ERROR
+    assert stderr_lines(r.output)[-1] == (f"distmocap run: error: runtime.secret_key: "
+                                          f"{tmp_path / 'conf' / 'keys' / 'none.key_secret'}: "
+                                          "key file not found")
+    # the coordinator's own key: its local nodes' tcp sockets use CURVE, same result
+    cfg = write_config(tmp_path / "conf" / "job.toml",
+                       extra=runtime.format(port=port, secret="coordinator.key_secret"))
+    assert_ok(invoke("run", "--config", cfg, "--quiet"))
+    check_run_outputs(out, 3)
