@@ -531,3 +531,29 @@ def test_a_mutated_spec_is_a_spec_or_a_one_line_value_error(data):
         NodeSpec.from_dict(spec)
     except ValueError as exc:
         assert "\n" not in str(exc)
+
+
+def test_the_coordinator_drops_a_workers_malformed_notices(ctx):
+    from distmocap.runtime.topology import WorkerConfig
+    from distmocap.runtime.worker import RemoteHost
+
+    router = ctx.socket(zmq.ROUTER)
+    router.linger = 0
+    port = router.bind_to_random_port("tcp://127.0.0.1")
+    host = RemoteHost(ctx, "w1", WorkerConfig(address=f"tcp://127.0.0.1:{port}"),
+                      RuntimeConfig(transport="tcp", port_base=5600))
+    host.connect()
+    try:
+        assert router.poll(5000)
+        ident = router.recv_multipart()[0]
+        notes = [{"exit": "7", "pid": 1, "returncode": 0}, {"spawned": 3}, {"rm": 1},
+                 {"exit": 2, "pid": 5, "returncode": 1, "error": ["x"]},
+                 {"spawned": 3, "pid": 99, "attempt": 0}]
+        for note in notes:
+            router.send_multipart([ident, *wire.encode_worker("notice", note=note)])
+        got = []
+        assert wait_until(lambda: got.extend(host.notices()) or got, 5)
+        time.sleep(0.3)  # anything after the good one would be here by now
+        assert got + host.notices() == [{"spawned": 3, "pid": 99, "attempt": 0}]
+    finally:
+        host.sock.close(0)

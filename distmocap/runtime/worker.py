@@ -531,6 +531,24 @@ class Worker:
 # ------------------------------------------------------------------------------------------------
 # the coordinator's handle on a worker
 
+_NOTE_INTS = {"spawned": ("spawned", "pid"), "exit": ("exit", "pid", "returncode"),
+              "server_exit": ()}
+
+
+def _bad_note(note) -> str | None:
+    """Why a worker's notice is not one the coordinator can use (None if it is): a spawned
+    or exit notice names its node and pid as integers, an error is text."""
+    kind = next((k for k in _NOTE_INTS if k in note), None)
+    if kind is None:
+        return f"none of {', '.join(_NOTE_INTS)} in {sorted(map(str, note))[:5]}"
+    for key in _NOTE_INTS[kind]:
+        if type(note.get(key)) is not int or not -2 ** 31 <= note[key] < 2 ** 31:
+            return f"{kind} notice: {key} must be an integer, got {note.get(key)!r:.40}"
+    if not isinstance(note.get("error", ""), str):
+        return f"{kind} notice: error must be text"
+    return None
+
+
 class RemoteHost:
     """A worker seen from the coordinator: the same calls as a local `ForkServer`.
 
@@ -723,6 +741,10 @@ class RemoteHost:
             self.last_heard = time.monotonic()
             if msg.op == "notice":
                 note = msg.fields["note"]
+                why = _bad_note(note)
+                if why is not None:
+                    logger.warning("%s: notice refused: %s", self, why)
+                    continue
                 if "server_exit" in note:
                     self._lost_why = note.get("error", "lost its fork server")
                     continue
