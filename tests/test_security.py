@@ -191,6 +191,24 @@ def test_a_malformed_spec_is_refused_and_the_worker_goes_on(workers, ctx):
     assert "Traceback" not in w.log.read_text()
 
 
+def test_a_rig_that_expands_beyond_its_limit_is_refused_at_setup(workers, ctx):
+    import io
+    import zipfile
+
+    w = workers()
+    bomb = io.BytesIO()
+    with zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as z:
+        z.writestr("K.npy", b"\0" * (70 * 2**20))  # 70 MiB in about 70 KiB
+    peer = Peer(ctx, w.endpoint)
+    assert peer.hello().op == "welcome"
+    peer.op("setup", (bomb.getvalue(), b""), program={"name": "concat"}, **SETUP)
+    reply = peer.wait("ready", timeout_s=60)
+    assert not reply.fields["ok"]
+    assert "the rig file expands to 73400320 bytes, limit 67108864" in reply.fields["error"]
+    assert wait_until(lambda: not w.descendants(), 10)
+    assert Peer(ctx, w.endpoint).hello().op == "welcome" and w.proc.poll() is None
+
+
 def test_a_node_binds_only_its_workers_ports_and_private_folder(workers, ctx, tmp_path):
     w = workers("--ports", "20000-40000")
     victim = tmp_path / "victim"

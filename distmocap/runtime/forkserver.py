@@ -98,10 +98,22 @@ def rig_to_npz(rig, path) -> None:
              R=rig.R, t=rig.t, d_min=rig.d_min, d_max=rig.d_max)
 
 
+RIG_NPZ_MAX_BYTES = 64 * 2**20
+"""Most bytes the arrays of a rig file may expand to (a rig of thousands of cameras is a few
+MiB): a file from the network that claims more is refused before it is read."""
+
+
 def rig_from_npz(path):
-    """The Rig saved by `rig_to_npz`."""
+    """The Rig saved by `rig_to_npz` (ValueError for a file whose arrays would expand beyond
+    `RIG_NPZ_MAX_BYTES`)."""
+    import zipfile
+
     from ..geometry.camera import Rig
 
+    with zipfile.ZipFile(path) as zf:
+        size = sum(i.file_size for i in zf.infolist())
+    if size > RIG_NPZ_MAX_BYTES:
+        raise ValueError(f"the rig file expands to {size} bytes, limit {RIG_NPZ_MAX_BYTES}")
     with np.load(path, allow_pickle=False) as z:
         return Rig(tuple(str(n) for n in z["names"]), z["size"], z["K"], z["dist"], z["R"],
                    z["t"], z["d_min"], z["d_max"])
