@@ -300,6 +300,24 @@ def test_a_peer_of_another_version_is_told_both_versions(ctx):
         assert w.session is None and old.hello().op == "welcome"
 
 
+def test_the_worker_serves_others_while_a_run_sets_up(workers, ctx):
+    w = workers()
+    first, second = Peer(ctx, w.endpoint), Peer(ctx, w.endpoint)
+    assert first.hello().op == "welcome"
+    # preloading compiles or loads the kernels: seconds in which the worker is not stuck
+    first.op("setup", (b"", b""), program={"name": "concat"},
+             **{**SETUP, "preload_kernels": True})
+    time.sleep(0.2)
+    t0 = time.monotonic()
+    assert second.hello().op == "busy"
+    answered = time.monotonic() - t0
+    ready = first.wait("ready", timeout_s=120)
+    assert ready.fields["ok"] and ready.fields["warm_s"] > 0
+    # answered at once (ms), not after the fork server's start (seconds: 2.6 s here)
+    assert answered < min(0.5, ready.fields["preload_s"] / 3), (answered, ready.fields)
+    assert w.proc.poll() is None
+
+
 def test_a_coordinator_that_never_sets_up_is_released_after_the_setup_timeout(ctx):
     with thread_worker(setup_timeout_s=1.0) as (w, _):
         assert Peer(ctx, w.endpoint).hello().op == "welcome"  # then nothing

@@ -393,6 +393,14 @@ class ForkServer:
     # -- process -----------------------------------------------------------------------------
 
     def start(self) -> ForkServer:
+        """Start the server and wait for its hello."""
+        self.launch()
+        self.hello = self._wait_for("hello", self.start_timeout_s)
+        return self
+
+    def launch(self) -> ForkServer:
+        """Start the server without waiting: its hello comes from `poll_for("hello")`, within
+        `start_timeout_s` of now."""
         env = dict(os.environ)
         for name in THREAD_ENV:
             env[name] = "1"
@@ -403,7 +411,6 @@ class ForkServer:
             process_group=0)
         self.pid = self.proc.pid
         os.set_blocking(self.proc.stdout.fileno(), False)
-        self.hello = self._wait_for("hello", self.start_timeout_s)
         return self
 
     @property
@@ -456,9 +463,18 @@ class ForkServer:
         """`setup` from files: a rig saved by `rig_to_npz`, a plan JSON (either may be None), a
         program reference as a dict (``ProgramRef.to_dict``), this host's CURVE key file (or
         None)."""
+        self.send_setup_files(rig_path, plan_path, program, secret_key)
+        self.check_setup(self._wait_for("setup", self.start_timeout_s), program)
+
+    def send_setup_files(self, rig_path, plan_path, program: dict, secret_key=None) -> None:
+        """The command of `setup_files` without waiting: its answer comes from
+        `poll_for("setup")` (then `check_setup`)."""
         self._send({"op": "setup", "rig": rig_path, "plan": plan_path, "program": program,
                     "secret_key": None if secret_key is None else str(secret_key)})
-        reply = self._wait_for("setup", self.start_timeout_s)
+
+    @staticmethod
+    def check_setup(reply: dict, program: dict) -> None:
+        """Raise NodeFailed, naming the program, if the server's setup answer is a failure."""
         if not reply["setup"]:
             raise NodeFailed(f"the fork server cannot build program {program.get('name')}: "
                              f"{reply.get('error')}")
@@ -526,18 +542,26 @@ class ForkServer:
     def _wait_for(self, key, timeout_s):
         deadline = time.monotonic() + timeout_s
         while True:
-            self._read()
-            for i, note in enumerate(self._queue):
-                if key in note:
-                    return self._queue.pop(i)
-            if not self.alive():
-                raise NodeFailed(f"the fork server (pid {self.pid}) exited with status "
-                                 f"{self.proc.returncode} before it answered {key!r}")
-            left = deadline - time.monotonic()
-            if left <= 0:
-                raise NodeFailed(f"the fork server (pid {self.pid}) did not answer {key!r} "
-                                 f"within {timeout_s:g} s")
-            select.select([self.fileno()], [], [], min(left, 0.5))
+            note = self.poll_for(key, deadline, timeout_s)
+            if note is not None:
+                return note
+            select.select([self.fileno()], [], [], min(deadline - time.monotonic(), 0.5))
+
+    def poll_for(self, key, deadline: float, timeout_s: float) -> dict | None:
+        """The notice holding `key` if it has come (taken from the queue), else None;
+        NodeFailed if the server died first or `deadline` (monotonic; `timeout_s` names it)
+        has passed."""
+        self._read()
+        for i, note in enumerate(self._queue):
+            if key in note:
+                return self._queue.pop(i)
+        if not self.alive():
+            raise NodeFailed(f"the fork server (pid {self.pid}) exited with status "
+                             f"{self.proc.returncode} before it answered {key!r}")
+        if time.monotonic() >= deadline:
+            raise NodeFailed(f"the fork server (pid {self.pid}) did not answer {key!r} "
+                             f"within {timeout_s:g} s")
+        return None
 
     # -- end ---------------------------------------------------------------------------------
 

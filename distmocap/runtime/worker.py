@@ -76,6 +76,8 @@ CLOCK_SAMPLES = 16
 SETUP_TIMEOUT_S = 60.0
 """How long a worker waits for a coordinator that said hello but has not set the run up yet
 (the coordinator may be busy starting other hosts)."""
+FORKSERVER_START_S = 120.0
+"""Time for a run's fork server to start (a cold kernel compile included) and to set up."""
 MAX_NODES = 4096
 """Default most nodes of a run alive at once on one worker (``--max-nodes``)."""
 DEFAULT_PORTS = (1024, 65535)
@@ -104,6 +106,7 @@ class _Session:
         self.tmp: str | None = None
         self.pids: set = set()
         self.live = 0  # spawns accepted whose exit was not reported yet
+        self.setting_up: dict | None = None  # while its fork server starts and sets up
         self.heartbeat_interval_s = 0.25
         self.coordinator_timeout_s = setup_timeout_s  # the run's own value once it is set up
         self.setup_by = self.last_heard + setup_timeout_s  # beats alone do not hold the worker
@@ -272,7 +275,10 @@ class Worker:
                 if sock in events:
                     self._drain()
                 if server is not None:
-                    self._forward(server)
+                    if self.session is not None and self.session.setting_up is not None:
+                        self._advance_setup(self.session)
+                    else:
+                        self._forward(server)
                     poller.unregister(fd)
                 self._tick()
                 self.refuse.flush(time.monotonic())
@@ -393,26 +399,53 @@ class Worker:
                 plan_path = os.path.join(s.tmp, "plan.json")
                 with open(plan_path, "wb") as fh:
                     fh.write(plan_blob)
-            s.server = ForkServer(f["preload_kernels"], 120.0).start()
-            s.server.setup_files(rig_path, plan_path, ref.to_dict(), self.secret_key)
+            # the fork server starts (and compiles, maybe for many seconds) while this loop
+            # goes on serving: `_advance_setup` takes it through hello and setup
+            s.server = ForkServer(f["preload_kernels"], FORKSERVER_START_S).launch()
         except (NodeFailed, OSError) as exc:
-            logger.error("run %s: setup failed: %s", s.run, exc)
-            self._reply(s.ident, "ready", ok=False, error=str(exc)[:wire.DEFAULT_LIMITS.max_text])
-            self._end_session("its setup failed")
+            self._setup_failed(s, exc)
             return
-        s.heartbeat_interval_s = f["heartbeat_interval_s"]  # bounded by the schema
-        s.coordinator_timeout_s = f["coordinator_timeout_s"]
+        s.setting_up = {"step": "hello", "files": (rig_path, plan_path, ref.to_dict()),
+                        "deadline": time.monotonic() + FORKSERVER_START_S,
+                        "heartbeat_interval_s": f["heartbeat_interval_s"],  # bounded (schema)
+                        "coordinator_timeout_s": f["coordinator_timeout_s"]}
+
+    def _advance_setup(self, s):
+        """One step of a run's setup, when its fork server has answered: hello -> send the
+        run's files -> setup answer -> ``ready`` to the coordinator."""
+        step = s.setting_up
+        try:
+            note = s.server.poll_for(step["step"], step["deadline"], FORKSERVER_START_S)
+            if note is None:
+                return
+            if step["step"] == "hello":
+                s.server.hello = note
+                s.server.send_setup_files(*step["files"], self.secret_key)
+                step["step"] = "setup"
+                return
+            s.server.check_setup(note, step["files"][2])
+        except (NodeFailed, OSError) as exc:
+            self._setup_failed(s, exc)
+            return
+        s.setting_up = None
+        s.heartbeat_interval_s = step["heartbeat_interval_s"]
+        s.coordinator_timeout_s = step["coordinator_timeout_s"]
         hello = s.server.hello
         s.last_heard = time.monotonic()
         self._reply(s.ident, "ready", ok=True, preload_s=float(hello.get("preload_s", 0.0)),
                     warm_s=float(hello.get("warm_s", 0.0)))
+
+    def _setup_failed(self, s, exc):
+        logger.error("run %s: setup failed: %s", s.run, exc)
+        self._reply(s.ident, "ready", ok=False, error=str(exc)[:wire.DEFAULT_LIMITS.max_text])
+        self._end_session("its setup failed")
 
     def _spawn(self, s, spec):
         place = spec.get("place")
         node = place.get("id") if isinstance(place, dict) else None
         node = node if type(node) is int and 0 <= node < 2 ** 31 else -1
         try:
-            if s.server is None:
+            if s.server is None or s.setting_up is not None:
                 raise ValueError("spawn before setup")
             if s.live >= self.max_nodes:
                 raise ValueError(f"this worker runs at most {self.max_nodes} nodes at once "
@@ -498,6 +531,8 @@ class Worker:
         if s is None:
             return
         now = time.monotonic()
+        if s.setting_up is not None:  # its coordinator waits for `ready`: bounded by the start
+            s.last_heard = now
         if now - s.last_heard > s.coordinator_timeout_s:
             logger.warning("run %s: nothing heard from the coordinator for %.1f s: ending the "
                            "run", s.run, now - s.last_heard)
