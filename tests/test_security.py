@@ -537,7 +537,7 @@ def worker_messages(draw):
 
 
 def test_a_fuzzed_worker_protocol_never_ends_the_daemon(ctx, caplog):
-    with thread_worker(setup_timeout_s=5.0) as (w, thread):
+    with thread_worker(setup_timeout_s=5.0, max_nodes=8) as (w, thread):
         fuzzer, probe = Peer(ctx, w.endpoint), Peer(ctx, w.endpoint)
 
         @settings(max_examples=250, deadline=None, database=None,
@@ -556,6 +556,28 @@ def test_a_fuzzed_worker_protocol_never_ends_the_daemon(ctx, caplog):
         # the daemon still answers (welcome, or busy while the fuzzer's own run lasts)
         assert probe.hello("probe").op in ("welcome", "busy")
         assert w.bad_messages > 0
+        # then spawns of mutated specs in a run that is set up: each is refused with an exit
+        # notice or forked (and then exits: its coordinator is nowhere), the run goes on
+        fuzzer.op("close")
+        probe.op("close")
+        assert wait_until(lambda: w.session is None, 5)
+        owner = Peer(ctx, w.endpoint)
+        assert owner.hello("owner").op == "welcome"
+        assert owner.set_up().fields["ok"]
+
+        @settings(max_examples=100, deadline=None, database=None,
+                  suppress_health_check=list(HealthCheck))
+        @given(st.data())
+        def spawn(data):
+            spec = _mutated(node_spec(0, 30000), data.draw)
+            # a spec that is not a map is refused by the schema (and ends the run, above)
+            owner.op("spawn", spec=spec if isinstance(spec, dict) else {"place": spec})
+
+        spawn()
+        notes = owner.notices(100, timeout_s=20)
+        assert len(notes) >= 100 and all("spawned" in n or "exit" in n for n in notes)
+        assert owner.hello("owner").op == "welcome" and w.session is not None
+        assert thread.is_alive()
     assert not [r for r in caplog.records if r.exc_info], "a traceback was logged"
 
 
