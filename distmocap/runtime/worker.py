@@ -170,8 +170,8 @@ class Worker:
     insecure : bool, listen beyond loopback without keys (a trusted network only)
     max_nodes : int, most nodes of one run alive at once on this worker
     ports : (lo, hi), the tcp ports its nodes may bind (inclusive)
-    setup_timeout_s : float, how long a coordinator that said hello may stay silent before
-        it sets the run up (then the run's ``coordinator_timeout_s`` applies)
+    setup_timeout_s : float, how long after its hello a coordinator may take to set its run
+        up (beats do not extend it); then the run's ``coordinator_timeout_s`` applies
 
     Every message is checked against the worker protocol's schema and the spec of each node
     against `NodeSpec.from_dict` and this worker's limits before it is used; a message that
@@ -300,18 +300,24 @@ class Worker:
                 frames = recv_parts(self.sock)
             except zmq.Again:
                 return
-            ident, parts = frames[0], frames[1:]
             try:
-                msg = wire.decode_worker(parts)
-            except wire.WireError as exc:
-                # a peer of another version is told so (in this version's words) even before
-                # its hello: its log then names both versions
-                self._refused(ident, None, str(exc), tell="worker protocol v" in str(exc))
-                continue
-            try:
-                self._handle(ident, msg)
-            except Exception as exc:  # noqa: BLE001 - a bug must not end the daemon either
-                self._refused(ident, msg.op, f"internal error {type(exc).__name__}: {exc}")
+                self._message(frames[0], frames[1:])
+            except Exception as exc:  # noqa: BLE001 - even refusing failed: one line, go on
+                logger.error("worker: internal error on a message: %s: %s", type(exc).__name__,
+                             str(exc).splitlines()[0] if str(exc) else "")
+
+    def _message(self, ident, parts):
+        try:
+            msg = wire.decode_worker(parts)
+        except wire.WireError as exc:
+            # a peer of another version is told so (in this version's words) even before its
+            # hello: its log then names both versions
+            self._refused(ident, None, str(exc), tell="worker protocol v" in str(exc))
+            return
+        try:
+            self._handle(ident, msg)
+        except Exception as exc:  # noqa: BLE001 - a bug must not end the daemon either
+            self._refused(ident, msg.op, f"internal error {type(exc).__name__}: {exc}")
 
     def _refused(self, ident, op, reason, tell=False):
         """Refuse a message: one line (rate-limited); the run's own coordinator is told and its
