@@ -3,8 +3,8 @@
 #   docker build -t distmocap .
 #   docker run --rm distmocap run --config configs/demo.toml
 #
-# docker-compose.yml uses this image for a capture step, three workers and a coordinator (README,
-# "Several machines: docker-compose").
+# docker-compose.yml uses this image for a capture step, a keys step, three workers and a
+# coordinator (README, "Several machines: docker-compose").
 FROM python:3.11-slim
 
 ENV PYTHONUNBUFFERED=1 \
