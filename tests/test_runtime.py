@@ -202,8 +202,9 @@ def test_program_ref_builds_by_name_from_the_registry_only(tmp_path):
     # distmocap's own import paths are exact aliases of the names; nothing else is looked up
     assert ProgramRef("distmocap.runtime.node:ConcatProgram").name == "concat"
     assert ProgramRef.from_dict(ProgramRef("empty").to_dict()) == ProgramRef("empty")
-    for bad in ("no_colon", "collections:OrderedDict", "distmocap.runtime.forkserver:subprocess.run",
-                "distmocap.runtime.node:ProgramRef", "Concat", " concat"):
+    for bad in ("no_colon", "collections:OrderedDict",
+                "distmocap.runtime.forkserver:subprocess.run", "distmocap.runtime.node:ProgramRef",
+                "Concat", " concat"):
         with pytest.raises(ValueError, match="unknown program .*a program is one of concat, "
                                              "empty, fault, reconstruct"):
             ProgramRef(bad)

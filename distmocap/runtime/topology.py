@@ -131,8 +131,8 @@ class RuntimeConfig(StrictModel):
         "restart it) or lose_frames (the batch is reported lost and the node goes on).")
     max_restarts: int = Field(0, ge=0, description="Node restarts allowed per run before a "
                               "failure ends it with NodeFailed.")
-    heartbeat_interval_s: float = Field(0.25, gt=0, le=3600, description="Heartbeat period of nodes and "
-                                        "coordinator, seconds.")
+    heartbeat_interval_s: float = Field(0.25, gt=0, le=3600, description="Heartbeat period of "
+                                        "nodes and coordinator, seconds.")
     heartbeat_timeout_s: float = Field(1.0, gt=0, description="A node process without a "
                                        "heartbeat this long is hung (treated as dead), seconds.")
     step_timeout_s: float = Field(60.0, gt=0, description="A node whose loop has not moved "
@@ -141,8 +141,9 @@ class RuntimeConfig(StrictModel):
     stall_timeout_s: float = Field(30.0, gt=0, description="Frames in flight with no result "
                                    "or lost notice at the sink for this long are reported lost "
                                    "(a last resort: the run never hangs), seconds.")
-    coordinator_timeout_s: float = Field(10.0, gt=0, le=3600, description="A node that hears nothing "
-                                         "from its coordinator this long exits, seconds.")
+    coordinator_timeout_s: float = Field(10.0, gt=0, le=3600, description="A node that hears "
+                                         "nothing from its coordinator this long exits, "
+                                         "seconds.")
     ready_timeout_s: float = Field(30.0, gt=0, description="Time for every node to report "
                                    "READY, seconds.")
     send_timeout_s: float = Field(1.0, gt=0, description="A send blocked this long is logged "

@@ -44,7 +44,8 @@ __all__ = [
     "DEFAULT_LIMITS", "Message", "RejectedMessage", "encode_message", "encode_centroids",
     "encode_node_output", "encode_points", "encode_control", "decode", "message_centroids",
     "message_hypotheses", "parts_nbytes", "WireError", "clock_ns", "set_clock_offset",
-    "MAX_TIMEOUT_S", "WORKER_OPS", "WORKER_SCHEMA_VERSION", "WorkerMessage", "encode_worker", "decode_worker",
+    "MAX_TIMEOUT_S", "WORKER_OPS", "WORKER_SCHEMA_VERSION", "WorkerMessage", "encode_worker",
+    "decode_worker",
 ]
 
 log = logging.getLogger(__name__)

@@ -490,9 +490,8 @@ class Worker:
         else:
             m = _TCP.fullmatch(bound)
             if m is None or m["host"] not in ("*", self.bind_host):
-                raise ValueError(f"a node here binds tcp://*:PORT"
-                                 f"{'' if self.bind_host == '*' else ' or tcp://' + self.bind_host + ':PORT'}"
-                                 f", not {bound[:80]!r}")
+                also = "" if self.bind_host == "*" else f" or tcp://{self.bind_host}:PORT"
+                raise ValueError(f"a node here binds tcp://*:PORT{also}, not {bound[:80]!r}")
             port = int(m["port"])
             if not lo <= port <= hi or port == _port_of(self.endpoint or ""):
                 raise ValueError(f"port {port} is outside the ports of this worker's nodes "
