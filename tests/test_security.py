@@ -451,6 +451,17 @@ def test_keys_in_the_config_are_checked_at_start(tmp_path):
         assert "\n" not in str(err.value)
 
 
+def test_a_run_beyond_loopback_without_keys_says_so(caplog):
+    plan = seq_plan(4)
+    cfg = RuntimeConfig(transport="tcp", port_base=free_port_base(len(plan.nodes)),
+                        host="0.0.0.0", advertise="127.0.0.1", preload_kernels=False)
+    with Coordinator(None, plan, CONCAT, cfg) as coord:
+        assert all(o.ok for o in coord.run(frames_of(4, 2)))
+    (line,) = [r.getMessage() for r in caplog.records if "secret_key" in r.getMessage()]
+    assert line.startswith("runtime: tcp sockets on 0.0.0.0 without runtime.secret_key: anyone "
+                           "who reaches them can read and inject the run's messages")
+
+
 def test_a_one_host_ipc_run_keeps_its_sockets_in_a_private_folder(tmp_path):
     top = Topology.from_plan(seq_plan(4), RuntimeConfig(ipc_dir=str(tmp_path)))
     try:

@@ -281,10 +281,18 @@ class Coordinator:
     def _load_keys(self):
         """The run's CURVE keys (`distmocap.runtime.keys`): this coordinator's pair and every
         worker's public key; one-line ConfigError naming a missing or malformed file."""
-        from .keys import load_public, load_secret
+        from .keys import is_loopback, load_public, load_secret
 
         c = self.config
-        if c.secret_key is None or c.transport != "tcp":
+        if c.transport != "tcp":
+            return
+        if c.secret_key is None:
+            if c.workers or not is_loopback(f"tcp://{c.host}:0"):
+                logger.warning("runtime: tcp sockets %s without runtime.secret_key: anyone "
+                               "who reaches them can read and inject the run's messages "
+                               "(distmocap keys; docs/runtime.md, \"Several hosts\")",
+                               "on other hosts (runtime.workers)" if c.workers else
+                               f"on {c.host}")
             return
         self.keys = load_secret(c.secret_key, "runtime.secret_key")
         self.host_keys = {LOCAL: self.keys.public}
