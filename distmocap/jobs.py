@@ -249,7 +249,8 @@ def run_job(path, echo=print, progress=True) -> dict:
         from .pipeline import reconstruct_file_distributed
         try:
             run, metrics = reconstruct_file_distributed(rig, centroids, recon_path, plan,
-                                                        job.reconstruction, job.runtime,
+                                                        job.reconstruction,
+                                                        job.runtime.relative_to(path.parent),
                                                         rate_hz=rate_hz, progress=progress)
         except NodeFailed as exc:  # the frames done are written: report them, then fail
             if getattr(exc, "summary", None) is None:

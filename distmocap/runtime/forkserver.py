@@ -21,7 +21,8 @@ Nobody outlives the coordinator:
 - and a node that hears nothing from its coordinator for ``coordinator_timeout_s`` exits.
 
 Protocol (JSON lines; the command pipe is the server's stdin, notices come on its stdout):
-``{"op": "setup", "rig": path.npz, "plan": path.json, "program": {...}}`` -> ``{"setup": ...}``;
+``{"op": "setup", "rig": path.npz, "plan": path.json, "program": {"name", "params"},
+"secret_key": path or null}`` -> ``{"setup": ...}``;
 ``{"op": "spawn", "spec": {...}}`` -> ``{"spawned": node, "pid": pid}``; whenever a node exits:
 ``{"exit": node, "pid": pid, "returncode": rc}`` (negative: killed by signal -rc); on end-of-file
 the server kills what is left and says ``{"bye": pid, "cpu_s": ...}``.
@@ -107,10 +108,22 @@ def rig_to_npz(rig, path) -> None:
              R=rig.R, t=rig.t, d_min=rig.d_min, d_max=rig.d_max)
 
 
+RIG_NPZ_MAX_BYTES = 64 * 2**20
+"""Most bytes the arrays of a rig file may expand to (a rig of thousands of cameras is a few
+MiB): a file from the network that claims more is refused before it is read."""
+
+
 def rig_from_npz(path):
-    """The Rig saved by `rig_to_npz`."""
+    """The Rig saved by `rig_to_npz` (ValueError for a file whose arrays would expand beyond
+    `RIG_NPZ_MAX_BYTES`)."""
+    import zipfile
+
     from ..geometry.camera import Rig
 
+    with zipfile.ZipFile(path) as zf:
+        size = sum(i.file_size for i in zf.infolist())
+    if size > RIG_NPZ_MAX_BYTES:
+        raise ValueError(f"the rig file expands to {size} bytes, limit {RIG_NPZ_MAX_BYTES}")
     with np.load(path, allow_pickle=False) as z:
         return Rig(tuple(str(n) for n in z["names"]), z["size"], z["K"], z["dist"], z["R"],
                    z["t"], z["d_min"], z["d_max"])
@@ -223,6 +236,7 @@ class _Server:
         self.preload_kernels = preload_kernels
         self.children: dict = {}
         self.program = None
+        self.keys = None
         self.rig = None
         self.plan = None
 
@@ -313,8 +327,11 @@ class _Server:
 
         self.rig = rig_from_npz(cmd["rig"]) if cmd.get("rig") else None
         self.plan = Plan.read(cmd["plan"]) if cmd.get("plan") else None
-        ref = cmd["program"]
-        self.program = ProgramRef(ref["target"], ref.get("params", {})).build()
+        self.program = ProgramRef.from_dict(cmd["program"]).build()
+        if cmd.get("secret_key"):  # this host's key pair (read here: secrets never travel)
+            from .keys import load_secret
+
+            self.keys = load_secret(cmd["secret_key"], "secret_key")
         prepare = getattr(self.program, "prepare", None)
         if prepare is not None:
             prepare(self.rig, self.plan)
@@ -324,10 +341,16 @@ class _Server:
     def _spawn(self, spec_dict):
         from .node import NodeProcess, NodeSpec
 
-        node = spec_dict["place"]["id"]
+        place = spec_dict.get("place") if isinstance(spec_dict, dict) else None
+        node = place.get("id", -1) if isinstance(place, dict) else -1
         if self.program is None:
             self.write({"exit": node, "pid": 0, "returncode": 1,
                         "error": "spawn before setup"})
+            return
+        try:
+            spec = NodeSpec.from_dict(spec_dict, self.rig, self.plan, self.keys)
+        except ValueError as exc:
+            self.write({"exit": node, "pid": 0, "returncode": 1, "error": str(exc)})
             return
         server_pid = os.getpid()
         pid = os.fork()
@@ -342,7 +365,6 @@ class _Server:
                 set_parent_death_signal(signal.SIGKILL)
                 if os.getppid() != server_pid:
                     os._exit(3)
-                spec = NodeSpec.from_dict(spec_dict, self.rig, self.plan)
                 if spec.config.node_nice:
                     os.nice(spec.config.node_nice)
                 code = NodeProcess(spec, self.program, self.alive_r).run()
@@ -429,6 +451,14 @@ class ForkServer:
     # -- process -----------------------------------------------------------------------------
 
     def start(self) -> ForkServer:
+        """Start the server and wait for its hello."""
+        self.launch()
+        self.hello = self._wait_for("hello", self.start_timeout_s)
+        return self
+
+    def launch(self) -> ForkServer:
+        """Start the server without waiting: its hello comes from `poll_for("hello")`, within
+        `start_timeout_s` of now."""
         env = dict(os.environ)
         for name in THREAD_ENV:
             env[name] = "1"
@@ -439,7 +469,6 @@ class ForkServer:
             process_group=0)
         self.pid = self.proc.pid
         os.set_blocking(self.proc.stdout.fileno(), False)
-        self.hello = self._wait_for("hello", self.start_timeout_s)
         return self
 
     @property
@@ -475,8 +504,9 @@ class ForkServer:
                                  f"(exit status {self.proc.poll()})") from None
             data = data[n:]
 
-    def setup(self, rig, plan, program) -> None:
-        """Hand the run's rig, plan and program (a ProgramRef) to the server."""
+    def setup(self, rig, plan, program, secret_key=None) -> None:
+        """Hand the run's rig, plan and program (a ProgramRef) to the server; `secret_key`,
+        the key file of this host's CURVE pair when the run has keys."""
         with tempfile.TemporaryDirectory(prefix="dmc-setup-") as tmp:
             rig_path = plan_path = None
             if rig is not None:
@@ -485,15 +515,26 @@ class ForkServer:
             if plan is not None:
                 plan_path = os.path.join(tmp, "plan.json")
                 plan.write(plan_path)
-            self.setup_files(rig_path, plan_path, program.to_dict())
+            self.setup_files(rig_path, plan_path, program.to_dict(), secret_key)
 
-    def setup_files(self, rig_path, plan_path, program: dict) -> None:
+    def setup_files(self, rig_path, plan_path, program: dict, secret_key=None) -> None:
         """`setup` from files: a rig saved by `rig_to_npz`, a plan JSON (either may be None), a
-        program reference as a dict (``ProgramRef.to_dict``)."""
-        self._send({"op": "setup", "rig": rig_path, "plan": plan_path, "program": program})
-        reply = self._wait_for("setup", self.start_timeout_s)
+        program reference as a dict (``ProgramRef.to_dict``), this host's CURVE key file (or
+        None)."""
+        self.send_setup_files(rig_path, plan_path, program, secret_key)
+        self.check_setup(self._wait_for("setup", self.start_timeout_s), program)
+
+    def send_setup_files(self, rig_path, plan_path, program: dict, secret_key=None) -> None:
+        """The command of `setup_files` without waiting: its answer comes from
+        `poll_for("setup")` (then `check_setup`)."""
+        self._send({"op": "setup", "rig": rig_path, "plan": plan_path, "program": program,
+                    "secret_key": None if secret_key is None else str(secret_key)})
+
+    @staticmethod
+    def check_setup(reply: dict, program: dict) -> None:
+        """Raise NodeFailed, naming the program, if the server's setup answer is a failure."""
         if not reply["setup"]:
-            raise NodeFailed(f"the fork server cannot build program {program.get('target')}: "
+            raise NodeFailed(f"the fork server cannot build program {program.get('name')}: "
                              f"{reply.get('error')}")
 
     def spawn(self, spec) -> None:
@@ -557,41 +598,50 @@ class ForkServer:
         return out
 
     def _wait_for(self, key, timeout_s):
-        """Wait for the notice `key`, as long as the server works towards it: it fails when
-        the server made no progress (neither ran nor gained CPU time) for `timeout_s`, or after
-        `STARTUP_LIMIT_S` in all. A cold compile of the kernels takes 20 s on a quiet 2-core
-        machine and minutes on a loaded one: a fixed limit failed a new user's first run."""
-        t0 = time.monotonic()
-        progress = NodeLiveness(timeout_s, STARTUP_LIMIT_S, t0)
+        """Wait for the notice `key` as long as the server works towards it (`poll_for`)."""
+        wait = self.waiting(timeout_s)
         while True:
-            self._read()
-            for note in [note for note in self._queue if "warming" in note]:
-                self._warming_since = time.monotonic()
-                self._cold = note.get("cold")
-                self._queue.remove(note)
-            for i, note in enumerate(self._queue):
-                if key in note:
-                    return self._queue.pop(i)
-            if not self.alive():
-                raise NodeFailed(f"the fork server (pid {self.pid}) exited with status "
-                                 f"{self.proc.returncode} before it answered {key!r}")
-            now = time.monotonic()
-            if not self._said_compiling and self._warming_since is not None and (
-                    self._cold or (self._cold is None and
-                                   now - self._warming_since > WARM_NOTICE_S)):
-                self._said_compiling = True
-                status.info("compiling the reconstruction kernels (the first run after an "
-                            "install only: 30-40 s on a quiet 2-core machine, longer on a busy "
-                            "one) ...")
-            if now - t0 > STARTUP_LIMIT_S:
-                raise NodeFailed(f"the fork server (pid {self.pid}) did not answer {key!r} "
-                                 f"within {STARTUP_LIMIT_S:g} s")
-            why = progress.verdict(now, read_proc_sample(self.pid)) \
-                if progress.overdue(now) else None
-            if why is not None:
-                raise NodeFailed(f"the fork server (pid {self.pid}) did not answer {key!r}: it "
-                                 f"{why.removesuffix(' (killed)')}")
+            note = self.poll_for(key, wait)
+            if note is not None:
+                return note
             select.select([self.fileno()], [], [], 0.5)
+
+    @staticmethod
+    def waiting(timeout_s: float) -> NodeLiveness:
+        """The judge of one wait for the server (`poll_for`), started now: it fails when the
+        server made no progress (neither ran nor gained CPU time) for `timeout_s`, or after
+        `STARTUP_LIMIT_S` in all. A cold compile of the kernels takes 30-40 s on a quiet 2-core
+        machine and minutes on a loaded one: a fixed limit failed a new user's first run."""
+        return NodeLiveness(timeout_s, STARTUP_LIMIT_S, time.monotonic())
+
+    def poll_for(self, key, wait: NodeLiveness) -> dict | None:
+        """The notice holding `key` if it has come (taken from the queue), else None;
+        NodeFailed if the server died first or `wait` (from `waiting`) judges it stuck."""
+        self._read()
+        for note in [note for note in self._queue if "warming" in note]:
+            self._warming_since = time.monotonic()
+            self._cold = note.get("cold")
+            self._queue.remove(note)
+        for i, note in enumerate(self._queue):
+            if key in note:
+                return self._queue.pop(i)
+        if not self.alive():
+            raise NodeFailed(f"the fork server (pid {self.pid}) exited with status "
+                             f"{self.proc.returncode} before it answered {key!r}")
+        now = time.monotonic()
+        if not self._said_compiling and self._warming_since is not None and (
+                self._cold or (self._cold is None and now - self._warming_since > WARM_NOTICE_S)):
+            self._said_compiling = True
+            status.info("compiling the reconstruction kernels (the first run after an install "
+                        "only: 30-40 s on a quiet 2-core machine, longer on a busy one) ...")
+        if now - wait.last_seen > STARTUP_LIMIT_S:  # never heard: last_seen is the start
+            raise NodeFailed(f"the fork server (pid {self.pid}) did not answer {key!r} "
+                             f"within {STARTUP_LIMIT_S:g} s")
+        why = wait.verdict(now, read_proc_sample(self.pid)) if wait.overdue(now) else None
+        if why is not None:
+            raise NodeFailed(f"the fork server (pid {self.pid}) did not answer {key!r}: it "
+                             f"{why.removesuffix(' (killed)')}")
+        return None
 
     # -- end ---------------------------------------------------------------------------------
 
