@@ -118,6 +118,14 @@ noise_px = 0.0
     return out
 
 
+def a_node_of_this_run() -> psutil.Process:
+    """A node process of the run in progress: a child of the newest fork server started by
+    this process."""
+    servers = [p for p in psutil.Process().children()
+               if "distmocap.runtime.forkserver" in " ".join(p.cmdline()) and p.children()]
+    return max(servers, key=lambda p: p.create_time()).children()[0]
+
+
 def test_a_killed_node_without_restarts_keeps_the_finished_frames_and_logs_every_frame(
         tmp_path):
     cap = tiny_capture(tmp_path, frames=12)
@@ -128,9 +136,7 @@ def test_a_killed_node_without_restarts_keeps_the_finished_frames_and_logs_every
 
     def kill_a_node(outcome):
         if outcome.frame == 3 and not killed:
-            server = next(p for p in psutil.Process().children()
-                          if "forkserver" in " ".join(p.cmdline()))
-            victim = server.children()[0]
+            victim = a_node_of_this_run()
             victim.kill()
             killed.append(victim.pid)
             time.sleep(0.5)  # its exit notice arrives before the next frames are sent
@@ -168,9 +174,7 @@ def test_one_killed_node_does_not_end_a_run_at_the_default_restarts(tmp_path):
 
     def kill_a_node(outcome):
         if outcome.frame == 3 and not killed:
-            server = next(p for p in psutil.Process().children()
-                          if "forkserver" in " ".join(p.cmdline()))
-            victim = server.children()[0]
+            victim = a_node_of_this_run()
             victim.kill()
             killed.append(victim.pid)
 
