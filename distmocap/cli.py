@@ -247,10 +247,13 @@ def evaluate(truth_path, recon_path, tolerance_mm, min_rays, as_json, per_frame)
               help="Distributed mode: also write the runtime's measurements here (compute, "
                    "communication, bytes, latency, throughput, memory).")
 @click.option("--quiet", is_flag=True, help="No progress bar and no summary.")
+@click.option("--track", is_flag=True, help="Link the points into trajectories (a track "
+              "column, bridged gaps, short-lived points to OUT.rejected.csv; settings: the "
+              "[tracking] table of --config, docs/tracking.md).")
 @click.option("--json", "as_json", is_flag=True, help="Print the run summary as JSON.")
 @_report_errors
 def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, config_path,
-                rate_hz, stats_path, metrics_path, quiet, as_json):
+                rate_hz, stats_path, metrics_path, track, quiet, as_json):
     """Reconstruct 3D markers from calibrated 2D centroids, frame by frame.
 
     Every frame is accounted for in OUT.frames.csv: ok, empty (no centroids in the input) or
@@ -274,16 +277,19 @@ def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, con
             raise DistmocapError("--metrics holds the process runtime's measurements: use it "
                                  "with --mode distributed")
         _writable_parent(metrics_path)
+    tracking = _tracking_params(config_path) if track else None
     if mode == "distributed":
         return _reconstruct_distributed(rig, params, centroids_path, out_path, plan_path,
-                                        config_path, rate_hz, metrics_path, quiet, as_json)
+                                        config_path, rate_hz, metrics_path, quiet, as_json,
+                                        tracking)
     reconstructor = _make_reconstructor(mode, rig, params, plan_path)
     levels = None
     if mode == "tree":
         from .jobs import LevelStats
         levels = LevelStats()
     summary = reconstruct_file(rig, centroids_path, out_path, reconstructor, rate_hz=rate_hz,
-                               progress=not quiet and not as_json, on_result=levels)
+                               progress=not quiet and not as_json, on_result=levels,
+                               tracking=tracking)
     if stats_path is not None:
         from .io._tables import write_json
         write_json(stats_path, levels.to_dict())
@@ -299,8 +305,20 @@ def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, con
         click.echo(f"wrote {out_path}")
 
 
+def _tracking_params(config_path):
+    """The [tracking] table of a --config file (defaults without one), switched on."""
+    from .config import load_toml, parse_model
+    from .track.params import TrackingParams
+
+    doc = load_toml(config_path) if config_path else {}
+    table = doc.get("tracking", {})
+    params = parse_model(table if isinstance(table, dict) else {"": table}, TrackingParams,
+                         source=str(config_path or "defaults"), prefix="tracking.")
+    return params.model_copy(update={"enabled": True})
+
+
 def _reconstruct_distributed(rig, params, centroids_path, out_path, plan_path, config_path,
-                             rate_hz, metrics_path, quiet, as_json):
+                             rate_hz, metrics_path, quiet, as_json, tracking=None):
     from .config import load_toml, parse_model
     from .io._tables import write_json
     from .jobs import plan_for
@@ -318,7 +336,8 @@ def _reconstruct_distributed(rig, params, centroids_path, out_path, plan_path, c
     try:
         summary, metrics = reconstruct_file_distributed(rig, centroids_path, out_path, plan,
                                                         params, runtime, rate_hz=rate_hz,
-                                                        progress=not quiet and not as_json)
+                                                        progress=not quiet and not as_json,
+                                                        tracking=tracking)
     except NodeFailed as exc:  # the frames done are written: report them, then fail
         if getattr(exc, "summary", None) is None:
             raise

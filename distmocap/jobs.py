@@ -28,11 +28,12 @@ from .errors import ConfigError
 from .io._tables import write_json
 from .reconstruct.params import ReconstructionParams
 from .runtime.topology import RuntimeConfig
+from .track.params import TrackingParams
 
 __all__ = ["JOB_TABLES", "RunTable", "CaptureTable", "EvaluationTable",
            "JobConfig", "LevelStats", "load_job", "load_scene_for_generate", "plan_for", "run_job"]
 
-JOB_TABLES = ("run", "capture", "reconstruction", "evaluation", "runtime")
+JOB_TABLES = ("run", "capture", "reconstruction", "evaluation", "runtime", "tracking")
 
 
 class RunTable(StrictModel):
@@ -86,6 +87,9 @@ class JobConfig(StrictModel):
     runtime: RuntimeConfig = Field(default_factory=RuntimeConfig,
                                    description="The process runtime of the distributed mode "
                                    "(docs/runtime.md).")
+    tracking: TrackingParams = Field(default_factory=TrackingParams,
+                                     description="Trajectories (docs/tracking.md); on unless "
+                                     "enabled = false.")
 
 
 def _split(path: Path):
@@ -251,7 +255,8 @@ def run_job(path, echo=print, progress=True) -> dict:
             run, metrics = reconstruct_file_distributed(rig, centroids, recon_path, plan,
                                                         job.reconstruction,
                                                         job.runtime.relative_to(path.parent),
-                                                        rate_hz=rate_hz, progress=progress)
+                                                        rate_hz=rate_hz, progress=progress,
+                                                        tracking=job.tracking)
         except NodeFailed as exc:  # the frames done are written: report them, then fail
             if getattr(exc, "summary", None) is None:
                 raise
@@ -267,7 +272,7 @@ def run_job(path, echo=print, progress=True) -> dict:
         reconstructor = _reconstructor(job.run.mode, rig, job.reconstruction, plan)
         summary["setup_s"] = time.perf_counter() - t_setup
         run = reconstruct_file(rig, centroids, recon_path, reconstructor, rate_hz=rate_hz,
-                               progress=progress, on_result=levels)
+                               progress=progress, on_result=levels, tracking=job.tracking)
         echo("      " + run.format().replace("\n", "\n      "))
         summary["reconstruction"] = run.to_dict()
     if levels is not None:

@@ -43,14 +43,29 @@ def frame_log_path(out) -> Path:
     return out.with_name(out.stem + ".frames.csv")
 
 
-def open_recon_writer(path, rig: Rig, rate_hz: float = 100.0):
+def open_recon_writer(path, rig: Rig, rate_hz: float = 100.0, tracking=None):
     """A reconstruction writer chosen by the extension.
 
     ``.c3d``: C3D in mm; for rigs of more than 7 cameras (beyond the C3D camera mask) the
     contributing cameras also go to the sidecar ``OUT.cameras.csv``. Anything else: the
     reconstruction CSV with the ``cameras`` column.
+
+    `tracking` (`TrackingParams`, enabled): the points go through a tracker first
+    (`TrackingWriter`): the CSV gains the ``track`` column and the bridged samples, the points
+    of short-lived trajectories go to ``OUT.rejected.csv``.
     """
     path = Path(path)
+    if tracking is not None and tracking.enabled:
+        if path.suffix.lower() == ".c3d":
+            raise DistmocapError(f"{path}: tracking writes CSV for now (a C3D point slot per "
+                                 "trajectory is not built yet): write OUT.csv, or track off")
+        writer = ReconWriter(path, with_cameras=True, with_tracks=True)
+        try:
+            rejected = ReconWriter(rejected_path(path), with_cameras=True)
+        except BaseException:
+            writer.abort()
+            raise
+        return TrackingWriter(writer, rejected, tracking.tracker(rate_hz))
     if path.suffix.lower() == ".c3d":
         from .io.c3d import MAX_MASK_CAMERAS, C3DReconWriter
         c3d = C3DReconWriter(path, rig.names, rate_hz=rate_hz)
@@ -82,6 +97,68 @@ class _Tee:
     def abort(self):
         for w in self.writers:
             w.abort()
+
+
+def rejected_path(out) -> Path:
+    """``OUT.rejected.csv`` beside the output: the points tracking rejected."""
+    out = Path(out)
+    return out.with_name(out.stem + ".rejected.csv")
+
+
+class TrackingWriter:
+    """A reconstruction writer behind a tracker (docs/tracking.md): `write` takes a frame's
+    points as they are reconstructed, the frames go to the CSV once final (``lag_frames``
+    later, at `close` for the last ones) with each point's ``track``, the bridged samples
+    (``n_rays`` 0) and without the rejected points, which go to the rejected writer.
+
+    Attributes
+    ----------
+    stats : dict, tracks started, points kept, rejected and bridged, the lag in frames
+    """
+
+    def __init__(self, writer, rejected, tracker):
+        self.writer, self.rejected, self.tracker = writer, rejected, tracker
+        self._held: dict = {}
+        self.stats = {"lag_frames": tracker.lag_frames, "tracks": 0, "points": 0,
+                      "rejected": 0, "bridged": 0}
+        self._tracks: set = set()
+
+    def write(self, frame: ReconFrame):
+        self._held[frame.frame] = frame
+        for final in self.tracker.push(frame.frame, frame.X):
+            self._emit(final)
+
+    def _emit(self, final):
+        rec = self._held.pop(final.frame)
+        keep = ~final.rejected
+        n_bridged = len(final.bridged_track)
+        cams = rec.cameras or ((),) * len(rec)
+        self.writer.write(ReconFrame(
+            rec.frame, np.concatenate([rec.X[keep], final.bridged_X]),
+            np.concatenate([rec.n_rays[keep], np.zeros(n_bridged, np.int64)]),
+            np.concatenate([rec.residual_px[keep], np.zeros(n_bridged)]),
+            tuple(c for c, k in zip(cams, keep) if k) + ((),) * n_bridged,
+            np.concatenate([final.track[keep], final.bridged_track])))
+        gone = final.rejected
+        self.rejected.write(ReconFrame(rec.frame, rec.X[gone], rec.n_rays[gone],
+                                       rec.residual_px[gone],
+                                       tuple(c for c, g in zip(cams, gone) if g)))
+        self._tracks.update(final.track[keep].tolist())
+        self.stats["points"] += int(keep.sum())
+        self.stats["rejected"] += int(gone.sum())
+        self.stats["bridged"] += n_bridged
+
+    def close(self):
+        for final in self.tracker.flush():
+            self._emit(final)
+        self.stats["tracks"] = len(self._tracks)
+        self.stats["point_error_mm"] = 1000.0 * self.tracker.point_error_m
+        self.writer.close()
+        self.rejected.close()
+
+    def abort(self):
+        self.writer.abort()
+        self.rejected.abort()
 
 
 def open_recon(path):
@@ -139,6 +216,7 @@ class RunSummary:
     wall_s: float = 0.0
     lost_frames: list = field(default_factory=list)
     failure: str | None = None  # why a distributed run ended early (its frames: lost)
+    tracking: dict | None = None  # TrackingWriter.stats when the points were tracked
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -153,6 +231,11 @@ class RunSummary:
                  f"compute: {per:.1f} ms per frame, wall {self.wall_s:.1f} s"]
         if self.dropped_centroids:
             lines.append(f"dropped centroids (not undistortable): {self.dropped_centroids}")
+        if self.tracking:
+            t = self.tracking
+            lines.append(f"tracking: {t['tracks']} trajectories, {t['bridged']} bridged samples, "
+                         f"{t['rejected']} short-lived points rejected, lag {t['lag_frames']} "
+                         f"frames, point error {t['point_error_mm']:.2f} mm")
         if self.failure:
             lines.append(f"ended early: {self.failure}")
         if self.lost_frames:
@@ -162,7 +245,7 @@ class RunSummary:
 
 
 def reconstruct_file(rig: Rig, centroids_path, out_path, reconstructor, rate_hz: float = 100.0,
-                     progress: bool = True, on_result=None) -> RunSummary:
+                     progress: bool = True, on_result=None, tracking=None) -> RunSummary:
     """Reconstruct every frame of a centroid file and write the points and the frame log.
 
     Parameters
@@ -174,13 +257,15 @@ def reconstruct_file(rig: Rig, centroids_path, out_path, reconstructor, rate_hz:
     progress : show a progress bar (only on a terminal)
     on_result : callable(FrameResult) or None, called for every reconstructed frame (e.g. to
         collect the tree's per-level statistics)
+    tracking : TrackingParams or None, link the points into trajectories (`TrackingWriter`)
     """
     t_start = time.perf_counter()
     out_path = Path(out_path)
     summary = RunSummary()
     frames = iter_centroids(centroids_path, rig)  # checks the header before anything is written
     total = count_frames(centroids_path) if progress else None
-    with _outputs(out_path, rig, rate_hz, summary, total if progress else None) as out:
+    with _outputs(out_path, rig, rate_hz, summary, total if progress else None,
+                  tracking) as out:
         for cf in frames:
             interrupt.check()
             out.next_frame(cf.frame)
@@ -213,11 +298,11 @@ class _Outputs:
 
 
 @contextlib.contextmanager
-def _outputs(out_path, rig, rate_hz, summary, total=None):
+def _outputs(out_path, rig, rate_hz, summary, total=None, tracking=None):
     """Open the points writer and the frame log; commit both on success, abort both (no file
     left with a final name) on any exception or interrupt. Signals are deferred to the frame
     loop's `interrupt.check()` inside the block. `total` frames: a progress bar."""
-    writer = open_recon_writer(out_path, rig, rate_hz)
+    writer = open_recon_writer(out_path, rig, rate_hz, tracking)
     try:
         flog = FrameLog(frame_log_path(out_path))
     except BaseException:
@@ -234,6 +319,8 @@ def _outputs(out_path, rig, rate_hz, summary, total=None):
             bar.close()
         writer.close()
         flog.close()
+        if isinstance(writer, TrackingWriter):
+            summary.tracking = dict(writer.stats)
     except BaseException:
         writer.abort()
         flog.abort()
@@ -275,7 +362,7 @@ def _reconstruct_one(rig, cf, reconstructor, writer, flog, summary):
 
 def reconstruct_file_distributed(rig: Rig, centroids_path, out_path, plan, params,
                                  runtime=None, rate_hz: float = 100.0, progress: bool = True,
-                                 on_outcome=None):
+                                 on_outcome=None, tracking=None):
     """Stream a centroid file through the process tree (one OS process per plan node).
 
     The same outputs and frame log as `reconstruct_file`; the points of every frame are exactly
@@ -288,6 +375,7 @@ def reconstruct_file_distributed(rig: Rig, centroids_path, out_path, plan, param
     plan : Plan (checked against the rig)
     params : ReconstructionParams
     runtime : RuntimeConfig or None for the defaults
+    tracking : TrackingParams or None (as in `reconstruct_file`)
 
     Returns
     -------
@@ -313,7 +401,8 @@ def reconstruct_file_distributed(rig: Rig, centroids_path, out_path, plan, param
                {"params": params.model_dump(mode="json")})
     failure = None
     coord = None
-    with _outputs(out_path, rig, rate_hz, summary, total if progress else None) as out:
+    with _outputs(out_path, rig, rate_hz, summary, total if progress else None,
+                  tracking) as out:
 
         def lost(f, reason, k=0, dropped=0):
             out.writer.write(recon_frame(f, Hypotheses.empty(), rig))

@@ -120,3 +120,122 @@ def test_tracking_846_markers_costs_little_per_frame():
         t.append(time.perf_counter() - t0)
     # a loose bound for a shared CI machine; scripts/results.py measures the figure
     assert np.median(t[10:]) < 0.05, np.median(t[10:])
+
+
+# --- through the command line ------------------------------------------------------------------
+
+WALK_SCENE = """seed = 5
+frames = 40
+rate_hz = 100.0
+[room]
+size = [6.0, 6.0, 3.0]
+[cameras]
+focal_px = 1000.0
+resolution = [2048, 2048]
+d_min = 0.3
+[[rigs]]
+kind = "wall_ring"
+count = 10
+height = 2.5
+inset = 0.2
+aim = [0.0, 0.0, 1.0]
+[[subjects]]
+kind = "people"
+count = 2
+motion = { kind = "walk", speed_m_s = [1.0, 1.3] }
+[detection]
+noise_px = 0.5
+spurious_per_camera = 2.0
+"""
+
+
+@pytest.fixture(scope="module")
+def walk(tmp_path_factory):
+    from click.testing import CliRunner
+
+    from distmocap.cli import main
+
+    base = tmp_path_factory.mktemp("walk")
+    (base / "scene.toml").write_text(WALK_SCENE)
+    result = CliRunner().invoke(main, ["generate", "--config", str(base / "scene.toml"),
+                                       "--out", str(base / "gen"), "--quiet"])
+    assert result.exit_code == 0, result.output
+    return base / "gen"
+
+
+def _reconstruct(walk, out, *more):
+    from click.testing import CliRunner
+
+    from distmocap.cli import main
+
+    result = CliRunner().invoke(main, ["reconstruct", "--calibration",
+                                       str(walk / "calibration.toml"), "--centroids",
+                                       str(walk / "centroids.csv"), "--out", str(out),
+                                       "--json", *more])
+    assert result.exit_code == 0, result.output
+    import json
+    return json.loads(result.stdout)
+
+
+def test_reconstruct_track_writes_trajectories_bridges_and_rejects(walk, tmp_path):
+    from distmocap.io.recon import iter_recon
+    from distmocap.io.truth import iter_truth
+
+    plain = _reconstruct(walk, tmp_path / "plain.csv")
+    summary = _reconstruct(walk, tmp_path / "tracked.csv", "--track")
+    t = summary["tracking"]
+    assert plain["tracking"] is None and t["lag_frames"] == 2
+    assert t["points"] + t["rejected"] == plain["points"]
+    frames = list(iter_recon(tmp_path / "tracked.csv"))
+    rejected = list(iter_recon(tmp_path / "tracked.rejected.csv"))
+    assert [f.frame for f in frames] == list(range(40)) and all(f.track is not None
+                                                                for f in frames)
+    assert sum(len(f) for f in rejected) == t["rejected"]
+    assert sum(int((f.n_rays == 0).sum()) for f in frames) == t["bridged"]
+    assert all((f.track >= 0).all() for f in frames)
+    # a trajectory moves smoothly: consecutive samples of one track are close (people walk
+    # at about 1.3 m/s: at most a few cm per frame at 100 Hz)
+    last = {}
+    jumps = []
+    for f in frames:
+        for tr, x in zip(f.track.tolist(), f.X):
+            if tr in last and last[tr][0] == f.frame - 1:
+                jumps.append(float(np.linalg.norm(x - last[tr][1])))
+            last[tr] = (f.frame, x)
+    assert jumps and np.percentile(jumps, 99) < 0.05, np.percentile(jumps, 99)
+    # each truth marker mostly on one trajectory
+    truth = {tf.frame: tf for tf in iter_truth(walk / "truth.csv")}
+    from scipy.spatial import cKDTree
+    owner: dict = {}
+    for f in frames:
+        tf = truth[f.frame]
+        d, i = cKDTree(f.X).query(tf.X, distance_upper_bound=0.015) if len(f) else ([], [])
+        for m, dist, j in zip(tf.marker.tolist(), d, i):
+            if np.isfinite(dist):
+                owner.setdefault(m, []).append(int(f.track[j]))
+    share = [np.unique(v, return_counts=True)[1].max() / len(v) for v in owner.values()]
+    assert np.mean(share) > 0.95, np.mean(share)
+
+
+def test_every_mode_gives_the_same_tracks_for_the_same_points(walk, tmp_path):
+    # the tree and the distributed runtime give the same points, so the same tracks
+    tree, dist, cent = tmp_path / "t.csv", tmp_path / "d.csv", tmp_path / "c.csv"
+    _reconstruct(walk, tree, "--mode", "tree", "--track")
+    _reconstruct(walk, dist, "--mode", "distributed", "--track")
+    assert tree.read_bytes() == dist.read_bytes()
+    assert (tmp_path / "t.rejected.csv").read_bytes() == (tmp_path / "d.rejected.csv").read_bytes()
+    _reconstruct(walk, cent, "--track")
+    assert cent.read_bytes().splitlines()[0].endswith(b",track")
+
+
+def test_tracking_into_c3d_is_refused_in_one_line(walk, tmp_path):
+    from click.testing import CliRunner
+
+    from distmocap.cli import main
+
+    result = CliRunner().invoke(main, ["reconstruct", "--calibration",
+                                       str(walk / "calibration.toml"), "--centroids",
+                                       str(walk / "centroids.csv"), "--out",
+                                       str(tmp_path / "o.c3d"), "--track", "--quiet"])
+    assert result.exit_code == 1 and "tracking writes CSV for now" in result.stderr
+    assert not list(tmp_path.iterdir())

@@ -48,6 +48,8 @@ MIN_POINT_ERROR_M = 0.0002
 """Smallest point error the filter assumes (0.2 mm), metres."""
 CHI2_3_999 = 16.266
 """Chi-square quantile, 3 degrees of freedom, p = 0.999: the gate."""
+FRAGMENT = -2
+"""Track id of a point judged a fragment of a tracked marker (while its frame is pending)."""
 CANDIDATES = 3
 """Points each track considers (its nearest, inside its gate): two markers and a ghost near
 one prediction at once are the most the assignment needs to resolve."""
@@ -114,11 +116,14 @@ class Tracker:
     point_error_mm : float > 0, the points' error the filter starts from, millimetres
     accel_m_s2 : float > 0, the unmodelled acceleration of a marker (one standard deviation)
     birth_speed_m_s : float > 0, how fast a new track may move (one standard deviation)
+    fragment_mm : float >= 0, a point this close to a point of an established track is a
+        fragment of the same marker (rejected, no new track), millimetres: the markers'
+        diameter
     """
 
     def __init__(self, rate_hz: float, max_gap_frames: int = 2, min_track_frames: int = 3,
                  point_error_mm: float = 2.0, accel_m_s2: float = 50.0,
-                 birth_speed_m_s: float = 2.0):
+                 birth_speed_m_s: float = 2.0, fragment_mm: float = 10.0):
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         self.rate_hz = float(rate_hz)
@@ -128,6 +133,7 @@ class Tracker:
         self.point_error_m = max(float(point_error_mm) / 1000.0, MIN_POINT_ERROR_M)
         self.accel_m_s2 = float(accel_m_s2)
         self.birth_speed_m_s = float(birth_speed_m_s)
+        self.fragment_m = float(fragment_mm) / 1000.0
         # the live tracks, struct of arrays
         self._id = np.zeros(0, np.int64)
         self._p = np.zeros((0, 3))
@@ -192,8 +198,12 @@ class Tracker:
             rows = np.repeat(np.arange(T), k)[inside.ravel()]
             cols = near.ravel()[inside.ravel()]
             if len(rows):
+                # the negative log-likelihood of each link (up to a constant): the squared
+                # Mahalanobis distance plus the log of the gate's volume, so that a young track
+                # (a wide gate: any point looks near) does not outbid an established one
                 d2 = dist.ravel()[inside.ravel()] ** 2 / S[rows]
-                chosen = sparse_assignment(rows, cols, d2, T, N)
+                cost = d2 + 3.0 * np.log(S[rows] / S[rows].min())
+                chosen = sparse_assignment(rows, cols, cost, T, N)
                 matched_t, matched_x = rows[chosen], cols[chosen]
             if len(matched_t):
                 self._bridge(matched_t, X[matched_x], frame)
@@ -211,6 +221,15 @@ class Tracker:
                 self._n[matched_t] += 1
                 track[matched_x] = self._id[matched_t]
         born = np.setdiff1d(np.arange(N), matched_x, assume_unique=True)
+        if len(born) and len(matched_x):
+            # a point left over next to a point an established track took is a fragment of the
+            # same marker (two markers cannot lie closer than their diameter): no new track
+            held = matched_x[self._n[matched_t] >= self.min_track_frames]
+            if len(held):
+                d, _ = cKDTree(X[held]).query(X[born], distance_upper_bound=self.fragment_m)
+                fragment = np.isfinite(d)
+                track[born[fragment]] = FRAGMENT
+                born = born[~fragment]
         if len(born):
             ids = np.arange(self._next_id, self._next_id + len(born))
             self._next_id += len(born)
@@ -280,7 +299,7 @@ class Tracker:
     def _final(self, pending: _Pending) -> TrackedFrame:
         track = pending.track.copy()
         n = self._samples_of(track)
-        rejected = n < self.min_track_frames
+        rejected = (n < self.min_track_frames) | (track == FRAGMENT)
         track[rejected] = -1
         bt, bx = np.zeros(0, np.int64), np.zeros((0, 3))
         if pending.bridged:

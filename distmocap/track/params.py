@@ -1,0 +1,37 @@
+"""``[tracking]``: the tracker's settings (docs/tracking.md)."""
+
+from __future__ import annotations
+
+from pydantic import Field
+
+from ..config import StrictModel
+
+__all__ = ["TrackingParams"]
+
+
+class TrackingParams(StrictModel):
+    """``[tracking]`` of a run config; ``distmocap reconstruct --track`` uses the defaults."""
+
+    enabled: bool = Field(True, description="Link the points into trajectories (distmocap run; "
+                          "distmocap reconstruct tracks with --track).")
+    max_gap_frames: int = Field(2, ge=0, le=100, description="Longest gap a trajectory "
+                                "survives; its missed frames get bridged samples, frames.")
+    min_track_frames: int = Field(3, ge=1, le=100, description="Samples a trajectory needs by "
+                                  "the time a frame is final for its points to be kept; "
+                                  "shorter-lived points go to OUT.rejected.csv.")
+    point_error_mm: float = Field(2.0, gt=0, description="Point error the filter starts from "
+                                  "(then measured from the data), millimetres.")
+    accel_m_s2: float = Field(50.0, gt=0, description="Unmodelled acceleration of a marker "
+                              "(one standard deviation), m/s^2.")
+    birth_speed_m_s: float = Field(2.0, gt=0, description="How fast a new trajectory may move "
+                                   "(one standard deviation), m/s.")
+    fragment_mm: float = Field(10.0, ge=0, description="A point this close to a point of an "
+                               "established trajectory is a fragment of that marker (rejected, "
+                               "no new trajectory), millimetres: the markers' diameter.")
+
+    def tracker(self, rate_hz: float):
+        """A `Tracker` with these settings for a capture at `rate_hz`."""
+        from .tracker import Tracker
+        return Tracker(rate_hz, self.max_gap_frames, self.min_track_frames,
+                       self.point_error_mm, self.accel_m_s2, self.birth_speed_m_s,
+                       self.fragment_mm)
