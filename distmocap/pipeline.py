@@ -43,7 +43,8 @@ def frame_log_path(out) -> Path:
     return out.with_name(out.stem + ".frames.csv")
 
 
-def open_recon_writer(path, rig: Rig, rate_hz: float = 100.0, tracking=None):
+def open_recon_writer(path, rig: Rig, rate_hz: float = 100.0, tracking=None,
+                      with_tracks: bool = False):
     """A reconstruction writer chosen by the extension.
 
     ``.c3d``: C3D in mm; for rigs of more than 7 cameras (beyond the C3D camera mask) the
@@ -52,14 +53,12 @@ def open_recon_writer(path, rig: Rig, rate_hz: float = 100.0, tracking=None):
 
     `tracking` (`TrackingParams`, enabled): the points go through a tracker first
     (`TrackingWriter`): the CSV gains the ``track`` column and the bridged samples, the points
-    of short-lived trajectories go to ``OUT.rejected.csv``.
+    of short-lived trajectories go to ``OUT.rejected.csv``; a C3D file gets one point slot per
+    trajectory. `with_tracks`: the writer itself takes tracked frames (the ``track`` column).
     """
     path = Path(path)
     if tracking is not None and tracking.enabled:
-        if path.suffix.lower() == ".c3d":
-            raise DistmocapError(f"{path}: tracking writes CSV for now (a C3D point slot per "
-                                 "trajectory is not built yet): write OUT.csv, or track off")
-        writer = ReconWriter(path, with_cameras=True, with_tracks=True)
+        writer = open_recon_writer(path, rig, rate_hz, with_tracks=True)
         try:
             rejected = ReconWriter(rejected_path(path), with_cameras=True)
         except BaseException:
@@ -72,12 +71,13 @@ def open_recon_writer(path, rig: Rig, rate_hz: float = 100.0, tracking=None):
         if len(rig) <= MAX_MASK_CAMERAS:
             return c3d
         try:
-            side = ReconWriter(path.with_name(path.stem + ".cameras.csv"), with_cameras=True)
+            side = ReconWriter(path.with_name(path.stem + ".cameras.csv"), with_cameras=True,
+                               with_tracks=with_tracks)
         except BaseException:
             c3d.abort()
             raise
         return _Tee(c3d, side)
-    return ReconWriter(path, with_cameras=True)
+    return ReconWriter(path, with_cameras=True, with_tracks=with_tracks)
 
 
 class _Tee:
@@ -108,7 +108,8 @@ def rejected_path(out) -> Path:
 class TrackingWriter:
     """A reconstruction writer behind a tracker (docs/tracking.md): `write` takes a frame's
     points as they are reconstructed, the frames go to the CSV once final (``lag_frames``
-    later, at `close` for the last ones) with each point's ``track``, the bridged samples
+    later, at `close` for the last ones) with each point's ``track`` (trajectories numbered
+    0, 1, ... in the order they first appear: C3D slot ``T0001`` is trajectory 0), the bridged samples
     (``n_rays`` 0) and without the rejected points, which go to the rejected writer.
 
     Attributes
@@ -121,7 +122,7 @@ class TrackingWriter:
         self._held: dict = {}
         self.stats = {"lag_frames": tracker.lag_frames, "tracks": 0, "points": 0,
                       "rejected": 0, "bridged": 0}
-        self._tracks: set = set()
+        self._number: dict = {}  # tracker id -> trajectory number, in order of appearance
 
     def write(self, frame: ReconFrame):
         self._held[frame.frame] = frame
@@ -133,17 +134,19 @@ class TrackingWriter:
         keep = ~final.rejected
         n_bridged = len(final.bridged_track)
         cams = rec.cameras or ((),) * len(rec)
+        ids = np.concatenate([final.track[keep], final.bridged_track])
+        number = np.fromiter((self._number.setdefault(t, len(self._number))
+                              for t in ids.tolist()), np.int64, len(ids))
         self.writer.write(ReconFrame(
             rec.frame, np.concatenate([rec.X[keep], final.bridged_X]),
             np.concatenate([rec.n_rays[keep], np.zeros(n_bridged, np.int64)]),
             np.concatenate([rec.residual_px[keep], np.zeros(n_bridged)]),
             tuple(c for c, k in zip(cams, keep) if k) + ((),) * n_bridged,
-            np.concatenate([final.track[keep], final.bridged_track])))
+            number))
         gone = final.rejected
         self.rejected.write(ReconFrame(rec.frame, rec.X[gone], rec.n_rays[gone],
                                        rec.residual_px[gone],
                                        tuple(c for c, g in zip(cams, gone) if g)))
-        self._tracks.update(final.track[keep].tolist())
         self.stats["points"] += int(keep.sum())
         self.stats["rejected"] += int(gone.sum())
         self.stats["bridged"] += n_bridged
@@ -151,7 +154,7 @@ class TrackingWriter:
     def close(self):
         for final in self.tracker.flush():
             self._emit(final)
-        self.stats["tracks"] = len(self._tracks)
+        self.stats["tracks"] = len(self._number)
         self.stats["point_error_mm"] = 1000.0 * self.tracker.point_error_m
         self.writer.close()
         self.rejected.close()

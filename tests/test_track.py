@@ -228,14 +228,48 @@ def test_every_mode_gives_the_same_tracks_for_the_same_points(walk, tmp_path):
     assert cent.read_bytes().splitlines()[0].endswith(b",track")
 
 
-def test_tracking_into_c3d_is_refused_in_one_line(walk, tmp_path):
-    from click.testing import CliRunner
+def test_tracked_c3d_has_one_slot_per_trajectory_readable_by_both_libraries(walk, tmp_path):
+    import ezc3d
 
-    from distmocap.cli import main
+    from distmocap.io.c3d import iter_recon_c3d
+    from distmocap.io.recon import iter_recon
 
-    result = CliRunner().invoke(main, ["reconstruct", "--calibration",
-                                       str(walk / "calibration.toml"), "--centroids",
-                                       str(walk / "centroids.csv"), "--out",
-                                       str(tmp_path / "o.c3d"), "--track", "--quiet"])
-    assert result.exit_code == 1 and "tracking writes CSV for now" in result.stderr
-    assert not list(tmp_path.iterdir())
+    csv, c3d = tmp_path / "o.csv", tmp_path / "o.c3d"
+    summary = _reconstruct(walk, csv, "--track")
+    _reconstruct(walk, c3d, "--track")
+    frames = list(iter_recon(csv))
+    tracks = sorted({t for f in frames for t in f.track.tolist()})
+    assert len(tracks) == summary["tracking"]["tracks"]
+    e = ezc3d.c3d(str(c3d))
+    labels = e["parameters"]["POINT"]["LABELS"]["value"]
+    assert len(labels) == min(255, len(tracks)) and labels[0] == "T0001"
+    pts = e["data"]["points"]  # (4, slots, frames), mm
+    assert pts.shape[1] == len(tracks) and pts.shape[2] == 40
+    # a slot is one trajectory: its consecutive valid samples are continuous
+    jumps = []
+    back = list(iter_recon_c3d(c3d))
+    for f0, f1 in zip(back, back[1:]):
+        common, i0, i1 = np.intersect1d(f0.track, f1.track, return_indices=True)
+        jumps += np.linalg.norm(f1.X[i1] - f0.X[i0], axis=1).tolist()
+    assert jumps and max(jumps) < 0.05, max(jumps)
+    # the same points and tracks as the CSV (mm in float32: 1e-4 m)
+    for a, b in zip(frames, back):
+        oa, ob = np.argsort(a.track), np.argsort(b.track)
+        np.testing.assert_array_equal(a.track[oa], b.track[ob] )
+        np.testing.assert_allclose(a.X[oa], b.X[ob], atol=1e-4)
+
+
+def test_trajectories_cut_short_by_the_end_of_the_stream_are_kept_ghosts_before_it_not():
+    tracker = Tracker(RATE, max_gap_frames=2, min_track_frames=3)
+    marker = np.array([[0.0, 0.0, 1.0]])
+    out = tracker.push(0, marker)
+    out += tracker.push(1, np.concatenate([marker + [0.001, 0, 0], [[1.0, 1.0, 1.0]]]))  # ghost
+    out += tracker.push(2, marker + [0.002, 0, 0])
+    out += tracker.push(3, np.concatenate([marker + [0.003, 0, 0], [[-1.0, 1.0, 1.0]]]))
+    out += tracker.flush()
+    assert [d.frame for d in out] == [0, 1, 2, 3]
+    assert out[1].rejected.tolist() == [False, True]   # a ghost of one frame in mid-stream
+    assert out[3].rejected.tolist() == [False, False]  # one the end cut short: kept
+    two = Tracker(RATE, min_track_frames=3)
+    done = two.push(0, marker) + two.push(1, marker) + two.flush()
+    assert all(not d.rejected.any() for d in done)  # a 2-frame capture keeps its markers

@@ -10,7 +10,11 @@ What `C3DReconWriter` writes (C3D spec, c3d.org):
   ``POINT:RATE`` = the frame rate, no analog channels.
 - ``POINT:USED`` = the largest number of points reconstructed in any frame (at least 1). Point
   ``k`` of a frame goes to slot ``k``; the unused slots of a frame are invalid. Slots are
-  labelled ``M0001``, ``M0002``, … in ``POINT:LABELS`` (first 255), ``POINT:LABELS2`` (next 255),
+  labelled ``M0001``, ``M0002``, … With tracked frames (every frame carries ``track``, docs/
+  tracking.md) each trajectory has a slot of its own instead, labelled ``T0001``, ``T0002``, … in
+  the order the trajectories first appear, invalid where the trajectory has no sample; a bridged
+  sample (``n_rays`` 0, interpolated) has residual 0, the spec's "not measured". The labels go
+  in ``POINT:LABELS`` (first 255), ``POINT:LABELS2`` (next 255),
   and so on, with matching ``DESCRIPTIONS``/``DESCRIPTIONS2`` (the spec's scheme for more than
   255 points; ezc3d reads it, py-c3d 0.6 returns only ``LABELS``, `read_c3d_points` joins them).
 - Invalid points (unused slots, non-finite input coordinates) have the 4th word = -1 and
@@ -70,6 +74,8 @@ MAX_MASK_CAMERAS = 7
 """The C3D camera mask has one bit for each of cameras 1-7 only."""
 
 _LABELS_PER_PARAM = 255
+_MAX_SLOTS = 65535
+"""Most point slots a C3D file holds (POINT:USED is a 16-bit word)."""
 _INT16_FRAMES = 65535  # POINT:FRAMES saturates here; the header's frame words are 16-bit
 _MAX_FIRST_FRAME = 65534  # distmocap frame; C3D frame = this + 1 must fit the header word
 _MIN_SCALE = 1e-3
@@ -78,7 +84,7 @@ _UNITS_TO_M = {"mm": 1e-3, "cm": 1e-2, "m": 1.0}
 _PROCESSORS = {84: "Intel", 85: "DEC", 86: "MIPS"}
 
 # One spooled point: position in mm, residual in px (NaN unknown, -1 invalid), camera mask byte.
-_SPOOL = np.dtype([("xyz", "<f4", (3,)), ("residual", "<f4"), ("mask", "u1")])
+_SPOOL = np.dtype([("xyz", "<f4", (3,)), ("residual", "<f4"), ("mask", "u1"), ("slot", "<u4")])
 
 
 def _one_line(text: str) -> str:
@@ -139,6 +145,7 @@ class C3DReconWriter:
         self._max_abs_mm = 0.0
         self._max_residual_px = 0.0
         self._non_finite = 0
+        self._slot_of: dict | None = None  # track id -> slot, once a tracked frame came
         self._closed = False
         # temporary files .NAME.TOKEN.{spool,frames,tmp}; a lock on the spool, held until the
         # writer is done, tells a later run that they are not stale (`remove_stale_temps`)
@@ -214,7 +221,27 @@ class C3DReconWriter:
             if np.any(residual < 0):
                 raise ValueError(f"frame {f}: residual_px must be >= 0")
 
+        track = getattr(frame, "track", None)
+        if (track is not None) != (self._slot_of is not None) and self._frames:
+            raise ValueError(f"frame {f}: every frame must carry tracks, or none")
+        if track is not None:
+            track = np.asarray(track, dtype=np.int64)
+            if track.shape != (n,) or (n and track.min() < 0):
+                raise ValueError(f"frame {f}: track must be ({n},) ids >= 0")
+            if self._slot_of is None:
+                self._slot_of = {}
+            slot = np.fromiter((self._slot_of.setdefault(t, len(self._slot_of))
+                                for t in track.tolist()), np.int64, n)
+            if len(self._slot_of) > _MAX_SLOTS:
+                raise ValueError(f"frame {f}: more than {_MAX_SLOTS} trajectories, more than a "
+                                 "C3D file holds; write CSV instead")
+            n_rays = getattr(frame, "n_rays", None)
+            if n_rays is not None:  # bridged samples: residual 0, "not measured"
+                residual = np.where(np.asarray(n_rays) == 0, np.nan, residual)
+        else:
+            slot = np.arange(n)
         rec = np.empty(n, dtype=_SPOOL)
+        rec["slot"] = slot
         with np.errstate(over="ignore", invalid="ignore"):
             rec["xyz"] = X * 1000.0  # beyond float32 range -> inf -> invalid
         mm = rec["xyz"]
@@ -281,7 +308,8 @@ class C3DReconWriter:
                                      "no frames to write (a C3D file needs at least one)")
             first = self._frames[0]
             n_frames = self._frames[-1] - first + 1
-            n_points = max(1, max(self._counts))
+            n_points = max(1, len(self._slot_of) if self._slot_of is not None
+                           else max(self._counts))
             scale = max(self._max_abs_mm / 32000.0, self._max_residual_px / 255.0, _MIN_SCALE)
             scale = float(np.float32(scale))
             if self._non_finite:
@@ -333,7 +361,7 @@ class C3DReconWriter:
                 continue
             rec = np.asarray(spool[lo:hi])
             rows = np.repeat(frames[a:b] - first, counts[a:b])
-            slots = np.arange(lo, hi) - np.repeat(offsets[a:b], counts[a:b])
+            slots = rec["slot"].astype(np.int64)
             res = rec["residual"].astype(float)
             steps = np.where(np.isnan(res), 0.0, np.clip(np.rint(res / scale), 1, 255))
             dense[rows, slots, :3] = rec["xyz"]
@@ -347,7 +375,8 @@ class C3DReconWriter:
         w = pyc3d.Writer(point_rate=self.rate_hz, point_scale=-scale, point_units="mm")
         w.set_start_frame(first + 1)
         group = w.point_group
-        labels = [f"M{i + 1:04d}" for i in range(n_points)]
+        kind = "T" if self._slot_of is not None else "M"
+        labels = [f"{kind}{i + 1:04d}" for i in range(n_points)]
         for k in range(0, n_points, _LABELS_PER_PARAM):
             part = labels[k:k + _LABELS_PER_PARAM]
             suffix = "" if k == 0 else str(k // _LABELS_PER_PARAM + 1)
@@ -649,7 +678,8 @@ def iter_recon_c3d(path) -> Iterator:
     points in metres, ``n_rays`` the number of camera-mask bits (0 without a mask),
     ``residual_px`` the stored residual (pixels for files distmocap wrote, ``POINT:UNITS``
     otherwise), ``cameras`` the mask's camera names when the file names them
-    (``DISTMOCAP:CAMERAS``), else None.
+    (``DISTMOCAP:CAMERAS``), else None; ``track`` the trajectory of each point (slot ``T0001``
+    is track 0) when every label is a trajectory's, else None.
 
     Raises
     ------
@@ -662,10 +692,14 @@ def iter_recon_c3d(path) -> Iterator:
     names = info.camera_names[:MAX_MASK_CAMERAS]
     # camera names of each possible mask byte
     table = [tuple(n for k, n in enumerate(names) if b & (1 << k)) for b in range(256)]
+    slot_track = None
+    if info.labels and all(len(x) >= 2 and x[0] == "T" and x[1:].isdigit() for x in info.labels):
+        slot_track = np.array([int(x[1:]) - 1 for x in info.labels], np.int64)
     for t, points in enumerate(gen):
         positions, valid, residual, mask = _decode(info, points)
         keep = np.flatnonzero(valid)
         m = mask[keep]
         cameras = tuple(table[b] for b in m.tolist()) if names else None
         yield ReconFrame(frame=offset + t, X=positions[keep], n_rays=_BITS[m],
-                         residual_px=residual[keep], cameras=cameras)
+                         residual_px=residual[keep], cameras=cameras,
+                         track=slot_track[keep] if slot_track is not None else None)

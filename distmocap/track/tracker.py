@@ -14,7 +14,10 @@ A pure state machine (frames in, finished frames out; no clock, no file):
     Returns the frames that are now final: frame ``frame - lag_frames`` and any older ones.
 
 ``flush()``
-    returns every frame still held (end of the stream).
+    returns every frame still held (end of the stream). A trajectory that the end of the stream
+    cut short is judged on what it could show: one seen in every frame from its start to the
+    last frame is kept even with fewer than ``min_track_frames`` samples (a 2-frame capture
+    keeps its markers; a ghost in the very last frames is kept too).
 
 A frame is final ``lag_frames = max(max_gap_frames, min_track_frames - 1)`` frames after it
 arrived: by then every gap that ends within the bridge limit has been bridged, and a point's
@@ -144,6 +147,7 @@ class Tracker:
         self._hist = np.zeros((0, FIT_SAMPLES, 3))  # the last samples, oldest first
         self._run = np.zeros(0, np.int64)    # consecutive samples up to the last one
         self._n = np.zeros(0, np.int64)      # samples so far
+        self._born = np.zeros(0, np.int64)   # frame of the first sample
         self._next_id = 0
         self._dead: dict = {}                # ended track id -> (samples, last frame)
         self._pending: deque = deque()
@@ -169,7 +173,7 @@ class Tracker:
 
     def flush(self) -> list:
         """Every frame still held, final now (the end of the stream)."""
-        out = [self._final(p) for p in self._pending]
+        out = [self._final(p, ending=True) for p in self._pending]
         self._pending.clear()
         return out
 
@@ -246,6 +250,7 @@ class Tracker:
             self._hist = np.concatenate([self._hist, hist])
             self._run = np.concatenate([self._run, np.ones(len(born), np.int64)])
             self._n = np.concatenate([self._n, np.ones(len(born), np.int64)])
+            self._born = np.concatenate([self._born, np.full(len(born), frame)])
             track[born] = ids
         return track
 
@@ -262,6 +267,7 @@ class Tracker:
             self._dead[t] = (n, last)
         self._id, self._p, self._v = self._id[alive], self._p[alive], self._v[alive]
         self._P, self._last, self._n = self._P[alive], self._last[alive], self._n[alive]
+        self._born = self._born[alive]
         self._xl, self._hist, self._run = self._xl[alive], self._hist[alive], self._run[alive]
 
     def _bridge(self, rows, X, frame):
@@ -296,18 +302,27 @@ class Tracker:
 
     # -- final frames ------------------------------------------------------------------------
 
-    def _final(self, pending: _Pending) -> TrackedFrame:
+    def _final(self, pending: _Pending, ending: bool = False) -> TrackedFrame:
         track = pending.track.copy()
-        n = self._samples_of(track)
-        rejected = (n < self.min_track_frames) | (track == FRAGMENT)
+        rejected = ~self._confirmed(track, ending)
         track[rejected] = -1
         bt, bx = np.zeros(0, np.int64), np.zeros((0, 3))
-        if pending.bridged:
+        if pending.bridged:  # a bridged sample belongs to a trajectory seen again: confirmed?
             bt = np.array([t for t, _ in pending.bridged], np.int64)
             bx = np.array([x for _, x in pending.bridged], float).reshape(-1, 3)
-            kept = self._samples_of(bt) >= self.min_track_frames
+            kept = self._confirmed(bt, ending)
             bt, bx = bt[kept], bx[kept]
         return TrackedFrame(pending.frame, track, rejected, bx, bt)
+
+    def _confirmed(self, track, ending: bool) -> np.ndarray:
+        """Whether each track id's trajectory is long-lived enough to keep (a fragment never
+        is); at the end of the stream a trajectory cut short by it counts too (`flush`)."""
+        ok = (self._samples_of(track) >= self.min_track_frames) & (track != FRAGMENT)
+        if ending and not ok.all():
+            whole = self._id[(self._last == self._last_frame) &
+                             (self._n == self._last_frame - self._born + 1)]
+            ok |= np.isin(track, whole)
+        return ok
 
     def _samples_of(self, track) -> np.ndarray:
         """Samples so far of each track id (those no longer live: their final count)."""
