@@ -210,6 +210,7 @@ class Evaluation:
     sum_sq_mm2: float = 0.0
     max_error_mm: float = math.nan
     rows: list[FrameRow] = field(default_factory=list, repr=False)
+    tracks: "TrackScore | None" = field(default=None, repr=False)
 
     def add(self, frame: int, score: FrameScore) -> None:
         """Accumulate the score of one frame."""
@@ -251,6 +252,7 @@ class Evaluation:
             "max_error_mm": num(self.max_error_mm),
             "tolerance_mm": round(self.tolerance_m * 1000.0, 9),
             "min_rays": self.min_rays,
+            "tracking": self.tracks.to_dict() if self.tracks is not None else None,
         }
 
     def summary_table(self) -> str:
@@ -277,6 +279,17 @@ class Evaluation:
             f"max error              {mm(self.max_error_mm):>10}",
             f"tolerance              {mm(self.tolerance_m * 1000.0):>10}",
         ]
+        if self.tracks is not None:
+            t = self.tracks.to_dict()
+            lines += [
+                f"identity switches      {t['identity_switches']:>10d}   "
+                f"{t['switches_per_10k']:.2f} per 10,000 matched marker-frames",
+                f"fragments per marker   {t['fragments_per_marker']:>10.2f}",
+                f"on majority track      {100 * t['majority_share_mean']:>9.2f} %   mean over "
+                f"markers (lowest {100 * t['majority_share_min']:.1f} %)",
+                f"mean track length      {t['mean_track_frames']:>10.1f}   frames "
+                f"({t['tracks']} trajectories)",
+            ]
         return "\n".join(lines)
 
     def write_per_frame_csv(self, path) -> None:
@@ -296,6 +309,60 @@ class Evaluation:
         except BaseException:
             out.abort()
             raise
+
+
+class TrackScore:
+    """How well a tracked reconstruction keeps each truth marker on one trajectory.
+
+    Fed the matched (truth marker, trajectory) pairs of every frame, in frame order:
+
+    - *identity switches*: a truth marker whose matched trajectory differs from the one it was
+      matched to in its previous matched frame (a gap in between does not count as a switch
+      if the trajectory is the same again);
+    - *fragments per marker*: distinct trajectories a marker was matched to, mean over markers;
+    - *majority share*: the fraction of a marker's matched frames on its most frequent
+      trajectory (mean and lowest over markers);
+    - *mean track length*: samples per trajectory of the reconstruction, all trajectories (those
+      matched to no marker included).
+    """
+
+    def __init__(self):
+        self._last: dict = {}      # marker -> its last matched trajectory
+        self._counts: dict = {}    # marker -> {trajectory: matched frames}
+        self._lengths: dict = {}   # trajectory -> samples
+        self.switches = 0
+        self.matched = 0
+
+    def add(self, markers, tracks_matched, tracks_all) -> None:
+        """One frame: `markers` (P,) and `tracks_matched` (P,) of its matched pairs, and the
+        trajectory of every reconstructed point `tracks_all` (N,)."""
+        for m, t in zip(markers, tracks_matched):
+            last = self._last.get(m)
+            if last is not None and last != t:
+                self.switches += 1
+            self._last[m] = t
+            per = self._counts.setdefault(m, {})
+            per[t] = per.get(t, 0) + 1
+            self.matched += 1
+        ids, n = np.unique(np.asarray(tracks_all, dtype=np.int64), return_counts=True)
+        for t, k in zip(ids.tolist(), n.tolist()):
+            if t >= 0:
+                self._lengths[t] = self._lengths.get(t, 0) + k
+
+    def to_dict(self) -> dict:
+        shares = [max(c.values()) / sum(c.values()) for c in self._counts.values()]
+        return {
+            "identity_switches": self.switches,
+            "switches_per_10k": 1e4 * self.switches / self.matched if self.matched else 0.0,
+            "fragments_per_marker": float(np.mean([len(c) for c in self._counts.values()]))
+            if self._counts else 0.0,
+            "majority_share_mean": float(np.mean(shares)) if shares else 0.0,
+            "majority_share_min": float(np.min(shares)) if shares else 0.0,
+            "mean_track_frames": float(np.mean(list(self._lengths.values())))
+            if self._lengths else 0.0,
+            "tracks": len(self._lengths),
+            "markers": len(self._counts),
+        }
 
 
 def _ordered(frames: Iterable, name: str) -> Iterator:
@@ -353,14 +420,16 @@ def evaluate(truth_frames: Iterable, recon_frames: Iterable, tolerance_m: float 
     t = next(truth_it, None)
     r = next(recon_it, None)
     while t is not None or r is not None:
+        tf = rf = None
         if r is None or (t is not None and t.frame < r.frame):
             frame, tX, tn, rX = int(t.frame), t.X, t.n_views, empty_X
-            t = next(truth_it, None)
+            tf, t = t, next(truth_it, None)
         elif t is None or r.frame < t.frame:
             frame, tX, tn, rX = int(r.frame), empty_X, empty_n, r.X
-            r = next(recon_it, None)
+            rf, r = r, next(recon_it, None)
         else:
             frame, tX, tn, rX = int(t.frame), t.X, t.n_views, r.X
+            tf, rf = t, r
             t = next(truth_it, None)
             r = next(recon_it, None)
         try:
@@ -376,5 +445,13 @@ def evaluate(truth_frames: Iterable, recon_frames: Iterable, tolerance_m: float 
         except ValueError as e:
             raise FormatError(truth_name, str(e), frame=frame) from None
         result.add(frame, score)
+        track = getattr(rf, "track", None)
+        if track is not None:  # a tracked reconstruction: identities too
+            if result.tracks is None:
+                result.tracks = TrackScore()
+            names = getattr(tf, "marker", None)
+            matched = names[score.truth_index].tolist() if names is not None else []
+            result.tracks.add(matched, track[score.recon_index].tolist() if names is not None
+                              else [], track)
     log.debug("evaluated %d frames: %s", result.frames, result.to_dict())
     return result

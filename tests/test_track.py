@@ -273,3 +273,44 @@ def test_trajectories_cut_short_by_the_end_of_the_stream_are_kept_ghosts_before_
     two = Tracker(RATE, min_track_frames=3)
     done = two.push(0, marker) + two.push(1, marker) + two.flush()
     assert all(not d.rejected.any() for d in done)  # a 2-frame capture keeps its markers
+
+
+def test_evaluation_counts_identity_switches_fragments_and_majority_shares():
+    from distmocap.evaluate import evaluate
+    from distmocap.io.recon import ReconFrame
+    from distmocap.io.truth import TruthFrame
+
+    truth, recon = [], []
+    for f in range(10):
+        X = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 1.0]]) + [0.01 * f, 0, 0]
+        truth.append(TruthFrame(f, np.array(["A", "B"]), X, np.array([5, 5])))
+        track = np.array([0 if f < 6 else 7, 1])  # A changes trajectory at frame 6
+        recon.append(ReconFrame(f, X + 0.001, np.array([5, 5]), np.zeros(2), None, track))
+    result = evaluate(truth, recon)
+    t = result.to_dict()["tracking"]
+    assert t["identity_switches"] == 1 and t["markers"] == 2 and t["tracks"] == 3
+    assert t["fragments_per_marker"] == 1.5
+    assert t["majority_share_mean"] == pytest.approx((0.6 + 1.0) / 2)
+    assert t["majority_share_min"] == pytest.approx(0.6)
+    assert t["switches_per_10k"] == pytest.approx(1e4 / 20)
+    assert t["mean_track_frames"] == pytest.approx(20 / 3)
+    assert "identity switches" in result.summary_table()
+    untracked = evaluate(truth, [ReconFrame(r.frame, r.X, r.n_rays, r.residual_px)
+                                 for r in recon])
+    assert untracked.to_dict()["tracking"] is None
+
+
+def test_evaluate_reports_tracks_of_a_tracked_reconstruction(walk, tmp_path):
+    import json
+
+    from click.testing import CliRunner
+
+    from distmocap.cli import main
+
+    _reconstruct(walk, tmp_path / "o.csv", "--track")
+    result = CliRunner().invoke(main, ["evaluate", "--truth", str(walk / "truth.csv"),
+                                       "--recon", str(tmp_path / "o.csv"), "--json"])
+    assert result.exit_code == 0, result.output
+    t = json.loads(result.stdout)["tracking"]
+    assert t["markers"] > 80 and t["majority_share_mean"] > 0.95
+    assert t["switches_per_10k"] < 200  # 10 cameras, 0.5 px, two people walking, 40 frames
