@@ -230,9 +230,9 @@ def evaluate(truth_path, recon_path, tolerance_mm, min_rays, as_json, per_frame)
               help="Camera calibration (anipose-compatible TOML).")
 @click.option("--centroids", "centroids_path", required=True, metavar="CENTROIDS.csv",
               help="2D centroids: CSV (frame,camera,x,y) or the .dmcb binary stream.")
-@click.option("--out", "out_path", required=True, metavar="OUT.csv|OUT.c3d",
-              help="Reconstructed points; the extension chooses CSV or C3D. A frame log "
-                   "OUT.frames.csv is written beside it.")
+@click.option("--out", "out_path", required=True, metavar="OUT.csv|OUT.c3d|OUT.trc",
+              help="Reconstructed points; the extension chooses CSV, C3D or TRC. A frame "
+                   "log OUT.frames.csv is written beside it.")
 @click.option("--mode", type=click.Choice(["centralized", "tree", "distributed"]),
               default="centralized", show_default=True, help="Reconstruction algorithm/runtime.")
 @click.option("--plan", "plan_path", default=None, metavar="PLAN.json",

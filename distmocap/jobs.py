@@ -44,8 +44,8 @@ class RunTable(StrictModel):
     out_dir: Optional[str] = Field(
         None, description="Output folder (relative to the current directory). Default "
         "distmocap-out/<config name>.")
-    output_format: Literal["csv", "c3d"] = Field(
-        "csv", description="Reconstruction file: recon.csv or recon.c3d.")
+    output_format: Literal["csv", "c3d", "trc"] = Field(
+        "csv", description="Reconstruction file: recon.csv, recon.c3d or recon.trc (OpenSim).")
     plan: Optional[str] = Field(
         None, description="Plan file for the tree mode (relative to the config file). Default: "
         "made from the calibration with plan_strategy and written to the output folder.")

@@ -43,13 +43,18 @@ def frame_log_path(out) -> Path:
     return out.with_name(out.stem + ".frames.csv")
 
 
+OUTPUT_SUFFIXES = (".csv", ".c3d", ".trc")
+"""Reconstruction outputs by extension: the CSV, C3D, TRC (OpenSim)."""
+
+
 def open_recon_writer(path, rig: Rig, rate_hz: float = 100.0, tracking=None,
                       with_tracks: bool = False):
     """A reconstruction writer chosen by the extension.
 
     ``.c3d``: C3D in mm; for rigs of more than 7 cameras (beyond the C3D camera mask) the
-    contributing cameras also go to the sidecar ``OUT.cameras.csv``. Anything else: the
-    reconstruction CSV with the ``cameras`` column.
+    contributing cameras also go to the sidecar ``OUT.cameras.csv``. ``.trc``: OpenSim's TRC
+    (mm; meant for tracked points: one marker per trajectory). ``.csv``: the reconstruction CSV
+    with the ``cameras`` column. Any other extension: a one-line error.
 
     `tracking` (`TrackingParams`, enabled): the points go through a tracker first
     (`TrackingWriter`): the CSV gains the ``track`` column and the bridged samples, the points
@@ -65,7 +70,14 @@ def open_recon_writer(path, rig: Rig, rate_hz: float = 100.0, tracking=None,
             writer.abort()
             raise
         return TrackingWriter(writer, rejected, tracking.tracker(rate_hz))
-    if path.suffix.lower() == ".c3d":
+    suffix = path.suffix.lower()
+    if suffix not in OUTPUT_SUFFIXES:
+        raise DistmocapError(f"{path}: unknown output format {path.suffix or '(no extension)'!r}"
+                             f": the extension chooses it, one of {', '.join(OUTPUT_SUFFIXES)}")
+    if suffix == ".trc":
+        from .io.trc import TRCReconWriter
+        return TRCReconWriter(path, rate_hz)
+    if suffix == ".c3d":
         from .io.c3d import MAX_MASK_CAMERAS, C3DReconWriter
         c3d = C3DReconWriter(path, rig.names, rate_hz=rate_hz)
         if len(rig) <= MAX_MASK_CAMERAS:

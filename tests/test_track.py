@@ -314,3 +314,41 @@ def test_evaluate_reports_tracks_of_a_tracked_reconstruction(walk, tmp_path):
     t = json.loads(result.stdout)["tracking"]
     assert t["markers"] > 80 and t["majority_share_mean"] > 0.95
     assert t["switches_per_10k"] < 200  # 10 cameras, 0.5 px, two people walking, 40 frames
+
+
+def test_tracked_trc_has_one_marker_per_trajectory(walk, tmp_path):
+    from distmocap.io.recon import iter_recon
+
+    summary = _reconstruct(walk, tmp_path / "o.csv", "--track")
+    _reconstruct(walk, tmp_path / "o.trc", "--track")
+    lines = (tmp_path / "o.trc").read_text().split("\n")
+    assert lines[0].split("\t")[:3] == ["PathFileType", "4", "(X/Y/Z)"]
+    rate, _, n_frames, n_markers, units = lines[2].split("\t")[:5]
+    n = summary["tracking"]["tracks"]
+    assert (float(rate), int(n_frames), int(n_markers), units) == (100.0, 40, n, "mm")
+    names = [x for x in lines[3].split("\t")[2:] if x]
+    assert names[0] == "T0001" and len(names) == n
+    assert lines[4].split("\t")[2:5] == ["X1", "Y1", "Z1"] and lines[5] == ""
+    rows = [x.split("\t") for x in lines[6:] if x]
+    assert len(rows) == 40 and all(len(r) == 2 + 3 * n for r in rows)
+    for frame, row in zip(iter_recon(tmp_path / "o.csv"), rows):
+        assert int(row[0]) == frame.frame + 1
+        for t, x in zip(frame.track.tolist(), frame.X):
+            got = [float(v) for v in row[2 + 3 * t:5 + 3 * t]]
+            np.testing.assert_allclose(got, x * 1000.0, atol=0.002)
+        filled = sum(1 for k in range(n) if row[2 + 3 * k])
+        assert filled == len(frame)
+
+
+def test_an_unknown_output_extension_is_an_error_before_any_work(walk, tmp_path):
+    from click.testing import CliRunner
+
+    from distmocap.cli import main
+
+    result = CliRunner().invoke(main, ["reconstruct", "--calibration",
+                                       str(walk / "calibration.toml"), "--centroids",
+                                       str(walk / "centroids.csv"), "--out",
+                                       str(tmp_path / "o.txt"), "--quiet"])
+    assert result.exit_code == 1
+    assert "unknown output format '.txt'" in result.stderr and "Traceback" not in result.output
+    assert not list(tmp_path.iterdir())
