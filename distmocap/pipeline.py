@@ -132,8 +132,9 @@ class TrackingWriter:
     def __init__(self, writer, rejected, tracker):
         self.writer, self.rejected, self.tracker = writer, rejected, tracker
         self._held: dict = {}
-        self.stats = {"lag_frames": tracker.lag_frames, "tracks": 0, "points": 0,
-                      "rejected": 0, "bridged": 0}
+        self.stats = {"lag_frames": tracker.lag_frames,
+                      "added_latency_ms": 1000.0 * tracker.lag_frames / tracker.rate_hz,
+                      "tracks": 0, "points": 0, "rejected": 0, "bridged": 0}
         self._number: dict = {}  # tracker id -> trajectory number, in order of appearance
 
     def write(self, frame: ReconFrame):
@@ -250,7 +251,8 @@ class RunSummary:
             t = self.tracking
             lines.append(f"tracking: {t['tracks']} trajectories, {t['bridged']} bridged samples, "
                          f"{t['rejected']} short-lived points rejected, lag {t['lag_frames']} "
-                         f"frames, point error {t['point_error_mm']:.2f} mm")
+                         f"frames ({t['added_latency_ms']:g} ms), point error "
+                         f"{t['point_error_mm']:.2f} mm")
         if self.failure:
             lines.append(f"ended early: {self.failure}")
         if self.lost_frames:
