@@ -1,0 +1,175 @@
+"""Tracking against its targets (issue 19), into docs/results.md (section ``tracking``).
+
+For each scenario and noise level: generate the capture (100 Hz), reconstruct it with the
+centralized reconstructor (``camera_error_px`` = the noise: the reconstruction is told the
+noise, tracking is what is measured here), score the per-frame points against the truth, then
+feed the same points through the tracker (`distmocap.pipeline.TrackingWriter`, default
+`TrackingParams`) and score the tracked output: ghosts and misses before and after (temporal
+rejection and bridging), identity switches per 10,000 matched marker-frames, the share of each
+marker's frames on its majority trajectory (mean and lowest), the tracker's time per frame
+(thread CPU time, this process, one core) and its lag.
+
+Scenarios:
+
+- ``ring-32-c3d6``: a wall ring of 32 cameras around an 8 x 8 m room, 6 copies of a real C3D
+  capture (``tests/data/pyc3d_my-motion.c3d``: 26 lower-body markers, real gaps), placed with
+  random headings, at the file's own 50 Hz: the scene generator shows file sample
+  ``round(f * file_rate / scene_rate)`` at scene frame f, so at 100 Hz every sample would be
+  held for two frames (a marker that stops, then jumps twice as far), which no tracker should
+  be measured on;
+- ``thesis-256``: the thesis's scene (256 ceiling cameras, 18 people walking, 846 markers).
+
+Usage::
+
+    python scripts/track_results.py --write             # 400 frames, 0.5 1 2 px (~10 min)
+    python scripts/track_results.py --quick             # 100 frames, 0.5 1 px, no file written
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common as common
+
+common.force_single_thread()
+
+REPO = Path(__file__).resolve().parents[1]
+RING = """seed = 11
+rate_hz = 50.0
+[room]
+size = [8.0, 8.0, 3.5]
+[cameras]
+focal_px = 1000.0
+resolution = [2048, 2048]
+d_min = 0.3
+d_max = 12.0
+[[rigs]]
+kind = "wall_ring"
+count = 32
+height = 2.4
+inset = 0.15
+aim = [0.0, 0.0, 0.6]
+[[subjects]]
+kind = "c3d"
+name = "walker"
+file = "{c3d}"
+copies = 6
+beyond_end = "loop"
+[detection]
+noise_px = 0.5
+"""
+
+
+def scenario_config(name: str, folder: Path) -> Path:
+    if name == "ring-32-c3d6":
+        path = folder / "ring-32-c3d6.toml"
+        path.write_text(RING.format(c3d=(REPO / "tests" / "data" / "pyc3d_my-motion.c3d")
+                                    .as_posix()))
+        return path
+    return common.scenario_path(name)
+
+
+def measure(name: str, sigma: float, frames: int, folder: Path) -> dict:
+    from distmocap.evaluate import evaluate
+    from distmocap.io.calibration import read_calibration
+    from distmocap.io.recon import ReconWriter, iter_recon
+    from distmocap.io.truth import iter_truth
+    from distmocap.jobs import load_scene_for_generate
+    from distmocap.pipeline import TrackingWriter, reconstruct_file
+    from distmocap.reconstruct.centralized import CentralizedReconstructor
+    from distmocap.reconstruct.params import ReconstructionParams
+    from distmocap.scene.scenarios import write_scene
+    from distmocap.track import TrackingParams
+
+    cfg = load_scene_for_generate(scenario_config(name, folder), frames=frames, noise_px=sigma)
+    rate = float(cfg.rate_hz)
+    cap = folder / f"{name}-{sigma:g}"
+    stats = write_scene(cfg, cap, progress=False)
+    rig = read_calibration(cap / "calibration.toml")
+    centroids = next(p for p in (cap / "centroids.csv", cap / "centroids.dmcb") if p.exists())
+    plain = cap / "plain.csv"
+    rec = CentralizedReconstructor(rig, ReconstructionParams(camera_error_px=sigma))
+    reconstruct_file(rig, centroids, plain, rec, rate_hz=rate, progress=False)
+    before = evaluate(iter_truth(cap / "truth.csv"), iter_recon(plain))
+    tracked = cap / "tracked.csv"
+    params = TrackingParams()
+    writer = TrackingWriter(ReconWriter(tracked, with_cameras=True, with_tracks=True),
+                            ReconWriter(cap / "tracked.rejected.csv", with_cameras=True),
+                            params.tracker(rate))
+    cpu = 0.0
+    n = 0
+    for frame in iter_recon(plain):
+        t0 = time.thread_time()
+        writer.write(frame)
+        cpu += time.thread_time() - t0
+        n += 1
+    t0 = time.thread_time()
+    writer.close()
+    cpu += time.thread_time() - t0
+    after = evaluate(iter_truth(cap / "truth.csv"), iter_recon(tracked))
+    b, a = before.to_dict(), after.to_dict()
+    t = a["tracking"]
+    return {"scenario": name, "sigma": sigma, "frames": n, "rate_hz": rate,
+            "markers": round(stats.to_dict().get("markers_per_frame", b["truth"] / n), 1),
+            "ghosts_before": b["ghosts"], "ghosts_after": a["ghosts"],
+            "missed_before": b["missed"], "missed_after": a["missed"],
+            "reconstructable": b["reconstructable"],
+            "switches_per_10k": t["switches_per_10k"], "share_mean": t["majority_share_mean"],
+            "share_min": t["majority_share_min"], "ms_per_frame": 1000.0 * cpu / n,
+            "lag_frames": writer.stats["lag_frames"], "rejected": writer.stats["rejected"],
+            "bridged": writer.stats["bridged"], "tracks": writer.stats["tracks"]}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--scenarios", nargs="+", default=["ring-32-c3d6", "thesis-256"])
+    ap.add_argument("--sigmas", nargs="+", type=float, default=None)
+    ap.add_argument("--frames", type=int, default=None)
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--write", action="store_true", help="write docs/results.md")
+    args = ap.parse_args(argv)
+    sigmas = args.sigmas or ([0.5, 1.0] if args.quick else [0.5, 1.0, 2.0])
+    frames = args.frames or (100 if args.quick else 400)
+    rows = []
+    with tempfile.TemporaryDirectory(prefix="dmc-track-") as tmp:
+        for name in args.scenarios:
+            for sigma in sigmas:
+                common.log(f"tracking: {name} at {sigma:g} px, {frames} frames")
+                rows.append(measure(name, sigma, frames, Path(tmp)))
+                common.log(f"  {rows[-1]}")
+    table = common.md_table(
+        ["scenario", "px", "frames", "Hz", "markers/frame", "ghosts: points / tracked",
+         "missed: points / tracked", "switches per 10k", "on majority track: mean / lowest",
+         "tracker ms/frame", "lag"],
+        [[r["scenario"], f"{r['sigma']:g}", r["frames"], f"{r['rate_hz']:g}", r["markers"],
+          f"{r['ghosts_before']} / {r['ghosts_after']}",
+          f"{r['missed_before']} / {r['missed_after']}", f"{r['switches_per_10k']:.2f}",
+          f"{100 * r['share_mean']:.2f} % / {100 * r['share_min']:.1f} %",
+          f"{r['ms_per_frame']:.2f}", r["lag_frames"]] for r in rows])
+    body = "\n".join([
+        "## Tracking (issue 19)",
+        "",
+        common.provenance(),
+        "",
+        "Centralized reconstruction told the noise (`camera_error_px` = px), then the same points "
+        "through the tracker at its defaults (docs/tracking.md). Ghosts and missed: "
+        "`distmocap evaluate` (15 mm), per-frame points / tracked output (short-lived points "
+        "rejected, gaps bridged). Switches, majority shares: `evaluate`'s tracking metrics. "
+        "Tracker time: thread CPU time of the tracker and its writer in this process.",
+        "",
+        table,
+    ])
+    print(body)
+    if args.write:
+        common.write_section("tracking", body)
+        common.log("wrote docs/results.md (tracking)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
