@@ -88,8 +88,8 @@ class JobConfig(StrictModel):
                                    description="The process runtime of the distributed mode "
                                    "(docs/runtime.md).")
     tracking: TrackingParams = Field(default_factory=TrackingParams,
-                                     description="Trajectories (docs/tracking.md); on unless "
-                                     "enabled = false.")
+                                     description="Trajectories (docs/tracking.md); on with "
+                                     "enabled = true.")
 
 
 def _split(path: Path):

@@ -136,10 +136,14 @@ class TrackingWriter:
                       "added_latency_ms": 1000.0 * tracker.lag_frames / tracker.rate_hz,
                       "tracks": 0, "points": 0, "rejected": 0, "bridged": 0}
         self._number: dict = {}  # tracker id -> trajectory number, in order of appearance
+        self.tracker_s = 0.0  # thread CPU time inside the tracker (not writing)
 
     def write(self, frame: ReconFrame):
         self._held[frame.frame] = frame
-        for final in self.tracker.push(frame.frame, frame.X):
+        t0 = time.thread_time()
+        finals = self.tracker.push(frame.frame, frame.X)
+        self.tracker_s += time.thread_time() - t0
+        for final in finals:
             self._emit(final)
 
     def _emit(self, final):
@@ -165,7 +169,10 @@ class TrackingWriter:
         self.stats["bridged"] += n_bridged
 
     def close(self):
-        for final in self.tracker.flush():
+        t0 = time.thread_time()
+        finals = self.tracker.flush()
+        self.tracker_s += time.thread_time() - t0
+        for final in finals:
             self._emit(final)
         self.stats["tracks"] = len(self._number)
         self.stats["point_error_mm"] = 1000.0 * self.tracker.point_error_m

@@ -7,13 +7,15 @@ feed the same points through the tracker (`distmocap.pipeline.TrackingWriter`, d
 `TrackingParams`) and score the tracked output: ghosts and misses before and after (temporal
 rejection and bridging), identity switches per 10,000 matched marker-frames, the share of each
 marker's frames on its majority trajectory (mean and lowest), the tracker's time per frame
-(thread CPU time, this process, one core) and its lag.
+(thread CPU time inside the tracker, writing excluded, this process, one core) and its lag.
 
 Scenarios:
 
 - ``ring-32-c3d6``: a wall ring of 32 cameras around an 8 x 8 m room, 6 copies of a real C3D
   capture (``tests/data/pyc3d_my-motion.c3d``: 26 lower-body markers, real gaps), placed with
-  random headings, at the file's own 50 Hz: the scene generator shows file sample
+  random headings and start samples, a copy leaving when its file ends (``beyond_end =
+  "absent"``: a loop would teleport its markers across the room, a switch no tracker can avoid),
+  at the file's own 50 Hz: the scene generator shows file sample
   ``round(f * file_rate / scene_rate)`` at scene frame f, so at 100 Hz every sample would be
   held for two frames (a marker that stops, then jumps twice as far), which no tracker should
   be measured on;
@@ -30,7 +32,6 @@ from __future__ import annotations
 import argparse
 import sys
 import tempfile
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -59,7 +60,7 @@ kind = "c3d"
 name = "walker"
 file = "{c3d}"
 copies = 6
-beyond_end = "loop"
+beyond_end = "absent"
 [detection]
 noise_px = 0.5
 """
@@ -101,16 +102,12 @@ def measure(name: str, sigma: float, frames: int, folder: Path) -> dict:
     writer = TrackingWriter(ReconWriter(tracked, with_cameras=True, with_tracks=True),
                             ReconWriter(cap / "tracked.rejected.csv", with_cameras=True),
                             params.tracker(rate))
-    cpu = 0.0
     n = 0
     for frame in iter_recon(plain):
-        t0 = time.thread_time()
         writer.write(frame)
-        cpu += time.thread_time() - t0
         n += 1
-    t0 = time.thread_time()
     writer.close()
-    cpu += time.thread_time() - t0
+    cpu = writer.tracker_s
     after = evaluate(iter_truth(cap / "truth.csv"), iter_recon(tracked))
     b, a = before.to_dict(), after.to_dict()
     t = a["tracking"]
@@ -160,7 +157,7 @@ def main(argv=None) -> int:
         "through the tracker at its defaults (docs/tracking.md). Ghosts and missed: "
         "`distmocap evaluate` (15 mm), per-frame points / tracked output (short-lived points "
         "rejected, gaps bridged). Switches, majority shares: `evaluate`'s tracking metrics. "
-        "Tracker time: thread CPU time of the tracker and its writer in this process.",
+        "Tracker time: thread CPU time inside the tracker (the writing of the files excluded).",
         "",
         table,
     ])

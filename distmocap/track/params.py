@@ -12,8 +12,9 @@ __all__ = ["TrackingParams"]
 class TrackingParams(StrictModel):
     """``[tracking]`` of a run config; ``distmocap reconstruct --track`` uses the defaults."""
 
-    enabled: bool = Field(True, description="Link the points into trajectories (distmocap run; "
-                          "distmocap reconstruct tracks with --track).")
+    enabled: bool = Field(False, description="Link the points into trajectories in distmocap "
+                          "run (distmocap reconstruct: --track). Off by default until tracking "
+                          "meets its accuracy targets (docs/results.md, Tracking).")
     max_gap_frames: int = Field(2, ge=0, le=100, description="Longest gap a trajectory "
                                 "survives; its missed frames get bridged samples, frames.")
     min_track_frames: int = Field(3, ge=1, le=100, description="Samples a trajectory needs by "
