@@ -259,8 +259,9 @@ def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, con
     Every frame is accounted for in OUT.frames.csv: ok, empty (no centroids in the input) or
     lost (with the reason).
     """
+    from .io._tables import write_json
     from .io.calibration import read_calibration
-    from .pipeline import reconstruct_file
+    from .jobs import plan_for, reconstruct_capture
     from .reconstruct.params import load_reconstruction_params
 
     rig = read_calibration(_existing_file(calibration_path, "calibration"))
@@ -278,21 +279,20 @@ def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, con
                                  "with --mode distributed")
         _writable_parent(metrics_path)
     tracking = _tracking_params(config_path) if track else None
-    if mode == "distributed":
-        return _reconstruct_distributed(rig, params, centroids_path, out_path, plan_path,
-                                        config_path, rate_hz, metrics_path, quiet, as_json,
-                                        tracking)
-    reconstructor = _make_reconstructor(mode, rig, params, plan_path)
-    levels = None
-    if mode == "tree":
-        from .jobs import LevelStats
-        levels = LevelStats()
-    summary = reconstruct_file(rig, centroids_path, out_path, reconstructor, rate_hz=rate_hz,
-                               progress=not quiet and not as_json, on_result=levels,
-                               tracking=tracking)
+    if plan_path is not None and mode == "centralized":
+        raise DistmocapError("--plan is used by the tree and distributed modes, not by "
+                             "--mode centralized")
+    runtime = _runtime_config(config_path) if mode == "distributed" else None
+    plan = None
+    if mode in ("tree", "distributed"):
+        plan = plan_for(rig, _existing_file(plan_path, "plan") if plan_path else None)
+    done = reconstruct_capture(mode, rig, centroids_path, out_path, params, plan, runtime,
+                               rate_hz, not quiet and not as_json, tracking)
+    summary, metrics, levels = done.summary, done.metrics, done.levels
     if stats_path is not None:
-        from .io._tables import write_json
         write_json(stats_path, levels.to_dict())
+    if metrics_path is not None and metrics is not None:
+        write_json(metrics_path, metrics.to_dict())
     if as_json:
         d = summary.to_dict()
         if levels is not None:
@@ -302,7 +302,24 @@ def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, con
         click.echo(summary.format())
         if levels is not None:
             click.echo(levels.table())
+        if metrics is not None:
+            click.echo(metrics.summary_table())
         click.echo(f"wrote {out_path}")
+    if done.failure is not None:
+        raise done.failure
+
+
+def _runtime_config(config_path):
+    """The [runtime] table of a --config file (defaults without one), key paths relative to
+    the file."""
+    from .config import load_toml, parse_model
+    from .runtime.topology import RuntimeConfig
+
+    if not config_path:
+        return RuntimeConfig()
+    doc = load_toml(config_path)
+    return parse_model(doc.get("runtime", {}), RuntimeConfig, source=str(config_path),
+                       prefix="runtime.").relative_to(Path(config_path).parent)
 
 
 def _tracking_params(config_path):
@@ -315,55 +332,6 @@ def _tracking_params(config_path):
     params = parse_model(table if isinstance(table, dict) else {"": table}, TrackingParams,
                          source=str(config_path or "defaults"), prefix="tracking.")
     return params.model_copy(update={"enabled": True})
-
-
-def _reconstruct_distributed(rig, params, centroids_path, out_path, plan_path, config_path,
-                             rate_hz, metrics_path, quiet, as_json, tracking=None):
-    from .config import load_toml, parse_model
-    from .io._tables import write_json
-    from .jobs import plan_for
-    from .errors import NodeFailed
-    from .pipeline import reconstruct_file_distributed
-    from .runtime.topology import RuntimeConfig
-
-    runtime = RuntimeConfig()
-    if config_path:
-        doc = load_toml(config_path)
-        runtime = parse_model(doc.get("runtime", {}), RuntimeConfig, source=str(config_path),
-                              prefix="runtime.").relative_to(Path(config_path).parent)
-    plan = plan_for(rig, _existing_file(plan_path, "plan") if plan_path else None)
-    failure = None
-    try:
-        summary, metrics = reconstruct_file_distributed(rig, centroids_path, out_path, plan,
-                                                        params, runtime, rate_hz=rate_hz,
-                                                        progress=not quiet and not as_json,
-                                                        tracking=tracking)
-    except NodeFailed as exc:  # the frames done are written: report them, then fail
-        if getattr(exc, "summary", None) is None:
-            raise
-        failure, summary, metrics = exc, exc.summary, exc.metrics
-    if metrics_path is not None and metrics is not None:
-        write_json(metrics_path, metrics.to_dict())
-    if as_json:
-        click.echo(json.dumps(summary.to_dict()))
-    elif not quiet:
-        click.echo(summary.format())
-        if metrics is not None:
-            click.echo(metrics.summary_table())
-        click.echo(f"wrote {out_path}")
-    if failure is not None:
-        raise failure
-
-
-def _make_reconstructor(mode, rig, params, plan_path):
-    from .jobs import _reconstructor, plan_for
-    if plan_path is not None and mode == "centralized":
-        raise DistmocapError("--plan is used by the tree and distributed modes, not by "
-                             "--mode centralized")
-    plan = None
-    if mode == "tree":
-        plan = plan_for(rig, _existing_file(plan_path, "plan") if plan_path else None)
-    return _reconstructor(mode, rig, params, plan)
 
 
 @main.command()

@@ -18,6 +18,7 @@ part).
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Optional
 
@@ -30,8 +31,9 @@ from .reconstruct.params import ReconstructionParams
 from .runtime.topology import RuntimeConfig
 from .track.params import TrackingParams
 
-__all__ = ["JOB_TABLES", "RunTable", "CaptureTable", "EvaluationTable",
-           "JobConfig", "LevelStats", "load_job", "load_scene_for_generate", "plan_for", "run_job"]
+__all__ = ["JOB_TABLES", "RunTable", "CaptureTable", "EvaluationTable", "JobConfig",
+           "LevelStats", "Reconstruction", "load_job", "load_scene_for_generate", "plan_for",
+           "reconstruct_capture", "run_job"]
 
 JOB_TABLES = ("run", "capture", "reconstruction", "evaluation", "runtime", "tracking")
 
@@ -145,16 +147,44 @@ def load_scene_for_generate(path, frames=None, noise_px=None, seed=None):
     return parse_scene_config(_merge(scene_doc, over), source=str(path))
 
 
-def _reconstructor(mode, rig, params, plan=None):
-    """The reconstructor of the centralized or tree mode; the tree mode runs `plan` (a
-    Plan, checked against the rig)."""
-    if mode == "centralized":
-        from .reconstruct.centralized import CentralizedReconstructor
-        return CentralizedReconstructor(rig, params)
-    if mode == "tree":
-        from .reconstruct.tree import TreeReconstructor
-        return TreeReconstructor(rig, plan, params)
-    raise ValueError(f"unknown mode {mode!r}")
+@dataclass
+class Reconstruction:
+    """What `reconstruct_capture` did: the run summary, the distributed runtime's metrics (else
+    None), the tree mode's per-level statistics (else None), the failure that ended a
+    distributed run early (its frames done are written; else None) and the seconds the mode
+    took to set up (reconstructor, visibility grid, runtime objects)."""
+
+    summary: object
+    metrics: object = None
+    levels: object = None
+    failure: Exception | None = None
+    setup_s: float = 0.0
+
+
+def reconstruct_capture(mode, rig, centroids, out, params, plan=None, runtime=None,
+                        rate_hz=100.0, progress=True, tracking=None) -> Reconstruction:
+    """Reconstruct a centroid file in any mode: the one dispatcher of `distmocap run` and
+    `distmocap reconstruct` (`pipeline.make_stream`, `pipeline.stream_file`)."""
+    from . import pipeline
+    from .errors import NodeFailed
+
+    t0 = time.perf_counter()
+    stream, points_filter = pipeline.make_stream(mode, rig, params, plan, runtime)
+    levels = LevelStats() if mode == "tree" else None
+    setup_s = time.perf_counter() - t0
+
+    def on_outcome(outcome):
+        if levels is not None and outcome.result is not None:
+            levels(outcome.result)
+
+    try:
+        summary, metrics = pipeline.stream_file(rig, centroids, out, stream, rate_hz, progress,
+                                                tracking, on_outcome, points_filter)
+    except NodeFailed as exc:  # the frames done are written: report them, then fail
+        if getattr(exc, "summary", None) is None:
+            raise
+        return Reconstruction(exc.summary, exc.metrics, levels, exc, setup_s)
+    return Reconstruction(summary, metrics, levels, None, setup_s)
 
 
 def plan_for(rig, plan_path=None, strategy="affinity", seed=None):
@@ -196,7 +226,7 @@ def run_job(path, echo=print, progress=True) -> dict:
     from .evaluate import evaluate
     from .io.calibration import read_calibration
     from .io.truth import iter_truth
-    from .pipeline import open_recon, reconstruct_file
+    from .pipeline import open_recon
 
     path = Path(path)
     scene, job = load_job(path)
@@ -237,44 +267,23 @@ def run_job(path, echo=print, progress=True) -> dict:
     rig = read_calibration(calibration)
     recon_path = out_dir / f"recon.{job.run.output_format}"
     echo(f"[2/3] reconstruct ({job.run.mode}, {len(rig)} cameras) -> {recon_path}")
-    t_setup = time.perf_counter()
     plan = None
-    levels = None
     if job.run.mode in ("tree", "distributed"):
         plan = plan_for(rig, path.parent / job.run.plan if job.run.plan else None,
                         job.run.plan_strategy, job.run.plan_seed)
         if job.run.plan is None:
             plan.write(out_dir / "plan.json")
         echo(f"      plan: {plan.strategy}, {plan.n_levels} levels, {len(plan.nodes)} nodes")
-    if job.run.mode == "tree":
-        levels = LevelStats()
-    if job.run.mode == "distributed":
-        from .errors import NodeFailed
-        from .pipeline import reconstruct_file_distributed
-        try:
-            run, metrics = reconstruct_file_distributed(rig, centroids, recon_path, plan,
-                                                        job.reconstruction,
-                                                        job.runtime.relative_to(path.parent),
-                                                        rate_hz=rate_hz, progress=progress,
-                                                        tracking=job.tracking)
-        except NodeFailed as exc:  # the frames done are written: report them, then fail
-            if getattr(exc, "summary", None) is None:
-                raise
-            failure = exc
-            run, metrics = exc.summary, exc.metrics
-        summary["setup_s"] = time.perf_counter() - t_setup
-        echo("      " + run.format().replace("\n", "\n      "))
-        if metrics is not None:
-            echo("      " + metrics.summary_table().replace("\n", "\n      "))
-            write_json(out_dir / "metrics.json", metrics.to_dict())
-        summary["reconstruction"] = run.to_dict()
-    else:
-        reconstructor = _reconstructor(job.run.mode, rig, job.reconstruction, plan)
-        summary["setup_s"] = time.perf_counter() - t_setup
-        run = reconstruct_file(rig, centroids, recon_path, reconstructor, rate_hz=rate_hz,
-                               progress=progress, on_result=levels, tracking=job.tracking)
-        echo("      " + run.format().replace("\n", "\n      "))
-        summary["reconstruction"] = run.to_dict()
+    done = reconstruct_capture(job.run.mode, rig, centroids, recon_path, job.reconstruction,
+                               plan, job.runtime.relative_to(path.parent), rate_hz, progress,
+                               job.tracking)
+    run, metrics, levels, failure = done.summary, done.metrics, done.levels, done.failure
+    summary["setup_s"] = done.setup_s
+    echo("      " + run.format().replace("\n", "\n      "))
+    if metrics is not None:
+        echo("      " + metrics.summary_table().replace("\n", "\n      "))
+        write_json(out_dir / "metrics.json", metrics.to_dict())
+    summary["reconstruction"] = run.to_dict()
     if levels is not None:
         echo("      per level (thesis Table 5.2):")
         echo("      " + levels.table().replace("\n", "\n      "))

@@ -1,8 +1,9 @@
 """Streaming a capture through a reconstructor: files in, files out, every frame accounted for.
 
-`reconstruct_file` reads a centroid file frame by frame, hands each frame to a reconstructor
-(any object with ``reconstruct(Centroids) -> FrameResult``), writes the points (CSV or C3D by the
-output's extension) and a *frame log* beside the output (``OUT.frames.csv``: one row per frame,
+`stream_file` is the one loop of every mode: it reads a centroid file frame by frame, runs the
+frames through the mode's stream (`make_stream`: an in-process reconstructor behind
+`distmocap.reconstruct.stream.LocalStream`, or the distributed runtime's `Coordinator`), writes the
+points (CSV, C3D or TRC by the output's extension) and a *frame log* beside the output (``OUT.frames.csv``: one row per frame,
 ``frame,status,n_centroids,n_points,compute_ms,reason``). A frame is ``ok`` (reconstructed, maybe
 with zero points), ``empty`` (a frame number between the first and the last that the input does
 not hold: no camera reported anything) or ``lost`` (the reconstructor failed on it; the reason
@@ -26,12 +27,14 @@ from .errors import DistmocapError, NodeFailed
 from .geometry.camera import Rig
 from .io.centroids import count_frames, iter_centroids
 from .io.recon import ReconFrame, ReconWriter
-from .reconstruct.centralized import FrameResult, centroids_from_frame
+from .reconstruct.centralized import centroids_from_frame
 from .reconstruct.frame import Hypotheses
+from .reconstruct.stream import LocalStream
 
 log = logging.getLogger(__name__)
 
-__all__ = ["open_recon_writer", "open_recon", "FrameLog", "RunSummary", "reconstruct_file",
+__all__ = ["open_recon_writer", "open_recon", "FrameLog", "RunSummary",
+           "make_reconstructor", "make_stream", "reconstruct_file", "stream_file",
            "reconstruct_file_distributed", "recon_frame", "frame_log_path"]
 
 FRAME_LOG_COLUMNS = ("frame", "status", "n_centroids", "n_points", "compute_ms", "reason")
@@ -269,29 +272,117 @@ def reconstruct_file(rig: Rig, centroids_path, out_path, reconstructor, rate_hz:
     ----------
     rig : Rig
     centroids_path : centroid CSV or binary stream
-    out_path : ``.csv`` or ``.c3d``
+    out_path : ``.csv``, ``.c3d`` or ``.trc``
     reconstructor : object with ``reconstruct(Centroids) -> FrameResult``
     progress : show a progress bar (only on a terminal)
     on_result : callable(FrameResult) or None, called for every reconstructed frame (e.g. to
         collect the tree's per-level statistics)
     tracking : TrackingParams or None, link the points into trajectories (`TrackingWriter`)
     """
+    def hook(outcome):
+        if on_result is not None and outcome.result is not None:
+            on_result(outcome.result)
+
+    summary, _ = stream_file(rig, centroids_path, out_path, LocalStream(reconstructor),
+                             rate_hz, progress, tracking, on_outcome=hook)
+    return summary
+
+
+def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100.0,
+                progress: bool = True, tracking=None, on_outcome=None, points_filter=None):
+    """The one loop of every mode: read a centroid file frame by frame, run it through a
+    stream (`distmocap.reconstruct.stream`: `LocalStream` or the distributed `Coordinator`),
+    write every outcome in frame order (points, frame log, summary), account for every frame.
+
+    The frame log's ``compute_ms`` is the reconstruction's time of the frame in-process, the
+    frame's latency through the process tree in the distributed mode. When the stream fails
+    (`NodeFailed`: a node died with no restart left), the frames done are kept, the frames the
+    run never reached are written empty and logged lost, the outputs are committed and the
+    failure is raised with ``.summary`` and ``.metrics`` set (for the caller's reports).
+
+    Parameters
+    ----------
+    stream : context manager with ``run(frames) -> iterator of FrameOutcome``
+    on_outcome : callable(FrameOutcome) or None, called for every outcome
+    points_filter : callable(Hypotheses) -> Hypotheses or None, applied to each frame's points
+
+    Returns
+    -------
+    summary : RunSummary
+    metrics : the stream's ``metrics`` (the distributed runtime's RunMetrics), else None
+    """
     t_start = time.perf_counter()
     out_path = Path(out_path)
     summary = RunSummary()
     frames = iter_centroids(centroids_path, rig)  # checks the header before anything is written
     total = count_frames(centroids_path) if progress else None
+    n_in = {}
+    local = isinstance(stream, LocalStream)
+
+    def source():
+        for cf in frames:
+            if local:  # the distributed coordinator checks for signals in its own loop
+                interrupt.check()
+            cent = centroids_from_frame(cf.frame, cf.cam, cf.uv, rig)
+            n_in[cf.frame] = (len(cf.cam), len(cf.cam) - len(cent))
+            yield cf.frame, cent
+
+    failure = None
     with _outputs(out_path, rig, rate_hz, summary, total if progress else None,
                   tracking) as out:
-        for cf in frames:
-            interrupt.check()
-            out.next_frame(cf.frame)
-            result = _reconstruct_one(rig, cf, reconstructor, out.writer, out.flog, summary)
-            if result is not None and on_result is not None:
-                on_result(result)
-            out.tick()
+
+        def account(f, status, k, dropped, points, ms, reason=""):
+            out.writer.write(recon_frame(f, points, rig))
+            out.flog.write(f, status, k, len(points), ms, reason)
+            summary.frames += 1
+            summary.centroids += k
+            summary.dropped_centroids += dropped
+            if status == "ok":
+                summary.ok += 1
+                summary.points += len(points)
+            else:
+                summary.lost += 1
+                summary.lost_frames.append((f, reason))
+
+        try:
+            with stream:
+                for outcome in stream.run(source()):
+                    interrupt.check()
+                    f = outcome.frame
+                    out.next_frame(f)
+                    k, dropped = n_in.pop(f, (0, 0))
+                    if outcome.ok:
+                        points = outcome.hypotheses
+                        if points_filter is not None:
+                            points = points_filter(points)
+                        took = outcome.compute_s if outcome.compute_s is not None \
+                            else (outcome.latency_s or 0.0)
+                        account(f, "ok", k, dropped, points, 1000.0 * took)
+                        summary.compute_s += outcome.compute_s or 0.0
+                    else:
+                        account(f, "lost", k, dropped, Hypotheses.empty(), 0.0,
+                                (outcome.reason or "lost").splitlines()[0])
+                    if on_outcome is not None:
+                        on_outcome(outcome)
+                    out.tick()
+        except NodeFailed as exc:
+            # the frames done before the failure are kept; the frames the run never reached
+            # are written empty and logged lost, so that every frame is accounted for
+            failure = exc
+            reason = f"not reconstructed: the run ended early ({str(exc).splitlines()[0]})"
+            for cf in frames:
+                out.next_frame(cf.frame)
+                account(cf.frame, "lost", len(cf.cam), 0, Hypotheses.empty(), 0.0, reason)
+                out.tick()
+    metrics = getattr(stream, "metrics", None)
     summary.wall_s = time.perf_counter() - t_start
-    return summary
+    if not local:
+        summary.compute_s = summary.wall_s
+    if failure is not None:
+        summary.failure = str(failure).splitlines()[0]
+        failure.summary, failure.metrics = summary, metrics
+        raise failure
+    return summary, metrics
 
 
 class _Outputs:
@@ -351,32 +442,6 @@ def _write_empty(writer, flog, rig, frame, summary):
     summary.empty += 1
 
 
-def _reconstruct_one(rig, cf, reconstructor, writer, flog, summary):
-    cent = centroids_from_frame(cf.frame, cf.cam, cf.uv, rig)
-    summary.frames += 1
-    summary.centroids += len(cf.cam)
-    summary.dropped_centroids += len(cf.cam) - len(cent)
-    try:
-        result: FrameResult = reconstructor.reconstruct(cent)
-    except DistmocapError:
-        raise
-    except (ValueError, FloatingPointError, MemoryError, IndexError) as exc:
-        reason = f"{type(exc).__name__}: {exc}".splitlines()[0]
-        log.warning("frame %d lost: %s", cf.frame, reason)
-        writer.write(recon_frame(cf.frame, Hypotheses.empty(), rig))
-        flog.write(cf.frame, "lost", len(cf.cam), 0, 0.0, reason)
-        summary.lost += 1
-        summary.lost_frames.append((cf.frame, reason))
-        return None
-    compute_s = result.stats.get("compute_s", 0.0)
-    writer.write(recon_frame(cf.frame, result.points, rig))
-    flog.write(cf.frame, "ok", len(cf.cam), len(result.points), 1000.0 * compute_s)
-    summary.ok += 1
-    summary.points += len(result.points)
-    summary.compute_s += compute_s
-    return result
-
-
 def reconstruct_file_distributed(rig: Rig, centroids_path, out_path, plan, params,
                                  runtime=None, rate_hz: float = 100.0, progress: bool = True,
                                  on_outcome=None, tracking=None):
@@ -399,75 +464,32 @@ def reconstruct_file_distributed(rig: Rig, centroids_path, out_path, plan, param
     summary : RunSummary
     metrics : RunMetrics of the run (compute, communication, bytes, latency, memory)
     """
-    from .runtime.coordinator import Coordinator
+    stream, points_filter = make_stream("distributed", rig, params, plan, runtime)
+    return stream_file(rig, centroids_path, out_path, stream, rate_hz, progress, tracking,
+                       on_outcome, points_filter)
 
-    t_start = time.perf_counter()
-    out_path = Path(out_path)
-    summary = RunSummary()
-    frames = iter_centroids(centroids_path, rig)
-    total = count_frames(centroids_path) if progress else None
-    n_in = {}
 
-    def source():
-        for cf in frames:
-            cent = centroids_from_frame(cf.frame, cf.cam, cf.uv, rig)
-            n_in[cf.frame] = (len(cf.cam), len(cf.cam) - len(cent))
-            yield cf.frame, cent
+def make_reconstructor(mode: str, rig: Rig, params, plan=None):
+    """The in-process reconstructor of the centralized or tree mode; the tree mode runs `plan`
+    (a Plan, checked against the rig)."""
+    if mode == "centralized":
+        from .reconstruct.centralized import CentralizedReconstructor
+        return CentralizedReconstructor(rig, params)
+    if mode == "tree":
+        from .reconstruct.tree import TreeReconstructor
+        return TreeReconstructor(rig, plan, params)
+    raise ValueError(f"unknown in-process mode {mode!r}")
 
-    program = ("reconstruct",
-               {"params": params.model_dump(mode="json")})
-    failure = None
-    coord = None
-    with _outputs(out_path, rig, rate_hz, summary, total if progress else None,
-                  tracking) as out:
 
-        def lost(f, reason, k=0, dropped=0):
-            out.writer.write(recon_frame(f, Hypotheses.empty(), rig))
-            out.flog.write(f, "lost", k, 0, 0.0, reason)
-            summary.frames += 1
-            summary.centroids += k
-            summary.dropped_centroids += dropped
-            summary.lost += 1
-            summary.lost_frames.append((f, reason))
-
-        try:
-            coord = Coordinator(rig, plan, program, runtime)
-            with coord:
-                for outcome in coord.run(source()):
-                    interrupt.check()
-                    f = outcome.frame
-                    out.next_frame(f)
-                    k, dropped = n_in.pop(f, (0, 0))
-                    if outcome.ok:
-                        points = outcome.hypotheses
-                        points = points.take(points.n_rays >= params.rays_out)
-                        out.writer.write(recon_frame(f, points, rig))
-                        out.flog.write(f, "ok", k, len(points),
-                                       1000.0 * (outcome.latency_s or 0.0))
-                        summary.frames += 1
-                        summary.centroids += k
-                        summary.dropped_centroids += dropped
-                        summary.ok += 1
-                        summary.points += len(points)
-                    else:
-                        lost(f, (outcome.reason or "lost").splitlines()[0], k, dropped)
-                    if on_outcome is not None:
-                        on_outcome(outcome)
-                    out.tick()
-        except NodeFailed as exc:
-            # the frames done before the failure are kept; the frames the run never reached
-            # are written empty and logged lost, so that every frame is accounted for
-            failure = exc
-            reason = f"not reconstructed: the run ended early ({str(exc).splitlines()[0]})"
-            for cf in frames:
-                out.next_frame(cf.frame)
-                lost(cf.frame, reason, len(cf.cam))
-                out.tick()
-    metrics = coord.metrics if coord is not None else None
-    summary.wall_s = time.perf_counter() - t_start
-    summary.compute_s = summary.wall_s
-    if failure is not None:
-        summary.failure = str(failure).splitlines()[0]
-        failure.summary, failure.metrics = summary, metrics  # for the caller's reports
-        raise failure
-    return summary, metrics
+def make_stream(mode: str, rig: Rig, params, plan=None, runtime=None) -> tuple:
+    """The stream of a mode (`distmocap.reconstruct.stream`) and the filter of its points:
+    `LocalStream` over the in-process reconstructor (no filter: it returns its points), or the
+    distributed runtime's `Coordinator` (``runtime``: a RuntimeConfig or None), whose root
+    hands up every hypothesis: the points are those with at least ``params.rays_out`` rays, as
+    the in-process tree's."""
+    if mode == "distributed":
+        from .runtime.coordinator import Coordinator
+        program = ("reconstruct", {"params": params.model_dump(mode="json")})
+        return (Coordinator(rig, plan, program, runtime),
+                lambda points: points.take(points.n_rays >= params.rays_out))
+    return LocalStream(make_reconstructor(mode, rig, params, plan)), None

@@ -897,7 +897,7 @@ def test_internal_error_is_one_line_exit_3(tiny, tmp_path, monkeypatch):
     def boom(*args, **kwargs):
         raise RuntimeError("kaboom\nsecond line of the message")
 
-    monkeypatch.setattr(distmocap.pipeline, "reconstruct_file", boom)
+    monkeypatch.setattr(distmocap.pipeline, "stream_file", boom)
     result = invoke(*reconstruct_args(tiny, tmp_path / "out.csv"))
     assert result.exit_code == EXIT_INTERNAL_ERROR == 3
     lines = stderr_lines(result.stderr)
@@ -921,7 +921,7 @@ def test_keyboard_interrupt_exit_130(tiny, tmp_path, monkeypatch):
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(distmocap.pipeline, "reconstruct_file", interrupted)
+    monkeypatch.setattr(distmocap.pipeline, "stream_file", interrupted)
     result = invoke(*reconstruct_args(tiny, tmp_path / "out.csv"))
     assert result.exit_code == EXIT_INTERRUPTED == 130
     lines = stderr_lines(result.stderr)

@@ -55,6 +55,7 @@ import zmq
 from .. import interrupt
 from ..errors import ConfigError, NodeFailed
 from ..reconstruct.frame import Centroids, Hypotheses, stack_frames
+from ..reconstruct.stream import FrameOutcome
 from . import wire
 from .forkserver import ForkServer
 from .forkserver import exit_text as _exit_text
@@ -80,32 +81,6 @@ PUMP_INTERVAL_S = 0.02
 unserved."""
 
 logger = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True, eq=False)
-class FrameOutcome:
-    """One frame's result.
-
-    Attributes
-    ----------
-    frame : int, capture frame number
-    status : "ok" or "lost"
-    reason : str or None, why a lost frame was lost
-    centroids : Centroids or None, the centroids the root left alive (gids as the source gave)
-    hypotheses : Hypotheses or None, the root's output (ray gids as the source gave)
-    latency_s : float or None, the frame entering the coordinator to its result at the sink
-    """
-
-    frame: int
-    status: str
-    reason: str | None = None
-    centroids: Centroids | None = None
-    hypotheses: Hypotheses | None = None
-    latency_s: float | None = None
-
-    @property
-    def ok(self) -> bool:
-        return self.status == "ok"
 
 
 @dataclass
