@@ -2,9 +2,9 @@
 
 `stream_file` is the one loop of every mode: it reads a centroid file frame by frame, runs the
 frames through the mode's stream (`make_stream`: an in-process reconstructor behind
-`distmocap.reconstruct.stream.LocalStream`, or the distributed runtime's `Coordinator`), writes the
-points (CSV, C3D or TRC by the output's extension) and a *frame log* beside the output (``OUT.frames.csv``: one row per frame,
-``frame,status,n_centroids,n_points,compute_ms,reason``). A frame is ``ok`` (reconstructed, maybe
+`distmocap.reconstruct.stream.LocalStream`, or the distributed runtime's `Coordinator`), writes
+the points (CSV, C3D or TRC by the output's extension) and a *frame log* beside the output
+(``OUT.frames.csv``: one row per frame, ``frame,status,n_centroids,n_points,compute_ms,reason``). A frame is ``ok`` (reconstructed, maybe
 with zero points), ``empty`` (a frame number between the first and the last that the input does
 not hold: no camera reported anything) or ``lost`` (the reconstructor failed on it; the reason
 says why). Nothing is dropped silently.
