@@ -40,6 +40,12 @@ plots to ``docs/bench/*.png``:
   (``TreeReconstructor.run_nodes`` in this process, batches of 1 4 8 32 and the floor's batch
   sizes, 64 frames): together, what issue 5's target (60 frames/s under 100 ms on 2 cores)
   needs at each batch size.
+- ``tree-cost`` (section ``tree-cost``, issue 15): thesis-256 at 0.25 px, 8 frames; the
+  centralized reconstructor, the tree on single frames and the tree on batches of 8 frames,
+  interleaved repetition by repetition (``--reps``): tree work (the sum of all node steps) and
+  eq. 3.1 (the sum over levels of the slowest node) against the centralized time, the root's
+  share of eq. 3.1, per-level ms, and the root's ``_finish`` timed part by part. Prints the
+  line ``tree work / centralized = X.XXx; eq. 3.1 / centralized = Y.YYx`` (batches of 8).
 
 Usage::
 
@@ -49,6 +55,7 @@ Usage::
     python scripts/bench.py --sections modes --groups cameras markers --write
     python scripts/bench.py --sections modes --variants thesis-256 --stream-frames 400
     python scripts/bench.py --sections floor --floor-batches 1 8 --floor-frames 200
+    python scripts/bench.py --sections tree-cost --reps 3
     python scripts/bench.py --profile            # cProfile top 25 by tottime on thesis-256
     python scripts/bench.py --scenarios thesis-256 thesis-512 --reps 10 --frames 2
 
@@ -1799,9 +1806,206 @@ def bench_floor(args):
                              "cpu_budget_ms_per_frame": budget}}
 
 
+
+# --------------------------------------------------------------------------------------------
+# tree-cost: the tree's work and critical path against the centralized reconstructor (issue 15)
+# --------------------------------------------------------------------------------------------
+
+COST_SCENARIO, COST_FRAMES, COST_BATCH = "thesis-256", 8, 8
+COST_REPS, QUICK_COST_REPS = 5, 2
+ROOT_PHASES = ("settle", "round_candidates", "resolve", "borrow")
+"""The functions of the root's `_finish` timed apart (`node.py` namespace): settling, the C.1
+recovery over camera pairs, its claims and C.2, the borrowing."""
+
+
+def _node_costs(tree, stats, n_frames: int) -> dict:
+    """Per frame (ms): the sum of all node steps, eq. 3.1, the root's step, per level."""
+    per = 1e3 / n_frames
+    levels = []
+    for ids in tree.levels:
+        times = [stats[i].compute_s for i in ids]
+        levels.append({"nodes": len(ids), "max_ms": max(times) * per,
+                       "total_ms": sum(times) * per})
+    return {"work_ms": sum(lv["total_ms"] for lv in levels),
+            "eq31_ms": sum(lv["max_ms"] for lv in levels),
+            "root_ms": stats[tree.plan.root.id].compute_s * per, "levels": levels}
+
+
+def _median_costs(runs: list) -> dict:
+    """The median over repetitions of every figure of `_node_costs`."""
+    med = {k: float(np.median([r[k] for r in runs])) for k in ("work_ms", "eq31_ms", "root_ms")}
+    med["levels"] = [{k: float(np.median([r["levels"][L][k] for r in runs]))
+                      for k in ("nodes", "max_ms", "total_ms")}
+                     for L in range(len(runs[0]["levels"]))]
+    return med
+
+
+def profile_root(tree, outputs) -> dict:
+    """The root's step re-run alone on its children's `outputs`, with the functions of
+    `ROOT_PHASES` timed (wrapped in the `node` module for this call only): ms per phase, the
+    whole step and its `_finish`."""
+    from distmocap.reconstruct import node as node_mod
+
+    setup = tree.setups[tree.plan.root.id]
+    inputs = [outputs[ref] for _, ref in setup.children]
+    while len(inputs) < 2:
+        inputs.append(type(inputs[0]).empty())
+    spent = dict.fromkeys(ROOT_PHASES + ("_finish",), 0.0)
+    calls = dict.fromkeys(spent, 0)
+    saved = {name: getattr(node_mod, name) for name in spent}
+    in_finish = [False]
+
+    def timed(name, fn):
+        def wrapper(*a, **k):
+            t0 = time.perf_counter()
+            if name == "_finish":
+                in_finish[0] = True
+            try:
+                return fn(*a, **k)
+            finally:
+                if name == "_finish":
+                    in_finish[0] = False
+                if name == "_finish" or in_finish[0]:
+                    spent[name] += time.perf_counter() - t0
+                    calls[name] += 1
+        return wrapper
+
+    for name, fn in saved.items():
+        setattr(node_mod, name, timed(name, fn))
+    try:
+        t0 = time.perf_counter()
+        setup.step(inputs[0], inputs[1], tree.rig, tree.params, tree.grid)
+        step_s = time.perf_counter() - t0
+    finally:
+        for name, fn in saved.items():
+            setattr(node_mod, name, fn)
+    return {"step_ms": step_s * 1e3, **{f"{k}_ms": v * 1e3 for k, v in spent.items()},
+            "calls": calls}
+
+
+def time_tree_cost(scenario: str, reps: int, n_frames: int = COST_FRAMES,
+                   batch: int = COST_BATCH, sigma_px: float = SIGMA_PX) -> dict:
+    """Centralized against the tree on the same frames, interleaved repetition by repetition.
+
+    Per repetition: the centralized reconstructor on each of the `n_frames` frames (ms per
+    frame); the tree (`run_nodes`, the affinity plan) on each frame alone; the tree on batches
+    of `batch` frames (`stack_frames`, as the distributed runtime batches them). Medians over
+    `reps`; the root's `_finish` profiled (`profile_root`) on every single frame of the last
+    repetition. Returns a record (dict)."""
+    from distmocap.reconstruct.frame import stack_frames
+
+    prep = _prepare(scenario, n_frames, sigma_px)
+    rig = prep["scene"].rig
+    params = ReconstructionParams(camera_error_px=sigma_px)
+    grid = _grid(rig, params)
+    plan = make_plan(rig, "affinity", seed=0, grid=grid)
+    central = CentralizedReconstructor(rig, params, grid=grid)
+    tree = TreeReconstructor(rig, plan, params, grid)
+    tables = [centroids_from_frame(fr.frame, fr.cam, fr.uv, rig) for fr in prep["frames"]]
+    batches = [stack_frames(tables[i:i + batch])[0] for i in range(0, n_frames, batch)]
+    central.reconstruct(tables[0])  # compile / load the kernels, fill caches
+    tree.run_nodes(tables[0])
+    tree.run_nodes(batches[0])
+    central_ms, singles, batched, profiles = [], [], [], []
+    for rep in range(reps):
+        t0 = time.perf_counter()
+        for t in tables:
+            central.reconstruct(t)
+        central_ms.append((time.perf_counter() - t0) * 1e3 / n_frames)
+        single = []
+        for t in tables:
+            outputs, stats = tree.run_nodes(t)
+            single.append(_node_costs(tree, stats, 1))
+            if rep == reps - 1:
+                profiles.append(profile_root(tree, outputs))
+        singles.append({k: float(np.mean([s[k] for s in single]))
+                        for k in ("work_ms", "eq31_ms", "root_ms")}
+                       | {"levels": [{k: float(np.mean([s["levels"][L][k] for s in single]))
+                                      for k in ("nodes", "max_ms", "total_ms")}
+                                     for L in range(len(single[0]["levels"]))]})
+        per_batch = []
+        for cent in batches:
+            _, stats = tree.run_nodes(cent)
+            per_batch.append(_node_costs(tree, stats, batch))
+        batched.append(_median_costs(per_batch))
+    profile = {k: float(np.mean([p[k] for p in profiles])) for k in profiles[0] if k != "calls"}
+    profile["calls"] = profiles[0]["calls"]
+    return {"scenario": prep["name"], "sigma_px": sigma_px, "frames": n_frames, "batch": batch,
+            "reps": reps, "centroids": float(np.mean([len(t) for t in tables])),
+            "central_ms": float(np.median(central_ms)), "central_ms_runs": central_ms,
+            "single": _median_costs(singles), "batched": _median_costs(batched),
+            "root_profile": profile}
+
+
+def cost_line(rec: dict) -> str:
+    """The issue's line a script can read (batches of frames)."""
+    c, b = rec["central_ms"], rec["batched"]
+    return (f"tree work / centralized = {b['work_ms'] / c:.2f}x; "
+            f"eq. 3.1 / centralized = {b['eq31_ms'] / c:.2f}x")
+
+
+def bench_tree_cost(args):
+    """Section ``tree-cost``: returns (markdown body, record)."""
+    reps = args.reps if args.reps_given else (QUICK_COST_REPS if args.quick else COST_REPS)
+    t_start = time.perf_counter()
+    common.log(f"tree-cost: {COST_SCENARIO} at {SIGMA_PX:g} px, {COST_FRAMES} frames, "
+               f"{reps} interleaved repetitions ...")
+    rec = time_tree_cost(COST_SCENARIO, reps)
+    c = rec["central_ms"]
+    line = cost_line(rec)
+    common.log(line)
+    rows = []
+    for name, r in (("single frames", rec["single"]), (f"batches of {rec['batch']}",
+                                                       rec["batched"])):
+        rows.append((name, _num(c, 1), _num(r["work_ms"], 1), _num(r["eq31_ms"], 1),
+                     _num(r["root_ms"], 1), f"{r['work_ms'] / c:.2f}x",
+                     f"{r['eq31_ms'] / c:.2f}x", _pct(r["root_ms"] / r["eq31_ms"])))
+    level_rows = []
+    for L, (s, b) in enumerate(zip(rec["single"]["levels"], rec["batched"]["levels"]), 1):
+        level_rows.append((L, int(s["nodes"]), _num(s["total_ms"], 2), _num(s["max_ms"], 2),
+                           _num(b["total_ms"], 2), _num(b["max_ms"], 2)))
+    p = rec["root_profile"]
+    rest = p["_finish_ms"] - sum(p[f"{k}_ms"] for k in ROOT_PHASES)
+    prof_rows = [("root step", _num(p["step_ms"], 1), "-"),
+                 ("phases 1-3 (3D+3D, 3D+2D, 2D+2D)", _num(p["step_ms"] - p["_finish_ms"], 1),
+                  "-"),
+                 ("`_finish`", _num(p["_finish_ms"], 1), p["calls"]["_finish"])]
+    prof_rows += [(f"- `{k}`", _num(p[f"{k}_ms"], 1), p["calls"][k]) for k in ROOT_PHASES]
+    prof_rows.append(("- rest (glue)", _num(rest, 1), "-"))
+    body = "\n".join([
+        "## Tree cost against the centralized reconstructor (issue 15)", "",
+        common.provenance(), "",
+        f"{rec['scenario']} at {SIGMA_PX:g} px, {rec['frames']} frames "
+        f"({rec['centroids']:.0f} centroids per frame), affinity plan (`make_plan(rig, "
+        "\"affinity\", seed=0)`), one process, one thread. Each of "
+        f"{rec['reps']} repetitions runs, one after the other, the centralized reconstructor "
+        "on every frame, the tree (`TreeReconstructor.run_nodes`) on every frame alone, and "
+        f"the tree on batches of {rec['batch']} frames (`stack_frames`); medians over the "
+        "repetitions, so every ratio compares figures of the same minutes on this shared "
+        "machine. tree work = the sum of all node steps (`NodeStats.compute_s`), eq. 3.1 = "
+        "the sum over levels of the slowest node, per frame (a batch's times divided by its "
+        "frames). Targets (issue 15): work <= 1.0x (batches) and <= 1.5x (single frames), "
+        "eq. 3.1 <= 0.6x, root <= 25 % of eq. 3.1.", "",
+        "```", line, "```", "",
+        common.md_table(("tree on", "centralized ms / frame", "tree work ms / frame",
+                         "eq. 3.1 ms / frame", "root ms / frame", "work / centralized",
+                         "eq. 3.1 / centralized", "root / eq. 3.1"), rows), "",
+        "Per level (ms per frame):", "",
+        common.md_table(("level", "nodes", "single: total", "single: max", "batch: total",
+                         "batch: max"), level_rows), "",
+        "The root's step on single frames, re-run alone on its children's outputs with the "
+        "functions of its `_finish` timed (mean over the frames of the last repetition; "
+        "`round_candidates` and `resolve` there are the C.1 recovery over camera pairs and the "
+        "claims and C.2):", "",
+        common.md_table(("root part", "ms / frame", "calls"), prof_rows), "",
+        f"_{time.perf_counter() - t_start:.0f} s in all._"])
+    return body, rec
+
+
 BENCHMARKS = {"centralized": (bench_centralized, "centralized-speed", profile_centralized, True),
               "modes": (bench_modes, "bench-modes", None, False),
-              "floor": (bench_floor, "runtime-floor", None, False)}
+              "floor": (bench_floor, "runtime-floor", None, False),
+              "tree-cost": (bench_tree_cost, "tree-cost", None, False)}
 """Section name -> (benchmark, results.md section, profiler or None, pinned to one CPU)."""
 
 
@@ -1908,6 +2112,7 @@ def parse_args(argv=None) -> argparse.Namespace:
                    help="Do not draw the PNG plots (no matplotlib needed).")
     args = ap.parse_args(argv)
     args.frames = args.frames if args.frames is not None else (1 if args.quick else 3)
+    args.reps_given = args.reps is not None
     args.reps = args.reps if args.reps is not None else (3 if args.quick else 5)
     args.seconds = args.seconds if args.seconds is not None else (2.0 if args.quick else 20.0)
     if args.frames < 1 or args.reps < 1:

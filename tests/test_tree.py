@@ -421,6 +421,39 @@ def test_odd_plans_equal_centralized(rng, children):
     assert_invariants(TreeReconstructor(rig, plan, params), cent)
 
 
+def test_nodes_with_nothing_to_join_pass_their_centroids_up_as_the_phases_would(rng,
+                                                                                 monkeypatch):
+    # cameras that see nothing (here 0-3 and 6, their centroids removed) make nodes with at
+    # most one child holding centroids and no hypotheses: they skip the phases, with the
+    # output and the counts the phases give them
+    import distmocap.reconstruct.node as node_mod
+
+    rig = ring_rig(12)
+    X = spread_points(rng, 40, [-1, -1, 0.2], [1, 1, 1.8], min_sep=0.03)
+    cent, _, _ = frame_of(rig, X, sigma_px=0.3, rng=rng)
+    cent = cent.take(~np.isin(cent.cam, [0, 1, 2, 3, 6]))
+    params = ReconstructionParams(camera_error_px=0.3)
+    tree = TreeReconstructor(rig, index_plan(12), params)
+    taken = []
+    check = node_mod._nothing_to_join
+    monkeypatch.setattr(node_mod, "_nothing_to_join",
+                        lambda l, r: taken.append(check(l, r)) or taken[-1])
+    fast_out, fast_stats = tree.run_nodes(cent)
+    assert sum(taken) >= 3  # nodes (0, 1), (2, 3), (6, 7) and the one above (0..3)
+    monkeypatch.setattr(node_mod, "_nothing_to_join", lambda l, r: False)
+    full_out, full_stats = tree.run_nodes(cent)
+    for f, g in zip(fast_out, full_out):
+        assert np.array_equal(f.cent.gid, g.cent.gid) and np.array_equal(f.cent.uv, g.cent.uv)
+        assert ray_sets(f.hyp) == ray_sets(g.hyp)
+        assert np.array_equal(f.hyp.X, g.hyp.X)
+    for f, g in zip(fast_stats, full_stats):
+        assert {k: v for k, v in f.to_dict().items() if k != "compute_s"} == \
+            {k: v for k, v in g.to_dict().items() if k != "compute_s"}
+        assert np.array_equal(f.claimed_gids, g.claimed_gids)
+        assert np.array_equal(f.big_ray_ptr, g.big_ray_ptr)
+        assert np.array_equal(f.big_ray_gid, g.big_ray_gid)
+
+
 def test_one_camera_plan_gives_nothing_and_keeps_every_centroid(rng):
     rig = ring_rig(1)
     cent, _, _ = frame_of(rig, spread_points(rng, 5, [-0.5, -0.5, 0.5], [0.5, 0.5, 1.5]))

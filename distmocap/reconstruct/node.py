@@ -281,6 +281,8 @@ def node_step(left: NodeOutput, right: NodeOutput, rig: Rig, params: Reconstruct
     mask_r = _camera_mask(node_cameras_right, C, "node_cameras_right")
     pairs, F = pair_data
     alive_in = concat_centroids([left.cent, right.cent])
+    if not is_root and _nothing_to_join(left, right):
+        return _pass_through(alive_in, t0)
     hyp = concat_hypotheses([left.hyp, right.hyp])
     pool = _pool(alive_in, hyp)  # every centroid the node holds, alive or a ray
     n3d_in = len(hyp)
@@ -395,6 +397,26 @@ def _finish(big, small, pool, rig, p, grid, recovery_data):
 
 
 # ---------------------------------------------------------------------------------------------
+
+
+def _nothing_to_join(left: NodeOutput, right: NodeOutput) -> bool:
+    """True when a node's phases cannot make or change a hypothesis: no hypotheses come in and
+    at most one child has centroids (no camera pair across the children has a centroid in both
+    of its cameras). About half the nodes of thesis-256 (cameras that see no marker)."""
+    return (len(left.hyp) == 0 and len(right.hyp) == 0
+            and (len(left.cent) == 0 or len(right.cent) == 0))
+
+
+def _pass_through(alive: Centroids, t0: float):
+    """The output and stats of a node for which `_nothing_to_join` holds: its children's
+    centroids go up alive, as the three phases would leave them (no candidates, no claims)."""
+    none = np.zeros(0, np.int64)
+    stats = NodeStats(
+        node=-1, level=0, compute_s=0.0, n2d_in=len(alive), n2d_deleted=0, n2d_out=len(alive),
+        n3d_in=0, n3d_big=0, n3d_small=0, merged=0, associated=0, candidates=0,
+        claimed_gids=none, big_ray_ptr=np.zeros(1, np.int64), big_ray_gid=none)
+    stats.compute_s = time.perf_counter() - t0
+    return NodeOutput(alive, Hypotheses.empty()), stats
 
 
 def _camera_mask(cameras, n_cameras, name):
