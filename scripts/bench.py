@@ -1831,13 +1831,18 @@ def _node_costs(tree, stats, n_frames: int) -> dict:
             "root_ms": stats[tree.plan.root.id].compute_s * per, "levels": levels}
 
 
-def _median_costs(runs: list) -> dict:
-    """The median over repetitions of every figure of `_node_costs`."""
-    med = {k: float(np.median([r[k] for r in runs])) for k in ("work_ms", "eq31_ms", "root_ms")}
-    med["levels"] = [{k: float(np.median([r["levels"][L][k] for r in runs]))
+def _median_costs(runs: list, average=np.median) -> dict:
+    """The median (or `average`) over runs of every figure of `_node_costs`."""
+    med = {k: float(average([r[k] for r in runs])) for k in ("work_ms", "eq31_ms", "root_ms")}
+    med["levels"] = [{k: float(average([r["levels"][L][k] for r in runs]))
                       for k in ("nodes", "max_ms", "total_ms")}
                      for L in range(len(runs[0]["levels"]))]
     return med
+
+
+def _mean_costs(runs: list) -> dict:
+    """The mean over frames (or batches) of every figure of `_node_costs`."""
+    return _median_costs(runs, np.mean)
 
 
 def profile_root(tree, outputs) -> dict:
@@ -1885,15 +1890,18 @@ def profile_root(tree, outputs) -> dict:
 
 def time_tree_cost(scenario: str, reps: int, n_frames: int = COST_FRAMES,
                    batch: int = COST_BATCH, sigma_px: float = SIGMA_PX) -> dict:
-    """Centralized against the tree on the same frames, interleaved repetition by repetition.
+    """Centralized against the tree on the same frames, interleaved frame by frame.
 
-    Per repetition: the centralized reconstructor on each of the `n_frames` frames (ms per
-    frame); the tree (`run_nodes`, the affinity plan) on each frame alone; the tree on batches
-    of `batch` frames (`stack_frames`, as the distributed runtime batches them). Medians over
-    `reps`; the root's `_finish` profiled (`profile_root`) on every single frame of the last
-    repetition. Returns a record (dict)."""
+    Every time is CPU time of this thread (``time.thread_time``: what another process on a
+    shared core takes does not count). Per repetition, for each of the `n_frames` frames: the
+    centralized reconstructor, then the tree (`run_nodes`, the affinity plan) on that frame
+    alone; then the tree on batches of `batch` frames (`stack_frames`, as the distributed
+    runtime batches them). Medians over `reps`; the root's `_finish` profiled
+    (`profile_root`, wall time) on every single frame of the last repetition. Returns a record
+    (dict)."""
     from distmocap.reconstruct.frame import stack_frames
 
+    clock = time.thread_time
     prep = _prepare(scenario, n_frames, sigma_px)
     rig = prep["scene"].rig
     params = ReconstructionParams(camera_error_px=sigma_px)
@@ -1908,33 +1916,27 @@ def time_tree_cost(scenario: str, reps: int, n_frames: int = COST_FRAMES,
     tree.run_nodes(batches[0])
     central_ms, singles, batched, profiles = [], [], [], []
     for rep in range(reps):
-        t0 = time.perf_counter()
+        c_ms, single = [], []
         for t in tables:
+            c0 = clock()
             central.reconstruct(t)
-        central_ms.append((time.perf_counter() - t0) * 1e3 / n_frames)
-        single = []
-        for t in tables:
-            outputs, stats = tree.run_nodes(t)
+            c_ms.append((clock() - c0) * 1e3)
+            outputs, stats = tree.run_nodes(t, clock=clock)
             single.append(_node_costs(tree, stats, 1))
             if rep == reps - 1:
                 profiles.append(profile_root(tree, outputs))
-        singles.append({k: float(np.mean([s[k] for s in single]))
-                        for k in ("work_ms", "eq31_ms", "root_ms")}
-                       | {"levels": [{k: float(np.mean([s["levels"][L][k] for s in single]))
-                                      for k in ("nodes", "max_ms", "total_ms")}
-                                     for L in range(len(single[0]["levels"]))]})
-        per_batch = []
-        for cent in batches:
-            _, stats = tree.run_nodes(cent)
-            per_batch.append(_node_costs(tree, stats, batch))
-        batched.append(_median_costs(per_batch))
+        central_ms.append(float(np.mean(c_ms)))
+        singles.append(_mean_costs(single))
+        batched.append(_mean_costs([_node_costs(tree, tree.run_nodes(cent, clock=clock)[1],
+                                                batch) for cent in batches]))
     profile = {k: float(np.mean([p[k] for p in profiles])) for k in profiles[0] if k != "calls"}
     profile["calls"] = profiles[0]["calls"]
     return {"scenario": prep["name"], "sigma_px": sigma_px, "frames": n_frames, "batch": batch,
             "reps": reps, "centroids": float(np.mean([len(t) for t in tables])),
             "central_ms": float(np.median(central_ms)), "central_ms_runs": central_ms,
             "single": _median_costs(singles), "batched": _median_costs(batched),
-            "root_profile": profile}
+            "single_runs": [s["work_ms"] for s in singles],
+            "batched_runs": [b["work_ms"] for b in batched], "root_profile": profile}
 
 
 def cost_line(rec: dict) -> str:
@@ -1978,11 +1980,13 @@ def bench_tree_cost(args):
         f"{rec['scenario']} at {SIGMA_PX:g} px, {rec['frames']} frames "
         f"({rec['centroids']:.0f} centroids per frame), affinity plan (`make_plan(rig, "
         "\"affinity\", seed=0)`), one process, one thread. Each of "
-        f"{rec['reps']} repetitions runs, one after the other, the centralized reconstructor "
-        "on every frame, the tree (`TreeReconstructor.run_nodes`) on every frame alone, and "
-        f"the tree on batches of {rec['batch']} frames (`stack_frames`); medians over the "
-        "repetitions, so every ratio compares figures of the same minutes on this shared "
-        "machine. tree work = the sum of all node steps (`NodeStats.compute_s`), eq. 3.1 = "
+        f"{rec['reps']} repetitions runs, frame by frame, the centralized reconstructor and "
+        "then the tree (`TreeReconstructor.run_nodes`) on that frame alone, then the tree on "
+        f"batches of {rec['batch']} frames (`stack_frames`); medians over the repetitions, so "
+        "every ratio compares figures of the same minutes on this shared machine. Times are "
+        "CPU time of the thread (`time.thread_time`; `run_nodes(clock=)` times each node "
+        "step with it), so that other processes on the shared cores count less. "
+        "tree work = the sum of all node steps, eq. 3.1 = "
         "the sum over levels of the slowest node, per frame (a batch's times divided by its "
         "frames). Targets (issue 15): work <= 1.0x (batches) and <= 1.5x (single frames), "
         "eq. 3.1 <= 0.6x, root <= 25 % of eq. 3.1.", "",
@@ -1994,7 +1998,8 @@ def bench_tree_cost(args):
         common.md_table(("level", "nodes", "single: total", "single: max", "batch: total",
                          "batch: max"), level_rows), "",
         "The root's step on single frames, re-run alone on its children's outputs with the "
-        "functions of its `_finish` timed (mean over the frames of the last repetition; "
+        "functions of its `_finish` timed (wall time, mean over the frames of the last "
+        "repetition; "
         "`round_candidates` and `resolve` there are the C.1 recovery over camera pairs and the "
         "claims and C.2):", "",
         common.md_table(("root part", "ms / frame", "calls"), prof_rows), "",

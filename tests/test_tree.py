@@ -454,6 +454,36 @@ def test_nodes_with_nothing_to_join_pass_their_centroids_up_as_the_phases_would(
         assert np.array_equal(f.big_ray_gid, g.big_ray_gid)
 
 
+def assert_same_hypotheses(a, b):
+    for f in ("frame", "X", "rms_px", "ray_ptr", "ray_gid", "ray_cam", "ray_uv"):
+        assert np.array_equal(getattr(a, f), getattr(b, f)), f
+
+
+def test_node_resolve_shortcut_equals_resolve_when_nothing_can_be_big(rng):
+    # a level-1 node's candidates have two rays: with min_rays = 3 resolve accepts nothing and
+    # demotes them untouched, even those holding a claimed centroid; the shortcut must agree
+    from distmocap.reconstruct.kernels import resolve
+    from distmocap.reconstruct.node import _resolve
+
+    rig = ring_rig(6)
+    X = spread_points(rng, 12, [-0.8, -0.8, 0.3], [0.8, 0.8, 1.7], min_sep=0.2)
+    cent, marker, _ = frame_of(rig, X, sigma_px=0.2, rng=rng)
+    groups = [rows_of(marker, m, [m % 6, (m + 1) % 6], cent) for m in range(12)]
+    groups = [g for g in groups if len(g) == 2]
+    groups.append(np.concatenate([groups[0][:1], groups[1][:1]]))  # shares a centroid each
+    two = hypotheses(cent, groups, rig.P)
+    three = hypotheses(cent, [rows_of(marker, 0, [0, 1, 2], cent)], rig.P)
+    claimed = np.array([cent.gid[groups[2][0]], cent.gid[groups[2][0]], 10 ** 6], np.int64)
+    for hyp, min_rays, clm in [(two, 3, None), (two, 3, claimed), (two, 2, claimed),
+                               (concat_hypotheses([two, three]), 3, claimed),
+                               (Hypotheses.empty(), 3, claimed)]:
+        got, want = _resolve(hyp, rig.P, min_rays, clm), resolve(hyp, rig.P, min_rays, clm)
+        for g, w in zip(got[:2], want[:2]):
+            assert_same_hypotheses(g, w)
+        assert np.array_equal(got[2], want[2])
+    assert len(resolve(two, rig.P, 3, claimed)[1]) == len(two)  # demoted, none accepted
+
+
 def test_one_camera_plan_gives_nothing_and_keeps_every_centroid(rng):
     rig = ring_rig(1)
     cent, _, _ = frame_of(rig, spread_points(rng, 5, [-0.5, -0.5, 0.5], [0.5, 0.5, 1.5]))

@@ -431,10 +431,20 @@ def _camera_mask(cameras, n_cameras, name):
 
 
 def _resolve(hyp, P, min_rays, claimed):
-    """`resolve`, without its set-up cost for no hypotheses (most level-1 nodes)."""
-    if len(hyp) == 0:
+    """`resolve`, without its set-up cost where it has nothing to decide.
+
+    With no hypotheses (most level-1 nodes), or none with `min_rays` rays (a level-1 node's
+    two-ray candidates: nothing BIG can claim), `resolve` accepts nothing and returns every
+    hypothesis of two rays or more as demoted, untouched and in input order (rays already
+    claimed are trimmed only from queued, BIG candidates), and the claimed gids sorted once:
+    the same result without its compiled pass.
+    """
+    if len(hyp) == 0 or int(hyp.n_rays.max()) < min_rays:
         done = intsets.unique(np.asarray(claimed if claimed is not None else [], np.int64))
-        return hyp, hyp, done
+        if len(hyp) == 0:
+            return hyp, hyp, done
+        n = hyp.n_rays
+        return Hypotheses.empty(), (hyp if n.min() >= 2 else hyp.take(n >= 2)), done
     return resolve(hyp, P, min_rays, claimed)
 
 

@@ -66,13 +66,15 @@ class TreeReconstructor:
         self.setups = node_setups(plan, rig, grid)
         self.levels = plan.levels
 
-    def run_nodes(self, cent: Centroids, relay=None):
+    def run_nodes(self, cent: Centroids, relay=None, clock=None):
         """Run every node on a centroid table (one frame or a batch).
 
         `relay`, when given, is applied to every node's output before its parent takes it
         (``relay(NodeOutput) -> NodeOutput``): the distributed runtime's wire, whose decoded
         arrays are read-only views (``distmocap.runtime.forkserver.warm_kernels`` compiles the
-        kernels for those).
+        kernels for those). `clock`, when given (``time.thread_time``: CPU seconds of this
+        thread), times each node's step instead of the step's own wall clock: ``compute_s`` of
+        its stats is then that clock's difference around the step.
 
         Returns
         -------
@@ -92,8 +94,11 @@ class TreeReconstructor:
                           for kind, ref in setup.children]
                 while len(inputs) < 2:
                     inputs.append(NodeOutput.empty())
+                c0 = clock() if clock is not None else 0.0
                 outputs[nid], stats[nid] = setup.step(inputs[0], inputs[1], self.rig,
                                                       self.params, self.grid)
+                if clock is not None:
+                    stats[nid].compute_s = clock() - c0
                 if relay is not None:
                     outputs[nid] = relay(outputs[nid])
         return outputs, stats
