@@ -46,6 +46,8 @@ plots to ``docs/bench/*.png``:
   eq. 3.1 (the sum over levels of the slowest node) against the centralized time, the root's
   share of eq. 3.1, per-level ms, and the root's ``_finish`` timed part by part. Prints the
   line ``tree work / centralized = X.XXx; eq. 3.1 / centralized = Y.YYx`` (batches of 8).
+  ``--cost-scenarios`` adds other scenarios (thesis-512, thesis-1024: the issue's trend).
+  ``scripts/tree_cost_ab.py`` runs it for a baseline revision and this one, alternated.
 
 Usage::
 
@@ -1946,22 +1948,20 @@ def cost_line(rec: dict) -> str:
             f"eq. 3.1 / centralized = {b['eq31_ms'] / c:.2f}x")
 
 
-def bench_tree_cost(args):
-    """Section ``tree-cost``: returns (markdown body, record)."""
-    reps = args.reps if args.reps_given else (QUICK_COST_REPS if args.quick else COST_REPS)
-    t_start = time.perf_counter()
-    common.log(f"tree-cost: {COST_SCENARIO} at {SIGMA_PX:g} px, {COST_FRAMES} frames, "
-               f"{reps} interleaved repetitions ...")
-    rec = time_tree_cost(COST_SCENARIO, reps)
+def _cost_rows(rec: dict) -> list:
+    """The summary rows of one scenario's tree-cost record: single frames, batches."""
     c = rec["central_ms"]
-    line = cost_line(rec)
-    common.log(line)
     rows = []
     for name, r in (("single frames", rec["single"]), (f"batches of {rec['batch']}",
                                                        rec["batched"])):
         rows.append((name, _num(c, 1), _num(r["work_ms"], 1), _num(r["eq31_ms"], 1),
                      _num(r["root_ms"], 1), f"{r['work_ms'] / c:.2f}x",
                      f"{r['eq31_ms'] / c:.2f}x", _pct(r["root_ms"] / r["eq31_ms"])))
+    return rows
+
+
+def _cost_details(rec: dict) -> list:
+    """Markdown lines of one scenario: the per-level table and the root's profile."""
     level_rows = []
     for L, (s, b) in enumerate(zip(rec["single"]["levels"], rec["batched"]["levels"]), 1):
         level_rows.append((L, int(s["nodes"]), _num(s["total_ms"], 2), _num(s["max_ms"], 2),
@@ -1974,37 +1974,59 @@ def bench_tree_cost(args):
                  ("`_finish`", _num(p["_finish_ms"], 1), p["calls"]["_finish"])]
     prof_rows += [(f"- `{k}`", _num(p[f"{k}_ms"], 1), p["calls"][k]) for k in ROOT_PHASES]
     prof_rows.append(("- rest (glue)", _num(rest, 1), "-"))
-    body = "\n".join([
-        "## Tree cost against the centralized reconstructor (issue 15)", "",
-        common.provenance(), "",
-        f"{rec['scenario']} at {SIGMA_PX:g} px, {rec['frames']} frames "
-        f"({rec['centroids']:.0f} centroids per frame), affinity plan (`make_plan(rig, "
-        "\"affinity\", seed=0)`), one process, one thread. Each of "
-        f"{rec['reps']} repetitions runs, frame by frame, the centralized reconstructor and "
-        "then the tree (`TreeReconstructor.run_nodes`) on that frame alone, then the tree on "
-        f"batches of {rec['batch']} frames (`stack_frames`); medians over the repetitions, so "
-        "every ratio compares figures of the same minutes on this shared machine. Times are "
-        "CPU time of the thread (`time.thread_time`; `run_nodes(clock=)` times each node "
-        "step with it), so that other processes on the shared cores count less. "
-        "tree work = the sum of all node steps, eq. 3.1 = "
-        "the sum over levels of the slowest node, per frame (a batch's times divided by its "
-        "frames). Targets (issue 15): work <= 1.0x (batches) and <= 1.5x (single frames), "
-        "eq. 3.1 <= 0.6x, root <= 25 % of eq. 3.1.", "",
-        "```", line, "```", "",
-        common.md_table(("tree on", "centralized ms / frame", "tree work ms / frame",
-                         "eq. 3.1 ms / frame", "root ms / frame", "work / centralized",
-                         "eq. 3.1 / centralized", "root / eq. 3.1"), rows), "",
-        "Per level (ms per frame):", "",
+    return [
+        f"{rec['scenario']}, per level (ms per frame):", "",
         common.md_table(("level", "nodes", "single: total", "single: max", "batch: total",
                          "batch: max"), level_rows), "",
-        "The root's step on single frames, re-run alone on its children's outputs with the "
-        "functions of its `_finish` timed (wall time, mean over the frames of the last "
-        "repetition; "
-        "`round_candidates` and `resolve` there are the C.1 recovery over camera pairs and the "
-        "claims and C.2):", "",
-        common.md_table(("root part", "ms / frame", "calls"), prof_rows), "",
-        f"_{time.perf_counter() - t_start:.0f} s in all._"])
-    return body, rec
+        f"{rec['scenario']}, the root's step on single frames, re-run alone on its children's "
+        "outputs with the functions of its `_finish` timed (wall time, mean over the frames of "
+        "the last repetition; `round_candidates` and `resolve` there are the C.1 recovery "
+        "over camera pairs and the claims and C.2):", "",
+        common.md_table(("root part", "ms / frame", "calls"), prof_rows), ""]
+
+
+def bench_tree_cost(args):
+    """Section ``tree-cost``: returns (markdown body, records)."""
+    reps = args.reps if args.reps_given else (QUICK_COST_REPS if args.quick else COST_REPS)
+    scenarios = args.cost_scenarios or [COST_SCENARIO]
+    t_start = time.perf_counter()
+    records = []
+    for name in scenarios:
+        common.log(f"tree-cost: {name} at {SIGMA_PX:g} px, {COST_FRAMES} frames, "
+                   f"{reps} interleaved repetitions ...")
+        records.append(time_tree_cost(name, reps))
+        common.log(f"  {name}: {cost_line(records[-1])}")
+    rows = [(r["scenario"], *row) for r in records for row in _cost_rows(r)]
+    lines = []
+    for r in records:
+        if r["scenario"] == COST_SCENARIO:
+            lines.append(cost_line(r))
+    rec = records[0]
+    body = [
+        "## Tree cost against the centralized reconstructor (issue 15)", "",
+        common.provenance(), "",
+        f"{', '.join(r['scenario'] for r in records)} at {SIGMA_PX:g} px, {rec['frames']} "
+        "frames each, affinity plan (`make_plan(rig, \"affinity\", seed=0)`), one process, "
+        f"one thread. Each of {rec['reps']} repetitions runs, frame by frame, the centralized "
+        "reconstructor and then the tree (`TreeReconstructor.run_nodes`) on that frame alone, "
+        f"then the tree on batches of {rec['batch']} frames (`stack_frames`); medians over the "
+        "repetitions, so every ratio compares figures of the same minutes on this shared "
+        "machine. Times are CPU time of the thread (`time.thread_time`; `run_nodes(clock=)` "
+        "times each node step with it), so that other processes on the shared cores count "
+        "less. tree work = the sum of all node steps, eq. 3.1 = the sum over levels of the "
+        "slowest node, per frame (a batch's times divided by its frames). Targets (issue 15): "
+        "work <= 1.0x (batches) and <= 1.5x (single frames), eq. 3.1 <= 0.6x, root <= 25 % "
+        "of eq. 3.1.", ""]
+    if lines:
+        body += ["```", *lines, "```", ""]
+    body += [common.md_table(("scenario", "tree on", "centralized ms / frame",
+                              "tree work ms / frame", "eq. 3.1 ms / frame", "root ms / frame",
+                              "work / centralized", "eq. 3.1 / centralized", "root / eq. 3.1"),
+                             rows), ""]
+    for r in records:
+        body += _cost_details(r)
+    body.append(f"_{time.perf_counter() - t_start:.0f} s in all._")
+    return "\n".join(body), records
 
 
 BENCHMARKS = {"centralized": (bench_centralized, "centralized-speed", profile_centralized, True),
@@ -2112,6 +2134,10 @@ def parse_args(argv=None) -> argparse.Namespace:
     g.add_argument("--floor-frames", type=int, default=None,
                    help=f"Frames streamed per batch size (default {FLOOR_FRAMES}; --quick "
                         f"{QUICK_FLOOR_FRAMES}).")
+    g = ap.add_argument_group("tree-cost section")
+    g.add_argument("--cost-scenarios", nargs="+", default=None,
+                   help=f"Scenarios of the tree-cost section (default {COST_SCENARIO}; the "
+                        "line for a script is printed for it).")
     g = ap.add_argument_group("modes section (plots)")
     g.add_argument("--no-plots", action="store_true",
                    help="Do not draw the PNG plots (no matplotlib needed).")

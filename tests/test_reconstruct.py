@@ -361,6 +361,21 @@ def test_concat_and_take_keep_rays_with_their_points():
     assert c.ray_ptr.tolist() == [0, 1, 3, 5, 8, 9] and len(c) == 5
 
 
+def test_by_frame_groups_a_batch_by_frame_keeping_each_frames_order():
+    from distmocap.reconstruct.frame import by_frame
+
+    h = Hypotheses(np.array([3, 1, 3, 1, 2]), np.arange(15.0).reshape(5, 3), np.arange(5.0),
+                   np.array([0, 2, 3, 5, 6, 8]), np.arange(8), np.arange(8, dtype=np.int32),
+                   np.arange(16.0).reshape(8, 2))
+    side = np.array([0, 0, 1, 1, 1])
+    s, sd = by_frame(h, side)
+    assert s.frame.tolist() == [1, 1, 2, 3, 3] and s.rms_px.tolist() == [1, 3, 4, 0, 2]
+    assert sd.tolist() == [0, 1, 1, 0, 1]
+    assert s.ray_gid.tolist() == [2, 5, 6, 7, 0, 1, 3, 4]  # rays travel with their points
+    one = h.take(np.array([1, 3]))
+    assert by_frame(one)[0] is one  # in frame order already: untouched
+
+
 def test_refine_fit_test_drops_a_wrong_ray_inside_the_residual_gate(rng):
     rig = ring_rig(10)
     X = np.array([[0.0, 0.0, 1.0], [0.02, 0.01, 1.0]])

@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-__all__ = ["Centroids", "Hypotheses", "concat_hypotheses", "concat_centroids",
+__all__ = ["Centroids", "Hypotheses", "by_frame", "concat_hypotheses", "concat_centroids",
            "stack_frames"]
 
 _I4, _I8, _F8 = np.dtype(np.int32), np.dtype(np.int64), np.dtype(np.float64)
@@ -208,6 +208,27 @@ def concat_hypotheses(parts) -> Hypotheses:
                       np.concatenate([p.ray_gid for p in parts]),
                       np.concatenate([p.ray_cam for p in parts]),
                       np.concatenate([p.ray_uv for p in parts]))
+
+
+def by_frame(hyp: Hypotheses, *along):
+    """`hyp` in frame order, each frame's hypotheses in their relative order (a stable sort: a
+    no-op for one frame), and the per-hypothesis arrays `along` ((H, ...) each) permuted alike.
+
+    A batch's hypotheses come interleaved across frames (one child's, then the other's; claims
+    in score order), and the compiled searches then jump between the frames' centroid grids:
+    on thesis-512 the back-projection search of the root's settling over a batch of 8 frames
+    took 1.7x as long as over the same points in frame order. The kernels treat the frames of
+    a batch apart and break ties by relative order, so each frame's result is the same in
+    either order.
+
+    Returns
+    -------
+    (hyp, *along), reordered (the inputs themselves when already in frame order)
+    """
+    if len(hyp) < 2 or not np.any(hyp.frame[1:] < hyp.frame[:-1]):
+        return (hyp, *along)
+    order = np.argsort(hyp.frame, kind="stable")
+    return (hyp.take(order), *(np.asarray(a)[order] for a in along))
 
 
 def concat_centroids(parts) -> Centroids:

@@ -56,7 +56,7 @@ import numpy as np
 from ..geometry.camera import Rig
 from ..geometry.epipolar import fundamental_matrices
 from . import intsets
-from .frame import Centroids, Hypotheses, concat_centroids, concat_hypotheses
+from .frame import Centroids, Hypotheses, by_frame, concat_centroids, concat_hypotheses
 from .kernels import (CentroidIndex, add_rays, gather_rays,
                       merge_close, refine, resolve)
 from .params import ReconstructionParams
@@ -289,6 +289,7 @@ def node_step(left: NodeOutput, right: NodeOutput, rig: Rig, params: Reconstruct
 
     # 3D+3D: merge across the two sides; a merged BIG point claims its rays
     side = np.concatenate([np.zeros(len(left.hyp), np.int64), np.ones(len(right.hyp), np.int64)])
+    hyp, side = by_frame(hyp, side)  # locality of the searches over a batch
     merged_n = 0
     if len(left.hyp) and len(right.hyp):
         hyp, merged_n = merge_close(hyp, P, p.distance3d, side=side,

@@ -14,7 +14,7 @@ from scipy.stats import chi2
 from ..geometry.camera import Rig, project_ideal
 from ..geometry.triangulate import triangulate
 from . import intsets
-from .frame import Centroids, Hypotheses, concat_hypotheses
+from .frame import Centroids, Hypotheses, by_frame, concat_hypotheses
 from .kernels import (CentroidIndex, absorb, add_rays, carry_hits, dedupe_close, drop_rays,
                       gather_rays, match_pairs, merge_close, pair_hypotheses, reassociate, refine,
                       resolve, score_order)
@@ -152,10 +152,12 @@ def settle(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
 
     # one search serves both: absorb takes the nearest hits, reassociate all of them for the
     # points absorb left where they were (most), searching again only for those it moved
-    before = points
+    # in frame order (`by_frame`: a batch's searches stay within one frame's centroids)
+    before = by_frame(points)[0]
     hits = hits_of(before)
     points, source = absorb(before, cent, rig, p.distance2d3d, p.min_rays, grid,
                             p.max_outlier_drops, index=index, hits=hits, return_source=True)
+    points, source = by_frame(points, source)
     hits = carry_hits(hits, before, points, source, lambda only: hits_of(points, only))
     points = reassociate(points, cent, rig, p.distance2d3d, p.min_rays, grid,
                          p.max_outlier_drops, index=index, sigma_px=p.camera_error_px,
