@@ -12,7 +12,7 @@ from distmocap.plan.tree import Plan, PlanNode
 from distmocap.reconstruct.centralized import CentralizedReconstructor, centroids_from_frame
 from distmocap.reconstruct.frame import (Centroids, Hypotheses, concat_centroids,
                                          concat_hypotheses)
-from distmocap.reconstruct.node import NodeOutput, cross_pairs, node_step
+from distmocap.reconstruct.node import NodeOutput, NodeStats, cross_pairs, node_step
 from distmocap.reconstruct.params import ReconstructionParams
 from distmocap.reconstruct.tree import (LEVEL_KEYS, TreeReconstructor, level_table,
                                         markers_by_level)
@@ -513,6 +513,45 @@ def test_a_batch_of_frames_gives_each_frame_its_own_points(rng):
         assert np.all(a.frame == f)
         assert np.allclose(sorted(map(tuple, batch.X[batch.frame == f])), sorted(map(tuple, a.X)),
                            atol=1e-9)
+
+
+def test_a_large_batch_runs_in_groups_of_frames_with_each_frames_result(rng, monkeypatch):
+    # above CHUNK_CENTROIDS a node step runs on groups of frames (the caches): every node's
+    # output and counts are those of the whole batch at once
+    import distmocap.reconstruct.node as node_mod
+
+    rig = ring_rig(8)
+    parts, offset = [], 0
+    for f in range(4):
+        X = spread_points(rng, 25, [-1, -1, 0.2], [1, 1, 1.8], min_sep=0.03)
+        cam, uv, _, _ = observe(rig, X, 0.3, rng)
+        parts.append(centroids_from_frame(20 + f, cam, uv, rig, gid_offset=offset))
+        offset += len(parts[-1])
+    cent = concat_centroids(parts)
+    tree = TreeReconstructor(rig, index_plan(8), ReconstructionParams(camera_error_px=0.3))
+    whole_out, whole_stats = tree.run_nodes(cent)
+    groups = []
+    chunks = node_mod._frame_chunks
+    monkeypatch.setattr(node_mod, "CHUNK_CENTROIDS", 120)
+    monkeypatch.setattr(node_mod, "_frame_chunks",
+                        lambda l, r: groups.append(chunks(l, r)) or groups[-1])
+    split_out, split_stats = tree.run_nodes(cent)
+    assert sum(g is not None for g in groups) >= 4  # the root and the nodes below it
+    assert max(int(g[1].max()) for g in groups if g is not None) >= 1
+    for w, s in zip(whole_out, split_out):
+        assert ray_sets(w.hyp) == ray_sets(s.hyp)
+        assert sorted(w.cent.gid.tolist()) == sorted(s.cent.gid.tolist())
+        a, b = by_rays(w.hyp), by_rays(s.hyp)
+        assert all(np.allclose(a[k], b[k], atol=1e-9) for k in a)
+    for w, s in zip(whole_stats, split_stats):
+        for k in NodeStats.NUMBERS[3:]:
+            assert getattr(w, k) == getattr(s, k), k
+        assert np.array_equal(w.claimed_gids, s.claimed_gids)
+        assert csr_sets(w.big_ray_ptr, w.big_ray_gid) == csr_sets(s.big_ray_ptr, s.big_ray_gid)
+
+
+def csr_sets(ptr, gid):
+    return sorted(tuple(sorted(gid[a:b].tolist())) for a, b in zip(ptr[:-1], ptr[1:]))
 
 
 def small_scene(noise_px, seed=2, people=1):

@@ -274,6 +274,13 @@ def node_step(left: NodeOutput, right: NodeOutput, rig: Rig, params: Reconstruct
     stats : NodeStats
     """
     t0 = time.perf_counter()
+    chunk_of = _frame_chunks(left, right)
+    if chunk_of is not None:  # a large batch: frame by frame groups that fit the caches
+        parts = [node_step(_frames_of(left, chunk_of, k), _frames_of(right, chunk_of, k), rig,
+                           params, node_cameras_left, node_cameras_right, pair_data, grid,
+                           is_root, recovery_data)
+                 for k in range(int(chunk_of[1].max()) + 1)]
+        return _joined(parts, t0)
     p = params
     P = rig.P
     C = len(rig)
@@ -398,6 +405,64 @@ def _finish(big, small, pool, rig, p, grid, recovery_data):
 
 
 # ---------------------------------------------------------------------------------------------
+
+
+CHUNK_CENTROIDS = 65536
+"""A node step over a batch holding more centroids than this (alive ones and rays of its
+hypotheses, both children) runs on groups of consecutive frames of at most this many, one
+after the other (a frame more than this is a group alone). Each frame's result is the same
+(frames are independent); the compiled kernels' working set stays in the caches. Measured on
+this 2-core VM (batches of 8 frames, thread CPU time): the root of thesis-512 (about 15,000
+centroids per frame) took 65-82 ms per frame over the whole batch, 47 ms in groups of 4 or
+1 frames; the root of thesis-256 (7,600 per frame, about 61,000 per batch) 13.9 ms whole,
+15.5-17.4 ms in groups of 4 to 1 (per-call costs), so it stays whole."""
+
+
+def _frame_chunks(left: NodeOutput, right: NodeOutput):
+    """None, or (frames (B,) sorted, group (B,) int64) when the children hand up more than
+    `CHUNK_CENTROIDS` centroids and rays over several frames: consecutive frames grouped
+    while a group holds at most that many."""
+    parts = (left.cent.frame, right.cent.frame, np.repeat(left.hyp.frame, left.hyp.n_rays),
+             np.repeat(right.hyp.frame, right.hyp.n_rays))
+    if sum(len(f) for f in parts) <= CHUNK_CENTROIDS:
+        return None
+    frames, count = np.unique(np.concatenate(parts), return_counts=True)
+    if len(frames) < 2:
+        return None
+    group = np.zeros(len(frames), np.int64)
+    held = 0
+    for i, n in enumerate(count.tolist()):  # B frames: a short loop
+        if held and held + n > CHUNK_CENTROIDS:
+            group[i:] += 1
+            held = 0
+        held += n
+    return (frames, group) if group[-1] > 0 else None
+
+
+def _frames_of(out: NodeOutput, chunk_of, k: int) -> NodeOutput:
+    """The rows of a child's output whose frame is in group `k` of ``chunk_of = (frames,
+    group)``."""
+    frames, group = chunk_of
+    return NodeOutput(out.cent.take(group[np.searchsorted(frames, out.cent.frame)] == k),
+                      out.hyp.take(group[np.searchsorted(frames, out.hyp.frame)] == k))
+
+
+def _joined(parts, t0: float):
+    """One node step's output and stats from its steps over groups of frames."""
+    outs, sts = zip(*parts)
+    ptrs, gids, shift = [np.zeros(1, np.int64)], [], 0
+    for st in sts:
+        ptrs.append(st.big_ray_ptr[1:] + shift)
+        gids.append(st.big_ray_gid)
+        shift += len(st.big_ray_gid)
+    sums = {k: int(sum(getattr(st, k) for st in sts)) for k in NodeStats.NUMBERS[3:]}
+    stats = NodeStats(node=-1, level=0, compute_s=0.0, **sums,
+                      claimed_gids=np.sort(np.concatenate([st.claimed_gids for st in sts])),
+                      big_ray_ptr=np.concatenate(ptrs), big_ray_gid=np.concatenate(gids))
+    out = NodeOutput(concat_centroids([o.cent for o in outs]),
+                     concat_hypotheses([o.hyp for o in outs]))
+    stats.compute_s = time.perf_counter() - t0
+    return out, stats
 
 
 def _nothing_to_join(left: NodeOutput, right: NodeOutput) -> bool:
