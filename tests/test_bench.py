@@ -225,3 +225,24 @@ def test_tree_compute_batches_frames_as_the_runtime_does():
     rec = bench.time_tree_compute(TreeReconstructor(rig, plan), tables, 4, 8)
     assert rec["frames"] == 8 and rec["batch_frames"] == 4
     assert rec["cpu_ms_per_frame"] > 0 and rec["wall_ms_per_frame"] > 0
+
+
+def test_tree_cost_sums_node_steps_and_slowest_per_level_per_frame():
+    # run_nodes(clock=) times every node step with the clock given: a clock that advances one
+    # second per reading makes every step last exactly 1 s
+    import itertools
+
+    from distmocap.reconstruct.tree import TreeReconstructor
+
+    rig, plan, tables = _ring8_tables()
+    tree = TreeReconstructor(rig, plan)
+    ticks = itertools.count()
+    _, stats = tree.run_nodes(bench._batched(tables, 0, 4), clock=lambda: float(next(ticks)))
+    assert [s.compute_s for s in stats] == [1.0] * len(plan.nodes)
+    costs = bench._node_costs(tree, stats, 4)
+    assert costs["work_ms"] == 1e3 * len(plan.nodes) / 4
+    assert costs["eq31_ms"] == 1e3 * len(plan.levels) / 4 and costs["root_ms"] == 250.0
+    assert [lv["nodes"] for lv in costs["levels"]] == [len(ids) for ids in plan.levels]
+    rec = {"central_ms": 500.0, "batched": costs}
+    assert bench.cost_line(rec) == (f"tree work / centralized = {len(plan.nodes) / 2:.2f}x; "
+                                    f"eq. 3.1 / centralized = {len(plan.levels) / 2:.2f}x")
