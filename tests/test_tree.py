@@ -12,7 +12,7 @@ from distmocap.plan.tree import Plan, PlanNode
 from distmocap.reconstruct.centralized import CentralizedReconstructor, centroids_from_frame
 from distmocap.reconstruct.frame import (Centroids, Hypotheses, concat_centroids,
                                          concat_hypotheses)
-from distmocap.reconstruct.node import NodeOutput, cross_pairs, node_step
+from distmocap.reconstruct.node import NodeOutput, NodeStats, cross_pairs, node_step
 from distmocap.reconstruct.params import ReconstructionParams
 from distmocap.reconstruct.tree import (LEVEL_KEYS, TreeReconstructor, level_table,
                                         markers_by_level)
@@ -421,6 +421,69 @@ def test_odd_plans_equal_centralized(rng, children):
     assert_invariants(TreeReconstructor(rig, plan, params), cent)
 
 
+def test_nodes_with_nothing_to_join_pass_their_centroids_up_as_the_phases_would(rng,
+                                                                                 monkeypatch):
+    # cameras that see nothing (here 0-3 and 6, their centroids removed) make nodes with at
+    # most one child holding centroids and no hypotheses: they skip the phases, with the
+    # output and the counts the phases give them
+    import distmocap.reconstruct.node as node_mod
+
+    rig = ring_rig(12)
+    X = spread_points(rng, 40, [-1, -1, 0.2], [1, 1, 1.8], min_sep=0.03)
+    cent, _, _ = frame_of(rig, X, sigma_px=0.3, rng=rng)
+    cent = cent.take(~np.isin(cent.cam, [0, 1, 2, 3, 6]))
+    params = ReconstructionParams(camera_error_px=0.3)
+    tree = TreeReconstructor(rig, index_plan(12), params)
+    taken = []
+    check = node_mod._nothing_to_join
+    monkeypatch.setattr(node_mod, "_nothing_to_join",
+                        lambda l, r: taken.append(check(l, r)) or taken[-1])
+    fast_out, fast_stats = tree.run_nodes(cent)
+    assert sum(taken) >= 3  # nodes (0, 1), (2, 3), (6, 7) and the one above (0..3)
+    monkeypatch.setattr(node_mod, "_nothing_to_join", lambda l, r: False)
+    full_out, full_stats = tree.run_nodes(cent)
+    for f, g in zip(fast_out, full_out):
+        assert np.array_equal(f.cent.gid, g.cent.gid) and np.array_equal(f.cent.uv, g.cent.uv)
+        assert ray_sets(f.hyp) == ray_sets(g.hyp)
+        assert np.array_equal(f.hyp.X, g.hyp.X)
+    for f, g in zip(fast_stats, full_stats):
+        assert {k: v for k, v in f.to_dict().items() if k != "compute_s"} == \
+            {k: v for k, v in g.to_dict().items() if k != "compute_s"}
+        assert np.array_equal(f.claimed_gids, g.claimed_gids)
+        assert np.array_equal(f.big_ray_ptr, g.big_ray_ptr)
+        assert np.array_equal(f.big_ray_gid, g.big_ray_gid)
+
+
+def assert_same_hypotheses(a, b):
+    for f in ("frame", "X", "rms_px", "ray_ptr", "ray_gid", "ray_cam", "ray_uv"):
+        assert np.array_equal(getattr(a, f), getattr(b, f)), f
+
+
+def test_node_resolve_shortcut_equals_resolve_when_nothing_can_be_big(rng):
+    # a level-1 node's candidates have two rays: with min_rays = 3 resolve accepts nothing and
+    # demotes them untouched, even those holding a claimed centroid; the shortcut must agree
+    from distmocap.reconstruct.kernels import resolve
+    from distmocap.reconstruct.node import _resolve
+
+    rig = ring_rig(6)
+    X = spread_points(rng, 12, [-0.8, -0.8, 0.3], [0.8, 0.8, 1.7], min_sep=0.2)
+    cent, marker, _ = frame_of(rig, X, sigma_px=0.2, rng=rng)
+    groups = [rows_of(marker, m, [m % 6, (m + 1) % 6], cent) for m in range(12)]
+    groups = [g for g in groups if len(g) == 2]
+    groups.append(np.concatenate([groups[0][:1], groups[1][:1]]))  # shares a centroid each
+    two = hypotheses(cent, groups, rig.P)
+    three = hypotheses(cent, [rows_of(marker, 0, [0, 1, 2], cent)], rig.P)
+    claimed = np.array([cent.gid[groups[2][0]], cent.gid[groups[2][0]], 10 ** 6], np.int64)
+    for hyp, min_rays, clm in [(two, 3, None), (two, 3, claimed), (two, 2, claimed),
+                               (concat_hypotheses([two, three]), 3, claimed),
+                               (Hypotheses.empty(), 3, claimed)]:
+        got, want = _resolve(hyp, rig.P, min_rays, clm), resolve(hyp, rig.P, min_rays, clm)
+        for g, w in zip(got[:2], want[:2]):
+            assert_same_hypotheses(g, w)
+        assert np.array_equal(got[2], want[2])
+    assert len(resolve(two, rig.P, 3, claimed)[1]) == len(two)  # demoted, none accepted
+
+
 def test_one_camera_plan_gives_nothing_and_keeps_every_centroid(rng):
     rig = ring_rig(1)
     cent, _, _ = frame_of(rig, spread_points(rng, 5, [-0.5, -0.5, 0.5], [0.5, 0.5, 1.5]))
@@ -450,6 +513,45 @@ def test_a_batch_of_frames_gives_each_frame_its_own_points(rng):
         assert np.all(a.frame == f)
         assert np.allclose(sorted(map(tuple, batch.X[batch.frame == f])), sorted(map(tuple, a.X)),
                            atol=1e-9)
+
+
+def test_a_large_batch_runs_in_groups_of_frames_with_each_frames_result(rng, monkeypatch):
+    # above CHUNK_CENTROIDS a node step runs on groups of frames (the caches): every node's
+    # output and counts are those of the whole batch at once
+    import distmocap.reconstruct.node as node_mod
+
+    rig = ring_rig(8)
+    parts, offset = [], 0
+    for f in range(4):
+        X = spread_points(rng, 25, [-1, -1, 0.2], [1, 1, 1.8], min_sep=0.03)
+        cam, uv, _, _ = observe(rig, X, 0.3, rng)
+        parts.append(centroids_from_frame(20 + f, cam, uv, rig, gid_offset=offset))
+        offset += len(parts[-1])
+    cent = concat_centroids(parts)
+    tree = TreeReconstructor(rig, index_plan(8), ReconstructionParams(camera_error_px=0.3))
+    whole_out, whole_stats = tree.run_nodes(cent)
+    groups = []
+    chunks = node_mod._frame_chunks
+    monkeypatch.setattr(node_mod, "CHUNK_CENTROIDS", 120)
+    monkeypatch.setattr(node_mod, "_frame_chunks",
+                        lambda l, r: groups.append(chunks(l, r)) or groups[-1])
+    split_out, split_stats = tree.run_nodes(cent)
+    assert sum(g is not None for g in groups) >= 4  # the root and the nodes below it
+    assert max(int(g[1].max()) for g in groups if g is not None) >= 1
+    for w, s in zip(whole_out, split_out):
+        assert ray_sets(w.hyp) == ray_sets(s.hyp)
+        assert sorted(w.cent.gid.tolist()) == sorted(s.cent.gid.tolist())
+        a, b = by_rays(w.hyp), by_rays(s.hyp)
+        assert all(np.allclose(a[k], b[k], atol=1e-9) for k in a)
+    for w, s in zip(whole_stats, split_stats):
+        for k in NodeStats.NUMBERS[3:]:
+            assert getattr(w, k) == getattr(s, k), k
+        assert np.array_equal(w.claimed_gids, s.claimed_gids)
+        assert csr_sets(w.big_ray_ptr, w.big_ray_gid) == csr_sets(s.big_ray_ptr, s.big_ray_gid)
+
+
+def csr_sets(ptr, gid):
+    return sorted(tuple(sorted(gid[a:b].tolist())) for a, b in zip(ptr[:-1], ptr[1:]))
 
 
 def small_scene(noise_px, seed=2, people=1):

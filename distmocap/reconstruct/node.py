@@ -56,7 +56,7 @@ import numpy as np
 from ..geometry.camera import Rig
 from ..geometry.epipolar import fundamental_matrices
 from . import intsets
-from .frame import Centroids, Hypotheses, concat_centroids, concat_hypotheses
+from .frame import Centroids, Hypotheses, by_frame, concat_centroids, concat_hypotheses
 from .kernels import (CentroidIndex, add_rays, gather_rays,
                       merge_close, refine, resolve)
 from .params import ReconstructionParams
@@ -274,6 +274,13 @@ def node_step(left: NodeOutput, right: NodeOutput, rig: Rig, params: Reconstruct
     stats : NodeStats
     """
     t0 = time.perf_counter()
+    chunk_of = _frame_chunks(left, right)
+    if chunk_of is not None:  # a large batch: frame by frame groups that fit the caches
+        parts = [node_step(_frames_of(left, chunk_of, k), _frames_of(right, chunk_of, k), rig,
+                           params, node_cameras_left, node_cameras_right, pair_data, grid,
+                           is_root, recovery_data)
+                 for k in range(int(chunk_of[1].max()) + 1)]
+        return _joined(parts, t0)
     p = params
     P = rig.P
     C = len(rig)
@@ -281,12 +288,15 @@ def node_step(left: NodeOutput, right: NodeOutput, rig: Rig, params: Reconstruct
     mask_r = _camera_mask(node_cameras_right, C, "node_cameras_right")
     pairs, F = pair_data
     alive_in = concat_centroids([left.cent, right.cent])
+    if not is_root and _nothing_to_join(left, right):
+        return _pass_through(alive_in, t0)
     hyp = concat_hypotheses([left.hyp, right.hyp])
     pool = _pool(alive_in, hyp)  # every centroid the node holds, alive or a ray
     n3d_in = len(hyp)
 
     # 3D+3D: merge across the two sides; a merged BIG point claims its rays
     side = np.concatenate([np.zeros(len(left.hyp), np.int64), np.ones(len(right.hyp), np.int64)])
+    hyp, side = by_frame(hyp, side)  # locality of the searches over a batch
     merged_n = 0
     if len(left.hyp) and len(right.hyp):
         hyp, merged_n = merge_close(hyp, P, p.distance3d, side=side,
@@ -397,6 +407,84 @@ def _finish(big, small, pool, rig, p, grid, recovery_data):
 # ---------------------------------------------------------------------------------------------
 
 
+CHUNK_CENTROIDS = 65536
+"""A node step over a batch holding more centroids than this (alive ones and rays of its
+hypotheses, both children) runs on groups of consecutive frames of at most this many, one
+after the other (a frame more than this is a group alone). Each frame's result is the same
+(frames are independent); the compiled kernels' working set stays in the caches. Measured on
+this 2-core VM (batches of 8 frames, thread CPU time): the root of thesis-512 (about 15,000
+centroids per frame) took 65-82 ms per frame over the whole batch, 47 ms in groups of 4 or
+1 frames; the root of thesis-256 (7,600 per frame, about 61,000 per batch) 13.9 ms whole,
+15.5-17.4 ms in groups of 4 to 1 (per-call costs), so it stays whole."""
+
+
+def _frame_chunks(left: NodeOutput, right: NodeOutput):
+    """None, or (frames (B,) sorted, group (B,) int64) when the children hand up more than
+    `CHUNK_CENTROIDS` centroids and rays over several frames: consecutive frames grouped
+    while a group holds at most that many."""
+    parts = (left.cent.frame, right.cent.frame, np.repeat(left.hyp.frame, left.hyp.n_rays),
+             np.repeat(right.hyp.frame, right.hyp.n_rays))
+    if sum(len(f) for f in parts) <= CHUNK_CENTROIDS:
+        return None
+    frames, count = np.unique(np.concatenate(parts), return_counts=True)
+    if len(frames) < 2:
+        return None
+    group = np.zeros(len(frames), np.int64)
+    held = 0
+    for i, n in enumerate(count.tolist()):  # B frames: a short loop
+        if held and held + n > CHUNK_CENTROIDS:
+            group[i:] += 1
+            held = 0
+        held += n
+    return (frames, group) if group[-1] > 0 else None
+
+
+def _frames_of(out: NodeOutput, chunk_of, k: int) -> NodeOutput:
+    """The rows of a child's output whose frame is in group `k` of ``chunk_of = (frames,
+    group)``."""
+    frames, group = chunk_of
+    return NodeOutput(out.cent.take(group[np.searchsorted(frames, out.cent.frame)] == k),
+                      out.hyp.take(group[np.searchsorted(frames, out.hyp.frame)] == k))
+
+
+def _joined(parts, t0: float):
+    """One node step's output and stats from its steps over groups of frames."""
+    outs, sts = zip(*parts)
+    ptrs, gids, shift = [np.zeros(1, np.int64)], [], 0
+    for st in sts:
+        ptrs.append(st.big_ray_ptr[1:] + shift)
+        gids.append(st.big_ray_gid)
+        shift += len(st.big_ray_gid)
+    sums = {k: int(sum(getattr(st, k) for st in sts)) for k in NodeStats.NUMBERS[3:]}
+    stats = NodeStats(node=-1, level=0, compute_s=0.0, **sums,
+                      claimed_gids=np.sort(np.concatenate([st.claimed_gids for st in sts])),
+                      big_ray_ptr=np.concatenate(ptrs), big_ray_gid=np.concatenate(gids))
+    out = NodeOutput(concat_centroids([o.cent for o in outs]),
+                     concat_hypotheses([o.hyp for o in outs]))
+    stats.compute_s = time.perf_counter() - t0
+    return out, stats
+
+
+def _nothing_to_join(left: NodeOutput, right: NodeOutput) -> bool:
+    """True when a node's phases cannot make or change a hypothesis: no hypotheses come in and
+    at most one child has centroids (no camera pair across the children has a centroid in both
+    of its cameras). About half the nodes of thesis-256 (cameras that see no marker)."""
+    return (len(left.hyp) == 0 and len(right.hyp) == 0
+            and (len(left.cent) == 0 or len(right.cent) == 0))
+
+
+def _pass_through(alive: Centroids, t0: float):
+    """The output and stats of a node for which `_nothing_to_join` holds: its children's
+    centroids go up alive, as the three phases would leave them (no candidates, no claims)."""
+    none = np.zeros(0, np.int64)
+    stats = NodeStats(
+        node=-1, level=0, compute_s=0.0, n2d_in=len(alive), n2d_deleted=0, n2d_out=len(alive),
+        n3d_in=0, n3d_big=0, n3d_small=0, merged=0, associated=0, candidates=0,
+        claimed_gids=none, big_ray_ptr=np.zeros(1, np.int64), big_ray_gid=none)
+    stats.compute_s = time.perf_counter() - t0
+    return NodeOutput(alive, Hypotheses.empty()), stats
+
+
 def _camera_mask(cameras, n_cameras, name):
     cams = np.asarray(cameras)
     if cams.dtype == bool:
@@ -409,10 +497,20 @@ def _camera_mask(cameras, n_cameras, name):
 
 
 def _resolve(hyp, P, min_rays, claimed):
-    """`resolve`, without its set-up cost for no hypotheses (most level-1 nodes)."""
-    if len(hyp) == 0:
+    """`resolve`, without its set-up cost where it has nothing to decide.
+
+    With no hypotheses (most level-1 nodes), or none with `min_rays` rays (a level-1 node's
+    two-ray candidates: nothing BIG can claim), `resolve` accepts nothing and returns every
+    hypothesis of two rays or more as demoted, untouched and in input order (rays already
+    claimed are trimmed only from queued, BIG candidates), and the claimed gids sorted once:
+    the same result without its compiled pass.
+    """
+    if len(hyp) == 0 or int(hyp.n_rays.max()) < min_rays:
         done = intsets.unique(np.asarray(claimed if claimed is not None else [], np.int64))
-        return hyp, hyp, done
+        if len(hyp) == 0:
+            return hyp, hyp, done
+        n = hyp.n_rays
+        return Hypotheses.empty(), (hyp if n.min() >= 2 else hyp.take(n >= 2)), done
     return resolve(hyp, P, min_rays, claimed)
 
 
