@@ -62,3 +62,39 @@ def spread_points(rng, n, lo, hi, min_sep=0.03):
 @pytest.fixture
 def small_rig():
     return ring_rig(8)
+
+
+def ring_scene_toml(frames=3, seed=3, room_m=5.0, cameras=8, people=1,
+                    motion='{ kind = "sway" }', noise_px=0.0, spurious_per_camera=None) -> str:
+    """A small scene config (TOML text): a wall ring of `cameras` around a square room of
+    `room_m`, `people` people with `motion`, at 100 Hz."""
+    spurious = "" if spurious_per_camera is None else \
+        f"spurious_per_camera = {spurious_per_camera}\n"
+    return f"""\
+seed = {seed}
+frames = {frames}
+rate_hz = 100.0
+
+[room]
+size = [{room_m}, {room_m}, 3.0]
+
+[cameras]
+focal_px = 1000.0
+resolution = [2048, 2048]
+d_min = 0.3
+
+[[rigs]]
+kind = "wall_ring"
+count = {cameras}
+height = 2.5
+inset = 0.2
+aim = [0.0, 0.0, 1.0]
+
+[[subjects]]
+kind = "people"
+count = {people}
+motion = {motion}
+
+[detection]
+noise_px = {noise_px}
+{spurious}"""

@@ -26,36 +26,10 @@ import tomli_w
 from click.testing import CliRunner
 
 import distmocap
+from conftest import ring_scene_toml
 from distmocap.cli import EXIT_INTERNAL_ERROR, EXIT_INTERRUPTED, EXIT_USER_ERROR, main
 
-TINY_SCENE = """\
-seed = 3
-frames = 3
-rate_hz = 100.0
-
-[room]
-size = [5.0, 5.0, 3.0]
-
-[cameras]
-focal_px = 1000.0
-resolution = [2048, 2048]
-d_min = 0.3
-
-[[rigs]]
-kind = "wall_ring"
-count = 8
-height = 2.5
-inset = 0.2
-aim = [0.0, 0.0, 1.0]
-
-[[subjects]]
-kind = "people"
-count = 1
-motion = { kind = "sway" }
-
-[detection]
-noise_px = 0.0
-"""
+TINY_SCENE = ring_scene_toml()
 
 GENERATED = ("calibration.toml", "centroids.csv", "truth.csv")
 EVALUATE_KEYS = {"truth", "reconstructable", "found", "missed", "ghosts", "rms_mm"}

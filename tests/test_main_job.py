@@ -12,6 +12,7 @@ from pathlib import Path
 import psutil
 import pytest
 from click.testing import CliRunner
+from conftest import ring_scene_toml
 
 from distmocap.cli import main
 from distmocap.errors import NodeFailed
@@ -89,28 +90,7 @@ def test_demo_succeeds_from_a_cold_cache_and_warm_while_two_cpu_hogs_run(tmp_pat
 
 def tiny_capture(tmp_path: Path, frames: int = 12):
     scene = tmp_path / "scene.toml"
-    scene.write_text(f"""seed = 3
-frames = {frames}
-rate_hz = 100.0
-[room]
-size = [5.0, 5.0, 3.0]
-[cameras]
-focal_px = 1000.0
-resolution = [2048, 2048]
-d_min = 0.3
-[[rigs]]
-kind = "wall_ring"
-count = 8
-height = 2.5
-inset = 0.2
-aim = [0.0, 0.0, 1.0]
-[[subjects]]
-kind = "people"
-count = 1
-motion = {{ kind = "sway" }}
-[detection]
-noise_px = 0.0
-""")
+    scene.write_text(ring_scene_toml(frames=frames))
     out = tmp_path / "gen"
     result = CliRunner().invoke(main, ["generate", "--config", str(scene), "--out", str(out),
                                        "--quiet"])
@@ -126,6 +106,18 @@ def a_node_of_this_run() -> psutil.Process:
     return max(servers, key=lambda p: p.create_time()).children()[0]
 
 
+def node_killer(killed: list, at_frame: int = 3, pause_s: float = 0.0):
+    """An `on_outcome` that SIGKILLs one node of the run when frame `at_frame` comes out (its
+    pid goes into `killed`), then waits `pause_s`."""
+    def kill(outcome):
+        if outcome.frame == at_frame and not killed:
+            victim = a_node_of_this_run()
+            victim.kill()
+            killed.append(victim.pid)
+            time.sleep(pause_s)
+    return kill
+
+
 def test_a_killed_node_without_restarts_keeps_the_finished_frames_and_logs_every_frame(
         tmp_path):
     cap = tiny_capture(tmp_path, frames=12)
@@ -133,13 +125,7 @@ def test_a_killed_node_without_restarts_keeps_the_finished_frames_and_logs_every
     plan = plan_for(rig)
     runtime = RuntimeConfig(max_restarts=0, credit_window=2, ipc_dir=str(tmp_path))
     killed = []
-
-    def kill_a_node(outcome):
-        if outcome.frame == 3 and not killed:
-            victim = a_node_of_this_run()
-            victim.kill()
-            killed.append(victim.pid)
-            time.sleep(0.5)  # its exit notice arrives before the next frames are sent
+    kill_a_node = node_killer(killed, pause_s=0.5)  # its exit notice comes before more frames
 
     out = tmp_path / "recon.csv"
     with pytest.raises(NodeFailed, match=r"was killed by SIGKILL") as err:
@@ -171,12 +157,7 @@ def test_one_killed_node_does_not_end_a_run_at_the_default_restarts(tmp_path):
     runtime = RuntimeConfig(credit_window=2, ipc_dir=str(tmp_path))
     assert runtime.max_restarts >= 1
     killed = []
-
-    def kill_a_node(outcome):
-        if outcome.frame == 3 and not killed:
-            victim = a_node_of_this_run()
-            victim.kill()
-            killed.append(victim.pid)
+    kill_a_node = node_killer(killed)
 
     summary, metrics = reconstruct_file_distributed(
         rig, cap / "centroids.csv", tmp_path / "recon.csv", plan_for(rig),
@@ -221,5 +202,5 @@ def test_outputs_are_written_with_the_umask_and_clean_up_after_a_killed_run(tmp_
         os.umask(old)
     assert result.exit_code == 0, result.output
     assert out.stat().st_mode & 0o777 == 0o644
-    assert (tmp_path / f"recon.frames.csv").stat().st_mode & 0o777 == 0o644
+    assert (tmp_path / "recon.frames.csv").stat().st_mode & 0o777 == 0o644
     assert not list(tmp_path.glob(f".recon.{fmt}.*")), list(tmp_path.iterdir())

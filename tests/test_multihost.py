@@ -129,6 +129,21 @@ def reconstruction_scene(n_cameras=8, n_frames=6, seed=11):
     return rig, frames
 
 
+def assert_points_of_the_tree(out, frames, rig, plan, params):
+    """Every outcome `out` of a distributed run holds the points (positions and rays) of the
+    in-process tree on the same frames (`frames`: (frame, Centroids) pairs)."""
+    from distmocap.reconstruct.params import ReconstructionParams
+    from distmocap.reconstruct.tree import TreeReconstructor
+
+    tree = TreeReconstructor(rig, plan, ReconstructionParams(**params))
+    for o, (f, cent) in zip(out, frames):
+        assert o.ok, o.reason
+        want = tree.run_nodes(cent)[0][plan.root.id]
+        key, ref = np.lexsort(o.hypotheses.X.T), np.lexsort(want.hyp.X.T)
+        np.testing.assert_allclose(o.hypotheses.X[key], want.hyp.X[ref], rtol=0, atol=1e-9)
+        np.testing.assert_array_equal(np.sort(o.hypotheses.ray_gid), np.sort(want.hyp.ray_gid))
+
+
 def remote_config(worker_endpoints, n_nodes, keys=None, **kw):
     """A tcp RuntimeConfig over workers at `worker_endpoints` (w1, w2, ...); with `keys`
     (`run_keys`) CURVE on, the coordinator's and the workers' key files set."""
@@ -335,8 +350,6 @@ def test_worker_decoder_never_crashes(parts):
 
 def test_two_workers_give_the_tree_and_measure_their_clocks(workers):
     from distmocap.jobs import plan_for
-    from distmocap.reconstruct.params import ReconstructionParams
-    from distmocap.reconstruct.tree import TreeReconstructor
 
     rig, frames = reconstruction_scene()
     plan = plan_for(rig)
@@ -350,13 +363,7 @@ def test_two_workers_give_the_tree_and_measure_their_clocks(workers):
         placed = {p.host for p in coord.topology.nodes}
         node_pids = [pid for pid in coord.pids.values()]
     assert placed == {"w1", "w2"}
-    tree = TreeReconstructor(rig, plan, ReconstructionParams(**params))
-    for o, (f, cent) in zip(out, frames):
-        assert o.ok, o.reason
-        want = tree.run_nodes(cent)[0][plan.root.id]
-        key, ref = np.lexsort(o.hypotheses.X.T), np.lexsort(want.hyp.X.T)
-        np.testing.assert_allclose(o.hypotheses.X[key], want.hyp.X[ref], rtol=0, atol=1e-9)
-        np.testing.assert_array_equal(np.sort(o.hypotheses.ray_gid), np.sort(want.hyp.ray_gid))
+    assert_points_of_the_tree(out, frames, rig, plan, params)
     m = coord.metrics
     h1, h2 = m.hosts["w1"], m.hosts["w2"]
     assert abs(h1["clock_offset_ns"]) <= h1["clock_rtt_ns"]

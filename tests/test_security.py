@@ -18,13 +18,13 @@ import time
 from contextlib import contextmanager
 
 import msgpack
-import numpy as np
 import pytest
 import zmq
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from test_multihost import (  # noqa: F401  (workers: the fixture)
     RunKeys,
+    assert_points_of_the_tree,
     free_port_base,
     reconstruction_scene,
     remote_config,
@@ -387,8 +387,6 @@ def _intrude(endpoints):
 def test_two_workers_with_keys_give_the_tree_and_plaintext_reaches_no_one(workers, tmp_path,
                                                                          with_keys):
     from distmocap.jobs import plan_for
-    from distmocap.reconstruct.params import ReconstructionParams
-    from distmocap.reconstruct.tree import TreeReconstructor
 
     keys = RunKeys(tmp_path / "keys") if with_keys else None
     w1 = workers(*(keys.worker_args("w1") if keys else ()))
@@ -405,12 +403,7 @@ def test_two_workers_with_keys_give_the_tree_and_plaintext_reaches_no_one(worker
         _intrude(targets + [(coord.control_endpoint, zmq.DEALER),
                             (coord.sink_endpoint, zmq.PUSH)])
         out = first + list(coord.run(frames[2:]))
-    tree = TreeReconstructor(rig, plan, ReconstructionParams(**params))
-    for o, (f, cent) in zip(out, frames):
-        assert o.ok, o.reason
-        want = tree.run_nodes(cent)[0][plan.root.id]
-        key, ref = np.lexsort(o.hypotheses.X.T), np.lexsort(want.hyp.X.T)
-        np.testing.assert_allclose(o.hypotheses.X[key], want.hyp.X[ref], rtol=0, atol=1e-9)
+    assert_points_of_the_tree(out, frames, rig, plan, params)
     m = coord.metrics
     node_bad = sum(n.stats.get("bad_messages", 0) for n in m.nodes.values())
     if with_keys:  # nothing got through a handshake

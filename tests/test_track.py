@@ -6,6 +6,7 @@ import time
 
 import numpy as np
 import pytest
+from conftest import ring_scene_toml
 
 from distmocap.track import Tracker
 from distmocap.track import kalman
@@ -124,29 +125,9 @@ def test_tracking_846_markers_costs_little_per_frame():
 
 # --- through the command line ------------------------------------------------------------------
 
-WALK_SCENE = """seed = 5
-frames = 40
-rate_hz = 100.0
-[room]
-size = [6.0, 6.0, 3.0]
-[cameras]
-focal_px = 1000.0
-resolution = [2048, 2048]
-d_min = 0.3
-[[rigs]]
-kind = "wall_ring"
-count = 10
-height = 2.5
-inset = 0.2
-aim = [0.0, 0.0, 1.0]
-[[subjects]]
-kind = "people"
-count = 2
-motion = { kind = "walk", speed_m_s = [1.0, 1.3] }
-[detection]
-noise_px = 0.5
-spurious_per_camera = 2.0
-"""
+WALK_SCENE = ring_scene_toml(frames=40, seed=5, room_m=6.0, cameras=10, people=2,
+                             motion='{ kind = "walk", speed_m_s = [1.0, 1.3] }', noise_px=0.5,
+                             spurious_per_camera=2.0)
 
 
 @pytest.fixture(scope="module")
