@@ -243,7 +243,6 @@ def run_job(path, echo=print, progress=True) -> dict:
         raise ConfigError(f"{path}: run.out_dir: cannot create {out_dir}: "
                           f"{exc.strerror or exc}") from None
     summary = {"config": str(path), "mode": job.run.mode, "out_dir": str(out_dir)}
-    failure = None
     t0 = time.perf_counter()
     if scene is not None:
         from .scene.scenarios import write_scene
@@ -288,7 +287,10 @@ def run_job(path, echo=print, progress=True) -> dict:
         echo("      per level (thesis Table 5.2):")
         echo("      " + levels.table().replace("\n", "\n      "))
         summary["levels"] = levels.to_dict()
-    if truth is not None and Path(truth).exists():
+    if job.run.output_format == "trc":
+        echo("[3/3] evaluate: a TRC file is not read back; skipped (output_format csv or c3d "
+             "to evaluate)")
+    elif truth is not None and Path(truth).exists():
         echo("[3/3] evaluate against truth")
         result = evaluate(iter_truth(truth), open_recon(recon_path),
                           tolerance_m=job.evaluation.tolerance_mm / 1000.0,

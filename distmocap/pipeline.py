@@ -189,6 +189,9 @@ class TrackingWriter:
 
 def open_recon(path):
     """Frames of a reconstruction file (C3D by its extension, else the CSV), as `ReconFrame`."""
+    if Path(path).suffix.lower() == ".trc":
+        raise DistmocapError(f"{path}: TRC files are written, not read back: evaluate the "
+                             "reconstruction's CSV or C3D")
     if Path(path).suffix.lower() == ".c3d":
         from .io.c3d import iter_recon_c3d
         return iter_recon_c3d(path)

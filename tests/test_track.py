@@ -333,3 +333,22 @@ def test_an_unknown_output_extension_is_an_error_before_any_work(walk, tmp_path)
     assert result.exit_code == 1
     assert "unknown output format '.txt'" in result.stderr and "Traceback" not in result.output
     assert not list(tmp_path.iterdir())
+
+
+def test_a_run_with_trc_output_writes_it_and_skips_the_evaluation(walk, tmp_path):
+    from click.testing import CliRunner
+
+    from distmocap.cli import main
+
+    cfg = tmp_path / "job.toml"
+    cfg.write_text(f'[capture]\ncalibration = "{(walk / "calibration.toml").as_posix()}"\n'
+                   f'centroids = "{(walk / "centroids.csv").as_posix()}"\n'
+                   f'truth = "{(walk / "truth.csv").as_posix()}"\n[run]\noutput_format = "trc"\n'
+                   f'out_dir = "{(tmp_path / "out").as_posix()}"\n[tracking]\nenabled = true\n')
+    result = CliRunner().invoke(main, ["run", "--config", str(cfg)])
+    assert result.exit_code == 0, result.output
+    assert "TRC file is not read back" in result.stdout
+    assert (tmp_path / "out" / "recon.trc").read_text().startswith("PathFileType\t4")
+    result = CliRunner().invoke(main, ["evaluate", "--truth", str(walk / "truth.csv"),
+                                       "--recon", str(tmp_path / "out" / "recon.trc")])
+    assert result.exit_code == 1 and "not read back" in result.stderr
