@@ -309,29 +309,32 @@ def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, con
         raise done.failure
 
 
-def _runtime_config(config_path):
-    """The [runtime] table of a --config file (defaults without one), key paths relative to
-    the file."""
+def _config_table(config_path, name: str, model):
+    """The [name] table of a --config file as `model` (its defaults without a file or a
+    table); a `name` that is not a table is a one-line error."""
     from .config import load_toml, parse_model
+
+    doc = load_toml(config_path) if config_path else {}
+    table = doc.get(name, {})
+    if not isinstance(table, dict):
+        raise DistmocapError(f"{config_path}: {name} must be a table")
+    return parse_model(table, model, source=str(config_path or "defaults"), prefix=f"{name}.")
+
+
+def _runtime_config(config_path):
+    """The [runtime] table of a --config file, key paths relative to the file."""
     from .runtime.topology import RuntimeConfig
 
-    if not config_path:
-        return RuntimeConfig()
-    doc = load_toml(config_path)
-    return parse_model(doc.get("runtime", {}), RuntimeConfig, source=str(config_path),
-                       prefix="runtime.").relative_to(Path(config_path).parent)
+    config = _config_table(config_path, "runtime", RuntimeConfig)
+    return config.relative_to(Path(config_path).parent) if config_path else config
 
 
 def _tracking_params(config_path):
-    """The [tracking] table of a --config file (defaults without one), switched on."""
-    from .config import load_toml, parse_model
+    """The [tracking] table of a --config file, switched on."""
     from .track.params import TrackingParams
 
-    doc = load_toml(config_path) if config_path else {}
-    table = doc.get("tracking", {})
-    params = parse_model(table if isinstance(table, dict) else {"": table}, TrackingParams,
-                         source=str(config_path or "defaults"), prefix="tracking.")
-    return params.model_copy(update={"enabled": True})
+    return _config_table(config_path, "tracking", TrackingParams).model_copy(
+        update={"enabled": True})
 
 
 @main.command()

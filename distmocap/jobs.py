@@ -172,14 +172,10 @@ def reconstruct_capture(mode, rig, centroids, out, params, plan=None, runtime=No
     stream, points_filter = pipeline.make_stream(mode, rig, params, plan, runtime)
     levels = LevelStats() if mode == "tree" else None
     setup_s = time.perf_counter() - t0
-
-    def on_outcome(outcome):
-        if levels is not None and outcome.result is not None:
-            levels(outcome.result)
-
     try:
         summary, metrics = pipeline.stream_file(rig, centroids, out, stream, rate_hz, progress,
-                                                tracking, on_outcome, points_filter)
+                                                tracking, points_filter=points_filter,
+                                                on_result=levels)
     except NodeFailed as exc:  # the frames done are written: report them, then fail
         if getattr(exc, "summary", None) is None:
             raise

@@ -4,7 +4,8 @@
 frames through the mode's stream (`make_stream`: an in-process reconstructor behind
 `distmocap.reconstruct.stream.LocalStream`, or the distributed runtime's `Coordinator`), writes
 the points (CSV, C3D or TRC by the output's extension) and a *frame log* beside the output
-(``OUT.frames.csv``: one row per frame, ``frame,status,n_centroids,n_points,compute_ms,reason``). A frame is ``ok`` (reconstructed, maybe
+(``OUT.frames.csv``: one row per frame, ``frame,status,n_centroids,n_points,compute_ms,reason``).
+A frame is ``ok`` (reconstructed, maybe
 with zero points), ``empty`` (a frame number between the first and the last that the input does
 not hold: no camera reported anything) or ``lost`` (the reconstructor failed on it; the reason
 says why). Nothing is dropped silently.
@@ -124,12 +125,14 @@ class TrackingWriter:
     """A reconstruction writer behind a tracker (docs/tracking.md): `write` takes a frame's
     points as they are reconstructed, the frames go to the CSV once final (``lag_frames``
     later, at `close` for the last ones) with each point's ``track`` (trajectories numbered
-    0, 1, ... in the order they first appear: C3D slot ``T0001`` is trajectory 0), the bridged samples
-    (``n_rays`` 0) and without the rejected points, which go to the rejected writer.
+    0, 1, ... in the order they first appear: C3D slot ``T0001`` is trajectory 0), the bridged
+    samples (``n_rays`` 0) and without the rejected points, which go to the rejected writer.
 
     Attributes
     ----------
-    stats : dict, tracks started, points kept, rejected and bridged, the lag in frames
+    stats : dict, trajectories written, points kept, rejected and bridged, the lag in frames
+        and the latency it adds, the point error the tracker measured (at `close`)
+    tracker_s : float, thread CPU time spent inside the tracker (the writing excluded)
     """
 
     def __init__(self, writer, rejected, tracker):
@@ -139,15 +142,19 @@ class TrackingWriter:
                       "added_latency_ms": 1000.0 * tracker.lag_frames / tracker.rate_hz,
                       "tracks": 0, "points": 0, "rejected": 0, "bridged": 0}
         self._number: dict = {}  # tracker id -> trajectory number, in order of appearance
-        self.tracker_s = 0.0  # thread CPU time inside the tracker (not writing)
+        self.tracker_s = 0.0
 
-    def write(self, frame: ReconFrame):
-        self._held[frame.frame] = frame
+    def _track(self, step, *args):
+        """The frames a tracker step (`push` or `flush`) made final, written."""
         t0 = time.thread_time()
-        finals = self.tracker.push(frame.frame, frame.X)
+        finals = step(*args)
         self.tracker_s += time.thread_time() - t0
         for final in finals:
             self._emit(final)
+
+    def write(self, frame: ReconFrame):
+        self._held[frame.frame] = frame
+        self._track(self.tracker.push, frame.frame, frame.X)
 
     def _emit(self, final):
         rec = self._held.pop(final.frame)
@@ -172,11 +179,7 @@ class TrackingWriter:
         self.stats["bridged"] += n_bridged
 
     def close(self):
-        t0 = time.thread_time()
-        finals = self.tracker.flush()
-        self.tracker_s += time.thread_time() - t0
-        for final in finals:
-            self._emit(final)
+        self._track(self.tracker.flush)
         self.stats["tracks"] = len(self._number)
         self.stats["point_error_mm"] = 1000.0 * self.tracker.point_error_m
         self.writer.close()
@@ -289,23 +292,21 @@ def reconstruct_file(rig: Rig, centroids_path, out_path, reconstructor, rate_hz:
         collect the tree's per-level statistics)
     tracking : TrackingParams or None, link the points into trajectories (`TrackingWriter`)
     """
-    def hook(outcome):
-        if on_result is not None and outcome.result is not None:
-            on_result(outcome.result)
-
     summary, _ = stream_file(rig, centroids_path, out_path, LocalStream(reconstructor),
-                             rate_hz, progress, tracking, on_outcome=hook)
+                             rate_hz, progress, tracking, on_result=on_result)
     return summary
 
 
 def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100.0,
-                progress: bool = True, tracking=None, on_outcome=None, points_filter=None):
+                progress: bool = True, tracking=None, on_outcome=None, points_filter=None,
+                on_result=None):
     """The one loop of every mode: read a centroid file frame by frame, run it through a
     stream (`distmocap.reconstruct.stream`: `LocalStream` or the distributed `Coordinator`),
     write every outcome in frame order (points, frame log, summary), account for every frame.
 
-    The frame log's ``compute_ms`` is the reconstruction's time of the frame in-process, the
-    frame's latency through the process tree in the distributed mode. When the stream fails
+    The frame log's ``compute_ms`` is the reconstruction's time of the frame where the stream
+    measures it (in-process), else the frame's latency (through the process tree); the
+    summary's ``compute_s`` is their sum, or the wall time when the stream measured none. When the stream fails
     (`NodeFailed`: a node died with no restart left), the frames done are kept, the frames the
     run never reached are written empty and logged lost, the outputs are committed and the
     failure is raised with ``.summary`` and ``.metrics`` set (for the caller's reports).
@@ -315,6 +316,8 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
     stream : context manager with ``run(frames) -> iterator of FrameOutcome``
     on_outcome : callable(FrameOutcome) or None, called for every outcome
     points_filter : callable(Hypotheses) -> Hypotheses or None, applied to each frame's points
+    on_result : callable(FrameResult) or None, called with the in-process reconstructor's
+        result of every frame (e.g. the tree's per-level statistics)
 
     Returns
     -------
@@ -327,12 +330,11 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
     frames = iter_centroids(centroids_path, rig)  # checks the header before anything is written
     total = count_frames(centroids_path) if progress else None
     n_in = {}
-    local = isinstance(stream, LocalStream)
+    measured = False  # a frame's compute time came with its outcome
 
     def source():
         for cf in frames:
-            if local:  # the distributed coordinator checks for signals in its own loop
-                interrupt.check()
+            interrupt.check()
             cent = centroids_from_frame(cf.frame, cf.cam, cf.uv, rig)
             n_in[cf.frame] = (len(cf.cam), len(cf.cam) - len(cent))
             yield cf.frame, cent
@@ -368,12 +370,16 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
                         took = outcome.compute_s if outcome.compute_s is not None \
                             else (outcome.latency_s or 0.0)
                         account(f, "ok", k, dropped, points, 1000.0 * took)
-                        summary.compute_s += outcome.compute_s or 0.0
+                        if outcome.compute_s is not None:
+                            measured = True
+                            summary.compute_s += outcome.compute_s
                     else:
                         account(f, "lost", k, dropped, Hypotheses.empty(), 0.0,
                                 (outcome.reason or "lost").splitlines()[0])
                     if on_outcome is not None:
                         on_outcome(outcome)
+                    if on_result is not None and outcome.result is not None:
+                        on_result(outcome.result)
                     out.tick()
         except NodeFailed as exc:
             # the frames done before the failure are kept; the frames the run never reached
@@ -386,7 +392,7 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
                 out.tick()
     metrics = getattr(stream, "metrics", None)
     summary.wall_s = time.perf_counter() - t_start
-    if not local:
+    if not measured:
         summary.compute_s = summary.wall_s
     if failure is not None:
         summary.failure = str(failure).splitlines()[0]

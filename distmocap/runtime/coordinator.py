@@ -70,6 +70,7 @@ from .topology import (
     RuntimeConfig,
     Topology,
     scaled_for,
+    usable_cores,
 )
 from .worker import RemoteHost
 from .zmqio import recv_parts, send_parts
@@ -91,7 +92,7 @@ class _Node:
     phase: str = "new"  # new, spawning, ready, running, dying, stopping, exited
     pid: int | None = None
     attempt: int = 0
-    live: NodeLiveness | None = None  # heard / progress / the OS's view (liveness.py)
+    live: NodeLiveness | None = None  # heard / progress / the OS's view (set at start)
     last_words: str | None = None
     returncode: int | None = None
     failure: NodeFailure | None = None
@@ -197,7 +198,9 @@ class Coordinator:
         try:
             self.topology = Topology.from_plan(self.plan, self.config, self.hosts)
             self.metrics = RunMetrics(self.topology)
-            self._nodes = {p.id: _Node(p) for p in self.topology.nodes}
+            self._nodes = {p.id: _Node(p, live=NodeLiveness(
+                self.config.heartbeat_timeout_s, self.config.step_timeout_s, t0))
+                for p in self.topology.nodes}
             self._load_keys()
             self._open_sockets()
             remote = [h for h in self.topology.hosts if h != LOCAL]
@@ -375,8 +378,7 @@ class Coordinator:
         state.returncode = None
         state.last_words = None
         state.t_spawn = time.monotonic()
-        state.live = NodeLiveness(self.config.heartbeat_timeout_s, self.config.step_timeout_s,
-                                  state.t_spawn)
+        state.live.reset(state.t_spawn)
         self.spawners[state.place.host].spawn(self._spec(state))
 
     def _to_node(self, node_id, parts):
@@ -460,14 +462,10 @@ class Coordinator:
                 self._bad_control(state, exc)
                 continue
             now = time.monotonic()
-            if state.live is not None:
-                if beat:  # the heartbeat thread: alive, and how far the node loop got
-                    state.live.heard(now, msg.fields.get("seq") if msg.kind == "heartbeat"
-                                     else None)
-                    continue
-                state.live.heard(now, loop=True)
-            elif beat:
+            if beat:  # the heartbeat thread: alive, and how far the node loop got
+                state.live.heard(now, msg.fields.get("seq") if msg.kind == "heartbeat" else None)
                 continue
+            state.live.heard(now, loop=True)
             handler = self._control_handlers.get(msg.kind)
             if handler is None:
                 self._bad_control(state, f"unexpected control message {msg.kind!r}")
@@ -716,9 +714,9 @@ class Coordinator:
     def _failed(self, state, what, returncode, quiet=False):
         """A running node died or hung: name it, lose the frames in flight, restart or end.
 
-        The first failure that ends the run is logged; failures after it (nodes that exit
-        because the run ends, or judged with others in one line: `quiet`) are counted and said
-        in one line when the run ends."""
+        Logged one line each, except `quiet` ones (judged with others in one line by
+        `_fail_hung`) and failures after the one that ends the run (nodes that exit because it
+        ends), which are counted and said in one line when the run ends."""
         p = state.place
         if not self._all_started:
             state.returncode = returncode
@@ -730,8 +728,10 @@ class Coordinator:
         state.failure = failure
         self.metrics.failures.append(failure)
         text = failure.describe()
-        if quiet or self._fatal is not None:
+        later = self._fatal is not None  # the run is ending already
+        if later:
             self._later_failures += 1
+        if quiet or later:
             logger.debug("%s; %d frames in flight lost", text, len(lost))
         else:
             logger.error("%s; %d frames in flight lost", text, len(lost))
@@ -1131,10 +1131,6 @@ def _load_factor() -> float:
     """Runnable processes per core over the last minute (>= 1): how much longer than on a quiet
     machine a process may wait for a core."""
     try:
-        cores = len(os.sched_getaffinity(0))
-    except AttributeError:
-        cores = os.cpu_count() or 1
-    try:
-        return max(1.0, os.getloadavg()[0] / max(cores, 1))
+        return max(1.0, os.getloadavg()[0] / usable_cores())
     except OSError:
         return 1.0

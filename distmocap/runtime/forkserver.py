@@ -457,8 +457,8 @@ class ForkServer:
         return self
 
     def launch(self) -> ForkServer:
-        """Start the server without waiting: its hello comes from `poll_for("hello")`, within
-        `start_timeout_s` of now."""
+        """Start the server without waiting: its hello comes from `poll_for("hello")` (judged
+        by `waiting(start_timeout_s)`)."""
         env = dict(os.environ)
         for name in THREAD_ENV:
             env[name] = "1"

@@ -44,7 +44,7 @@ from ..config import StrictModel, invalid
 from ..errors import ConfigError
 
 __all__ = ["IPC_PATH_MAX", "LOCAL", "SINK", "SOURCE", "NodePlace", "RuntimeConfig", "Topology",
-           "WorkerConfig", "place_nodes", "scaled_for"]
+           "WorkerConfig", "place_nodes", "scaled_for", "usable_cores"]
 
 SOURCE = -1
 """Sender id of the coordinator's camera data (the children ``("camera", c)`` of leaf nodes)."""
@@ -238,6 +238,13 @@ SCALED_TIMINGS = ("heartbeat_interval_s", "heartbeat_timeout_s", "coordinator_ti
                   "stall_timeout_s")
 
 
+def usable_cores() -> int:
+    """The cores this process may run on (its affinity where the platform tells it), >= 1."""
+    if hasattr(os, "sched_getaffinity"):
+        return max(1, len(os.sched_getaffinity(0)))
+    return os.cpu_count() or 1
+
+
 def scaled_for(config: RuntimeConfig, n_nodes: int, cores: int | None = None) -> RuntimeConfig:
     """The config a run of `n_nodes` processes on `cores` cores uses.
 
@@ -248,10 +255,7 @@ def scaled_for(config: RuntimeConfig, n_nodes: int, cores: int | None = None) ->
     `SCALED_TIMINGS` that the config did not set explicitly grow in proportion to nodes per
     core; explicit values are kept as they are.
     """
-    if cores is None:
-        cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") \
-            else (os.cpu_count() or 1)
-    cores = max(1, cores)
+    cores = max(1, usable_cores() if cores is None else cores)
     factor = n_nodes / cores / NODES_PER_CORE_AT_DEFAULTS
     if factor <= 1.0:
         return config
