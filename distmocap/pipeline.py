@@ -306,10 +306,12 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
 
     The frame log's ``compute_ms`` is the reconstruction's time of the frame where the stream
     measures it (in-process), else the frame's latency (through the process tree); the
-    summary's ``compute_s`` is their sum, or the wall time when the stream measured none. When the stream fails
-    (`NodeFailed`: a node died with no restart left), the frames done are kept, the frames the
-    run never reached are written empty and logged lost, the outputs are committed and the
-    failure is raised with ``.summary`` and ``.metrics`` set (for the caller's reports).
+    summary's ``compute_s`` is their sum, or the wall time when the stream measured none.
+
+    When the stream fails (`NodeFailed`: a node died with no restart left), the frames done are
+    kept, the frames the run never reached are written empty and logged lost, the outputs are
+    committed and the failure is raised with ``.summary`` and ``.metrics`` set (for the
+    caller's reports).
 
     Parameters
     ----------

@@ -276,10 +276,10 @@ def node_step(left: NodeOutput, right: NodeOutput, rig: Rig, params: Reconstruct
     t0 = time.perf_counter()
     chunk_of = _frame_chunks(left, right)
     if chunk_of is not None:  # a large batch: frame by frame groups that fit the caches
-        parts = [node_step(_frames_of(left, chunk_of, k), _frames_of(right, chunk_of, k), rig,
-                           params, node_cameras_left, node_cameras_right, pair_data, grid,
-                           is_root, recovery_data)
-                 for k in range(int(chunk_of[1].max()) + 1)]
+        parts = [node_step(lk, rk, rig, params, node_cameras_left, node_cameras_right,
+                           pair_data, grid, is_root, recovery_data)
+                 for lk, rk in zip(_split_frames(left, chunk_of),
+                                   _split_frames(right, chunk_of))]
         return _joined(parts, t0)
     p = params
     P = rig.P
@@ -439,12 +439,14 @@ def _frame_chunks(left: NodeOutput, right: NodeOutput):
     return (frames, group) if group[-1] > 0 else None
 
 
-def _frames_of(out: NodeOutput, chunk_of, k: int) -> NodeOutput:
-    """The rows of a child's output whose frame is in group `k` of ``chunk_of = (frames,
-    group)``."""
+def _split_frames(out: NodeOutput, chunk_of) -> list:
+    """A child's output split by the groups of frames of ``chunk_of = (frames, group)``: one
+    NodeOutput per group, in group order."""
     frames, group = chunk_of
-    return NodeOutput(out.cent.take(group[np.searchsorted(frames, out.cent.frame)] == k),
-                      out.hyp.take(group[np.searchsorted(frames, out.hyp.frame)] == k))
+    cent_group = group[np.searchsorted(frames, out.cent.frame)]
+    hyp_group = group[np.searchsorted(frames, out.hyp.frame)]
+    return [NodeOutput(out.cent.take(cent_group == k), out.hyp.take(hyp_group == k))
+            for k in range(int(group[-1]) + 1)]
 
 
 def _joined(parts, t0: float):
