@@ -143,8 +143,7 @@ class Tracker:
         self._v = np.zeros((0, 3))
         self._P = np.zeros((0, 2, 2))
         self._last = np.zeros(0, np.int64)   # frame of the last sample
-        self._xl = np.zeros((0, 3))          # the last sample, metres
-        self._hist = np.zeros((0, FIT_SAMPLES, 3))  # the last samples, oldest first
+        self._hist = np.zeros((0, FIT_SAMPLES, 3))  # the last samples (m), oldest first
         self._run = np.zeros(0, np.int64)    # consecutive samples up to the last one
         self._n = np.zeros(0, np.int64)      # samples so far
         self._born = np.zeros(0, np.int64)   # frame of the first sample
@@ -152,7 +151,6 @@ class Tracker:
         self._dead: dict = {}                # ended track id -> (samples, last frame)
         self._pending: deque = deque()
         self._last_frame: int | None = None
-        self.tracks_started = 0
 
     # -- the stream --------------------------------------------------------------------------
 
@@ -221,7 +219,6 @@ class Tracker:
                 if frame % LEARN_EVERY_FRAMES == 0:
                     self._learn_point_error(matched_t[self._run[matched_t] >= FIT_SAMPLES])
                 self._last[matched_t] = frame
-                self._xl[matched_t] = X[matched_x]
                 self._n[matched_t] += 1
                 track[matched_x] = self._id[matched_t]
         born = np.setdiff1d(np.arange(N), matched_x, assume_unique=True)
@@ -237,14 +234,12 @@ class Tracker:
         if len(born):
             ids = np.arange(self._next_id, self._next_id + len(born))
             self._next_id += len(born)
-            self.tracks_started += len(born)
             self._id = np.concatenate([self._id, ids])
             self._p = np.concatenate([self._p, X[born]])
             self._v = np.concatenate([self._v, np.zeros((len(born), 3))])
             self._P = np.concatenate([self._P, kalman.initial_covariance(
                 len(born), self.point_error_m, self.birth_speed_m_s)])
             self._last = np.concatenate([self._last, np.full(len(born), frame)])
-            self._xl = np.concatenate([self._xl, X[born]])
             hist = np.zeros((len(born), FIT_SAMPLES, 3))
             hist[:, -1] = X[born]
             self._hist = np.concatenate([self._hist, hist])
@@ -268,14 +263,14 @@ class Tracker:
         self._id, self._p, self._v = self._id[alive], self._p[alive], self._v[alive]
         self._P, self._last, self._n = self._P[alive], self._last[alive], self._n[alive]
         self._born = self._born[alive]
-        self._xl, self._hist, self._run = self._xl[alive], self._hist[alive], self._run[alive]
+        self._hist, self._run = self._hist[alive], self._run[alive]
 
     def _bridge(self, rows, X, frame):
         """Bridged samples for the tracks `rows` found again at `frame` after a gap."""
         last = self._last[rows]
         gap = np.flatnonzero(frame - last > 1)
         for r, x, f0 in zip(rows[gap].tolist(), X[gap], last[gap].tolist()):
-            x0 = self._xl[r]
+            x0 = self._hist[r, -1]  # its last sample (the new one is not in yet)
             for f in range(f0 + 1, frame):
                 w = (f - f0) / (frame - f0)
                 pending = self._pending_of(f)
