@@ -15,6 +15,7 @@ import operator
 import os
 import re
 import secrets
+import weakref
 from pathlib import Path
 from typing import Callable, Iterator, NamedTuple
 
@@ -440,6 +441,41 @@ def create_temp(path: Path, token: str, kind: str, lock: bool = True) -> int:
     if lock:
         fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
     return fd
+
+
+def open_spool(owner, path: Path, token: str) -> tuple:
+    """The spool ``.NAME.TOKEN.spool`` of a writer of `path`, created after removing what
+    killed writers left (`remove_stale_temps`), with an exclusive ``flock`` on it held until the
+    returned finalizer runs (then the spool is closed and removed): while it holds, a later run
+    takes the writer's temporary files for a live writer's. The lock has a descriptor of its
+    own, so the writer may close the spool early (to read it back) and stay alive.
+
+    Returns
+    -------
+    handle : the spool opened for binary writing
+    spool_path : str
+    finalizer : `weakref.finalize` tied to `owner`: call it when done (abort or close)
+
+    Raises OSError (the caller names the output).
+    """
+    remove_stale_temps(path)
+    fd = create_temp(path, token, "spool", lock=False)
+    spool = str(path.with_name(f".{path.name}.{token}.spool"))
+    lock_fd = os.open(spool, os.O_RDONLY)
+    fcntl.flock(lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    handle = os.fdopen(fd, "wb")
+    return handle, spool, weakref.finalize(owner, _release_spool, handle, spool, lock_fd)
+
+
+def _release_spool(handle, spool_path, lock_fd) -> None:
+    try:
+        handle.close()
+    finally:
+        try:
+            os.unlink(spool_path)
+        except FileNotFoundError:
+            pass
+        os.close(lock_fd)
 
 
 def remove_stale_temps(path) -> list:

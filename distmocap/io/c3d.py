@@ -48,11 +48,9 @@ from __future__ import annotations
 import array
 import logging
 import math
-import fcntl
 import os
 import secrets
 import warnings
-import weakref
 from dataclasses import dataclass
 from itertools import chain
 from pathlib import Path
@@ -63,7 +61,7 @@ import numpy as np
 
 from distmocap import __version__
 from distmocap.errors import C3DFormatError, DistmocapError
-from distmocap.io._tables import create_temp, remove_stale_temps
+from distmocap.io._tables import create_temp, open_spool
 from distmocap.io.recon import ReconFrame
 
 __all__ = ["C3DReconWriter", "C3DPoints", "read_c3d_points", "iter_recon_c3d", "MAX_MASK_CAMERAS"]
@@ -151,16 +149,10 @@ class C3DReconWriter:
         # writer is done, tells a later run that they are not stale (`remove_stale_temps`)
         self._token = secrets.token_hex(6)
         try:
-            remove_stale_temps(self.path)
-            fd = create_temp(self.path, self._token, "spool", lock=False)
-            lock_fd = os.open(self._temp("spool"), os.O_RDONLY)
-            fcntl.flock(lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            self._spool, self._spool_path, self._finalizer = open_spool(self, self.path,
+                                                                        self._token)
         except OSError as e:
             raise DistmocapError(f"{self.path}: cannot write here: {e.strerror}") from None
-        spool = self._temp("spool")
-        self._spool_path = spool
-        self._spool = os.fdopen(fd, "wb")
-        self._finalizer = weakref.finalize(self, _cleanup, self._spool, spool, lock_fd)
 
     # -- context manager ---------------------------------------------------------------------
     def __enter__(self) -> "C3DReconWriter":
@@ -415,14 +407,6 @@ class C3DReconWriter:
                 block[invalid, :3] = 0.0
         data.flush()
         del data
-
-
-def _cleanup(handle, spool_path, lock_fd) -> None:
-    try:
-        handle.close()
-    finally:
-        _remove(spool_path)
-        os.close(lock_fd)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -27,16 +27,13 @@ is written and renamed onto the final name at `close`: no half-written file carr
 from __future__ import annotations
 
 import array
-import fcntl
-import os
 import secrets
-import weakref
 from pathlib import Path
 
 import numpy as np
 
 from distmocap.errors import DistmocapError
-from distmocap.io._tables import _AtomicFile, create_temp, remove_stale_temps
+from distmocap.io._tables import _AtomicFile, open_spool
 
 __all__ = ["TRCReconWriter"]
 
@@ -64,18 +61,11 @@ class TRCReconWriter:
         self._slot_of: dict | None = None
         self._max_points = 0
         self._closed = False
-        self._token = secrets.token_hex(6)
-        spool = self.path.with_name(f".{self.path.name}.{self._token}.spool")
         try:
-            remove_stale_temps(self.path)
-            fd = create_temp(self.path, self._token, "spool", lock=False)
-            lock_fd = os.open(spool, os.O_RDONLY)
-            fcntl.flock(lock_fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            self._spool, self._spool_path, self._finalizer = open_spool(
+                self, self.path, secrets.token_hex(6))
         except OSError as e:
             raise DistmocapError(f"{self.path}: cannot write here: {e.strerror}") from None
-        self._spool_path = spool
-        self._spool = os.fdopen(fd, "wb")
-        self._finalizer = weakref.finalize(self, _cleanup, self._spool, spool, lock_fd)
 
     def write(self, frame) -> None:
         """Add one frame (a `ReconFrame`: ``frame`` ascending, ``X`` (N, 3) metres, finite,
@@ -178,14 +168,3 @@ class TRCReconWriter:
         except BaseException:
             out.abort()
             raise
-
-
-def _cleanup(handle, spool_path, lock_fd) -> None:
-    try:
-        handle.close()
-    finally:
-        try:
-            os.unlink(spool_path)
-        except FileNotFoundError:
-            pass
-        os.close(lock_fd)
