@@ -227,6 +227,41 @@ def evaluate(truth_path, recon_path, tolerance_mm, min_rays, as_json, per_frame)
 
 @main.command()
 @click.option("--calibration", "calibration_path", required=True, metavar="CAL.toml",
+              help="The rig: camera positions, view directions and frusta, capture volume.")
+@click.option("--plan", "plan_path", default=None, metavar="PLAN.json",
+              help="Colour the cameras by the plan's subtrees.")
+@click.option("--recon", "recon_path", default=None, metavar="OUT.csv|OUT.c3d",
+              help="Draw a frame's points (and trajectories, when the file has tracks).")
+@click.option("--truth", "truth_path", default=None, metavar="TRUTH.csv",
+              help="Draw the frame's markers; with --recon: found, missed and ghosts.")
+@click.option("--frame", type=click.IntRange(min=0), default=None,
+              help="The frame shown (default: the first of --recon, else of --truth).")
+@click.option("--tolerance-mm", type=click.FloatRange(min=0, min_open=True), default=15.0,
+              show_default=True, help="Largest distance at which a point matches a marker.")
+@click.option("--out", "out_path", required=True, metavar="X.png|X.html",
+              help="The picture: PNG, or one self-contained interactive HTML file.")
+@_report_errors
+def show(calibration_path, plan_path, recon_path, truth_path, frame, tolerance_mm, out_path):
+    """Draw a rig, a plan, a frame's points against the truth, and trajectories.
+
+    What is given decides what is drawn; the extension of --out picks PNG or HTML (a 3D view
+    that turns with the mouse, readable without a network).
+    """
+    from .show import show_files
+
+    _writable_parent(out_path)
+    drawing = show_files(out_path, _existing_file(calibration_path, "calibration"),
+                         plan=plan_path and _existing_file(plan_path, "plan"),
+                         recon=recon_path and _existing_file(recon_path, "reconstruction"),
+                         truth=truth_path and _existing_file(truth_path, "truth"),
+                         frame=frame, tolerance_m=tolerance_mm / 1000.0)
+    click.echo(f"{drawing.title}: " + ", ".join(
+        f"{layer.name}" for layer in drawing.layers if layer.kind == "points"))
+    click.echo(f"wrote {out_path}")
+
+
+@main.command()
+@click.option("--calibration", "calibration_path", required=True, metavar="CAL.toml",
               help="Camera calibration (anipose-compatible TOML).")
 @click.option("--centroids", "centroids_path", required=True, metavar="CENTROIDS.csv",
               help="2D centroids: CSV (frame,camera,x,y) or the .dmcb binary stream.")

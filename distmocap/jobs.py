@@ -240,6 +240,7 @@ def run_job(path, echo=print, progress=True) -> dict:
                           f"{exc.strerror or exc}") from None
     summary = {"config": str(path), "mode": job.run.mode, "out_dir": str(out_dir)}
     t0 = time.perf_counter()
+    started = time.time() - 1.0  # files this run writes are newer (mtime resolution)
     if scene is not None:
         from .scene.scenarios import write_scene
         echo(f"[1/3] generate: {path.name} -> {out_dir}")
@@ -297,11 +298,21 @@ def run_job(path, echo=print, progress=True) -> dict:
         summary["evaluation"] = result.to_dict()
     else:
         echo("[3/3] evaluate: no truth, skipped")
+    if recon_path.suffix != ".trc" and recon_path.exists():
+        from .show import show_files
+        plan_file = path.parent / job.run.plan if job.run.plan else out_dir / "plan.json"
+        show_files(out_dir / "show.html", calibration,
+                   plan=plan_file if plan is not None else None, recon=recon_path,
+                   truth=truth if truth is not None and Path(truth).exists() else None,
+                   tolerance_m=job.evaluation.tolerance_mm / 1000.0,
+                   min_rays=job.evaluation.min_rays)
     summary["wall_s"] = time.perf_counter() - t0
     if failure is not None:
         summary["failure"] = str(failure).splitlines()[0]
     write_json(out_dir / "summary.json", summary, indent=2)
-    echo(f"wrote {out_dir}/ (recon, frame log, evaluation, summary.json)")
+    written = sorted(p.name for p in out_dir.iterdir()
+                     if p.is_file() and p.stat().st_mtime >= started and not p.name.startswith("."))
+    echo(f"wrote {out_dir}/: {', '.join(written)}")
     if failure is not None:
         raise failure  # a non-zero exit: the run ended early (its output says what it did)
     return summary

@@ -418,7 +418,7 @@ def test_reconstruct_lost_frame_is_logged_and_run_continues(tiny, tmp_path, monk
 
 
 def check_run_outputs(out: Path, frames: int, recon_name="recon.csv"):
-    for name in (recon_name, "recon.frames.csv", "evaluation.csv", "summary.json"):
+    for name in (recon_name, "recon.frames.csv", "evaluation.csv", "summary.json", "show.html"):
         assert (out / name).is_file(), name
     summary = json.loads((out / "summary.json").read_text())
     rec, ev = summary["reconstruction"], summary["evaluation"]

@@ -230,7 +230,8 @@ def test_json_keys_are_in_cli_md():
 def test_run_outputs_are_in_cli_md():
     body = section(cli_md(), "Outputs of `run`")
     for name in ("recon.csv", "recon.c3d", "recon.frames.csv", "evaluation.csv", "summary.json",
-                 "calibration.toml", "centroids.csv", "truth.csv"):
+                 "calibration.toml", "centroids.csv", "truth.csv", "plan.json", "metrics.json",
+                 "show.html"):
         assert f"`{name}`" in body, name
 
 
