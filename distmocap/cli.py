@@ -285,10 +285,14 @@ def show(calibration_path, plan_path, recon_path, truth_path, frame, tolerance_m
 @click.option("--track", is_flag=True, help="Link the points into trajectories (a track "
               "column, bridged gaps, short-lived points to OUT.rejected.csv; settings: the "
               "[tracking] table of --config, docs/tracking.md).")
+@click.option("--publish", "publish_endpoint", default=None, metavar="tcp://ADDR:PORT",
+              help="Also send every frame as it is written on a ZeroMQ PUB socket bound here "
+                   "(docs/formats.md, live points stream; keys and queue: the [output] table "
+                   "of --config).")
 @click.option("--json", "as_json", is_flag=True, help="Print the run summary as JSON.")
 @_report_errors
 def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, config_path,
-                rate_hz, stats_path, metrics_path, track, quiet, as_json):
+                rate_hz, stats_path, metrics_path, track, publish_endpoint, quiet, as_json):
     """Reconstruct 3D markers from calibrated 2D centroids, frame by frame.
 
     Every frame is accounted for in OUT.frames.csv: ok, empty (no centroids in the input) or
@@ -318,11 +322,12 @@ def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, con
         raise DistmocapError("--plan is used by the tree and distributed modes, not by "
                              "--mode centralized")
     runtime = _runtime_config(config_path) if mode == "distributed" else None
+    publish = _publish_config(config_path, publish_endpoint)
     plan = None
     if mode in ("tree", "distributed"):
         plan = plan_for(rig, _existing_file(plan_path, "plan") if plan_path else None)
     done = reconstruct_capture(mode, rig, centroids_path, out_path, params, plan, runtime,
-                               rate_hz, not quiet and not as_json, tracking)
+                               rate_hz, not quiet and not as_json, tracking, publish)
     summary, metrics, levels = done.summary, done.metrics, done.levels
     if stats_path is not None:
         write_json(stats_path, levels.to_dict())
@@ -344,15 +349,17 @@ def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, con
         raise done.failure
 
 
-def _config_table(config_path, name: str, model):
+def _config_table(config_path, name: str, model, ignore=()):
     """The [name] table of a --config file as `model` (its defaults without a file or a
-    table); a `name` that is not a table is a one-line error."""
+    table), without the keys `ignore` (another model's); a `name` that is not a table is a
+    one-line error."""
     from .config import load_toml, parse_model
 
     doc = load_toml(config_path) if config_path else {}
     table = doc.get(name, {})
     if not isinstance(table, dict):
         raise DistmocapError(f"{config_path}: {name} must be a table")
+    table = {k: v for k, v in table.items() if k not in ignore}
     return parse_model(table, model, source=str(config_path or "defaults"), prefix=f"{name}.")
 
 
@@ -362,6 +369,22 @@ def _runtime_config(config_path):
 
     config = _config_table(config_path, "runtime", RuntimeConfig)
     return config.relative_to(Path(config_path).parent) if config_path else config
+
+
+def _publish_config(config_path, endpoint):
+    """The [output] table of a --config file (key paths relative to it), publishing on
+    `endpoint` when given (--publish); None when nothing is published."""
+    from .runtime.publish import PublishConfig
+    from .scene.scenarios import OutputConfig
+
+    # a run config's [output] also holds the scene's keys (what `generate` writes)
+    config = _config_table(config_path, "output", PublishConfig,
+                           ignore=tuple(OutputConfig.model_fields))
+    if config_path:
+        config = config.relative_to(Path(config_path).parent)
+    if endpoint is not None:
+        config = config.model_copy(update={"publish": endpoint})
+    return config if config.publish else None
 
 
 def _tracking_params(config_path):

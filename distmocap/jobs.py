@@ -28,6 +28,7 @@ from .config import StrictModel, parse_model
 from .errors import ConfigError
 from .io._tables import write_json
 from .reconstruct.params import ReconstructionParams
+from .runtime.publish import PublishConfig
 from .runtime.topology import RuntimeConfig
 from .track.params import TrackingParams
 
@@ -35,7 +36,11 @@ __all__ = ["JOB_TABLES", "RunTable", "CaptureTable", "EvaluationTable", "JobConf
            "LevelStats", "Reconstruction", "load_job", "load_scene_for_generate", "plan_for",
            "reconstruct_capture", "run_job"]
 
-JOB_TABLES = ("run", "capture", "reconstruction", "evaluation", "runtime", "tracking")
+JOB_TABLES = ("run", "capture", "reconstruction", "evaluation", "runtime", "tracking",
+              "output")
+#: ``[output]`` is shared: the scene's keys (what `generate` writes) stay with the scene, the
+#: live points stream's keys (`PublishConfig`) go to the job
+SHARED_TABLES = ("output",)
 
 
 class RunTable(StrictModel):
@@ -92,6 +97,9 @@ class JobConfig(StrictModel):
     tracking: TrackingParams = Field(default_factory=TrackingParams,
                                      description="Trajectories (docs/tracking.md); on with "
                                      "enabled = true.")
+    output: PublishConfig = Field(default_factory=PublishConfig,
+                                  description="The live points stream (docs/formats.md); on "
+                                  "with publish = ENDPOINT.")
 
 
 def _split(path: Path):
@@ -101,7 +109,14 @@ def _split(path: Path):
 
     from .scene.scenarios import SceneConfig, _load_with_base
     doc = _load_with_base(path, ())
-    job = {k: doc.pop(k) for k in JOB_TABLES if k in doc}
+    job = {k: doc.pop(k) for k in JOB_TABLES if k in doc and k not in SHARED_TABLES}
+    output = doc.get("output")
+    if isinstance(output, dict):
+        mine = {k: output.pop(k) for k in list(output) if k in PublishConfig.model_fields}
+        if mine:
+            job["output"] = mine
+        if not output:
+            del doc["output"]
     known = list(SceneConfig.model_fields) + list(JOB_TABLES)
     for key in doc:
         if key not in SceneConfig.model_fields:
@@ -162,9 +177,11 @@ class Reconstruction:
 
 
 def reconstruct_capture(mode, rig, centroids, out, params, plan=None, runtime=None,
-                        rate_hz=100.0, progress=True, tracking=None) -> Reconstruction:
+                        rate_hz=100.0, progress=True, tracking=None,
+                        publish=None) -> Reconstruction:
     """Reconstruct a centroid file in any mode: the one dispatcher of `distmocap run` and
-    `distmocap reconstruct` (`pipeline.make_stream`, `pipeline.stream_file`)."""
+    `distmocap reconstruct` (`pipeline.make_stream`, `pipeline.stream_file`); `publish`: a
+    PublishConfig (the live points stream) or None."""
     from . import pipeline
     from .errors import NodeFailed
 
@@ -175,7 +192,7 @@ def reconstruct_capture(mode, rig, centroids, out, params, plan=None, runtime=No
     try:
         summary, metrics = pipeline.stream_file(rig, centroids, out, stream, rate_hz, progress,
                                                 tracking, points_filter=points_filter,
-                                                on_result=levels)
+                                                on_result=levels, publish=publish)
     except NodeFailed as exc:  # the frames done are written: report them, then fail
         if getattr(exc, "summary", None) is None:
             raise
@@ -272,7 +289,7 @@ def run_job(path, echo=print, progress=True) -> dict:
         echo(f"      plan: {plan.strategy}, {plan.n_levels} levels, {len(plan.nodes)} nodes")
     done = reconstruct_capture(job.run.mode, rig, centroids, recon_path, job.reconstruction,
                                plan, job.runtime.relative_to(path.parent), rate_hz, progress,
-                               job.tracking)
+                               job.tracking, job.output.relative_to(path.parent))
     run, metrics, levels, failure = done.summary, done.metrics, done.levels, done.failure
     summary["setup_s"] = done.setup_s
     echo("      " + run.format().replace("\n", "\n      "))

@@ -52,7 +52,7 @@ OUTPUT_SUFFIXES = (".csv", ".c3d", ".trc")
 
 
 def open_recon_writer(path, rig: Rig, rate_hz: float = 100.0, tracking=None,
-                      with_tracks: bool = False):
+                      with_tracks: bool = False, publisher=None):
     """A reconstruction writer chosen by the extension.
 
     ``.c3d``: C3D in mm; for rigs of more than 7 cameras (beyond the C3D camera mask) the
@@ -64,8 +64,20 @@ def open_recon_writer(path, rig: Rig, rate_hz: float = 100.0, tracking=None,
     (`TrackingWriter`): the CSV gains the ``track`` column and the bridged samples, the points
     of short-lived trajectories go to ``OUT.rejected.csv``; a C3D file gets one point slot per
     trajectory. `with_tracks`: the writer itself takes tracked frames (the ``track`` column).
+    `publisher` (`distmocap.runtime.publish.PointsPublisher` or None): every frame written is
+    also published, as written (after the tracker: with its tracks).
     """
     path = Path(path)
+    if publisher is not None:
+        try:
+            writer = open_recon_writer(path, rig, rate_hz, tracking, with_tracks)
+        except BaseException:
+            publisher.abort()
+            raise
+        if isinstance(writer, TrackingWriter):
+            writer.writer = _Tee(writer.writer, publisher)
+            return writer
+        return _Tee(writer, publisher)
     if tracking is not None and tracking.enabled:
         writer = open_recon_writer(path, rig, rate_hz, with_tracks=True)
         try:
@@ -249,6 +261,7 @@ class RunSummary:
     lost_frames: list = field(default_factory=list)
     failure: str | None = None  # why a distributed run ended early (its frames: lost)
     tracking: dict | None = None  # TrackingWriter.stats when the points were tracked
+    publish: dict | None = None  # PointsPublisher.stats when the points were published live
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -269,6 +282,10 @@ class RunSummary:
                          f"{t['rejected']} short-lived points rejected, lag {t['lag_frames']} "
                          f"frames ({t['added_latency_ms']:g} ms), point error "
                          f"{t['point_error_mm']:.2f} mm")
+        if self.publish:
+            p = self.publish
+            lines.append(f"published: {p['frames']} frames on {p['endpoint']}, {p['dropped']} "
+                         "dropped (a subscriber's queue full)")
         if self.failure:
             lines.append(f"ended early: {self.failure}")
         if self.lost_frames:
@@ -299,7 +316,7 @@ def reconstruct_file(rig: Rig, centroids_path, out_path, reconstructor, rate_hz:
 
 def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100.0,
                 progress: bool = True, tracking=None, on_outcome=None, points_filter=None,
-                on_result=None):
+                on_result=None, publish=None):
     """The one loop of every mode: read a centroid file frame by frame, run it through a
     stream (`distmocap.reconstruct.stream`: `LocalStream` or the distributed `Coordinator`),
     write every outcome in frame order (points, frame log, summary), account for every frame.
@@ -320,6 +337,9 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
     points_filter : callable(Hypotheses) -> Hypotheses or None, applied to each frame's points
     on_result : callable(FrameResult) or None, called with the in-process reconstructor's
         result of every frame (e.g. the tree's per-level statistics)
+    publish : PublishConfig or None; with ``publish`` set, every frame written is also sent
+        on the live points stream (`distmocap.runtime.publish`), the summary's ``publish``
+        says how many were sent and dropped
 
     Returns
     -------
@@ -343,7 +363,7 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
 
     failure = None
     with _outputs(out_path, rig, rate_hz, summary, total if progress else None,
-                  tracking) as out:
+                  tracking, publish) as out:
 
         def account(f, status, k, dropped, points, ms, reason=""):
             out.writer.write(recon_frame(f, points, rig))
@@ -424,11 +444,16 @@ class _Outputs:
 
 
 @contextlib.contextmanager
-def _outputs(out_path, rig, rate_hz, summary, total=None, tracking=None):
+def _outputs(out_path, rig, rate_hz, summary, total=None, tracking=None, publish=None):
     """Open the points writer and the frame log; commit both on success, abort both (no file
     left with a final name) on any exception or interrupt. Signals are deferred to the frame
-    loop's `interrupt.check()` inside the block. `total` frames: a progress bar."""
-    writer = open_recon_writer(out_path, rig, rate_hz, tracking)
+    loop's `interrupt.check()` inside the block. `total` frames: a progress bar. `publish`: a
+    PublishConfig (the live points stream, when its ``publish`` is set)."""
+    publisher = None
+    if publish is not None and publish.publish:
+        from .runtime.publish import PointsPublisher
+        publisher = PointsPublisher(publish, rate_hz)
+    writer = open_recon_writer(out_path, rig, rate_hz, tracking, publisher=publisher)
     try:
         flog = FrameLog(frame_log_path(out_path))
     except BaseException:
@@ -447,6 +472,8 @@ def _outputs(out_path, rig, rate_hz, summary, total=None, tracking=None):
         flog.close()
         if isinstance(writer, TrackingWriter):
             summary.tracking = dict(writer.stats)
+        if publisher is not None:
+            summary.publish = publisher.stats
     except BaseException:
         writer.abort()
         flog.abort()
