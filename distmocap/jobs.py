@@ -234,12 +234,44 @@ class LevelStats:
                 "table": self.table()}
 
 
+CAPTURE_RECORD = "capture.json"
+"""In a run's output folder: which scene its generated capture is, and the files' sizes and
+modification times when it was written (`_reusable_capture`)."""
+
+
+def _capture_files(out_dir: Path) -> dict:
+    names = ("calibration.toml", "centroids.csv", "centroids.dmcb", "truth.csv")
+    return {n: [st.st_size, st.st_mtime_ns] for n in names
+            if (p := out_dir / n).is_file() and (st := p.stat())}
+
+
+def _remember_capture(scene, out_dir: Path, stats) -> None:
+    from .scene.scenarios import scene_key
+    write_json(out_dir / CAPTURE_RECORD, {"key": scene_key(scene), "stats": stats.to_dict(),
+                                          "files": _capture_files(out_dir)})
+
+
+def _reusable_capture(scene, out_dir: Path):
+    """The statistics of the capture already in `out_dir` when it is exactly what `scene`
+    would generate (the same `scene_key`, its files untouched since), else None."""
+    import json
+
+    from .scene.scenarios import SceneStats, scene_key
+    try:
+        record = json.loads((out_dir / CAPTURE_RECORD).read_text())
+        if record["key"] != scene_key(scene) or record["files"] != _capture_files(out_dir):
+            return None
+        return SceneStats(**record["stats"])
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def run_job(path, echo=print, progress=True) -> dict:
     """Run the job a config describes; returns the summary (also written as summary.json)."""
     from .evaluate import evaluate
     from .io.calibration import read_calibration
     from .io.truth import iter_truth
-    from .pipeline import open_recon
+    from .pipeline import open_recon, recon_outputs
 
     path = Path(path)
     scene, job = load_job(path)
@@ -257,16 +289,25 @@ def run_job(path, echo=print, progress=True) -> dict:
                           f"{exc.strerror or exc}") from None
     summary = {"config": str(path), "mode": job.run.mode, "out_dir": str(out_dir)}
     t0 = time.perf_counter()
-    started = time.time() - 1.0  # files this run writes are newer (mtime resolution)
+    written = []  # names of the files this run writes, for its last line
     if scene is not None:
         from .scene.scenarios import write_scene
-        echo(f"[1/3] generate: {path.name} -> {out_dir}")
-        stats = write_scene(scene, out_dir, progress=progress)
+        reused = _reusable_capture(scene, out_dir)
+        if reused is not None:
+            echo(f"[1/3] generate: {path.name}: the capture in {out_dir} is this scene's "
+                 "(same config and generator): reused")
+            stats = reused
+        else:
+            echo(f"[1/3] generate: {path.name} -> {out_dir}")
+            stats = write_scene(scene, out_dir, progress=progress)
+            _remember_capture(scene, out_dir, stats)
+            written += ["calibration.toml", f"centroids.{scene.output.centroid_format}",
+                        "truth.csv", CAPTURE_RECORD]
         echo("      " + stats.format().replace("\n", "\n      "))
         summary["scene"] = stats.to_dict()
+        summary["scene_reused"] = reused is not None
         calibration = out_dir / "calibration.toml"
-        centroids = next(p for p in (out_dir / "centroids.csv", out_dir / "centroids.dmcb")
-                         if p.exists())
+        centroids = out_dir / f"centroids.{scene.output.centroid_format}"
         truth = out_dir / "truth.csv"
         rate_hz = scene.rate_hz
     else:
@@ -286,16 +327,19 @@ def run_job(path, echo=print, progress=True) -> dict:
                         job.run.plan_strategy, job.run.plan_seed)
         if job.run.plan is None:
             plan.write(out_dir / "plan.json")
+            written.append("plan.json")
         echo(f"      plan: {plan.strategy}, {plan.n_levels} levels, {len(plan.nodes)} nodes")
     done = reconstruct_capture(job.run.mode, rig, centroids, recon_path, job.reconstruction,
                                plan, job.runtime.relative_to(path.parent), rate_hz, progress,
                                job.tracking, job.output.relative_to(path.parent))
     run, metrics, levels, failure = done.summary, done.metrics, done.levels, done.failure
+    written += [p.name for p in recon_outputs(recon_path, rig, job.tracking)]
     summary["setup_s"] = done.setup_s
     echo("      " + run.format().replace("\n", "\n      "))
     if metrics is not None:
         echo("      " + metrics.summary_table().replace("\n", "\n      "))
         write_json(out_dir / "metrics.json", metrics.to_dict())
+        written.append("metrics.json")
     summary["reconstruction"] = run.to_dict()
     if levels is not None:
         echo("      per level (thesis Table 5.2):")
@@ -311,6 +355,7 @@ def run_job(path, echo=print, progress=True) -> dict:
                           min_rays=job.evaluation.min_rays, truth_name=str(truth),
                           recon_name=str(recon_path))
         result.write_per_frame_csv(out_dir / "evaluation.csv")
+        written.append("evaluation.csv")
         echo("      " + result.summary_table().replace("\n", "\n      "))
         summary["evaluation"] = result.to_dict()
     else:
@@ -323,13 +368,13 @@ def run_job(path, echo=print, progress=True) -> dict:
                    truth=truth if truth is not None and Path(truth).exists() else None,
                    tolerance_m=job.evaluation.tolerance_mm / 1000.0,
                    min_rays=job.evaluation.min_rays)
+        written.append("show.html")
     summary["wall_s"] = time.perf_counter() - t0
     if failure is not None:
         summary["failure"] = str(failure).splitlines()[0]
     write_json(out_dir / "summary.json", summary, indent=2)
-    written = sorted(p.name for p in out_dir.iterdir()
-                     if p.is_file() and p.stat().st_mtime >= started and not p.name.startswith("."))
-    echo(f"wrote {out_dir}/: {', '.join(written)}")
+    written.append("summary.json")
+    echo(f"wrote {out_dir}/: {', '.join(sorted(written))}")
     if failure is not None:
         raise failure  # a non-zero exit: the run ended early (its output says what it did)
     return summary

@@ -34,7 +34,7 @@ from .reconstruct.stream import LocalStream
 
 log = logging.getLogger(__name__)
 
-__all__ = ["open_recon_writer", "open_recon", "FrameLog", "RunSummary",
+__all__ = ["open_recon_writer", "open_recon", "recon_outputs", "FrameLog", "RunSummary",
            "make_reconstructor", "make_stream", "reconstruct_file", "stream_file",
            "reconstruct_file_distributed", "recon_frame", "frame_log_path"]
 
@@ -125,6 +125,20 @@ class _Tee:
     def abort(self):
         for w in self.writers:
             w.abort()
+
+
+def recon_outputs(out, rig: Rig, tracking=None) -> list:
+    """The files a reconstruction into `out` writes: the output, its frame log, and the
+    sidecars of `open_recon_writer` (the cameras of a C3D output of more than 7 cameras, the
+    points tracking rejected)."""
+    from .io.c3d import MAX_MASK_CAMERAS
+    out = Path(out)
+    files = [out, frame_log_path(out)]
+    if out.suffix.lower() == ".c3d" and len(rig) > MAX_MASK_CAMERAS:
+        files.append(out.with_name(out.stem + ".cameras.csv"))
+    if tracking is not None and tracking.enabled:
+        files.append(rejected_path(out))
+    return files
 
 
 def rejected_path(out) -> Path:

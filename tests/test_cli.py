@@ -458,6 +458,34 @@ min_rays = 3
     assert "[3/3] evaluate" in result.stdout
 
 
+def test_run_reuses_the_capture_of_the_same_scene_and_only_then(tmp_path):
+    out = tmp_path / "results"
+    cfg = write_config(tmp_path / "job.toml", extra=f"""
+[run]
+out_dir = "{out.as_posix()}"
+""")
+    first = assert_ok(invoke("run", "--config", cfg, "--quiet"))
+    assert "reused" not in first.stdout
+    before = {n: (out / n).stat().st_mtime_ns for n in GENERATED}
+    second = assert_ok(invoke("run", "--config", cfg, "--quiet"))
+    assert "reused" in second.stdout.splitlines()[0]
+    assert {n: (out / n).stat().st_mtime_ns for n in GENERATED} == before
+    assert json.loads((out / "summary.json").read_text())["scene_reused"] is True
+    # the last line names what this run wrote: not the reused capture
+    last = second.stdout.strip().splitlines()[-1]
+    assert "recon.csv" in last and "summary.json" in last and "truth.csv" not in last
+    # a touched capture file, or another scene, is generated again
+    (out / "truth.csv").write_text((out / "truth.csv").read_text())
+    assert "reused" not in assert_ok(invoke("run", "--config", cfg, "--quiet")).stdout
+    other = write_config(tmp_path / "job.toml", extra=f"""
+[run]
+out_dir = "{out.as_posix()}"
+""", replace=[("seed = 3", "seed = 4")])
+    third = assert_ok(invoke("run", "--config", other, "--quiet"))
+    assert "reused" not in third.stdout
+    assert json.loads((out / "summary.json").read_text())["scene_reused"] is False
+
+
 def test_run_c3d_output(tmp_path):
     out = tmp_path / "results"
     cfg = write_config(tmp_path / "job.toml", extra=f"""

@@ -35,6 +35,7 @@ from .subjects import (C3DSubjects, PeopleSubjects, SubjectConfig, SubjectSet, U
                        WalkMotion, block_names, build_subjects)
 
 __all__ = [
+    "scene_key",
     "RoomConfig",
     "OutputConfig",
     "SceneConfig",
@@ -414,6 +415,29 @@ def scene_stats(scene: Scene, start: int = 0, stop: Optional[int] = None) -> Sce
 # --------------------------------------------------------------------------------------------
 # Writing
 # --------------------------------------------------------------------------------------------
+
+
+def scene_key(config: SceneConfig) -> str:
+    """A hex digest that changes whenever what `write_scene` would write for `config` may:
+    the config itself, the contents of the C3D files it names, and the source of the code that
+    generates and writes a capture (this package, geometry, the capture file writers)."""
+    import hashlib
+
+    from .. import __version__
+    h = hashlib.sha256()
+    h.update(config.model_dump_json().encode())
+    h.update(__version__.encode())
+    for sub in config.subjects:
+        if isinstance(sub, C3DSubjects):
+            h.update(Path(sub.file).read_bytes())
+    root = Path(__file__).resolve().parent.parent
+    sources = sorted([*root.joinpath("scene").glob("*.py"), *root.joinpath("geometry").glob("*.py"),
+                      *(root / "io" / n for n in ("calibration.py", "centroids.py", "truth.py",
+                                                  "_tables.py"))])
+    for src in sources:
+        h.update(src.name.encode())
+        h.update(src.read_bytes())
+    return h.hexdigest()
 
 
 def write_scene(config: SceneConfig, out_dir, progress: bool = False) -> SceneStats:
