@@ -273,7 +273,8 @@ def show(calibration_path, plan_path, recon_path, truth_path, frame, tolerance_m
 @click.option("--plan", "plan_path", default=None, metavar="PLAN.json",
               help="Affinity plan (tree and distributed modes).")
 @click.option("--config", "config_path", default=None, metavar="RECON.toml",
-              help="Reconstruction parameters: the [reconstruction] table of this file.")
+              help="Settings: the [reconstruction], [runtime] (distributed mode), [tracking] "
+                   "(with --track) and [output] (live stream) tables of this file.")
 @click.option("--rate-hz", type=click.FloatRange(min=0, min_open=True), default=100.0,
               show_default=True, help="Frame rate written into C3D output.")
 @click.option("--stats", "stats_path", default=None, metavar="STATS.json",
