@@ -290,10 +290,13 @@ def show(calibration_path, plan_path, recon_path, truth_path, frame, tolerance_m
               help="Also send every frame as it is written on a ZeroMQ PUB socket bound here "
                    "(docs/formats.md, live points stream; keys and queue: the [output] table "
                    "of --config).")
+@click.option("--detail", is_flag=True, help="Distributed mode: the per-level table with the "
+              "CPU time of the steps and of the wire too.")
 @click.option("--json", "as_json", is_flag=True, help="Print the run summary as JSON.")
 @_report_errors
 def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, config_path,
-                rate_hz, stats_path, metrics_path, track, publish_endpoint, quiet, as_json):
+                rate_hz, stats_path, metrics_path, track, publish_endpoint, detail, quiet,
+                as_json):
     """Reconstruct 3D markers from calibrated 2D centroids, frame by frame.
 
     Every frame is accounted for in OUT.frames.csv: ok, empty (no centroids in the input) or
@@ -344,7 +347,7 @@ def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, con
         if levels is not None:
             click.echo(levels.table())
         if metrics is not None:
-            click.echo(metrics.summary_table())
+            click.echo(metrics.summary_table(detailed=detail))
         click.echo(f"wrote {out_path}")
     if done.failure is not None:
         raise done.failure
@@ -401,17 +404,20 @@ def _tracking_params(config_path):
               help="The job: a scene (or a [capture] table) plus [run], [reconstruction] and "
                    "[evaluation] tables. Try configs/demo.toml.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
+@click.option("--detail", is_flag=True, help="Distributed mode: the per-level table with the "
+              "CPU time of the steps and of the wire too.")
 @_report_errors
-def run(config_path, quiet):
+def run(config_path, quiet, detail):
     """Run the whole job one config describes: generate (or read) -> reconstruct -> evaluate.
 
     Results go to the [run] out_dir (default distmocap-out/<config name>/): calibration,
-    centroids and truth (when generated), recon.csv, its frame log, evaluation.csv and
-    summary.json.
+    centroids and truth (when generated), recon.csv, its frame log, evaluation.csv, show.html
+    (a 3D view of the result) and summary.json.
     """
     from .jobs import run_job
 
-    run_job(_existing_file(config_path, "run config"), echo=click.echo, progress=not quiet)
+    run_job(_existing_file(config_path, "run config"), echo=click.echo, progress=not quiet,
+            detailed=detail)
 
 
 def _port_range(ctx, param, value):

@@ -266,8 +266,9 @@ def _reusable_capture(scene, out_dir: Path):
         return None
 
 
-def run_job(path, echo=print, progress=True) -> dict:
-    """Run the job a config describes; returns the summary (also written as summary.json)."""
+def run_job(path, echo=print, progress=True, detailed=False) -> dict:
+    """Run the job a config describes; returns the summary (also written as summary.json).
+    `detailed`: the distributed mode's per-level table with its CPU columns."""
     from .evaluate import evaluate
     from .io.calibration import read_calibration
     from .io.truth import iter_truth
@@ -337,7 +338,7 @@ def run_job(path, echo=print, progress=True) -> dict:
     summary["setup_s"] = done.setup_s
     echo("      " + run.format().replace("\n", "\n      "))
     if metrics is not None:
-        echo("      " + metrics.summary_table().replace("\n", "\n      "))
+        echo("      " + metrics.summary_table(detailed).replace("\n", "\n      "))
         write_json(out_dir / "metrics.json", metrics.to_dict())
         written.append("metrics.json")
     summary["reconstruction"] = run.to_dict()

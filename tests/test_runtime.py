@@ -406,6 +406,11 @@ def test_tree_over_ipc_every_frame_in_order(tmp_path, n_cameras, batch, bind):
     table = m.summary_table()
     assert table.splitlines()[0].split()[:2] == ["level", "nodes"]
     assert f"{m.n_ok} ok, {m.n_lost} lost" in table
+    head = table.splitlines()[0]
+    assert head.count("CPU") == 0 and len(set(head.split("  ")) - {""}) == 9
+    detailed = m.summary_table(detailed=True).splitlines()
+    assert detailed[0].count("CPU ms/frame") == 2
+    assert len(detailed[1].split()) == len(table.splitlines()[1].split()) + 2
 
 
 def test_empty_program_outputs_nothing_and_every_node_sees_its_input(tmp_path):

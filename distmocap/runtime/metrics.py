@@ -384,21 +384,33 @@ class RunMetrics:
             "hosts": {name: dict(h) for name, h in self.hosts.items()},
         }
 
-    def summary_table(self) -> str:
-        """Per level: compute, communication and bytes per frame, plus the run's totals."""
+    def summary_table(self, detailed: bool = False) -> str:
+        """Per level: compute, communication and bytes per frame, plus the run's totals.
+
+        The columns: the level's nodes; a node's step per frame (the mean node, and the slowest
+        node), wall time; how long a node waited for its slower child per message; the wire
+        (encode + decode) per frame; transport of a message into the level (mean, p95); bytes
+        into the level per frame. `detailed` adds the CPU time of the step and of the wire (less
+        than their wall times when the nodes wait for a core)."""
 
         def num(v, fmt="{:.3f}"):
             return "-" if v is None else fmt.format(v)
 
-        head = ("level", "nodes", "compute ms", "cpu ms", "slowest ms", "wait ms", "enc+dec ms",
-                "cpu ms", "transport ms", "p95 ms", "bytes/frame")
-        rows = [head]
+        head = ["level", "nodes", "step ms/frame", "slowest step ms/frame", "wait ms/frame",
+                "wire ms/frame", "transport ms", "transport p95 ms", "KiB in/frame"]
+        if detailed:
+            head[3:3] = ["step CPU ms/frame"]
+            head[7:7] = ["wire CPU ms/frame"]
+        rows = [tuple(head)]
         for r in self.level_summary():
-            rows.append((str(r["level"]), str(r["nodes"]), num(r["compute_ms"]),
-                         num(r["compute_cpu_ms"]), num(r["compute_slowest_ms"]),
-                         num(r["wait_ms"]), num(r["coding_ms"]), num(r["coding_cpu_ms"]),
-                         num(r["transport_ms"]), num(r["transport_p95_ms"]),
-                         num(r["bytes_per_frame"], "{:.0f}")))
+            row = [str(r["level"]), str(r["nodes"]), num(r["compute_ms"]),
+                   num(r["compute_slowest_ms"]), num(r["wait_ms"]), num(r["coding_ms"]),
+                   num(r["transport_ms"]), num(r["transport_p95_ms"]),
+                   num(r["bytes_per_frame"] and r["bytes_per_frame"] / 1024, "{:.1f}")]
+            if detailed:
+                row[3:3] = [num(r["compute_cpu_ms"])]
+                row[7:7] = [num(r["coding_cpu_ms"])]
+            rows.append(tuple(row))
         widths = [max(len(r[i]) for r in rows) for i in range(len(head))]
         lines = ["  ".join(c.rjust(w) for c, w in zip(r, widths)) for r in rows]
         lat = _stats(self.frames["latency_s"])
@@ -410,8 +422,9 @@ class RunMetrics:
             f"frames {self.n_ok} ok, {self.n_lost} lost; "
             f"throughput {num(fps, '{:.1f}')} frames/s; latency mean "
             f"{num(lat['mean'] and lat['mean'] * 1e3, '{:.2f}')} ms, p95 "
-            f"{num(lat['p95'] and lat['p95'] * 1e3, '{:.2f}')} ms; eq. 3.1 compute "
-            f"{num(eq31 and eq31 * 1e3, '{:.3f}')} ms/frame")
+            f"{num(lat['p95'] and lat['p95'] * 1e3, '{:.2f}')} ms; critical path (thesis eq. "
+            f"3.1: the slowest step of each level, summed) {num(eq31 and eq31 * 1e3, '{:.3f}')}"
+            " ms/frame")
         lines.append(
             f"start-up {num(self.startup_s, '{:.2f}')} s; CPU {cpu['total']:.2f} s (nodes "
             f"{cpu['nodes']:.2f}: steps {cpu['nodes_step']:.2f}, wire {cpu['nodes_wire']:.2f}; "
