@@ -420,6 +420,63 @@ def run(config_path, quiet, detail):
             detailed=detail)
 
 
+@main.command()
+@click.argument("captures", nargs=-1, required=True, metavar="CAPTURE...")
+@click.option("--config", "config_path", default=None, metavar="JOB.toml",
+              help="Job tables for every capture: [run] (mode centralized or tree, "
+                   "output_format, plan), [reconstruction], [tracking], [evaluation].")
+@click.option("--out", "out_dir", default="distmocap-out/batch", show_default=True,
+              metavar="DIR", help="Outputs: DIR/NAME/ per capture.")
+@click.option("--scheduler", default=None, metavar="tcp://HOST:8786",
+              help="A running dask scheduler (default: a LocalCluster on this machine).")
+@click.option("--workers", type=click.IntRange(min=1), default=None,
+              help="LocalCluster worker processes (default: the usable cores).")
+@click.option("--chunk-frames", type=click.IntRange(min=1), default=None,
+              help="Split captures longer than this into tasks of this many frames.")
+@click.option("--rate-hz", type=click.FloatRange(min=0, min_open=True), default=100.0,
+              show_default=True, help="Frame rate of the captures (C3D/TRC output, tracking).")
+@click.option("--tls-ca-file", default=None, metavar="CA.pem",
+              help="tls:// scheduler: the cluster's CA certificate (with --tls-cert).")
+@click.option("--tls-cert", default=None, metavar="CERT.pem",
+              help="tls:// scheduler: this client's certificate and key (one PEM file).")
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON list, a row per capture.")
+@_report_errors
+def batch(captures, config_path, out_dir, scheduler, workers, chunk_frames, rate_hz,
+          tls_ca_file, tls_cert, as_json):
+    """Reconstruct many recorded captures (or chunks of long ones) in parallel on dask.
+
+    A CAPTURE is a folder holding calibration.toml, centroids.csv (or .dmcb) and optionally
+    truth.csv, or a centroid file with calibration.toml beside it; glob patterns work. Each
+    capture's outputs go to OUT/NAME/; a capture that fails is named, the others go on (exit
+    status 1 when any failed). Needs the batch extra: pip install 'distmocap[batch]'.
+    """
+    from .batch import batch_table, find_captures, reports_json, run_batch
+
+    if config_path is not None:
+        _existing_file(config_path, "batch config")
+    security = None
+    if tls_ca_file or tls_cert:
+        if not (tls_ca_file and tls_cert):
+            raise DistmocapError("--tls-ca-file and --tls-cert go together")
+        from distributed.security import Security
+        security = Security(tls_ca_file=str(_existing_file(tls_ca_file, "CA")),
+                            tls_client_cert=str(_existing_file(tls_cert, "certificate")),
+                            require_encryption=True)
+    Path(out_dir).mkdir(parents=True, exist_ok=True)
+    reports = run_batch(config_path, find_captures(captures), out_dir, scheduler, workers,
+                        chunk_frames, security, rate_hz,
+                        echo=(lambda *a: None) if as_json else click.echo)
+    if as_json:
+        click.echo(reports_json(reports))
+    else:
+        click.echo(batch_table(reports))
+        click.echo(f"wrote {out_dir}/")
+    failed = [r.name for r in reports if r.error]
+    if failed:
+        raise DistmocapError(f"{len(failed)} of {len(reports)} captures failed: "
+                             f"{', '.join(failed)}")
+
+
 def _port_range(ctx, param, value):
     lo, sep, hi = (value or "").partition("-")
     if not sep or not lo.isdigit() or not hi.isdigit() or not 1 <= int(lo) <= int(hi) <= 65535:

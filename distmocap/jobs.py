@@ -33,8 +33,8 @@ from .runtime.topology import RuntimeConfig
 from .track.params import TrackingParams
 
 __all__ = ["JOB_TABLES", "RunTable", "CaptureTable", "EvaluationTable", "JobConfig",
-           "LevelStats", "Reconstruction", "load_job", "load_scene_for_generate", "plan_for",
-           "reconstruct_capture", "run_job"]
+           "LevelStats", "Reconstruction", "load_job", "load_job_tables",
+           "load_scene_for_generate", "plan_for", "reconstruct_capture", "run_job"]
 
 JOB_TABLES = ("run", "capture", "reconstruction", "evaluation", "runtime", "tracking",
               "output")
@@ -141,6 +141,23 @@ def load_job(path):
     if not scene_doc:
         raise ConfigError(f"{path}: no scene (room, rigs, subjects, ...) and no [capture] table")
     return parse_scene_config(scene_doc, source=str(path)), job
+
+
+def load_job_tables(path) -> JobConfig:
+    """The job tables of a batch config (`distmocap batch`): a run config without a scene and
+    without [capture] (the captures are given on the command line); None: the defaults."""
+    if path is None:
+        return JobConfig()
+    path = Path(path)
+    scene_doc, job_doc = _split(path)
+    if scene_doc:
+        raise ConfigError(f"{path}: a batch config holds job tables only (the captures are "
+                          f"given on the command line); remove: {', '.join(sorted(scene_doc))}")
+    job = parse_model(job_doc, JobConfig, source=str(path))
+    if job.capture is not None:
+        raise ConfigError(f"{path}: [capture]: a batch config names no capture (they are given "
+                          "on the command line)")
+    return job
 
 
 def load_scene_for_generate(path, frames=None, noise_px=None, seed=None):

@@ -16,6 +16,7 @@ Outputs are written atomically: on an error or Ctrl-C no file carries the final 
 from __future__ import annotations
 
 import contextlib
+import itertools
 import logging
 import time
 from dataclasses import dataclass, field
@@ -330,7 +331,7 @@ def reconstruct_file(rig: Rig, centroids_path, out_path, reconstructor, rate_hz:
 
 def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100.0,
                 progress: bool = True, tracking=None, on_outcome=None, points_filter=None,
-                on_result=None, publish=None):
+                on_result=None, publish=None, frame_slice=None):
     """The one loop of every mode: read a centroid file frame by frame, run it through a
     stream (`distmocap.reconstruct.stream`: `LocalStream` or the distributed `Coordinator`),
     write every outcome in frame order (points, frame log, summary), account for every frame.
@@ -354,6 +355,11 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
     publish : PublishConfig or None; with ``publish`` set, every frame written is also sent
         on the live points stream (`distmocap.runtime.publish`), the summary's ``publish``
         says how many were sent and dropped
+    frame_slice : (start, stop) or None: only the file's frames ``start`` to ``stop - 1`` in
+        file order (stop None: to the end), written and logged exactly as a run over the whole
+        file writes them (a gap before the slice's first frame is logged empty; a gap after
+        its last frame is left to the next slice): slices of one file, concatenated in order,
+        are the whole file's outputs
 
     Returns
     -------
@@ -365,6 +371,14 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
     summary = RunSummary()
     frames = iter_centroids(centroids_path, rig)  # checks the header before anything is written
     total = count_frames(centroids_path) if progress else None
+    before = None  # the frame number just before the slice
+    if frame_slice is not None:
+        start, stop = frame_slice
+        for cf in itertools.islice(frames, start):
+            before = cf.frame
+        frames = itertools.islice(frames, None if stop is None else max(stop - start, 0))
+        if total is not None:
+            total = max(0, min(total, stop if stop is not None else total) - start)
     n_in = {}
     measured = False  # a frame's compute time came with its outcome
 
@@ -378,6 +392,7 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
     failure = None
     with _outputs(out_path, rig, rate_hz, summary, total if progress else None,
                   tracking, publish) as out:
+        out.last = before
 
         def account(f, status, k, dropped, points, ms, reason=""):
             out.writer.write(recon_frame(f, points, rig))
