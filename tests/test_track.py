@@ -92,6 +92,56 @@ def test_a_long_gap_ends_the_track_and_a_new_one_starts():
     assert not any(len(d.bridged_track) for d in out)
 
 
+def _ids_of(out, marker_rows):
+    return [int(d.track[marker_rows[d.frame]]) for d in out]
+
+
+@pytest.mark.parametrize("rescue_mm, keeps", [(30.0, True), (0.0, False)])
+def test_a_point_a_few_millimetres_off_keeps_its_track(rescue_mm, keeps):
+    """A marker reconstructed 22 mm off for one frame (few rays, a changed ray set) and 9 mm off
+    the next: with the rescue its track goes on, the off points correct it as outliers (its
+    velocity is not thrown, the point after is linked again); without it, it switches."""
+    other = np.array([0.3, 0.0, 1.0])  # another marker, far away
+    tracker = Tracker(RATE, max_gap_frames=2, min_track_frames=3, point_error_mm=0.5,
+                      rescue_mm=rescue_mm)
+    out = []
+    for f in range(40):
+        x = np.array([0.0005 * f, 0.0, 1.0])
+        if f == 20:
+            x = x + [0.0, 0.022, 0.0]
+        if f == 21:
+            x = x + [0.009, 0.0, 0.0]
+        out += tracker.push(f, np.stack([x, other]))
+    out += tracker.flush()
+    ids = {int(d.track[0]) for d in out}
+    assert (len(ids) == 1) == keeps, ids
+    if keeps:
+        assert all(d.track[0] >= 0 and not d.rejected[0] for d in out)
+
+
+def test_the_rescue_never_takes_a_point_nearer_another_marker():
+    """Marker A is missing; a point 22 mm from A's prediction lies 18 mm from marker B (40 mm
+    from A), whose own point is there too: A does not take it (it is nearer to B than to A),
+    though it lies within `rescue_mm` of A."""
+    tracker = Tracker(RATE, max_gap_frames=2, min_track_frames=3, point_error_mm=0.5,
+                      rescue_mm=30.0)
+    a, b = np.array([0.0, 0.0, 1.0]), np.array([0.040, 0.0, 1.0])
+    out = []
+    for f in range(10):
+        out += tracker.push(f, np.stack([a, b]))
+    stray = a + [0.022, 0.0, 0.0]
+    out += tracker.push(10, np.stack([b, stray]))
+    for f in range(11, 15):
+        out += tracker.push(f, np.stack([a, b]))
+    out += tracker.flush()
+    track_a, track_b = int(out[0].track[0]), int(out[0].track[1])
+    frame10 = out[10]
+    assert int(frame10.track[0]) == track_b  # B kept its marker
+    assert int(frame10.track[1]) != track_a  # the stray point did not become A
+    assert {int(d.track[0]) for d in out[11:]} == {track_a}  # A found again, bridged
+    assert list(frame10.bridged_track) == [track_a]
+
+
 def test_frames_must_increase():
     tracker = Tracker(RATE)
     tracker.push(3, np.zeros((1, 3)))

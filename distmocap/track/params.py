@@ -30,9 +30,14 @@ class TrackingParams(StrictModel):
                                "established trajectory is a fragment of that marker (rejected, "
                                "no new trajectory), millimetres: the markers' diameter.")
 
+    rescue_mm: float = Field(30.0, ge=0, description="An established trajectory whose gate "
+                             "holds no point takes a point left over at most this far from its "
+                             "prediction and nearer to it than to any other trajectory, "
+                             "millimetres; 0: never.")
+
     def tracker(self, rate_hz: float):
         """A `Tracker` with these settings for a capture at `rate_hz`."""
         from .tracker import Tracker
         return Tracker(rate_hz, self.max_gap_frames, self.min_track_frames,
                        self.point_error_mm, self.accel_m_s2, self.birth_speed_m_s,
-                       self.fragment_mm)
+                       self.fragment_mm, self.rescue_mm)

@@ -60,6 +60,9 @@ FIT_SAMPLES = 5
 """Consecutive samples of a track whose quadratic fit measures the point error."""
 LEARN_EVERY_FRAMES = 5
 """How often the point error is re-estimated, frames."""
+OUTLIER_SIGMA = 1.5
+"""A linked point further than this many standard deviations (per axis) from its prediction
+corrects its track as a point of larger error would (`Tracker._robust_error`)."""
 
 
 def _fit_residual_operator(n: int) -> np.ndarray:
@@ -122,11 +125,15 @@ class Tracker:
     fragment_mm : float >= 0, a point this close to a point of an established track is a
         fragment of the same marker (rejected, no new track), millimetres: the markers'
         diameter
+    rescue_mm : float >= 0, an established track whose gate holds no point takes a point left
+        over at most this far from its prediction, and nearer to it than to any other track's
+        (`_rescue`), millimetres; 0: never
     """
 
     def __init__(self, rate_hz: float, max_gap_frames: int = 2, min_track_frames: int = 3,
                  point_error_mm: float = 2.0, accel_m_s2: float = 50.0,
-                 birth_speed_m_s: float = 2.0, fragment_mm: float = 10.0):
+                 birth_speed_m_s: float = 2.0, fragment_mm: float = 10.0,
+                 rescue_mm: float = 30.0):
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         self.rate_hz = float(rate_hz)
@@ -137,6 +144,7 @@ class Tracker:
         self.accel_m_s2 = float(accel_m_s2)
         self.birth_speed_m_s = float(birth_speed_m_s)
         self.fragment_m = float(fragment_mm) / 1000.0
+        self.rescue_m = float(rescue_mm) / 1000.0
         # the live tracks, struct of arrays
         self._id = np.zeros(0, np.int64)
         self._p = np.zeros((0, 3))
@@ -207,10 +215,12 @@ class Tracker:
                 cost = d2 + 3.0 * np.log(S[rows] / S[rows].min())
                 chosen = sparse_assignment(rows, cols, cost, T, N)
                 matched_t, matched_x = rows[chosen], cols[chosen]
+            matched_t, matched_x, error_m = self._rescue(p, X, matched_t, matched_x)
             if len(matched_t):
+                error_m = self._robust_error(p[matched_t], P[matched_t], X[matched_x], error_m)
                 self._bridge(matched_t, X[matched_x], frame)
                 p2, v2, P2 = kalman.update(p[matched_t], self._v[matched_t], P[matched_t],
-                                           X[matched_x], self.point_error_m)
+                                           X[matched_x], error_m)
                 self._p[matched_t], self._v[matched_t], self._P[matched_t] = p2, v2, P2
                 consecutive = self._last[matched_t] == frame - 1
                 self._run[matched_t] = np.where(consecutive, self._run[matched_t] + 1, 1)
@@ -248,6 +258,56 @@ class Tracker:
             self._born = np.concatenate([self._born, np.full(len(born), frame)])
             track[born] = ids
         return track
+
+    def _robust_error(self, p, P, z, error_m):
+        """Each link's measurement error for the update, inflated for an outlying point: one
+        whose innovation exceeds `OUTLIER_SIGMA` standard deviations (per axis) is taken as if
+        it were one standard deviation off (its error inflated to match), so that a point a
+        few millimetres off (a marker seen by few cameras, a ray set that changed) moves the
+        track less and does not throw its velocity, and the next prediction stays on the
+        marker. (p, P: the predictions; z: their points; error_m: the errors so far.)"""
+        e2 = ((z - p) ** 2).sum(axis=1) / 3.0
+        S = P[:, 0, 0] + error_m ** 2
+        outlying = e2 > OUTLIER_SIGMA ** 2 * S
+        if not outlying.any():
+            return error_m
+        inflated = np.sqrt(np.maximum(e2 - P[:, 0, 0], error_m ** 2))
+        return np.where(outlying, inflated, error_m)
+
+    def _rescue(self, p, X, matched_t, matched_x):
+        """Second chance for an established track whose point fell outside its gate: linked
+        one-to-one to a point left over near its prediction, within `rescue_m` and within half
+        the distance to the nearest other track's prediction (so that the point is nearer to
+        it than to any other marker). Returns the links and each link's measurement error for
+        the filter's update (the point error; `_robust_error` then makes a far point move the
+        track less).
+
+        The gate is the filter's chi-square test at the median point error; a marker seen by
+        few cameras, or whose set of rays changed, comes out several millimetres from where
+        its track predicts it, and without this its track would end and a new one start on
+        the same marker (an identity switch)."""
+        error = np.full(len(matched_t), self.point_error_m)
+        T = len(self._id)
+        if not self.rescue_m or len(matched_t) == T or len(matched_x) == len(X) or T < 2:
+            return matched_t, matched_x, error
+        free_t = np.setdiff1d(np.arange(T), matched_t, assume_unique=True)
+        free_t = free_t[self._n[free_t] >= self.min_track_frames]
+        free_x = np.setdiff1d(np.arange(len(X)), matched_x, assume_unique=True)
+        if not len(free_t) or not len(free_x):
+            return matched_t, matched_x, error
+        neighbour, _ = cKDTree(p).query(p[free_t], k=2)
+        radius = np.minimum(self.rescue_m, 0.5 * neighbour[:, 1])
+        pairs = cKDTree(p[free_t]).sparse_distance_matrix(cKDTree(X[free_x]), self.rescue_m,
+                                                          output_type="ndarray")
+        rows, cols, d = pairs["i"].astype(np.intp), pairs["j"].astype(np.intp), pairs["v"]
+        near = d <= radius[rows]
+        rows, cols, d = rows[near], cols[near], d[near]
+        if not len(rows):
+            return matched_t, matched_x, error
+        chosen = sparse_assignment(rows, cols, d ** 2, len(free_t), len(free_x))
+        return (np.concatenate([matched_t, free_t[rows[chosen]]]),
+                np.concatenate([matched_x, free_x[cols[chosen]]]),
+                np.full(len(matched_t) + len(chosen), self.point_error_m))
 
     def _keep(self, alive):
         """Keep the tracks `alive`; the others end (their sample counts are kept while a frame
