@@ -147,7 +147,7 @@ def generate(config_path, out_dir, frames, noise_px, seed, quiet, as_json):
 
 @main.command()
 @click.option("--calibration", "calibration_path", required=True, metavar="CAL.toml",
-              help="Camera calibration (anipose-compatible TOML).")
+              help="Camera calibration: anipose-compatible TOML, Vicon .xcp or Qualisys .qca.txt.")
 @click.option("--out", "out_path", required=True, metavar="PLAN.json",
               help="The plan file to write (JSON, see docs/plan.md).")
 @click.option("--strategy", type=click.Choice(["affinity", "random"]), default="affinity",
@@ -227,7 +227,7 @@ def evaluate(truth_path, recon_path, tolerance_mm, min_rays, as_json, per_frame)
 
 @main.command()
 @click.option("--calibration", "calibration_path", required=True, metavar="CAL.toml",
-              help="Camera calibration (anipose-compatible TOML).")
+              help="Camera calibration: anipose-compatible TOML, Vicon .xcp or Qualisys .qca.txt.")
 @click.option("--centroids", "centroids_path", required=True, metavar="CENTROIDS.csv",
               help="2D centroids: CSV (frame,camera,x,y) or the .dmcb binary stream.")
 @click.option("--out", "out_path", required=True, metavar="OUT.csv|OUT.c3d|OUT.trc",
@@ -457,6 +457,38 @@ def keys(name, out_dir, force):
 
     public, secret = make_keys(name, out_dir, force=force)
     click.echo(f"wrote {public} (public) and {secret} (secret, mode 0600)")
+
+
+@main.group()
+def calibration():
+    """Camera calibrations: convert between formats (see docs/formats.md)."""
+
+
+@calibration.command("convert")
+@click.argument("in_path", metavar="IN")
+@click.argument("out_path", metavar="OUT")
+@_report_errors
+def calibration_convert(in_path, out_path):
+    """Convert the calibration IN to OUT, each format chosen by its file name.
+
+    IN and OUT are anipose-compatible TOML, Vicon .xcp or Qualisys .qca.txt. Lens models are
+    converted by a fit over each image where they differ (Vicon's radial model and OpenCV's);
+    a camera converted worse than 0.05 px gets a warning. Camera order and names are kept.
+
+    \b
+    Example:
+      distmocap calibration convert lab.xcp lab.toml
+    """
+    from .io.calibration import calibration_kind, read_calibration, write_any_calibration
+
+    rig = read_calibration(_existing_file(in_path, "calibration"))
+    _writable_parent(out_path)
+    worst = write_any_calibration(out_path, rig)
+    known = int(sum(1 for e in rig.image_error if e == e))
+    note = f", {known} with an image error" if known else ""
+    lens = f"; lens model written within {worst:.2g} px" if worst > 0 else ""
+    click.echo(f"read {len(rig)} cameras from {in_path} ({calibration_kind(in_path)}{note}); "
+               f"wrote {out_path} ({calibration_kind(out_path)}){lens}")
 
 
 if __name__ == "__main__":  # pragma: no cover

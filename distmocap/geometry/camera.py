@@ -331,6 +331,8 @@ class Rig:
     R : (C, 3, 3) ndarray, world -> camera rotation
     t : (C, 3) ndarray, world -> camera translation, metres
     d_min, d_max : (C,) ndarray, visibility range in metres (0 and inf when unknown)
+    image_error : (C,) ndarray, each camera's centroid error as its calibration states it
+        (standard deviation, pixels; NaN when the calibration does not say)
     """
 
     names: tuple
@@ -341,6 +343,7 @@ class Rig:
     t: np.ndarray
     d_min: np.ndarray = field(default=None)
     d_max: np.ndarray = field(default=None)
+    image_error: np.ndarray = field(default=None)
 
     def __post_init__(self):
         C = len(self.names)
@@ -353,6 +356,8 @@ class Rig:
             "d_min": (np.zeros(C) if self.d_min is None else np.asarray(self.d_min, float), (C,)),
             "d_max": (np.full(C, np.inf) if self.d_max is None else np.asarray(self.d_max, float),
                       (C,)),
+            "image_error": (np.full(C, np.nan) if self.image_error is None
+                            else np.asarray(self.image_error, float), (C,)),
         }
         for key, (value, shape) in conv.items():
             if value.shape != shape:
@@ -364,9 +369,9 @@ class Rig:
             raise ValueError("Rig camera names must be unique")
 
     @classmethod
-    def from_poses(cls, names, size, K, dist, rvec, t, d_min=None, d_max=None):
+    def from_poses(cls, names, size, K, dist, rvec, t, d_min=None, d_max=None, image_error=None):
         """Build a rig from Rodrigues vectors (the calibration file's form)."""
-        return cls(names, size, K, dist, rotation_matrices(rvec), t, d_min, d_max)
+        return cls(names, size, K, dist, rotation_matrices(rvec), t, d_min, d_max, image_error)
 
     def __len__(self):
         return len(self.names)
@@ -418,7 +423,7 @@ class Rig:
         cams = np.asarray(cams, dtype=np.intp)
         return Rig(tuple(self.names[i] for i in cams), self.size[cams], self.K[cams],
                    self.dist[cams], self.R[cams], self.t[cams], self.d_min[cams],
-                   self.d_max[cams])
+                   self.d_max[cams], self.image_error[cams])
 
     def project(self, X, cams=None, distorted=True):
         """Project world points into every camera (or cameras `cams`).

@@ -20,12 +20,12 @@ from distmocap.errors import FormatError
 from distmocap.geometry.camera import Rig
 from distmocap.io._tables import _AtomicFile, _name_problem, _read_bytes
 
-__all__ = ["read_calibration", "write_calibration"]
+__all__ = ["read_calibration", "write_calibration", "write_any_calibration", "calibration_kind"]
 
 logger = logging.getLogger(__name__)
 
 _REQUIRED = ("name", "size", "matrix", "distortions", "rotation", "translation")
-_OPTIONAL = ("d_min", "d_max")
+_OPTIONAL = ("d_min", "d_max", "image_error_px")
 _SKIPPED_TABLES = ("metadata",)
 _TOML_POSITION = re.compile(r"\s*\(at (?:line (\d+), column (\d+)|end of document)\)\s*$")
 
@@ -91,12 +91,16 @@ def _camera(key, table):
         if k in table:
             v = table[k]
             if not _is_number(v) or not np.isfinite(v) or v < 0:
-                raise _Bad(f"{k} must be a finite number >= 0 (metres), got {_short(v)}")
+                unit = "pixels" if k == "image_error_px" else "metres"
+                raise _Bad(f"{k} must be a finite number >= 0 ({unit}), got {_short(v)}")
             d[k] = float(v)
     d_min, d_max = d.get("d_min", 0.0), d.get("d_max", np.inf)
     if d_min >= d_max:
         raise _Bad(f"d_min must be < d_max, got d_min={d_min!r}, d_max={d_max!r}")
-    return name, np.array(size), K, dist, rvec, t, d_min, d_max
+    if d.get("image_error_px", 1.0) == 0:
+        raise _Bad("image_error_px must be > 0 (pixels); leave it out when it is not known")
+    return (name, np.array(size), K, dist, rvec, t, d_min, d_max,
+            d.get("image_error_px", np.nan))
 
 
 def _table_lines(text: str) -> dict:
@@ -174,10 +178,10 @@ def _rig_from_text(text: str, path) -> Rig:
         first = next(iter(duplicates))
         raise FormatError(path, f"duplicate camera names: {listed}",
                           line=duplicates[first][1][1], camera=first)
-    names, size, K, dist, rvec, t, d_min, d_max = zip(*(c for _, _, c in cameras))
+    names, size, K, dist, rvec, t, d_min, d_max, image_error = zip(*(c for _, _, c in cameras))
     rvec = np.array(rvec)
     rig = Rig.from_poses(names, np.array(size), np.array(K), np.array(dist), rvec, np.array(t),
-                         np.array(d_min), np.array(d_max))
+                         np.array(d_min), np.array(d_max), np.array(image_error))
     # Keep the file's Rodrigues vectors (rather than recomputing them from R, which differs in
     # the last bit) so that read -> write reproduces the file's numbers exactly.
     rvec.setflags(write=False)
@@ -186,13 +190,15 @@ def _rig_from_text(text: str, path) -> Rig:
 
 
 def read_calibration(path) -> Rig:
-    """Read an anipose-compatible calibration TOML file.
+    """Read a calibration: anipose-compatible TOML, or by its extension a Vicon ``.xcp``
+    (`io.vicon.read_xcp`) or a Qualisys ``.qca.txt`` / ``.qca`` (`io.qualisys.read_qca`).
 
     Cameras keep the order of their tables in the file. A ``[metadata]`` table is skipped; every
     other table is a camera with the keys ``name``, ``size``, ``matrix``, ``distortions`` (4 or 5
     OpenCV coefficients; 4 are padded with k3 = 0), ``rotation`` (Rodrigues, world -> camera),
-    ``translation`` (metres) and optionally ``d_min``, ``d_max`` (metres). Unknown keys are
-    logged as warnings and ignored.
+    ``translation`` (metres) and optionally ``d_min``, ``d_max`` (metres) and
+    ``image_error_px`` (the camera's centroid error, pixels, > 0). Unknown keys are logged as
+    warnings and ignored.
 
     Parameters
     ----------
@@ -210,6 +216,13 @@ def read_calibration(path) -> Rig:
         invalid intrinsics (fx, fy <= 0, bottom row not 0 0 1, singular), bad distortion count,
         bad size, d_min >= d_max or negative, duplicate camera names, no cameras.
     """
+    kind = calibration_kind(path)
+    if kind == "vicon":
+        from distmocap.io.vicon import read_xcp
+        return read_xcp(path)
+    if kind == "qualisys":
+        from distmocap.io.qualisys import read_qca
+        return read_qca(path)
     data = _read_bytes(path)
     try:
         text = data.decode("utf-8")
@@ -218,13 +231,24 @@ def read_calibration(path) -> Rig:
     return _rig_from_text(text, path)
 
 
+def calibration_kind(path) -> str:
+    """``"vicon"`` (``.xcp``), ``"qualisys"`` (``.qca.txt``, ``.qca``) or ``"toml"`` (any other
+    name), from the file name's extension (case-insensitive)."""
+    name = str(path).lower()
+    if name.endswith(".xcp"):
+        return "vicon"
+    if name.endswith(".qca.txt") or name.endswith(".qca"):
+        return "qualisys"
+    return "toml"
+
+
 def write_calibration(path, rig: Rig) -> None:
     """Write `rig` as an anipose-compatible calibration TOML file (atomically).
 
     Tables are named ``cam_0``, ``cam_1``, ... in rig order. ``d_min`` is written when it is
-    not 0 and ``d_max`` when it is finite. Floats are written exactly (shortest round-trip
-    text), so reading the file back gives the same arrays (``R`` through its Rodrigues vector,
-    to within 1e-15).
+    not 0, ``d_max`` when it is finite, ``image_error_px`` when it is known. Floats are written
+    exactly (shortest round-trip text), so reading the file back gives the same arrays (``R``
+    through its Rodrigues vector, to within 1e-15).
 
     Raises
     ------
@@ -247,6 +271,8 @@ def write_calibration(path, rig: Rig) -> None:
             camera["d_min"] = float(rig.d_min[i])
         if np.isfinite(rig.d_max[i]):
             camera["d_max"] = float(rig.d_max[i])
+        if np.isfinite(rig.image_error[i]):
+            camera["image_error_px"] = float(rig.image_error[i])
         doc[f"cam_{i}"] = camera
     text = tomli_w.dumps(doc)
     try:
@@ -260,3 +286,27 @@ def write_calibration(path, rig: Rig) -> None:
         out.abort()
         raise
     out.commit()
+
+
+def write_any_calibration(path, rig: Rig) -> float:
+    """Write `rig` in the format that `path`'s extension names (see `calibration_kind`).
+
+    Returns the worst disagreement, in pixels over the images, between the rig's lens model and
+    the one written (0 for TOML and Qualisys, whose model is OpenCV's; see
+    `io.vicon.write_xcp`).
+    """
+    kind = calibration_kind(path)
+    if kind == "vicon":
+        from distmocap.io.vicon import MAX_CONVERSION_ERROR_PX, write_xcp
+        errors = write_xcp(path, rig)
+        for name, e in zip(rig.names, errors):
+            if not e <= MAX_CONVERSION_ERROR_PX:
+                logger.warning("%s: camera %r: OpenCV's lens model becomes Vicon's within %.3g px "
+                               "only (worst point of the image)", path, name, e)
+        return float(errors.max()) if len(errors) else 0.0
+    if kind == "qualisys":
+        from distmocap.io.qualisys import write_qca
+        write_qca(path, rig)
+        return 0.0
+    write_calibration(path, rig)
+    return 0.0
