@@ -164,18 +164,28 @@ class Reconstruction:
 def reconstruct_capture(mode, rig, centroids, out, params, plan=None, runtime=None,
                         rate_hz=100.0, progress=True, tracking=None) -> Reconstruction:
     """Reconstruct a centroid file in any mode: the one dispatcher of `distmocap run` and
-    `distmocap reconstruct` (`pipeline.make_stream`, `pipeline.stream_file`)."""
+    `distmocap reconstruct` (`pipeline.make_stream`, `pipeline.stream_file`).
+
+    The camera error is resolved first (`reconstruct.camera_error.resolve_camera_error` on
+    the file's first frames), so that every mode runs on the same numbers; the summary's
+    ``camera_error`` says what was measured and used."""
     from . import pipeline
     from .errors import NodeFailed
 
+    from .reconstruct.camera_error import first_frames, resolve_camera_error
+
     t0 = time.perf_counter()
+    # camera_error_px: "auto" measured (a configured value checked) on the first frames, the
+    # same resolved parameters for every mode
+    params, camera_error = resolve_camera_error(params, rig, first_frames(rig, centroids))
     stream, points_filter = pipeline.make_stream(mode, rig, params, plan, runtime)
     levels = LevelStats() if mode == "tree" else None
     setup_s = time.perf_counter() - t0
     try:
         summary, metrics = pipeline.stream_file(rig, centroids, out, stream, rate_hz, progress,
                                                 tracking, points_filter=points_filter,
-                                                on_result=levels)
+                                                on_result=levels,
+                                                camera_error=camera_error.to_dict(rig.names))
     except NodeFailed as exc:  # the frames done are written: report them, then fail
         if getattr(exc, "summary", None) is None:
             raise

@@ -38,7 +38,8 @@ __all__ = ["open_recon_writer", "open_recon", "FrameLog", "RunSummary",
            "make_reconstructor", "make_stream", "reconstruct_file", "stream_file",
            "reconstruct_file_distributed", "recon_frame", "frame_log_path"]
 
-FRAME_LOG_COLUMNS = ("frame", "status", "n_centroids", "n_points", "compute_ms", "reason")
+FRAME_LOG_COLUMNS = ("frame", "status", "n_centroids", "n_points", "compute_ms", "reason",
+                     "camera_error_px")
 
 
 def frame_log_path(out) -> Path:
@@ -212,9 +213,10 @@ def recon_frame(frame: int, points: Hypotheses, rig: Rig) -> ReconFrame:
 class FrameLog:
     """The per-frame status file (CSV, written atomically beside the output)."""
 
-    def __init__(self, path):
+    def __init__(self, path, camera_error_px: float | None = None):
         from .io._tables import _AtomicFile
         self.path = Path(path)
+        self.camera_error = "" if camera_error_px is None else f"{camera_error_px:.4g}"
         self._out = _AtomicFile(self.path)
         self._out.write((",".join(FRAME_LOG_COLUMNS) + "\n").encode())
         self.counts = {"ok": 0, "empty": 0, "lost": 0}
@@ -222,8 +224,8 @@ class FrameLog:
     def write(self, frame: int, status: str, n_centroids: int = 0, n_points: int = 0,
               compute_ms: float = 0.0, reason: str = ""):
         reason = reason.replace(",", ";").replace("\n", " ")
-        self._out.write(f"{frame},{status},{n_centroids},{n_points},{compute_ms:.3f},{reason}\n"
-                        .encode())
+        self._out.write(f"{frame},{status},{n_centroids},{n_points},{compute_ms:.3f},{reason},"
+                        f"{self.camera_error}\n".encode())
         self.counts[status] = self.counts.get(status, 0) + 1
 
     def close(self):
@@ -249,6 +251,7 @@ class RunSummary:
     lost_frames: list = field(default_factory=list)
     failure: str | None = None  # why a distributed run ended early (its frames: lost)
     tracking: dict | None = None  # TrackingWriter.stats when the points were tracked
+    camera_error: dict | None = None  # camera_error.CameraError.to_dict of the run
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -261,6 +264,8 @@ class RunSummary:
         lines = [f"frames: {self.frames} (ok {self.ok}, empty {self.empty}, lost {self.lost})",
                  f"points: {self.points} ({self.points / max(self.ok, 1):.1f} per frame)",
                  f"compute: {per:.1f} ms per frame, wall {self.wall_s:.1f} s"]
+        if self.camera_error:
+            lines.append(camera_error_line(self.camera_error))
         if self.dropped_centroids:
             lines.append(f"dropped centroids (not undistortable): {self.dropped_centroids}")
         if self.tracking:
@@ -275,6 +280,20 @@ class RunSummary:
             lines.append("lost: " + ", ".join(f"{f} ({r})" for f, r in self.lost_frames[:5]) +
                          (" ..." if len(self.lost_frames) > 5 else ""))
         return "\n".join(lines)
+
+
+def camera_error_line(d: dict) -> str:
+    """The summary's line about the camera error (`camera_error.CameraError.to_dict`)."""
+    used, measured, configured = d["camera_error_px"], d["measured_px"], d["configured_px"]
+    if measured is None:
+        return (f"camera error: {used:.3g} px (not measurable: {d['points']} well-supported "
+                f"points in the first frames)")
+    cams = [v for v, r in zip(d["per_camera_px"].values(), d["rays_per_camera"].values()) if r]
+    spread = f"; cameras {min(cams):.3g}-{max(cams):.3g} px" if cams else ""
+    text = f"{measured:.3g} px measured ({d['points']} points in {d['frames']} frames{spread})"
+    if configured is not None:
+        text = f"{configured:.3g} px configured, {text}"
+    return f"camera error: {text}"
 
 
 def reconstruct_file(rig: Rig, centroids_path, out_path, reconstructor, rate_hz: float = 100.0,
@@ -299,7 +318,7 @@ def reconstruct_file(rig: Rig, centroids_path, out_path, reconstructor, rate_hz:
 
 def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100.0,
                 progress: bool = True, tracking=None, on_outcome=None, points_filter=None,
-                on_result=None):
+                on_result=None, camera_error: dict | None = None):
     """The one loop of every mode: read a centroid file frame by frame, run it through a
     stream (`distmocap.reconstruct.stream`: `LocalStream` or the distributed `Coordinator`),
     write every outcome in frame order (points, frame log, summary), account for every frame.
@@ -320,6 +339,8 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
     points_filter : callable(Hypotheses) -> Hypotheses or None, applied to each frame's points
     on_result : callable(FrameResult) or None, called with the in-process reconstructor's
         result of every frame (e.g. the tree's per-level statistics)
+    camera_error : dict or None, what `camera_error.resolve_camera_error` found (into the
+        summary, and its ``camera_error_px`` into every row of the frame log)
 
     Returns
     -------
@@ -328,7 +349,7 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
     """
     t_start = time.perf_counter()
     out_path = Path(out_path)
-    summary = RunSummary()
+    summary = RunSummary(camera_error=camera_error)
     frames = iter_centroids(centroids_path, rig)  # checks the header before anything is written
     total = count_frames(centroids_path) if progress else None
     n_in = {}
@@ -343,7 +364,7 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
 
     failure = None
     with _outputs(out_path, rig, rate_hz, summary, total if progress else None,
-                  tracking) as out:
+                  tracking, camera_error and camera_error["camera_error_px"]) as out:
 
         def account(f, status, k, dropped, points, ms, reason=""):
             out.writer.write(recon_frame(f, points, rig))
@@ -424,13 +445,13 @@ class _Outputs:
 
 
 @contextlib.contextmanager
-def _outputs(out_path, rig, rate_hz, summary, total=None, tracking=None):
+def _outputs(out_path, rig, rate_hz, summary, total=None, tracking=None, camera_error_px=None):
     """Open the points writer and the frame log; commit both on success, abort both (no file
     left with a final name) on any exception or interrupt. Signals are deferred to the frame
     loop's `interrupt.check()` inside the block. `total` frames: a progress bar."""
     writer = open_recon_writer(out_path, rig, rate_hz, tracking)
     try:
-        flog = FrameLog(frame_log_path(out_path))
+        flog = FrameLog(frame_log_path(out_path), camera_error_px)
     except BaseException:
         writer.abort()
         raise
@@ -473,7 +494,8 @@ def reconstruct_file_distributed(rig: Rig, centroids_path, out_path, plan, param
     Parameters
     ----------
     plan : Plan (checked against the rig)
-    params : ReconstructionParams
+    params : ReconstructionParams; ``camera_error_px = "auto"`` is measured on the file's first
+        frames (`reconstruct.camera_error.resolve_camera_error`)
     runtime : RuntimeConfig or None for the defaults
     tracking : TrackingParams or None (as in `reconstruct_file`)
 
@@ -482,9 +504,12 @@ def reconstruct_file_distributed(rig: Rig, centroids_path, out_path, plan, param
     summary : RunSummary
     metrics : RunMetrics of the run (compute, communication, bytes, latency, memory)
     """
+    from .reconstruct.camera_error import first_frames, resolve_camera_error
+
+    params, camera_error = resolve_camera_error(params, rig, first_frames(rig, centroids_path))
     stream, points_filter = make_stream("distributed", rig, params, plan, runtime)
     return stream_file(rig, centroids_path, out_path, stream, rate_hz, progress, tracking,
-                       on_outcome, points_filter)
+                       on_outcome, points_filter, camera_error=camera_error.to_dict(rig.names))
 
 
 def make_reconstructor(mode: str, rig: Rig, params, plan=None):
@@ -504,7 +529,8 @@ def make_stream(mode: str, rig: Rig, params, plan=None, runtime=None) -> tuple:
     `LocalStream` over the in-process reconstructor (no filter: it returns its points), or the
     distributed runtime's `Coordinator` (``runtime``: a RuntimeConfig or None), whose root
     hands up every hypothesis: the points are those with at least ``params.rays_out`` rays, as
-    the in-process tree's."""
+    the in-process tree's. `params` must be resolved (a camera error in pixels)."""
+    params.require_resolved()
     if mode == "distributed":
         from .runtime.coordinator import Coordinator
         program = ("reconstruct", {"params": params.model_dump(mode="json")})

@@ -132,14 +132,15 @@ class CentralizedReconstructor:
     Parameters
     ----------
     rig : Rig
-    params : ReconstructionParams
+    params : ReconstructionParams, resolved (a camera error in pixels, not ``"auto"``: see
+        `camera_error.resolve_camera_error`)
     grid : VisibilityGrid or None (built from the rig and ``params.volume``)
     """
 
     def __init__(self, rig: Rig, params: ReconstructionParams | None = None,
                  grid: VisibilityGrid | None = None):
         self.rig = rig
-        self.params = params or ReconstructionParams()
+        self.params = (params or ReconstructionParams()).require_resolved()
         p = self.params
         if grid is None:
             volume = CaptureVolume(tuple(p.volume[:3]), tuple(p.volume[3:])) if p.volume else None

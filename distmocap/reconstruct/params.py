@@ -4,15 +4,23 @@ One knob fits a camera system: `camera_error_px`, the standard deviation of a ca
 error in pixels. The pixel thresholds default to multiples of it (the thesis sets them to about
 three times the camera's image error), the 3D merge radius grows with it. Any threshold can be set
 explicitly instead.
+
+By default it is ``"auto"``: measured from the data before the run
+(`reconstruct.camera_error.resolve_camera_error`), so that the reconstructors, which take
+numbers only, all receive the same resolved parameters (`resolved`).
 """
 
 from __future__ import annotations
+
+from typing import Annotated, Literal
 
 from pydantic import Field, model_validator
 
 from ..config import StrictModel, load_toml, parse_model
 
-__all__ = ["ReconstructionParams", "load_reconstruction_params"]
+__all__ = ["ReconstructionParams", "load_reconstruction_params", "AUTO"]
+
+AUTO = "auto"
 
 SAMPSON_FACTOR = 3.0
 DISTANCE2D3D_FACTOR = 3.0
@@ -21,9 +29,10 @@ DISTANCE2D3D_FACTOR = 3.0
 class ReconstructionParams(StrictModel):
     """Thresholds and switches of the reconstructor (all modes share them)."""
 
-    camera_error_px: float = Field(
-        0.25, gt=0, description="Standard deviation of a camera's centroid error, pixels. "
-        "Derives the defaults of sampson_px, distance2d3d_px and distance3d_m.")
+    camera_error_px: Literal["auto"] | Annotated[float, Field(gt=0)] = Field(
+        AUTO, description="Standard deviation of a camera's centroid error, pixels, or \"auto\": "
+        "measured from the reprojection residuals of well-supported points over the first "
+        "frames. Derives the defaults of sampson_px, distance2d3d_px and distance3d_m.")
     sampson_px: float | None = Field(
         None, gt=0, description="Largest Sampson (epipolar) error of a centroid pair, pixels. "
         "Default 3 x camera_error_px.")
@@ -64,19 +73,41 @@ class ReconstructionParams(StrictModel):
         return self
 
     @property
+    def is_auto(self) -> bool:
+        """The camera error is still to be measured (``"auto"``)."""
+        return self.camera_error_px == AUTO
+
+    @property
+    def sigma(self) -> float:
+        """The camera error in pixels (resolved parameters only)."""
+        if self.is_auto:
+            raise ValueError("camera_error_px is \"auto\": measure it first "
+                             "(reconstruct.camera_error.resolve_camera_error)")
+        return float(self.camera_error_px)
+
+    def resolved(self, camera_error_px: float) -> "ReconstructionParams":
+        """These parameters with the camera error set to `camera_error_px` (pixels)."""
+        return self.model_copy(update={"camera_error_px": float(camera_error_px)})
+
+    def require_resolved(self) -> "ReconstructionParams":
+        """These parameters, checked to hold a camera error in pixels (not ``"auto"``)."""
+        self.sigma
+        return self
+
+    @property
     def sampson(self) -> float:
         return self.sampson_px if self.sampson_px is not None else \
-            SAMPSON_FACTOR * self.camera_error_px
+            SAMPSON_FACTOR * self.sigma
 
     @property
     def distance2d3d(self) -> float:
         return self.distance2d3d_px if self.distance2d3d_px is not None else \
-            DISTANCE2D3D_FACTOR * self.camera_error_px
+            DISTANCE2D3D_FACTOR * self.sigma
 
     @property
     def distance3d(self) -> float:
         return self.distance3d_m if self.distance3d_m is not None else \
-            max(0.01, 0.025 * self.camera_error_px)
+            max(0.01, 0.025 * self.sigma)
 
     @property
     def rays_out(self) -> int:
