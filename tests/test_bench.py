@@ -216,13 +216,15 @@ def test_bare_relay_carries_every_batch_and_leaves_no_process():
 def test_tree_compute_batches_frames_as_the_runtime_does():
     import numpy as np
 
+    from distmocap.reconstruct.params import ReconstructionParams
     from distmocap.reconstruct.tree import TreeReconstructor
 
     rig, plan, tables = _ring8_tables()
     cent = bench._batched(tables, 3, 4)
     assert np.array_equal(np.unique(cent.frame), [3, 4, 5, 6])
     assert len(np.unique(cent.gid)) == len(cent) == 4 * 40  # gids shifted frame after frame
-    rec = bench.time_tree_compute(TreeReconstructor(rig, plan), tables, 4, 8)
+    rec = bench.time_tree_compute(
+        TreeReconstructor(rig, plan, ReconstructionParams(camera_error_px=0.25)), tables, 4, 8)
     assert rec["frames"] == 8 and rec["batch_frames"] == 4
     assert rec["cpu_ms_per_frame"] > 0 and rec["wall_ms_per_frame"] > 0
 
@@ -232,10 +234,11 @@ def test_tree_cost_sums_node_steps_and_slowest_per_level_per_frame():
     # second per reading makes every step last exactly 1 s
     import itertools
 
+    from distmocap.reconstruct.params import ReconstructionParams
     from distmocap.reconstruct.tree import TreeReconstructor
 
     rig, plan, tables = _ring8_tables()
-    tree = TreeReconstructor(rig, plan)
+    tree = TreeReconstructor(rig, plan, ReconstructionParams(camera_error_px=0.25))
     ticks = itertools.count()
     _, stats = tree.run_nodes(bench._batched(tables, 0, 4), clock=lambda: float(next(ticks)))
     assert [s.compute_s for s in stats] == [1.0] * len(plan.nodes)

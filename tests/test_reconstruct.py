@@ -35,7 +35,7 @@ def score(points, X, n_views, tol=0.015, min_rays=3):
 
 
 def run_centralized(rig, cam, uv, **params):
-    rec = CentralizedReconstructor(rig, ReconstructionParams(**params))
+    rec = CentralizedReconstructor(rig, ReconstructionParams(**{"camera_error_px": 0.25, **params}))
     return rec.reconstruct(centroids_from_frame(0, cam, uv, rig))
 
 
@@ -101,7 +101,7 @@ def test_two_cameras_cannot_make_big_points(rng):
 def test_empty_and_single_camera_frames():
     rig = ring_rig(4)
     empty = centroids_from_frame(5, np.zeros(0, int), np.zeros((0, 2)), rig)
-    rec = CentralizedReconstructor(rig, ReconstructionParams())
+    rec = CentralizedReconstructor(rig, ReconstructionParams(camera_error_px=0.25))
     assert len(rec.reconstruct(empty).points) == 0
     one = centroids_from_frame(5, np.zeros(3, int), np.full((3, 2), 1000.0), rig)
     assert len(rec.reconstruct(one).points) == 0
@@ -113,7 +113,7 @@ def test_pair_order_is_layered_and_skips_disjoint_pairs():
     pos = np.concatenate([a.centers, a.centers + [100.0, 0, 0]])
     tgt = np.concatenate([np.tile([0, 0, 1.0], (4, 1)), np.tile([100.0, 0, 1.0], (4, 1))])
     rig = make_rig(pos, tgt, d_max=np.full(8, 10.0))
-    rec = CentralizedReconstructor(rig, ReconstructionParams(volume=[-6, -6, 0, 106, 6, 3]))
+    rec = CentralizedReconstructor(rig, ReconstructionParams(camera_error_px=0.25, volume=[-6, -6, 0, 106, 6, 3]))
     pairs = rec.pairs
     assert not np.any((pairs[:, 0] < 4) != (pairs[:, 1] < 4))
     # first layer: every camera exactly once

@@ -487,7 +487,7 @@ def test_node_resolve_shortcut_equals_resolve_when_nothing_can_be_big(rng):
 def test_one_camera_plan_gives_nothing_and_keeps_every_centroid(rng):
     rig = ring_rig(1)
     cent, _, _ = frame_of(rig, spread_points(rng, 5, [-0.5, -0.5, 0.5], [0.5, 0.5, 1.5]))
-    tree = TreeReconstructor(rig, index_plan(1), ReconstructionParams())
+    tree = TreeReconstructor(rig, index_plan(1), ReconstructionParams(camera_error_px=0.25))
     res = tree.reconstruct(cent)
     assert len(res.points) == 0 and res.stats["free_centroids"] == 5
     assert res.stats["levels"][0]["n2d_in"] == 5
@@ -665,7 +665,7 @@ def test_node_setup_pairs_share_volume_and_cross_the_children():
     pos = np.concatenate([a.centers, a.centers + [100.0, 0, 0]])
     tgt = np.concatenate([np.tile([0, 0, 1.0], (4, 1)), np.tile([100.0, 0, 1.0], (4, 1))])
     rig = make_rig(pos, tgt, d_max=np.full(8, 8.0), d_min=np.zeros(8))
-    params = ReconstructionParams(volume=[-6, -6, 0, 106, 6, 3])
+    params = ReconstructionParams(camera_error_px=0.25, volume=[-6, -6, 0, 106, 6, 3])
     tree = TreeReconstructor(rig, index_plan(8), params)
     root = tree.setups[-1]
     assert len(root.pairs) == 0

@@ -1,0 +1,104 @@
+"""camera_error_px = "auto": the centroid error measured from the data."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from distmocap.cli import main
+from distmocap.geometry.camera import Rig
+from distmocap.reconstruct.camera_error import measure_camera_error, resolve_camera_error
+from distmocap.reconstruct.centralized import CentralizedReconstructor, centroids_from_frame
+from distmocap.reconstruct.params import ReconstructionParams
+from distmocap.scene.scenarios import generate_scene, load_scene_config, write_scene
+from distmocap.io.calibration import read_calibration
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _frames(noise, frames=3, seed=2):
+    cfg = load_scene_config(ROOT / "configs" / "small-5m.toml",
+                            {"detection": {"noise_px": noise}, "frames": frames, "seed": seed})
+    scene = generate_scene(cfg)
+    return scene.rig, [centroids_from_frame(f.frame, f.cam, f.uv, scene.rig)
+                       for f in scene.frames()]
+
+
+@pytest.mark.parametrize("noise", [0.2, 0.8])
+def test_measured_error_is_the_noise(noise):
+    rig, frames = _frames(noise)
+    error = measure_camera_error(rig, frames, ReconstructionParams())
+    assert error.rig_px == pytest.approx(noise, rel=0.06)
+    assert error.points >= 200 and error.frames == 3
+    assert (error.rays > 0).all()
+    assert np.all(np.abs(error.per_camera_px / noise - 1) < 0.3)
+
+
+def test_per_camera_prior_of_a_camera_without_rays():
+    rig, frames = _frames(0.5)
+    prior = np.full(len(rig), np.nan)
+    prior[0] = 2.0
+    rig = Rig(rig.names, rig.size, rig.K, rig.dist, rig.R, rig.t, rig.d_min, rig.d_max, prior)
+    # camera 0 reports nothing: it keeps its calibration's value, the others get theirs
+    frames = [f.take(np.flatnonzero(f.cam != 0)) for f in frames]
+    error = measure_camera_error(rig, frames, ReconstructionParams(), guess_px=1.0)
+    assert error.rays[0] == 0 and error.per_camera_px[0] == 2.0
+    assert error.rig_px == pytest.approx(0.5, rel=0.06)
+
+
+def test_auto_resolves_and_a_configured_value_far_off_is_warned(caplog):
+    rig, frames = _frames(0.6)
+    params, error = resolve_camera_error(ReconstructionParams(), rig, frames)
+    assert params.camera_error_px == error.rig_px == error.used_px
+    assert error.configured_px is None
+    CentralizedReconstructor(rig, params)  # resolved: accepted
+    with pytest.raises(ValueError, match="auto"):
+        CentralizedReconstructor(rig, ReconstructionParams())
+    with caplog.at_level(logging.WARNING):
+        kept, error = resolve_camera_error(ReconstructionParams(camera_error_px=0.25), rig,
+                                           frames)
+    assert kept.camera_error_px == 0.25 and error.configured_px == 0.25
+    warned = [r.getMessage() for r in caplog.records if "measured" in r.getMessage()]
+    assert error.rig_px == pytest.approx(0.6, rel=0.06)
+    assert len(warned) == 1 and "0.25 px is configured" in warned[0]
+    assert f"{error.rig_px:.3g} px is measured" in warned[0]
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        resolve_camera_error(ReconstructionParams(camera_error_px=0.7), rig, frames)
+    assert not [r for r in caplog.records if "measured" in r.getMessage()]
+
+
+def test_too_few_points_fall_back_with_a_warning(caplog):
+    rig, frames = _frames(0.5, frames=1)
+    few = [frames[0].take(np.flatnonzero(frames[0].cam < 3))]  # three cameras: no 4-ray point
+    with caplog.at_level(logging.WARNING):
+        params, error = resolve_camera_error(ReconstructionParams(), rig, few)
+    assert error.rig_px is None and params.camera_error_px == 0.25
+    assert any("too few well-supported points" in r.getMessage() for r in caplog.records)
+
+
+def test_cli_reports_the_measured_error(tmp_path):
+    cfg = load_scene_config(ROOT / "configs" / "small-5m.toml",
+                            {"detection": {"noise_px": 0.5}, "frames": 4, "seed": 3})
+    write_scene(cfg, tmp_path / "scene")
+    s = tmp_path / "scene"
+    args = ["reconstruct", "--calibration", str(s / "calibration.toml"), "--centroids",
+            str(s / "centroids.csv")]
+    result = CliRunner().invoke(main, args + ["--out", str(tmp_path / "a.csv"), "--json"])
+    assert result.exit_code == 0, result.output
+    d = json.loads(result.output.strip().splitlines()[-1])
+    measured = d["camera_error"]["measured_px"]
+    assert measured == pytest.approx(0.5, rel=0.06)
+    names = read_calibration(s / "calibration.toml").names
+    assert set(d["camera_error"]["per_camera_px"]) == set(names)
+    log = (tmp_path / "a.frames.csv").read_text().splitlines()
+    assert log[0].endswith(",camera_error_px")
+    assert all(line.endswith(f",{measured:.4g}") for line in log[1:])
+    result = CliRunner().invoke(main, args + ["--out", str(tmp_path / "b.csv"), "--mode", "tree"])
+    assert result.exit_code == 0, result.output
+    assert f"camera error: {measured:.3g} px measured" in result.output
