@@ -20,9 +20,14 @@ position tolerance cannot judge them: at 2 px even the oracle misses about 35 ma
 within 15 mm, so a target of 17 would be out of reach of any reconstructor. (a) and (b) stay in
 the tables, with rms_mm, as the measure of position error.
 
+The ``--rings`` section (issue 18) runs ring rigs and the 256-camera ceiling rig with real C3D
+subjects at the **default** parameters (``camera_error_px = "auto"``), centralized and tree, and
+the misestimate check (``camera_error_px`` given as 0.5x and 2x the true noise).
+
 Usage::
 
     python scripts/results.py                 # 3 seeds, 5 noise levels, writes docs/results.md
+    python scripts/results.py --rings --frames 5   # the ring-rigs section
     python scripts/results.py --quick         # 1 seed, 3 noise levels
     python scripts/results.py --seeds 5 --sigmas 1 2 --scenario thesis-512 --out /tmp/r.md
 
@@ -389,6 +394,239 @@ def report(scenario, config_text, records, sigmas, seeds, quick) -> str:
     return "\n".join(lines)
 
 
+# --------------------------------------------------------------------------------------------
+# Ring rigs (issue 18): the default parameters (camera_error_px = "auto") on real C3D subjects
+# --------------------------------------------------------------------------------------------
+
+RING_SECTION = "ring-rigs"
+RING_SCENES = ("ring-16", "ring-32", "ring-64")
+RING_SIGMAS = (0.25, 0.5, 1.0)
+CEILING_SCENE = "ceiling-256-c3d"
+MISESTIMATE = (0.5, 2.0)
+"""camera_error_px given as these multiples of the true noise (the misestimate target)."""
+RING_TARGET = 0.5
+"""Issue 18: missed and ghosts at most this % of the reconstructable markers on ring rigs."""
+CEILING_TARGET = 0.75
+"""Issue 18: the same on the 256-camera ceiling rig with 18 C3D subjects at 1 px."""
+
+
+def _ring_scene(name, sigma, frames, seed):
+    over = {"detection": {"noise_px": float(sigma)}, "seed": int(seed)}
+    if frames is not None:
+        over["frames"] = int(frames)
+    return generate_scene(load_scene_config(common.scenario_path(name), over))
+
+
+def _fragment_count(pts, fr, radius_m=0.03):
+    """Ghosts of scoring (c) within `radius_m` of a marker (fragments or mixed points)."""
+    if len(pts) == 0:
+        return 0
+    c_owner = correspondence_winners(pts, fr.marker_of_centroid, fr.X)
+    ghost = np.ones(len(pts), dtype=bool)
+    ghost[c_owner] = False
+    if not ghost.any():
+        return 0
+    d = np.linalg.norm(pts.X[ghost][:, None, :] - fr.X[None], axis=2).min(axis=1)
+    return int((d < radius_m).sum())
+
+
+def correspondence_winners(points, marker_of_centroid, X):
+    """Rows of the points scoring (c) counts correct (see `correspondence_score`)."""
+    M = len(X)
+    owner = points.ray_owner
+    marker = np.asarray(marker_of_centroid)[points.ray_gid]
+    real = marker >= 0
+    key, count = np.unique(owner[real] * (M + 1) + marker[real], return_counts=True)
+    k_owner, k_marker = key // (M + 1), key % (M + 1)
+    majority = count * 2 > points.n_rays[k_owner]
+    c_owner, c_marker, c_count = k_owner[majority], k_marker[majority], count[majority]
+    dist = np.linalg.norm(points.X[c_owner] - X[c_marker], axis=1)
+    order = np.lexsort((dist, -c_count, c_marker))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = c_marker[order][1:] != c_marker[order][:-1]
+    return c_owner[order[first]]
+
+
+def ring_case(name, sigma, given, modes, frames, seed, plan_cache):
+    """One scene at one noise level, camera_error_px `given` ("auto" or a factor of sigma)."""
+    from distmocap.plan.affinity import make_plan
+    from distmocap.reconstruct.camera_error import resolve_camera_error
+    from distmocap.reconstruct.tree import TreeReconstructor
+
+    scene = _ring_scene(name, sigma, frames, seed)
+    rig = scene.rig
+    focal_px = float(np.median(rig.focal_px))
+    tables = [centroids_from_frame(f.frame, f.cam, f.uv, rig) for f in scene.frames()]
+    params = ReconstructionParams() if given == "auto" else \
+        ReconstructionParams(camera_error_px=float(given) * sigma)
+    t0 = time.perf_counter()
+    params, error = resolve_camera_error(params, rig, tables[:3])
+    resolve_s = time.perf_counter() - t0
+    out = []
+    for mode in modes:
+        if mode == "centralized":
+            rec = CentralizedReconstructor(rig, params)
+        else:
+            key = (name, seed)
+            if key not in plan_cache:
+                plan_cache[key] = make_plan(rig, "affinity")
+            rec = TreeReconstructor(rig, plan_cache[key], params)
+        fr0 = scene.frame(0)
+        rec.reconstruct(centroids_from_frame(fr0.frame, fr0.cam, fr0.uv, rig))  # warm-up
+        for fr in scene.frames():
+            r = measure_frame(rec, rig, fr, sigma, focal_px)
+            pts = rec.reconstruct(centroids_from_frame(fr.frame, fr.cam, fr.uv, rig)).points
+            r.update(scene=name, sigma=float(sigma), given=given, mode=mode, seed=int(seed),
+                     used_px=float(params.camera_error_px), measured_px=error.rig_px,
+                     resolve_s=resolve_s, near_ghosts=_fragment_count(pts, fr),
+                     views=float(np.mean(fr.n_views[fr.n_views >= MIN_RAYS])))
+            out.append(r)
+    return out
+
+
+def ring_run(scenes, sigmas, frames, seeds, ceiling=True, ceiling_frames=None):
+    records = []
+    plans = {}
+    t_start = time.perf_counter()
+    jobs = []
+    for name in scenes:
+        for sigma in sigmas:
+            jobs.append((name, sigma, "auto", ("centralized", "tree")))
+            for f in MISESTIMATE:
+                jobs.append((name, sigma, f, ("centralized",)))
+            jobs.append((name, sigma, 1.0, ("centralized",)))
+    if ceiling:
+        jobs.append((CEILING_SCENE, 1.0, "auto", ("centralized", "tree")))
+        jobs.append((CEILING_SCENE, 1.0, 1.0, ("centralized",)))
+        for f in MISESTIMATE:
+            jobs.append((CEILING_SCENE, 1.0, f, ("centralized",)))
+    for i, (name, sigma, given, modes) in enumerate(jobs):
+        for seed in seeds:
+            fr = ceiling_frames if name == CEILING_SCENE else frames
+            records += ring_case(name, sigma, given, modes, fr, seed, plans)
+        last = records[-1]
+        common.log(f"  [{i + 1}/{len(jobs)}] {name} {sigma:g} px given {given}: "
+                   f"used {last['used_px']:.3g} px, c missed/ghosts "
+                   f"{last['c_missed']}/{last['c_ghosts']} of {last['reconstructable']} "
+                   f"({time.perf_counter() - t_start:.0f} s)")
+    return records
+
+
+def _ring_agg(rs):
+    tot = lambda k: sum(r[k] for r in rs)  # noqa: E731
+    rec = tot("reconstructable")
+    pct = lambda k: 100.0 * tot(k) / rec if rec else math.nan  # noqa: E731
+    return {"frames": len(rs), "reconstructable": rec / len(rs), "views": np.mean([r["views"] for r in rs]),
+            "used": np.mean([r["used_px"] for r in rs]),
+            "measured": np.mean([r["measured_px"] for r in rs if r["measured_px"] is not None] or [math.nan]),
+            "a_m": pct("a_missed"), "a_g": pct("a_ghosts"), "c_m": pct("c_missed"),
+            "c_g": pct("c_ghosts"), "d_m": pct("d_missed"), "d_g": pct("d_ghosts"),
+            "near": 100.0 * tot("near_ghosts") / max(tot("c_ghosts"), 1),
+            "ms": float(np.median([r["ms"] for r in rs]))}
+
+
+def _pct(x):
+    return "-" if math.isnan(x) else f"{x:.2f}"
+
+
+def ring_report(records, scenes, sigmas, frames, seeds) -> str:
+    lines = ["## Ring rigs and real C3D subjects, default parameters (issue 18)", "",
+             common.provenance(), ""]
+    lines.append(
+        "Scenes `configs/ring-16.toml` (16 cameras, 1 subject, 41 markers), `ring-32` (32 "
+        "cameras, 6 subjects), `ring-64` (64 cameras, 12 subjects): a ring of cameras near the "
+        "walls of a 10 x 10 m room, all aimed at the middle, subjects of real C3D trajectories "
+        "(`../shared/data/`); and `ceiling-256-c3d` (thesis-256's 256 ceiling cameras, 18 C3D "
+        f"subjects). Seeds {', '.join(map(str, seeds))}; frames per seed as listed. Each frame "
+        "is generated with `detection.noise_px = sigma` and reconstructed with the **default "
+        "parameters** (`camera_error_px = \"auto\"`: measured on the scene's first 3 frames by "
+        "`resolve_camera_error`, the same resolved parameters for both modes), or with "
+        "`camera_error_px` given as 0.5x, 1x or 2x the true sigma (the misestimate check; a "
+        "given value is used as given). Figures are **% of the reconstructable markers** (seen "
+        "by >= 3 cameras), pooled over frames: (a) 15 mm tolerance (`distmocap evaluate`), (c) "
+        "correspondence (a point is its rays' majority marker, see `centralized-accuracy`), "
+        "(d) the oracle at 15 mm (each marker triangulated from exactly its own centroids: what "
+        "position error alone forces). near = share of the (c) ghosts that lie within 30 mm of a "
+        "real marker (fragments of a marker or points mixing two). ms = median wall time of a "
+        "frame (undistortion + reconstruction; tree: all nodes one after the other in one "
+        "process), one thread, on a loaded shared 2-core VM. Distributed mode: the same points as "
+        "the tree by construction (same resolved parameters; tests/test_runtime.py checks the "
+        "identity); not rerun here.")
+    lines.append("")
+    header = ["scene", "sigma px", "given", "mode", "views/marker", "used px", "frames",
+              "(a) missed %", "(a) ghosts %", "(c) missed %", "(c) ghosts %", "near %",
+              "(d) missed %", "(d) ghosts %", "ms/frame"]
+    rows = []
+    keys = []
+    for r in records:
+        k = (r["scene"], r["sigma"], str(r["given"]), r["mode"])
+        if k not in keys:
+            keys.append(k)
+    for k in keys:
+        rs = [r for r in records if (r["scene"], r["sigma"], str(r["given"]), r["mode"]) == k]
+        a = _ring_agg(rs)
+        given = "auto" if k[2] == "auto" else f"{float(k[2]):g}x"
+        rows.append([k[0], f"{k[1]:g}", given, k[3], f"{a['views']:.1f}", f"{a['used']:.3g}",
+                     str(a["frames"]), _pct(a["a_m"]), _pct(a["a_g"]), _pct(a["c_m"]),
+                     _pct(a["c_g"]), f"{a['near']:.0f}", _pct(a["d_m"]), _pct(a["d_g"]),
+                     f"{a['ms']:.0f}"])
+    lines.append(common.md_table(header, rows))
+    lines.append("")
+    # targets
+    checks = []
+    for k in keys:
+        if k[2] != "auto":
+            continue
+        rs = [r for r in records if (r["scene"], r["sigma"], str(r["given"]), r["mode"]) == k]
+        a = _ring_agg(rs)
+        limit = CEILING_TARGET if k[0] == CEILING_SCENE else RING_TARGET
+        ok = max(a["a_m"], a["a_g"]) <= limit
+        checks.append(f"{k[0]} {k[1]:g} px {k[3]}: (a) {_pct(a['a_m'])} / {_pct(a['a_g'])} % "
+                      f"-> {'pass' if ok else 'FAIL'} (target <= {limit:g} %)")
+    lines.append("Targets at the defaults, scoring (a): " + "; ".join(checks) + ".")
+    lines.append("")
+    mis = []
+    for scene in dict.fromkeys(r["scene"] for r in records):
+        for sigma in dict.fromkeys(r["sigma"] for r in records if r["scene"] == scene):
+            sel = lambda g: [r for r in records if r["scene"] == scene and r["sigma"] == sigma  # noqa: E731
+                             and str(r["given"]) == str(g) and r["mode"] == "centralized"]
+            right = sel(1.0)
+            if not right:
+                continue
+            base = _ring_agg(right)
+            parts = []
+            for f in MISESTIMATE:
+                if sel(f):
+                    m = _ring_agg(sel(f))
+                    ok = (m["a_m"] <= max(2 * base["a_m"], 0.05) and
+                          m["a_g"] <= max(2 * base["a_g"], 0.05))
+                    parts.append(f"{f:g}x {_pct(m['a_m'])}/{_pct(m['a_g'])} "
+                                 f"{'pass' if ok else 'FAIL'}")
+            mis.append(f"{scene} {sigma:g} px (1x {_pct(base['a_m'])}/{_pct(base['a_g'])}): "
+                       + ", ".join(parts))
+    lines.append("Misestimate (centralized, (a) missed/ghosts %, pass = no more than twice the "
+                 "1x figure, or 0.05 % when that is 0): " + "; ".join(mis) + ".")
+    return "\n".join(lines) + "\n"
+
+
+def ring_main(args):
+    scenes = args.ring_scenes or list(RING_SCENES)
+    sigmas = args.sigmas or list(RING_SIGMAS)
+    seeds = list(range(1, 1 + (args.seeds or 1)))
+    common.log(f"ring rigs: {scenes}, sigmas {sigmas}, seeds {seeds}, frames {args.frames}")
+    records = ring_run(scenes, sigmas, args.frames, seeds, ceiling=not args.no_ceiling,
+                       ceiling_frames=args.ceiling_frames)
+    body = ring_report(records, scenes, sigmas, args.frames, seeds)
+    out = common.write_section(RING_SECTION, body, args.out)
+    common.log(f"wrote section {RING_SECTION!r} of {out}")
+    if args.out.resolve() == common.RESULTS_MD.resolve():
+        path = common.BENCH_DIR / f"{RING_SECTION}.json"
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps({"command": common.command_line(), "commit": common.git_commit(),
+                                    "records": records}, indent=1, default=float) + "\n")
+        common.log(f"wrote {path}")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -409,7 +647,17 @@ def main(argv=None):
     ap.add_argument("--json", type=Path, default=None,
                     help="Also write every per-frame record here (default "
                          "docs/bench/<section>.json when --out is docs/results.md).")
+    ap.add_argument("--rings", action="store_true",
+                    help="The ring-rigs section instead (issue 18): ring-16/32/64 and "
+                         "ceiling-256-c3d at the default parameters, and the misestimate check.")
+    ap.add_argument("--ring-scenes", nargs="+", default=None,
+                    help=f"Ring scenes (default {' '.join(RING_SCENES)}).")
+    ap.add_argument("--no-ceiling", action="store_true", help="Skip ceiling-256-c3d (--rings).")
+    ap.add_argument("--ceiling-frames", type=int, default=None,
+                    help="Frames of ceiling-256-c3d (default: its config's, 3).")
     args = ap.parse_args(argv)
+    if args.rings:
+        return ring_main(args)
 
     path = common.scenario_path(args.scenario)
     scenario = path.stem

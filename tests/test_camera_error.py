@@ -102,3 +102,20 @@ def test_cli_reports_the_measured_error(tmp_path):
     result = CliRunner().invoke(main, args + ["--out", str(tmp_path / "b.csv"), "--mode", "tree"])
     assert result.exit_code == 0, result.output
     assert f"camera error: {measured:.3g} px measured" in result.output
+
+
+def test_a_configured_underestimate_settles_at_the_measured_error():
+    rig, frames = _frames(0.6)
+    params, error = resolve_camera_error(ReconstructionParams(camera_error_px=0.25), rig, frames)
+    assert params.camera_error_px == 0.25 and params.sampson == 0.75
+    assert params.measured_error_px == error.rig_px
+    settling = params.settling()
+    assert settling.camera_error_px == pytest.approx(0.6, rel=0.06)
+    assert settling.distance2d3d == 3 * settling.camera_error_px
+    # an overestimate keeps its value everywhere; "auto" has nothing to raise
+    over, _ = resolve_camera_error(ReconstructionParams(camera_error_px=1.0), rig, frames)
+    assert over.settling().camera_error_px == 1.0
+    auto, _ = resolve_camera_error(ReconstructionParams(), rig, frames)
+    assert auto.settling() is auto
+    # what the distributed mode's nodes receive: the same numbers
+    assert ReconstructionParams(**params.model_dump(mode="json")) == params

@@ -279,7 +279,9 @@ def test_reconstruct_csv_and_frame_log(tiny, recon):
     assert s["points"] == len(rows) > 0
     assert list(rows[0]) == ["frame", "x", "y", "z", "n_rays", "residual_px", "cameras"]
     log = read_csv(recon.path.with_name("out.frames.csv"))
-    assert list(log[0]) == ["frame", "status", "n_centroids", "n_points", "compute_ms", "reason"]
+    assert list(log[0]) == ["frame", "status", "n_centroids", "n_points", "compute_ms", "reason",
+                            "camera_error_px"]
+    assert len({r["camera_error_px"] for r in log}) == 1 and float(log[0]["camera_error_px"]) > 0
     assert [int(r["frame"]) for r in log] == [0, 1, 2]
     assert {r["status"] for r in log} == {"ok"}
     assert sum(int(r["n_points"]) for r in log) == len(rows)

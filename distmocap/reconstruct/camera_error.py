@@ -145,7 +145,16 @@ def measure_camera_error(rig: Rig, frames, params: ReconstructionParams,
     for passes in range(1, AUTO_PASSES + 1):
         rec = CentralizedReconstructor(rig, params.resolved(sigma), grid=grid)
         grid = rec.grid
-        found = [rec.reconstruct(f).points for f in frames]
+        found = []
+        for f in frames:
+            try:
+                found.append(rec.reconstruct(f).points)
+            except Exception as exc:  # noqa: BLE001 - the run itself logs that frame lost
+                if passes == 1:
+                    logger.warning("camera error: frame %d could not be reconstructed to "
+                                   "measure it (%s: %s); measured without it", int(f.frame[0]),
+                                   type(exc).__name__, str(exc).splitlines()[0] if str(exc)
+                                   else "")
         points = concat_hypotheses(found) if found else None
         if points is None or len(points) == 0:
             break
@@ -219,6 +228,8 @@ def resolve_camera_error(params: ReconstructionParams, rig: Rig, frames,
     error.configured_px = configured
     if configured is not None:
         error.used_px = configured
+        if error.rig_px is not None:
+            params = params.model_copy(update={"measured_error_px": error.rig_px})
         if error.rig_px is not None and not (1 / DISAGREEMENT <= configured / error.rig_px
                                              <= DISAGREEMENT):
             logger.warning("camera_error_px = %.3g px is configured, but %.3g px is measured "

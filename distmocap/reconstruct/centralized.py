@@ -25,7 +25,14 @@ best score first, exactly as C.2 would) take effect before the next round. Early
 best pairs, claim most centroids, so later rounds cover thousands of pairs cheaply. Two-ray
 candidates of one round that describe the same point (closer than ``distance3d_m``) are reduced
 to the one with the smallest Sampson error before back-projection. At the end, BIG points closer
-than ``distance3d_m`` whose rays agree with one point (a marker split in two) are merged.
+than ``distance3d_m`` whose rays agree with one point (a marker split in two) are merged (with
+the camera error raised to the measured one when the configured one is lower:
+`ReconstructionParams.settling`). What stays on ring rigs (docs/results.md, "Ring rigs"): a
+marker seen by 30-50 cameras can remain split in two fragments that share no camera, because
+each fragment's rays were chosen for agreeing with each other, so that the separate fits are too
+good and the chi-square test on the increase refuses the merge; and a point may keep one ray of
+a nearby marker that lies within ``distance2d3d_px`` (it is not split or rejected), which moves
+weakly constrained points (few views from one side) by more than 15 mm.
 """
 
 from __future__ import annotations

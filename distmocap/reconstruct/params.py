@@ -60,6 +60,11 @@ class ReconstructionParams(StrictModel):
         "highest camera.")
     max_outlier_drops: int = Field(
         4, ge=0, description="Most outlier rays dropped from one hypothesis when re-triangulating.")
+    measured_error_px: float | None = Field(
+        None, gt=0, description="The camera error measured from the data (set when the run "
+        "resolves camera_error_px; None: not measured). The final settling of a frame tests "
+        "with the larger of it and camera_error_px, so that an underestimated camera error "
+        "does not split markers.")
     merge_duplicates: bool = Field(
         True, description="Merge final points closer than distance3d_m whose rays agree "
         "(one marker split into two hypotheses).")
@@ -88,6 +93,14 @@ class ReconstructionParams(StrictModel):
     def resolved(self, camera_error_px: float) -> "ReconstructionParams":
         """These parameters with the camera error set to `camera_error_px` (pixels)."""
         return self.model_copy(update={"camera_error_px": float(camera_error_px)})
+
+    def settling(self) -> "ReconstructionParams":
+        """The parameters of the final settling: the camera error raised to the measured one
+        where that is larger (`measured_error_px`)."""
+        m = self.measured_error_px
+        if m is None or self.is_auto or m <= self.sigma:
+            return self
+        return self.model_copy(update={"camera_error_px": float(m)})
 
     def require_resolved(self) -> "ReconstructionParams":
         """These parameters, checked to hold a camera error in pixels (not ``"auto"``)."""

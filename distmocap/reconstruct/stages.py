@@ -124,6 +124,10 @@ def settle(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
     centroids near their projections (`absorb`), assign centroids one-to-one (`reassociate`),
     and merge again (the one-to-one assignment can split a marker between two close points).
 
+    The statistical tests run at ``params.settling()``: the camera error raised to the one
+    measured from the data where that is larger (`measured_error_px`), so that an
+    underestimated ``camera_error_px`` does not split markers here.
+
     Parameters
     ----------
     points : Hypotheses, BIG points (no centroid in two)
@@ -137,7 +141,7 @@ def settle(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
     points : Hypotheses
     n_merged : int, merges made
     """
-    p = params
+    p = params.settling()
     n_merged = 0
     if p.merge_duplicates:
         points, n = merge_close(points, rig.P, MERGE_RADIUS_FACTOR * p.distance3d,
