@@ -623,7 +623,8 @@ def ring_main(args):
         path = common.BENCH_DIR / f"{RING_SECTION}.json"
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps({"command": common.command_line(), "commit": common.git_commit(),
-                                    "records": records}, indent=1, default=float) + "\n")
+                                    "records": records}, separators=(",", ":"),
+                                   default=float) + "\n")
         common.log(f"wrote {path}")
 
 
