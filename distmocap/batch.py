@@ -116,15 +116,35 @@ def plan_tasks(captures, out_dir, output_format: str = "csv",
     return tasks
 
 
+def resolve_params(capture: Capture, params_json: dict) -> tuple:
+    """The reconstruction parameters of a capture with its camera error resolved
+    (`resolve_camera_error` on the file's first frames, as `distmocap reconstruct` does):
+    (parameters as JSON, the camera error's report)."""
+    from .io.calibration import read_calibration
+    from .reconstruct.camera_error import first_frames, resolve_camera_error
+    from .reconstruct.params import ReconstructionParams
+
+    rig = read_calibration(capture.calibration)
+    params, error = resolve_camera_error(ReconstructionParams.model_validate(params_json), rig,
+                                         first_frames(rig, capture.centroids))
+    return params.model_dump(mode="json"), error.to_dict(rig.names)
+
+
 def run_task(task: ChunkTask, mode: str, params_json: dict, plan_json: dict | None,
-             tracking_json: dict | None, rate_hz: float) -> dict:
-    """Reconstruct one task's frames (on a dask worker); returns its run summary as a dict."""
+             tracking_json: dict | None, rate_hz: float,
+             camera_error: dict | None = None) -> dict:
+    """Reconstruct one task's frames (on a dask worker); returns its run summary as a dict.
+
+    `camera_error`: the report of the capture's resolved camera error, with `params_json`
+    resolved already (the chunks of one capture share them); None: resolved here."""
     from .io.calibration import read_calibration
     from .pipeline import make_stream, stream_file
     from .plan.tree import Plan
     from .reconstruct.params import ReconstructionParams
     from .track.params import TrackingParams
 
+    if camera_error is None:
+        params_json, camera_error = resolve_params(task.capture, params_json)
     rig = read_calibration(task.capture.calibration)
     params = ReconstructionParams.model_validate(params_json)
     plan = None
@@ -136,7 +156,8 @@ def run_task(task: ChunkTask, mode: str, params_json: dict, plan_json: dict | No
     stream, points_filter = make_stream(mode, rig, params, plan)
     summary, _ = stream_file(rig, task.capture.centroids, task.out, stream, rate_hz,
                              progress=False, tracking=tracking, points_filter=points_filter,
-                             frame_slice=(task.start, task.stop) if task.chunks > 1 else None)
+                             frame_slice=(task.start, task.stop) if task.chunks > 1 else None,
+                             camera_error=camera_error)
     return summary.to_dict()
 
 
@@ -295,11 +316,20 @@ def run_batch(config_path, captures, out_dir, scheduler=None, workers=None,
         from distributed import as_completed
 
         futures = {}
+        params_json = job.reconstruction.model_dump(mode="json")
+        tracking_json = job.tracking.model_dump(mode="json") if job.tracking.enabled else None
         for c in captures:
+            params_c, error_c = params_json, None
+            if len(tasks[c.name]) > 1:  # the chunks of a capture share one resolution
+                try:
+                    params_c, error_c = resolve_params(c, params_json)
+                except DistmocapError as exc:
+                    reports[c.name] = CaptureReport(c.name, error=str(exc).splitlines()[0])
+                    echo(f"  {c.name}: FAILED: {reports[c.name].error}")
+                    continue
             for task in tasks[c.name]:
-                fut = client.submit(run_task, task, mode, job.reconstruction.model_dump(
-                    mode="json"), plan_json, job.tracking.model_dump(mode="json")
-                    if job.tracking.enabled else None, rate_hz, pure=False)
+                fut = client.submit(run_task, task, mode, params_c, plan_json, tracking_json,
+                                    rate_hz, error_c, pure=False)
                 futures[fut] = task
         n_tasks = len(futures)
         echo(f"batch: {len(captures)} captures, {n_tasks} tasks on "
