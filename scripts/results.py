@@ -656,7 +656,15 @@ def main(argv=None):
     ap.add_argument("--no-ceiling", action="store_true", help="Skip ceiling-256-c3d (--rings).")
     ap.add_argument("--ceiling-frames", type=int, default=None,
                     help="Frames of ceiling-256-c3d (default: its config's, 3).")
+    ap.add_argument("--plots", action="store_true",
+                    help="Only draw docs/bench/accuracy-noise.png and accuracy-views.png from "
+                         "the records the accuracy sections wrote (docs/bench/*.json).")
     args = ap.parse_args(argv)
+    if args.plots:
+        import _accuracy_plots
+        for path in _accuracy_plots.write_plots(THESIS):
+            common.log(f"wrote {path}")
+        return None
     if args.rings:
         return ring_main(args)
 
