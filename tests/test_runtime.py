@@ -794,7 +794,7 @@ def test_nodes_wait_for_start_while_the_coordinator_is_busy_spawning(tmp_path):
     class SlowSpawner(Coordinator):
         def _spawn(self, state):
             super()._spawn(state)
-            if not self._all_started:
+            if not self.nodes.all_started:
                 time.sleep(0.5)  # the coordinator blocked, as on a full pipe
 
     plan = seq_plan(4)  # 3 nodes: the first one waits 1.5 s > coordinator_timeout_s

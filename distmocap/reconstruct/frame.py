@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit
 
 __all__ = ["Centroids", "Hypotheses", "by_frame", "concat_hypotheses", "concat_centroids",
-           "stack_frames"]
+           "stack_frames", "unstack_frames"]
 
 _I4, _I8, _F8 = np.dtype(np.int32), np.dtype(np.int64), np.dtype(np.float64)
 
@@ -268,3 +268,38 @@ def stack_frames(tables) -> tuple:
                          if offset else cent)
             offset += int(cent.gid.max()) + 1
     return concat_centroids(parts), offsets
+
+
+def unstack_frames(cent: Centroids, hyp: Hypotheses, frames, offsets) -> list:
+    """The inverse of `stack_frames`: a batch's centroids and hypotheses split per frame, each
+    frame's gids shifted back by the offset `stack_frames` gave it.
+
+    Parameters
+    ----------
+    cent : Centroids of the batch (rows of any of `frames`, in any order)
+    hyp : Hypotheses of the batch
+    frames : sequence of int, the batch's frames in batch order (increasing)
+    offsets : sequence of int, per frame the gid shift `stack_frames` added
+
+    Returns
+    -------
+    list of ``(Centroids, Hypotheses)``, one per frame of `frames`, rows in their batch order
+    """
+    if len(frames) == 1:
+        parts = [(cent, hyp)]
+    else:
+        edges = np.array([frames[0]] + [f + 1 for f in frames])
+        c_order = np.argsort(cent.frame, kind="stable")
+        c_bounds = np.searchsorted(cent.frame[c_order], edges)
+        h_order = np.argsort(hyp.frame, kind="stable")
+        h_bounds = np.searchsorted(hyp.frame[h_order], edges)
+        parts = [(cent.take(c_order[c_bounds[i]:c_bounds[i + 1]]),
+                  hyp.take(h_order[h_bounds[i]:h_bounds[i + 1]])) for i in range(len(frames))]
+    out = []
+    for (c, h), offset in zip(parts, offsets):
+        if offset:
+            c = Centroids(c.frame, c.cam, c.uv, c.gid - offset)
+            h = Hypotheses(h.frame, h.X, h.rms_px, h.ray_ptr, h.ray_gid - offset, h.ray_cam,
+                           h.ray_uv)
+        out.append((c, h))
+    return out
