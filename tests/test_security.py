@@ -596,6 +596,7 @@ def test_a_mutated_spec_is_a_spec_or_a_one_line_value_error(data):
 
 
 def test_the_coordinator_drops_a_workers_malformed_notices(ctx):
+    from distmocap.runtime.spawner import Spawned
     from distmocap.runtime.topology import WorkerConfig
     from distmocap.runtime.worker import RemoteHost
 
@@ -616,6 +617,6 @@ def test_the_coordinator_drops_a_workers_malformed_notices(ctx):
         got = []
         assert wait_until(lambda: got.extend(host.notices()) or got, 5)
         time.sleep(0.3)  # anything after the good one would be here by now
-        assert got + host.notices() == [{"spawned": 3, "pid": 99, "attempt": 0}]
+        assert got + host.notices() == [Spawned(3, 99, 0)]
     finally:
         host.sock.close(0)

@@ -43,7 +43,6 @@ a bounded linger. Nothing is left running.
 from __future__ import annotations
 
 import logging
-import os
 import resource
 import time
 
@@ -59,10 +58,11 @@ from .forkserver import ForkServer
 from .forkserver import exit_text as _exit_text
 from .ledger import FrameDone, FrameLedger
 from .lifecycle import LIVE, NOT_STARTED, Exit, Lifecycle, Phase, Ready
-from .liveness import NodeLiveness, read_proc_sample
+from .liveness import NodeLiveness
 from .metrics import NodeFailure, RunMetrics
 from .node import ProgramRef, identity_of, limits_of, node_of_identity
 from .sockets import RunSockets
+from .spawner import Bye, Exited, Spawned
 from .topology import (
     LOCAL,
     SCALED_TIMINGS,
@@ -70,7 +70,6 @@ from .topology import (
     RuntimeConfig,
     Topology,
     scaled_for,
-    usable_cores,
 )
 from .worker import RemoteHost
 from .zmqio import recv_parts, send_parts
@@ -411,28 +410,28 @@ class Coordinator:
 
     def _drain_notices(self):
         notes = [(h, note) for h, spawner in self.spawners.items() for note in spawner.notices()]
-        if not self._closed and any("exit" in note and note.get("returncode", 0) > 0
+        if not self._closed and any(isinstance(note, Exited) and note.returncode > 0
                                     for _, note in notes):
             # the last words of a node that exited with an error may still be on their way:
             # wait for them once (not once per node: when the run ends, hundreds exit at once)
             self._drain_control_for(0.2)
         for host, note in notes:
-            if "spawned" in note:
-                state = self.nodes.get(note["spawned"])
-                if state is not None and self.nodes.forked(state, note["pid"]):
-                    self.metrics.nodes[state.id].pids.append(note["pid"])
-            elif "exit" in note:
+            if isinstance(note, Spawned):
+                state = self.nodes.get(note.node)
+                if state is not None and self.nodes.forked(state, note.pid):
+                    self.metrics.nodes[state.id].pids.append(note.pid)
+            elif isinstance(note, Exited):
                 self._on_exit(note)
-            elif "bye" in note and host == LOCAL:
-                self.metrics.forkserver.update(note)
+            elif isinstance(note, Bye) and host == LOCAL:
+                self.metrics.forkserver.update(note.fields)
 
-    def _on_exit(self, note):
-        state = self.nodes.get(note["exit"])
+    def _on_exit(self, note: Exited):
+        state = self.nodes.get(note.node)
         if state is None:
             return
-        rc = note["returncode"]
+        rc = note.returncode
         self.metrics.nodes[state.id].exit_codes.append(rc)
-        verdict = self.nodes.exited(state, note["pid"], rc)
+        verdict = self.nodes.exited(state, note.pid, rc)
         if verdict is Exit.STOPPED:
             if rc != 0:
                 logger.warning("node %d (pid %s) %s after STOP", state.id, state.pid,
@@ -440,7 +439,7 @@ class Coordinator:
         elif verdict is Exit.KILLED:
             self._after_death(state)
         elif verdict is Exit.NOT_STARTED:
-            error = note.get("error") if not note.get("pid") else None
+            error = note.error if not note.pid else None
             self._die(state, f"could not be started: {error}" if error  # refused, never forked
                       else f"{_exit_text(rc)} before it was ready")
         elif verdict is Exit.FAILED:
@@ -462,30 +461,13 @@ class Coordinator:
             logger.error("%d frames in flight: %s", len(stalled), reason)
             self._lose(stalled, reason)
             self._broadcast_lost(stalled, reason)
-        load = None
         hung = []
         for state in self.nodes.in_phase(*LIVE):
             live = state.live
-            host = self.spawners.get(state.place.host)
             if not live.overdue(now):
                 why = live.verdict(now)
-            elif isinstance(host, RemoteHost):
-                if host.silent_s() > 1.5 * self.config.heartbeat_interval_s \
-                        or host.last_heard - live.last_seen < self.config.heartbeat_timeout_s:
-                    # its host has gone quiet too, or has not yet been heard from for a whole
-                    # timeout after the node fell silent (their last messages may be read far
-                    # apart on a loaded machine): a cut cable, not a hung node until the host
-                    # proves alive. The host is judged (lost after heartbeat_timeout_s of
-                    # silence) rather than the node
-                    continue
-                if load is None:
-                    load = _load_factor()
-                why = live.verdict(now, None, load)
-            else:  # a node of this host: ask the OS whether it runs
-                sample = read_proc_sample(state.pid) if state.pid else None
-                if sample is None and state.pid:
-                    continue  # gone: its exit notice is on its way
-                why = live.verdict(now, sample)
+            else:  # silent too long: its host judges (the OS, or a worker that is heard)
+                why = self.spawners[state.place.host].node_verdict(live, state.pid, now)
             if why is not None:
                 hung.append((state, why))
         if hung:
@@ -834,12 +816,3 @@ class Coordinator:
         while time.monotonic() < deadline and any(
                 self.spawners[s.place.host].alive() for s in self.nodes.awaiting_exit()):
             self._pump(min(0.05, max(deadline - time.monotonic(), 0.0)), closing=True)
-
-
-def _load_factor() -> float:
-    """Runnable processes per core over the last minute (>= 1): how much longer than on a quiet
-    machine a process may wait for a core."""
-    try:
-        return max(1.0, os.getloadavg()[0] / usable_cores())
-    except OSError:
-        return 1.0

@@ -47,6 +47,7 @@ import numpy as np
 
 from ..errors import NodeFailed
 from .liveness import NodeLiveness, read_proc_sample
+from .spawner import notice_of
 
 __all__ = [
     "ForkServer",
@@ -565,6 +566,14 @@ class ForkServer:
     def beat(self) -> None:
         """Nothing to do: the server watches its command pipe."""
 
+    def node_verdict(self, live, pid, now) -> str | None:
+        """A node of this machine that fell silent: the OS says whether it runs or gains CPU
+        time (`NodeLiveness.verdict`)."""
+        sample = read_proc_sample(pid) if pid else None
+        if sample is None and pid:
+            return None  # gone: its exit notice is on its way
+        return live.verdict(now, sample)
+
     def death_text(self) -> str:
         """Why this host's nodes are gone (when not `alive`)."""
         rc = self.proc.returncode if self.proc is not None else None
@@ -591,11 +600,17 @@ class ForkServer:
                     self.bye = note
                 self._queue.append(note)
 
-    def notices(self) -> list:
-        """Notices received so far (spawned, exit, ...), oldest first; clears the queue."""
+    def raw_notices(self) -> list:
+        """Notices received so far as the server wrote them (dicts: spawned, exit, bye...),
+        oldest first; clears the queue (a worker forwards them as they are)."""
         self._read()
         out, self._queue = self._queue, []
         return out
+
+    def notices(self) -> list:
+        """Notices received so far, typed (`spawner.Spawned`, `Exited`, `Bye`), oldest first;
+        clears the queue."""
+        return [n for n in map(notice_of, self.raw_notices()) if n is not None]
 
     def _wait_for(self, key, timeout_s):
         """Wait for the notice `key` as long as the server works towards it (`poll_for`)."""

@@ -190,3 +190,14 @@ class NodeLiveness:
             return (f"is hung: runs but sent no heartbeat for {silent:.1f} s (its loop holds "
                     "the interpreter; killed)")
         return None
+
+
+def load_factor() -> float:
+    """Runnable processes per core over the last minute (>= 1): how much longer than on a quiet
+    machine a process may wait for a core."""
+    from .topology import usable_cores
+
+    try:
+        return max(1.0, os.getloadavg()[0] / usable_cores())
+    except OSError:
+        return 1.0

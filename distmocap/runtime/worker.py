@@ -64,7 +64,9 @@ from ..errors import ConfigError, NodeFailed
 from . import wire
 from .forkserver import STARTUP_LIMIT_S, ForkServer, rig_to_npz
 from .keys import Authenticator, is_loopback, load_authorized, load_secret
+from .liveness import load_factor
 from .node import DEFAULT_WORKER_PROGRAMS, PROGRAMS, NodeSpec, ProgramRef
+from .spawner import notice_of
 from .zmqio import recv_parts, send_parts
 
 __all__ = ["CLOCK_SAMPLES", "RemoteHost", "Worker"]
@@ -519,7 +521,7 @@ class Worker:
         s = self.session
         if s is None or s.server is not server:
             return
-        for note in server.notices():
+        for note in server.raw_notices():
             if "spawned" in note:
                 s.pids.add(note["pid"])
             if "exit" in note:
@@ -720,10 +722,24 @@ class RemoteHost:
         self._send("beat")
 
     def notices(self) -> list:
-        """Notices received so far (spawned, exit), oldest first; clears the queue."""
+        """Notices received so far, typed (`spawner.Spawned`, `Exited`), oldest first; clears
+        the queue."""
         self._read()
         out, self._queue = self._queue, []
-        return out
+        return [n for n in map(notice_of, out) if n is not None]
+
+    def node_verdict(self, live, pid, now) -> str | None:
+        """A node of this worker that fell silent. When the worker has gone quiet too, or has
+        not yet been heard from for a whole timeout after the node fell silent (their last
+        messages may be read far apart on a loaded machine), it is a cut cable, not a hung node
+        until the host proves alive: the host is judged (lost after heartbeat_timeout_s of
+        silence) rather than the node (None). Else the node's silence, with this machine's
+        load (the worker's processes are not visible from here)."""
+        c = self.config
+        if self.silent_s() > 1.5 * c.heartbeat_interval_s \
+                or self.last_heard - live.last_seen < c.heartbeat_timeout_s:
+            return None
+        return live.verdict(now, None, load_factor())
 
     def alive(self) -> bool:
         if self._lost_why is not None:
