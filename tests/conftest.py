@@ -2,10 +2,17 @@
 
 from __future__ import annotations
 
-import numpy as np
+import os
+from pathlib import Path
+
+# the test suite's node programs (fault injection), in this process and in every fork server and
+# worker it starts (distmocap.runtime.node.programs.TEST_PROGRAMS_ENV); before distmocap loads
+os.environ["DISTMOCAP_TEST_PROGRAMS"] = str(Path(__file__).with_name("fault_program.py"))
+
+import numpy as np  # noqa: E402
 import pytest
 
-from distmocap.geometry.camera import Rig, look_at
+from distmocap.geometry.camera import Rig, look_at  # noqa: E402
 
 
 @pytest.fixture

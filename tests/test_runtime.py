@@ -36,9 +36,9 @@ from distmocap.runtime.node import (
     NodeProcess,
     NodeSpec,
     ProgramRef,
-    _Input,
     identity_of,
 )
+from distmocap.runtime.node.joiner import _Input
 from distmocap.runtime.topology import SINK, SOURCE, NodePlace, RuntimeConfig, Topology
 
 pytestmark = pytest.mark.timeout(60)

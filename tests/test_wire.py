@@ -112,15 +112,16 @@ def test_msgpack_is_at_least_1_2_1():
 
 
 def test_wire_module_boundaries():
-    source = SRC.read_text(encoding="utf-8")
+    modules = sorted(SRC.parent.glob("*.py"))
+    source = "\n".join(p.read_text(encoding="utf-8") for p in modules)
     assert not re.search(r"^\s*(import|from)\s+zmq", source, re.M)
     assert not re.search(r"^\s*(import|from)\s+(pickle|msgpack_numpy|dill)", source, re.M)
     assert "Unpacker(" not in source and not re.search(r"pickle\.\w+\(", source)
     assert source.count("msgpack.unpackb(") == 1 and "strict_map_key=True" in source
-    package = SRC.parents[1]
+    package = SRC.parents[2]
     importers = [p.relative_to(package).as_posix() for p in package.rglob("*.py")
                  if re.search(r"^\s*(import|from)\s+msgpack", p.read_text(encoding="utf-8"), re.M)]
-    assert importers == ["runtime/wire.py"]
+    assert sorted(importers) == ["runtime/wire/codec.py", "runtime/wire/workers.py"]
 
 
 def test_every_kind_has_a_sample():
