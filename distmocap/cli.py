@@ -259,7 +259,7 @@ def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, con
     Every frame is accounted for in OUT.frames.csv: ok, empty (no centroids in the input) or
     lost (with the reason).
     """
-    from .io._tables import write_json
+    from .io.files import write_json
     from .io.calibration import read_calibration
     from .jobs import plan_for, reconstruct_capture
     from .reconstruct.params import load_reconstruction_params

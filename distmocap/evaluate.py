@@ -295,8 +295,8 @@ class Evaluation:
     def write_per_frame_csv(self, path) -> None:
         """Write one CSV row per frame (header: frame,truth,reconstructable,found,
         found_reconstructable,missed,ghosts,rms_mm,max_error_mm; empty rms/max without matches)."""
-        from distmocap.io._tables import _AtomicFile
-        out = _AtomicFile(Path(path))
+        from distmocap.io.files import AtomicFile
+        out = AtomicFile(Path(path))
         try:
             text = io.StringIO()
             w = csv.writer(text, lineterminator="\n")

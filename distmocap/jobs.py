@@ -26,7 +26,7 @@ from pydantic import Field
 
 from .config import StrictModel, parse_model
 from .errors import ConfigError
-from .io._tables import write_json
+from .io.files import write_json
 from .reconstruct.params import ReconstructionParams
 from .runtime.topology import RuntimeConfig
 from .track.params import TrackingParams
@@ -99,8 +99,8 @@ def _split(path: Path):
     and job keys. A top-level key that is neither is an error, with a suggestion from both."""
     import difflib
 
-    from .scene.scenarios import SceneConfig, _load_with_base
-    doc = _load_with_base(path, ())
+    from .scene.scenarios import SceneConfig, load_with_base
+    doc = load_with_base(path, ())
     job = {k: doc.pop(k) for k in JOB_TABLES if k in doc}
     known = list(SceneConfig.model_fields) + list(JOB_TABLES)
     for key in doc:
@@ -130,7 +130,7 @@ def load_job(path):
 
 def load_scene_for_generate(path, frames=None, noise_px=None, seed=None):
     """The scene of a scene or run config, with command-line overrides applied."""
-    from .scene.scenarios import _merge, parse_scene_config
+    from .scene.scenarios import merge_config, parse_scene_config
     path = Path(path)
     scene_doc, job_doc = _split(path)
     parse_model(job_doc, JobConfig, source=str(path))  # job tables must be valid too
@@ -144,7 +144,7 @@ def load_scene_for_generate(path, frames=None, noise_px=None, seed=None):
         over["seed"] = seed
     if noise_px is not None:
         over["detection"] = {"noise_px": noise_px}
-    return parse_scene_config(_merge(scene_doc, over), source=str(path))
+    return parse_scene_config(merge_config(scene_doc, over), source=str(path))
 
 
 @dataclass

@@ -213,9 +213,9 @@ class FrameLog:
     """The per-frame status file (CSV, written atomically beside the output)."""
 
     def __init__(self, path):
-        from .io._tables import _AtomicFile
+        from .io.files import AtomicFile
         self.path = Path(path)
-        self._out = _AtomicFile(self.path)
+        self._out = AtomicFile(self.path)
         self._out.write((",".join(FRAME_LOG_COLUMNS) + "\n").encode())
         self.counts = {"ok": 0, "empty": 0, "lost": 0}
 

@@ -16,7 +16,7 @@ from conftest import ring_scene_toml
 
 from distmocap.cli import main
 from distmocap.errors import NodeFailed
-from distmocap.io._tables import remove_stale_temps
+from distmocap.io.files import remove_stale_temps
 from distmocap.io.calibration import read_calibration
 from distmocap.jobs import plan_for
 from distmocap.pipeline import reconstruct_file_distributed
@@ -176,7 +176,7 @@ def test_stale_temporary_outputs_of_a_killed_run_are_removed_and_live_ones_kept(
     other = tmp_path / ".other.csv.0123456789ab.tmp"
     other.write_bytes(b"not ours")
     # a writer that is alive holds a lock on its temporary file: kept
-    from distmocap.io._tables import create_temp
+    from distmocap.io.files import create_temp
     fd = create_temp(out, "feedfacecafe", "tmp")
     try:
         removed = remove_stale_temps(out)

@@ -404,11 +404,6 @@ class Rig:
         return P
 
     @cached_property
-    def P_normalized(self) -> np.ndarray:
-        """(C, 3, 4) projection matrices ``[R | t]`` for normalized coordinates."""
-        return np.concatenate([self.R, self.t[:, :, None]], axis=2)
-
-    @cached_property
     def focal_px(self) -> np.ndarray:
         """(C,) mean focal length in pixels."""
         return 0.5 * (self.K[:, 0, 0] + self.K[:, 1, 1])

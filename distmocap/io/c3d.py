@@ -61,7 +61,7 @@ import numpy as np
 
 from distmocap import __version__
 from distmocap.errors import C3DFormatError, DistmocapError
-from distmocap.io._tables import create_temp, open_spool
+from distmocap.io.files import create_temp, open_spool
 from distmocap.io.recon import ReconFrame
 
 __all__ = ["C3DReconWriter", "C3DPoints", "read_c3d_points", "iter_recon_c3d", "MAX_MASK_CAMERAS"]
@@ -163,11 +163,6 @@ class C3DReconWriter:
             self.close()
         else:
             self.abort()
-
-    @property
-    def frames_written(self) -> int:
-        """Number of `write` calls so far."""
-        return len(self._frames)
 
     # -- writing -----------------------------------------------------------------------------
     def write(self, frame) -> None:

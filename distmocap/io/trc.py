@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from distmocap.errors import DistmocapError
-from distmocap.io._tables import _AtomicFile, open_spool
+from distmocap.io.files import AtomicFile, open_spool
 
 __all__ = ["TRCReconWriter"]
 
@@ -144,7 +144,7 @@ class TRCReconWriter:
                 "Frame#\tTime\t" + "\t".join(f"{m}\t\t" for m in names).rstrip("\t"),
                 "\t\t" + "\t".join(f"X{i + 1}\tY{i + 1}\tZ{i + 1}" for i in range(n_markers)),
                 ""]
-        out = _AtomicFile(self.path)
+        out = AtomicFile(self.path)
         try:
             out.write(("\n".join(head) + "\n").encode())
             spool = (np.memmap(self._spool_path, dtype=_SPOOL, mode="r")

@@ -19,7 +19,7 @@ from dataclasses import dataclass, field
 
 from ..errors import FormatError
 from ..geometry.camera import Rig
-from ..io._tables import _AtomicFile
+from ..io.files import AtomicFile
 
 __all__ = ["FORMAT", "STRATEGIES", "VERSION", "Plan", "PlanNode"]
 
@@ -320,7 +320,7 @@ class Plan:
         lines.append(",\n".join("    " + json.dumps(n) for n in nodes))
         lines.append("  ]")
         lines.append("}")
-        f = _AtomicFile(path)
+        f = AtomicFile(path)
         try:
             f.write(("\n".join(lines) + "\n").encode("utf-8"))
             f.commit()
@@ -330,8 +330,8 @@ class Plan:
     @classmethod
     def read(cls, path) -> Plan:
         """Read and validate a plan file (FormatError naming the file on any problem)."""
-        from ..io._tables import _read_bytes
-        data = _read_bytes(path)
+        from ..io.files import read_bytes
+        data = read_bytes(path)
         try:
             d = json.loads(data.decode("utf-8"))
         except UnicodeDecodeError as e:

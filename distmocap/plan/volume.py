@@ -90,13 +90,6 @@ class VisibilityGrid:
         m = self.sees.astype(np.int64)
         return np.asarray((m.T @ m).todense())
 
-    def voxel_of(self, X) -> np.ndarray:
-        """(N,) voxel index of points X (N, 3); points outside the grid take the nearest voxel."""
-        X = np.asarray(X, dtype=float)
-        ijk = np.floor((X - self.lo) / self.voxel_m).astype(np.int64)
-        ijk = np.clip(ijk, 0, np.asarray(self.shape) - 1)
-        return (ijk[:, 0] * self.shape[1] + ijk[:, 1]) * self.shape[2] + ijk[:, 2]
-
     def cameras_of(self, X):
         """Cameras that may see each point.
 

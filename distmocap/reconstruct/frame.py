@@ -63,12 +63,13 @@ class Centroids:
 
     @classmethod
     def empty(cls):
-        return cls._raw(np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros((0, 2)),
+        return cls.unchecked(np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros((0, 2)),
                         np.zeros(0, np.int64))
 
     @classmethod
-    def _raw(cls, frame, cam, uv, gid) -> "Centroids":
-        """Build without the shape checks, from arrays consistent by construction."""
+    def unchecked(cls, frame, cam, uv, gid) -> "Centroids":
+        """Build without the shape checks, from arrays consistent by construction (a decoder
+        that checked them, a kernel that made them)."""
         obj = object.__new__(cls)
         object.__setattr__(obj, "frame", np.asarray(frame, dtype=np.int64))
         object.__setattr__(obj, "cam", np.asarray(cam, dtype=np.int32))
@@ -76,9 +77,11 @@ class Centroids:
         object.__setattr__(obj, "gid", np.asarray(gid, dtype=np.int64))
         return obj
 
+    _raw = unchecked  # the name reconstruct.kernels and reconstruct.node use (same package)
+
     def take(self, index) -> "Centroids":
         """Rows `index` (bool mask or integer indices)."""
-        return Centroids._raw(self.frame[index], self.cam[index], self.uv[index],
+        return Centroids.unchecked(self.frame[index], self.cam[index], self.uv[index],
                               self.gid[index])
 
 
@@ -123,9 +126,10 @@ class Hypotheses:
         return len(self.X)
 
     @classmethod
-    def _raw(cls, frame, X, rms_px, ray_ptr, ray_gid, ray_cam, ray_uv) -> "Hypotheses":
-        """Build without the shape checks, for kernels whose arrays are consistent by
-        construction (dtypes are still enforced; the checks cost ~10x the work of small sets)."""
+    def unchecked(cls, frame, X, rms_px, ray_ptr, ray_gid, ray_cam, ray_uv) -> "Hypotheses":
+        """Build without the shape checks, for arrays consistent by construction (a kernel's, a
+        checked message's); dtypes are still enforced. The checks cost about ten times the work
+        of a small set."""
         obj = object.__new__(cls)
         for name, value, dtype in (("frame", frame, _I8), ("X", X, _F8), ("rms_px", rms_px, _F8),
                                    ("ray_ptr", ray_ptr, _I8), ("ray_gid", ray_gid, _I8),
@@ -135,9 +139,11 @@ class Hypotheses:
             object.__setattr__(obj, name, value)
         return obj
 
+    _raw = unchecked  # the name reconstruct.kernels and reconstruct.node use (same package)
+
     @classmethod
     def empty(cls):
-        return cls._raw(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0),
+        return cls.unchecked(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0),
                         np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int32),
                         np.zeros((0, 2)))
 
@@ -161,7 +167,7 @@ class Hypotheses:
             index = np.where(index < 0, index + len(self), index)
         ptr, gid, cam, uv = _take_rays(self.ray_ptr, index, self.ray_gid, self.ray_cam,
                                        self.ray_uv)
-        return Hypotheses._raw(frame, self.X[index], self.rms_px[index], ptr, gid, cam, uv)
+        return Hypotheses.unchecked(frame, self.X[index], self.rms_px[index], ptr, gid, cam, uv)
 
     def cameras_of(self, h: int, names) -> tuple:
         """Camera names of hypothesis `h`'s rays (for output files)."""
@@ -201,7 +207,7 @@ def concat_hypotheses(parts) -> Hypotheses:
     for p in parts[1:]:
         ptrs.append(p.ray_ptr[1:] + shift)
         shift += p.ray_ptr[-1]
-    return Hypotheses._raw(np.concatenate([p.frame for p in parts]),
+    return Hypotheses.unchecked(np.concatenate([p.frame for p in parts]),
                       np.concatenate([p.X for p in parts]),
                       np.concatenate([p.rms_px for p in parts]),
                       np.concatenate(ptrs),
@@ -238,7 +244,7 @@ def concat_centroids(parts) -> Centroids:
         return Centroids.empty()
     if len(parts) == 1:
         return parts[0]
-    return Centroids._raw(np.concatenate([p.frame for p in parts]),
+    return Centroids.unchecked(np.concatenate([p.frame for p in parts]),
                           np.concatenate([p.cam for p in parts]),
                           np.concatenate([p.uv for p in parts]),
                           np.concatenate([p.gid for p in parts]))

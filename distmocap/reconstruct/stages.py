@@ -28,9 +28,9 @@ GATHER_PASSES = 2
 """Back-projection passes of a 2D+2D candidate: the second from the re-triangulated point."""
 FIRST_GATHER_FACTOR = 1.5
 """Radius of the first back-projection of a two-ray candidate (and of a child's hypothesis into
-the other child's cameras), in units of distance2d3d_px. Measured on thesis-256 at 1 px (seeds
-1-3): with 1.0 instead the tree missed 13 markers where the centralized reconstructor missed 11;
-with 1.5, 9."""
+the other child's cameras), in units of distance2d3d_px: a point triangulated from two rays is
+less certain than the final fit, so its first search for more rays is wider (1.0 misses the
+rays of markers that the centralized reconstructor finds; docs/results.md)."""
 DEDUPE_RADIUS_M = 0.01
 """Largest radius within which candidates of one round are reduced to one."""
 RECOVERY_PASSES = 2
@@ -43,10 +43,9 @@ whole fit decides first)."""
 LEND_QUANTILE = 0.9
 """`borrow`: a point lends a centroid only when that centroid is an unlikely ray of it: its
 squared distance to the point's projection exceeds this quantile of camera_error_px**2 times a
-chi-square with 2 degrees of freedom (and the borrower's projection is nearer). Measured on
-thesis-256 at 1 px, seeds 1-5: without the test 17 of 24 borrowers took a centroid of the
-lender's own marker (markers seen by two cameras took a third ray); with it, 4 of 5 true
-borrowers were kept."""
+chi-square with 2 degrees of freedom (and the borrower's projection is nearer). Without the
+test a marker seen by two cameras would take a third ray from the lender's own marker; the
+quantile keeps most true borrowers (docs/results.md)."""
 _LEND_CHI2 = float(chi2.ppf(LEND_QUANTILE, 2))  # the quantile itself (scipy: ~75 us a call)
 
 

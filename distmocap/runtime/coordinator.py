@@ -7,37 +7,26 @@
             ...
     print(coord.metrics.summary_table())
 
-Start (`start`, done by ``with``): place the plan (`Topology`), bind the coordinator's own
-sockets first (control ROUTER; sink PULL or, with ``bind = "sender"``, the source PUSH sockets:
-ephemeral tcp ports are bound before any node starts and handed to the nodes), start the fork
-server with the rig, plan and program, fork one process per node, wait until every node reported
-READY ("node X never became ready" after ``ready_timeout_s``; a node that speaks another
-protocol version is refused here, before any data flows), then send START to all.
+Start (`start`, done by ``with``): bind the coordinator's own sockets first (`sockets`), start
+the hosts (`hosts`: the local fork server, the workers) with the rig, plan and program, fork
+one process per node, wait until every node reported READY (a node that speaks another protocol
+version is refused here, before any data flows), then send START to all.
 
-Run (`run`): frames come from an iterator (a `Centroids` per frame, or ``(frame, Centroids)``),
-are grouped in batches of ``batch_frames`` and split by leaf (each leaf node gets the centroids of
-its camera children), under a credit window: at most ``credit_window`` frames are in flight
-(sent, result not back). With ``policy = "every_frame"`` the source waits for credit; with
-``"latency"`` a frame that finds the window full is dropped and reported lost. Root results
-come back on the sink and are yielded in frame order, one `FrameOutcome` per frame: ``ok``, or
-``lost`` with the reason (dropped, a node's step raised, a node died...) — never silently
-missing.
+Run (`run`): the `FrameLedger` takes each source frame (credit window, batches), the batch is
+split by leaf and pushed; root results come back on the sink and leave the ledger as one
+`FrameOutcome` per frame, in frame order: ``ok``, or ``lost`` with the reason (dropped, a node's
+step raised, a node died...), never silently missing.
 
-Failures: a node's death is noticed at once (the fork server reports its exit status), a hung
-node after ``heartbeat_timeout_s`` without a heartbeat (it is then killed). The node is named
-(id, pid, exit status or signal, its last words if it sent any), the frames in flight are
-reported lost, every other node forgets them, and the node is restarted (up to
-``max_restarts`` per run, the stream goes on) or the run ends with `NodeFailed`.
+Failures: a node's death is noticed at once (its host's exit notice), a hung node after
+``heartbeat_timeout_s`` without a heartbeat (it is then killed). The node is named, the frames
+in flight are reported lost, every other node forgets them, and the node is restarted (the
+`Lifecycle`'s restart policy: up to ``max_restarts`` per run) or the run ends with `NodeFailed`.
+A worker that goes silent is a lost host: its nodes are named like dead ones and the run ends.
 
-Several hosts: with ``[[runtime.workers]]`` the nodes are placed on the workers
-(`topology.place_nodes`); each worker is a `worker.RemoteHost` that answers the same calls as
-the local fork server (spawn, notices, kill, close), and a worker that goes silent is a lost
-host: its nodes are named like dead ones and the run ends (docs/runtime.md, "Several hosts").
-
-End (`close`, done by ``with`` on a normal end, an exception, Ctrl-C): STOP to every node (each
-sends its stats and exits 0), wait ``stop_timeout_s``, then kill what is left, close the fork
-server (which kills anything it still has) and kill its process group; every socket closes with
-a bounded linger. Nothing is left running.
+End (`close`, done by ``with`` on a normal end, an exception, Ctrl-C): STOP to every node, wait
+``stop_timeout_s``, kill what is left, close the hosts (each kills anything it still has);
+every socket closes with a bounded linger. Nothing is left running. docs/runtime.md has the
+details, docs/architecture.md the path of a frame.
 """
 
 from __future__ import annotations
@@ -54,24 +43,16 @@ from ..errors import NodeFailed
 from ..reconstruct.frame import Centroids
 from ..reconstruct.stream import FrameOutcome
 from . import wire
-from .forkserver import ForkServer
-from .forkserver import exit_text as _exit_text
+from .forkserver import ForkServer, exit_text
 from .ledger import FrameDone, FrameLedger
 from .lifecycle import LIVE, NOT_STARTED, Exit, Lifecycle, Phase, Ready
 from .liveness import NodeLiveness
 from .metrics import NodeFailure, RunMetrics
 from .node import ProgramRef, identity_of, limits_of, node_of_identity
+from .hosts import close_hosts, start_hosts
 from .sockets import RunSockets
 from .spawner import Bye, Exited, Spawned
-from .topology import (
-    LOCAL,
-    SCALED_TIMINGS,
-    SOURCE,
-    RuntimeConfig,
-    Topology,
-    scaled_for,
-)
-from .worker import RemoteHost
+from .topology import LOCAL, SCALED_TIMINGS, SOURCE, RuntimeConfig, Topology, scaled_for
 from .zmqio import recv_parts, send_parts
 
 __all__ = ["Coordinator", "FrameOutcome"]
@@ -189,36 +170,9 @@ class Coordinator:
             self.net = RunSockets(c, self.topology)
             self.net.load_keys()
             self.net.open()
-            net = self.net
-            remote = [h for h in self.topology.hosts if h != LOCAL]
-            workers = dict(zip(c.worker_names, c.workers))
-            for h in remote:  # say hello to every worker first: they answer in parallel
-                self.spawners[h] = RemoteHost(net.ctx, h, workers[h], c, net.keys,
-                                              net.host_keys.get(h))
-                self.spawners[h].connect()
-            siblings = tuple(self.spawners.values())
-            for host in siblings:
-                host.siblings = siblings
-            if LOCAL in self.topology.hosts:
-                self.forkserver = ForkServer(c.preload_kernels,
-                                             max(c.ready_timeout_s, 10.0)).start()
-                self.metrics.forkserver.update(self.forkserver.hello)
-                self.forkserver.on_wait = self._keep_alive
-                self.spawners[LOCAL] = self.forkserver
-            for h in remote:
-                host = self.spawners[h]
-                host.wait_welcome()
-                host.measure_clock()
-                host.send_setup(self.rig, self.plan, self.program)
-            for spawner in self.spawners.values():
-                net.poller.register(spawner.pollable, zmq.POLLIN)
-            t1 = time.monotonic()
-            if self.forkserver is not None:
-                self.forkserver.setup(self.rig, self.plan, self.program,
-                                      c.secret_key if net.keys else None)
-            for h in remote:
-                self.spawners[h].wait_setup()
-                self.metrics.hosts[h] = self._host_record(self.spawners[h])
+            self.forkserver, t1 = start_hosts(self.spawners, self.net, self.topology, c,
+                                              self.rig, self.plan, self.program, self.metrics,
+                                              self._keep_alive)
             t2 = time.monotonic()
             for state in self.nodes:
                 self._spawn(state)
@@ -239,13 +193,6 @@ class Coordinator:
         self.metrics.startup_s = time.monotonic() - t0
         logger.info("%d nodes ready and started in %.2f s", len(self.nodes.nodes),
                     self.metrics.startup_s)
-
-    @staticmethod
-    def _host_record(host) -> dict:
-        return {"address": host.address, "pid": host.pid, "host": host.hello.get("host"),
-                "cpus": host.hello.get("cpus"), "clock_offset_ns": host.clock_offset_ns,
-                "clock_rtt_ns": host.clock_rtt_ns, "preload_s": host.hello.get("preload_s"),
-                "warm_s": host.hello.get("warm_s")}
 
     def _spawn(self, state):
         self.nodes.spawn(state, time.monotonic())
@@ -435,15 +382,15 @@ class Coordinator:
         if verdict is Exit.STOPPED:
             if rc != 0:
                 logger.warning("node %d (pid %s) %s after STOP", state.id, state.pid,
-                               _exit_text(rc))
+                               exit_text(rc))
         elif verdict is Exit.KILLED:
             self._after_death(state)
         elif verdict is Exit.NOT_STARTED:
             error = note.error if not note.pid else None
             self._die(state, f"could not be started: {error}" if error  # refused, never forked
-                      else f"{_exit_text(rc)} before it was ready")
+                      else f"{exit_text(rc)} before it was ready")
         elif verdict is Exit.FAILED:
-            self._failed(state, _exit_text(rc), rc)
+            self._failed(state, exit_text(rc), rc)
 
     # -- liveness ----------------------------------------------------------------------------
 
@@ -773,21 +720,7 @@ class Coordinator:
                            type(exc).__name__)
         finally:
             try:
-                # nodes still there: killed here while their parent still holds them (their
-                # pids cannot be reused), else by the fork server and its process group below
-                alive = {h: s.alive() for h, s in self.spawners.items()}
-                for state in (self.nodes if self.nodes is not None else ()):
-                    if alive.get(state.place.host) and state.pid and \
-                            state.phase is not Phase.EXITED:
-                        self.spawners[state.place.host].kill_node(state.pid)
-                for host, spawner in self.spawners.items():
-                    try:
-                        spawner.close(timeout_s=5.0)
-                    finally:
-                        if host == LOCAL:
-                            self.metrics.forkserver.update(spawner.bye)
-                        elif self.metrics is not None:
-                            self.metrics.hosts.setdefault(host, {})["bye"] = dict(spawner.bye)
+                close_hosts(self.spawners, self.nodes, self.metrics)
             finally:
                 if self.net is not None:
                     self.net.close()

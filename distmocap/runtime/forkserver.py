@@ -167,8 +167,8 @@ def warm_kernels() -> float:
     batch, noise)
     goes through the centralized reconstructor and through the tree with every node's output
     relayed over the wire as in the distributed runtime (`distmocap.runtime.node.child_input`),
-    so that the kernels a node runs are compiled before the fork: on a cold cache 255 nodes
-    each compiling them stalled a run for minutes."""
+    so that the kernels a node runs are compiled once, before the fork, instead of by every
+    node on a cold cache."""
     t0 = time.perf_counter()
     from ..geometry.camera import Rig, look_at
     from ..plan.affinity import make_plan

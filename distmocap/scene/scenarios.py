@@ -89,18 +89,21 @@ class SceneConfig(StrictModel):
 # --------------------------------------------------------------------------------------------
 
 
-def _merge(base: dict, over: dict) -> dict:
+def merge_config(base: dict, over: dict) -> dict:
     """Deep-merge `over` into `base` (tables merge, everything else is replaced)."""
     out = dict(base)
     for key, value in over.items():
         if isinstance(value, dict) and isinstance(out.get(key), dict):
-            out[key] = _merge(out[key], value)
+            out[key] = merge_config(out[key], value)
         else:
             out[key] = value
     return out
 
 
-def _load_with_base(path: Path, chain: tuple) -> dict:
+def load_with_base(path: Path, chain: tuple = ()) -> dict:
+    """The TOML document of a scene config with its ``base`` chain merged in (the base first,
+    this file over it); C3D file names made relative to the file that names them. `chain`: the
+    files that include this one (a circular include is a one-line ConfigError)."""
     path = Path(path)
     resolved = path.resolve()
     if resolved in chain:
@@ -120,7 +123,7 @@ def _load_with_base(path: Path, chain: tuple) -> dict:
     base_path = path.parent / base
     if not base_path.exists():
         raise ConfigError(f"{path}: base: file not found: {base_path}")
-    return _merge(_load_with_base(base_path, chain + (resolved,)), data)
+    return merge_config(load_with_base(base_path, chain + (resolved,)), data)
 
 
 def load_scene_config(path, overrides: Optional[dict] = None) -> SceneConfig:
@@ -139,9 +142,9 @@ def load_scene_config(path, overrides: Optional[dict] = None) -> SceneConfig:
     ------
     ConfigError : one line naming the file and the key path
     """
-    data = _load_with_base(Path(path), ())
+    data = load_with_base(Path(path), ())
     if overrides:
-        data = _merge(data, overrides)
+        data = merge_config(data, overrides)
     return parse_scene_config(data, source=str(path))
 
 

@@ -97,7 +97,7 @@ def message_centroids(msg: Message, n_cameras: int | None = None,
     _check_cameras(msg, n_cameras, "c.cam")
     a = msg.arrays
     if copy:
-        return Centroids._raw(np.array(a["c.frame"], np.int64), np.array(a["c.cam"], np.int32),
+        return Centroids.unchecked(np.array(a["c.frame"], np.int64), np.array(a["c.cam"], np.int32),
                               np.array(a["c.uv"], np.float64), np.array(a["c.gid"], np.int64))
     return Centroids(_readonly(a["c.frame"], np.int64), _readonly(a["c.cam"], np.int32),
                      a["c.uv"], _readonly(a["c.gid"], np.int64))
@@ -112,7 +112,7 @@ def message_hypotheses(msg: Message, n_cameras: int | None = None,
     _check_cameras(msg, n_cameras, "h.ray_cam")
     a = msg.arrays
     if copy:
-        return Hypotheses._raw(
+        return Hypotheses.unchecked(
             np.array(a["h.frame"], np.int64), np.array(a["h.X"], np.float64),
             np.array(a["h.rms_px"], np.float64), np.array(a["h.ray_ptr"], np.int64),
             np.array(a["h.ray_gid"], np.int64), np.array(a["h.ray_cam"], np.int32),
