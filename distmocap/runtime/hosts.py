@@ -15,7 +15,7 @@ import zmq
 from .forkserver import ForkServer
 from .lifecycle import Phase
 from .topology import LOCAL
-from .worker import RemoteHost
+from .remote import RemoteHost
 
 __all__ = ["close_hosts", "start_hosts"]
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import zmq
 
-__all__ = ["recv_parts", "send_parts"]
+__all__ = ["recv_parts", "send_parts", "try_send"]
 
 _NOBLOCK = int(zmq.NOBLOCK)
 _SNDMORE = int(zmq.SNDMORE)
@@ -41,3 +41,13 @@ def recv_parts(sock: zmq.Socket) -> list:
     while sock.getsockopt(_RCVMORE):
         parts.append(sock.recv(_NOBLOCK))
     return parts
+
+
+def try_send(sock: zmq.Socket, parts, ident=None) -> bool:
+    """`send_parts` (after the routing id `ident` of a ROUTER, if given); False when the socket
+    cannot take the message now (nothing was sent)."""
+    try:
+        send_parts(sock, ([ident] if ident is not None else []) + parts)
+        return True
+    except zmq.Again:
+        return False
