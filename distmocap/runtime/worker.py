@@ -285,11 +285,11 @@ class Worker:
     def _drain(self, budget=1000):
         for _ in range(budget):
             try:
-                frames = recv_parts(self.sock)
+                parts = recv_parts(self.sock)
             except zmq.Again:
                 return
             try:
-                self._message(frames[0], frames[1:])
+                self._message(parts[0], parts[1:])
             except Exception as exc:  # noqa: BLE001 - even refusing failed: one line, go on
                 logger.error("worker: internal error on a message: %s: %s", type(exc).__name__,
                              str(exc).splitlines()[0] if str(exc) else "")
