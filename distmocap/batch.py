@@ -213,7 +213,7 @@ class CaptureReport:
 def _finish_capture(capture: Capture, tasks, summaries, evaluation) -> CaptureReport:
     """Assemble a capture's parts, score it against its truth, write its summary.json."""
     from .evaluate import evaluate
-    from .io._tables import write_json
+    from .io.files import write_json
     from .io.truth import iter_truth
     from .pipeline import frame_log_path, open_recon
 

@@ -26,7 +26,7 @@ from pydantic import Field
 
 from .config import StrictModel, parse_model
 from .errors import ConfigError
-from .io._tables import write_json
+from .io.files import write_json
 from .reconstruct.params import ReconstructionParams
 from .runtime.publish import PublishConfig
 from .runtime.topology import RuntimeConfig
@@ -107,8 +107,8 @@ def _split(path: Path):
     and job keys. A top-level key that is neither is an error, with a suggestion from both."""
     import difflib
 
-    from .scene.scenarios import SceneConfig, _load_with_base
-    doc = _load_with_base(path, ())
+    from .scene.scenarios import SceneConfig, load_with_base
+    doc = load_with_base(path, ())
     job = {k: doc.pop(k) for k in JOB_TABLES if k in doc and k not in SHARED_TABLES}
     output = doc.get("output")
     if isinstance(output, dict):
@@ -162,7 +162,7 @@ def load_job_tables(path) -> JobConfig:
 
 def load_scene_for_generate(path, frames=None, noise_px=None, seed=None):
     """The scene of a scene or run config, with command-line overrides applied."""
-    from .scene.scenarios import _merge, parse_scene_config
+    from .scene.scenarios import merge_config, parse_scene_config
     path = Path(path)
     scene_doc, job_doc = _split(path)
     parse_model(job_doc, JobConfig, source=str(path))  # job tables must be valid too
@@ -176,7 +176,7 @@ def load_scene_for_generate(path, frames=None, noise_px=None, seed=None):
         over["seed"] = seed
     if noise_px is not None:
         over["detection"] = {"noise_px": noise_px}
-    return parse_scene_config(_merge(scene_doc, over), source=str(path))
+    return parse_scene_config(merge_config(scene_doc, over), source=str(path))
 
 
 @dataclass

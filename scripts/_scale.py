@@ -417,7 +417,7 @@ def measure_runtime(tree_rec: dict, batches=(1, 8), n_frames: int = 160) -> dict
         def source():
             for f in range(n_frames):
                 c = tables[f % len(tables)]
-                yield f, Centroids._raw(np.full(len(c), f, np.int64), c.cam, c.uv, c.gid)
+                yield f, Centroids.unchecked(np.full(len(c), f, np.int64), c.cam, c.uv, c.gid)
 
         with Coordinator(rig, plan, "empty", config) as coord:
             pids = dict(coord.pids)
@@ -470,7 +470,7 @@ def measure_distributed(tree_rec: dict, batch: int, credit_window: int,
     def source():
         for f in range(n_frames):
             c = tables[f % len(tables)]
-            yield f, Centroids._raw(np.full(len(c), f, np.int64), c.cam, c.uv, c.gid)
+            yield f, Centroids.unchecked(np.full(len(c), f, np.int64), c.cam, c.uv, c.gid)
 
     import time
 
