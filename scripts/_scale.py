@@ -1010,3 +1010,55 @@ def main(argv=None):
 
 if __name__ == "__main__":
     main()
+
+
+def plot_scale(rec: dict, path) -> None:
+    """Frames/s against cores for each predicted rig: distributed (best, and within the latency
+    budget), copies of the tree, centralized and frame-parallel centralized."""
+    import matplotlib
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    preds = rec["predictions"]
+    fig, axes = plt.subplots(1, len(preds), figsize=(4.6 * len(preds), 4.2), squeeze=False)
+    for ax, (name, p) in zip(axes[0], preds.items()):
+        P = [r["cores"] for r in p["rows"]]
+        ax.plot(P, [r["distributed"]["fps"] for r in p["rows"]], "o-", label="distributed")
+        ax.plot(P, [r["distributed_budget"]["fps"] if r["distributed_budget"] else np.nan
+                    for r in p["rows"]], "s--",
+                label=f"distributed, p95 <= {LATENCY_BUDGET_MS:.0f} ms")
+        ax.plot(P, [r["replicated"]["fps"] for r in p["rows"]], "^:",
+                label="copies of the tree (not built)")
+        ax.plot(P, [r["centralized_fps"] for r in p["rows"]], "k-", label="centralized")
+        ax.plot(P, [r["parallel_fps"] for r in p["rows"]], "k:", label="frame-parallel")
+        for rate in RATES_HZ:
+            ax.axhline(rate, color="grey", lw=0.6)
+        ax.set_xscale("log", base=2)
+        ax.set_yscale("log")
+        ax.set_xticks(P, [str(x) for x in P])
+        ax.set_xlabel(f"cores (hosts of {rec['cores_per_host']})")
+        ax.set_ylabel("frames per second")
+        ax.set_title(f"{name} (model)", fontsize=10)
+        ax.grid(True, alpha=0.3)
+    axes[0][0].legend(fontsize=7)
+    fig.suptitle("The scaling model, fed by this machine's measurements (grey: 100 and 200 Hz)",
+                 fontsize=10)
+    fig.tight_layout(rect=(0, 0, 1, 0.94))
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def bench_scale(args):
+    """The bench section ``scale`` (scripts/bench.py --sections scale): (markdown, record)."""
+    rec = run_scale(quick=args.quick, log=common_log)
+    body = report_scale(rec)
+    if getattr(args, "bench_dir", None) is not None:
+        args.bench_dir.mkdir(parents=True, exist_ok=True)
+        plot_scale(rec, args.bench_dir / "scale.png")
+        body += "\n\n![The scaling model: frames/s against cores](bench/scale.png)"
+    return body, rec
+
+
+def common_log(msg: str) -> None:
+    import _common as common
+    common.log(msg)

@@ -44,6 +44,12 @@ plots to ``docs/bench/*.png``:
   (``TreeReconstructor.run_nodes`` in this process, batches of 1 4 8 32 and the floor's batch
   sizes, 64 frames): together, what issue 5's target (60 frames/s under 100 ms on 2 cores)
   needs at each batch size.
+- ``scale`` (section ``scale``, issue 17): a discrete-event model of the pipelined tree on P
+  cores over H hosts (``scripts/_scale.py``), fed by this machine's measurements (node steps of
+  thesis-256/512/1024 in this process, the runtime floor's per-message and per-byte costs, hops
+  over ipc, tcp and a veth between network namespaces); validated against a real stream on this
+  machine and over two namespaced workers (predicted / measured, +-25 %); then its predictions
+  for 2-256 cores and the cores a rig needs at 100 and 200 Hz.
 - ``tree-cost`` (section ``tree-cost``, issue 15): thesis-256 at 0.25 px, 8 frames; the
   centralized reconstructor, the tree on single frames and the tree on batches of 8 frames,
   interleaved repetition by repetition (``--reps``): tree work (the sum of all node steps) and
@@ -126,10 +132,13 @@ from _bench_tree_cost import (  # noqa: E402, F401
     cost_line,
 )
 
+from _scale import bench_scale  # noqa: E402
+
 BENCHMARKS = {"centralized": (bench_centralized, "centralized-speed", profile_centralized, True),
               "modes": (bench_modes, "bench-modes", None, False),
               "floor": (bench_floor, "runtime-floor", None, False),
-              "tree-cost": (bench_tree_cost, "tree-cost", None, False)}
+              "tree-cost": (bench_tree_cost, "tree-cost", None, False),
+              "scale": (bench_scale, "scale", None, False)}
 """Section name -> (benchmark, results.md section, profiler or None, pinned to one CPU)."""
 
 
