@@ -56,8 +56,9 @@ _STYLE = {"centralized": ("tab:blue", "o"), "parallel": ("tab:cyan", "s"),
           "tree": ("tab:green", "^"), "distributed": ("tab:red", "D")}
 
 
-def plot_modes(records, variants, summary, out_dir, workers) -> list:
-    """The PNG plots of the modes section into `out_dir`; returns their paths."""
+def plot_modes(records, variants, summary, out_dir, workers, commit=None) -> list:
+    """The PNG plots of the modes section into `out_dir`; returns their paths. `commit`: the
+    revision whose measurements they draw, written in a corner of each."""
     plt = require_matplotlib()
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -67,46 +68,54 @@ def plot_modes(records, variants, summary, out_dir, workers) -> list:
 
     def save(fig, name):
         path = out_dir / name
-        fig.tight_layout()
+        if commit:
+            fig.text(0.99, 0.005, f"measured at {commit}", fontsize=6, ha="right",
+                     color="grey")
+        fig.tight_layout(rect=(0, 0.04, 1, 1))
         fig.savefig(path, dpi=110)
         plt.close(fig)
         paths.append(path)
 
     g = summary["growth"]
-    # throughput and per-frame time against cameras
+    # throughput and per-frame time against cameras: wall rings and ceiling grids apart (they
+    # are different rigs, not one series), legends beside the axes
     ring, ceil = g["cameras_ring"], g["cameras_ceiling"]
-    if len(ring["x"]) + len(ceil["x"]) >= 2:
-        fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4.2))
-        for mode in MODES:
-            col, mk = _STYLE[mode]
-            for s, filled in ((ring, False), (ceil, True)):
+    rigs = [(s, name) for s, name in ((ring, "wall rings around the thesis-256 people"),
+                                      (ceil, "ceiling grids, thesis §5.5"))
+            if len(s["x"]) >= 1]
+    if sum(len(s["x"]) for s, _ in rigs) >= 2:
+        fig, axes = plt.subplots(2, len(rigs), figsize=(6.2 * len(rigs) + 2.6, 7.6),
+                                 squeeze=False)
+        for j, (s, name) in enumerate(rigs):
+            a1, a2 = axes[0][j], axes[1][j]
+            for mode in MODES:
+                col, mk = _STYLE[mode]
                 xs = [x for n, x in zip(s["variants"], s["x"]) if (n, mode) in by]
                 ys = [by[(n, mode)]["fps"] for n in s["variants"] if (n, mode) in by]
-                a1.plot(xs, ys, marker=mk, color=col, mfc=col if filled else "white",
-                        label=label[mode] if filled or not ceil["x"] else None)
-        a1.set(xlabel="cameras", ylabel="frames / s",
-               title="Throughput (hollow: wall rings, filled: ceiling grids)")
-        _log_x(a1, ring["x"] + ceil["x"])
-        _plain_log_y(a1)
-        a1.legend(fontsize=8)
-        for lab, col, ls in (("centralized compute", "tab:blue", "-"),
-                             ("tree eq. 3.1", "tab:green", "-"),
-                             ("distributed eq. 3.1", "tab:red", "-"),
-                             ("distributed wall", "tab:red", ":"),
-                             ("thesis eq. 3.1", "black", "--")):
-            for s in (ring, ceil):
+                a1.plot(xs, ys, marker=mk, color=col, label=label[mode])
+            a1.set(xlabel="cameras", ylabel="frames / s", title=f"Throughput: {name}")
+            _log_x(a1, s["x"])
+            _plain_log_y(a1)
+            for lab, text, col, ls in (
+                    ("centralized compute", "centralized, compute", "tab:blue", "-"),
+                    ("tree eq. 3.1", "tree, critical path", "tab:green", "-"),
+                    ("distributed eq. 3.1", "distributed, critical path", "tab:red", "-"),
+                    ("distributed wall", "distributed, wall time", "tab:red", ":"),
+                    ("thesis eq. 3.1", "thesis, critical path (C++)", "black", "--")):
                 f = s["fits"].get(lab)
                 if not f:
                     continue
                 pts = [(x, y) for x, y in zip(s["x"], f["ms"]) if y]
                 if pts:
-                    a2.plot(*zip(*pts), color=col, ls=ls, marker=".",
-                            label=lab if s is ceil or not ceil["x"] else None)
-        a2.set(xlabel="cameras", ylabel="ms per frame",
-               title="Time per frame against cameras")
-        _log_x(a2, ring["x"] + ceil["x"])
-        _plain_log_y(a2)
-        a2.legend(fontsize=8)
+                    a2.plot(*zip(*pts), color=col, ls=ls, marker=".", label=text)
+            a2.set(xlabel="cameras", ylabel="ms per frame", title=f"Time per frame: {name}")
+            _log_x(a2, s["x"])
+            _plain_log_y(a2)
+        axes[0][-1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+        axes[1][-1].legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+        fig.text(0.01, 0.005, "critical path = the thesis's eq. 3.1: per level the slowest "
+                 "node's time, summed over the levels (the tree's time with a core per node "
+                 "and no communication)", fontsize=7)
         save(fig, "bench-cameras.png")
     mk_s = g["markers"]
     if len(mk_s["x"]) >= 2:
@@ -118,13 +127,14 @@ def plot_modes(records, variants, summary, out_dir, workers) -> list:
             pts = [(x, y) for x, y in zip(mk_s["x"], f["ms"]) if y]
             if pts:
                 ax.plot(*zip(*pts), color=col, ls=ls, marker="o", ms=4,
-                        label=f"{lab} (b = {_exp(f['exponent'])})")
+                        label=f"{lab.replace('eq. 3.1', 'critical path')} "
+                              f"(b = {_exp(f['exponent'])})")
         th = mk_s["fits"].get("thesis eq. 3.1")
         if th:
             pts = [(x, y) for x, y in zip(mk_s["x"], th["ms"]) if y]
             if pts:
                 ax.plot(*zip(*pts), color="black", ls=":", marker="x",
-                        label=f"thesis eq. 3.1, C++ (b = {_exp(th['exponent'])})")
+                        label=f"thesis critical path, C++ (b = {_exp(th['exponent'])})")
         x0, x1 = min(mk_s["x"]), max(mk_s["x"])
         ref = [y for y in mk_s["fits"]["centralized compute"]["ms"] if y]
         if ref:
@@ -135,7 +145,11 @@ def plot_modes(records, variants, summary, out_dir, workers) -> list:
                ylabel="ms per frame", title="Time per frame against markers")
         _log_x(ax, mk_s["x"])
         _plain_log_y(ax)
-        ax.legend(fontsize=7)
+        ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+        fig.set_size_inches(10, 4.5)
+        fig.text(0.01, 0.005, "b: the growth exponent of a least-squares fit time ~ markers^b "
+                 "(b = 1: linear); critical path: the thesis's eq. 3.1 (per level the slowest "
+                 "node, summed)", fontsize=7)
         save(fig, "bench-markers.png")
     main = _main_variant(variants)
     d = by.get((main.name, "distributed")) if main else None
@@ -155,11 +169,16 @@ def plot_modes(records, variants, summary, out_dir, workers) -> list:
         for x, s, top in zip(L, [x["comm_share"] for x in lv], bottom):
             ax.text(x, top, _pct(s), ha="center", va="bottom", fontsize=7)
         ax.set(xlabel="level", ylabel="ms per batch",
-               title=f"{main.name}, distributed: per level per batch of {d['batch_frames']} "
-                     f"(labels: communication share of the {_num(d['latency_ms']['mean'], 0)} "
-                     "ms latency)")
-        ax.title.set_fontsize(8)
-        ax.legend(fontsize=8)
+               title=f"{main.name}, distributed: what one batch of {d['batch_frames']} frames "
+                     "spends at each level")
+        ax.title.set_fontsize(9)
+        ax.legend(fontsize=8, loc="upper left", bbox_to_anchor=(1.02, 1.0))
+        fig.set_size_inches(10, 4.2)
+        fig.text(0.01, 0.005, f"Labels: communication (encode + decode + transport) as a share "
+                 f"of the mean end-to-end latency, {_num(d['latency_ms']['mean'], 0)} ms. The "
+                 "bars are not a breakdown of that latency: each level's slowest node and its "
+                 "mean wait for a child overlap in time with the other levels' work (the tree "
+                 "is a pipeline), and all share 2 cores.", fontsize=7, wrap=True)
         save(fig, "bench-levels.png")
     mem_rows = [(by[(v.name, "distributed")], v) for v in variants
                 if (v.name, "distributed") in by and "cameras" in v.groups]

@@ -173,6 +173,9 @@ def parse_args(argv=None) -> argparse.Namespace:
     CPU placeholder, ``bench_dir`` = bench/ beside --out when --write, else None)."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--replot", action="store_true",
+                    help="Only redraw the modes section's plots (docs/bench/*.png) from the "
+                         "records it wrote (docs/bench/bench-modes.json).")
     ap.add_argument("--sections", nargs="+", choices=sorted(BENCHMARKS), default=None,
                     help="Benchmark sections to run (default all).")
     ap.add_argument("--quick", action="store_true",
@@ -266,8 +269,20 @@ def parse_args(argv=None) -> argparse.Namespace:
     return args
 
 
+def replot(bench_dir=common.BENCH_DIR) -> list:
+    """The modes section's plots, redrawn from its records (docs/bench/bench-modes.json)."""
+    data = json.loads((bench_dir / "bench-modes.json").read_text())
+    variants = [Variant(**{**v, "groups": tuple(v["groups"])}) for v in data["variants"]]
+    return plot_modes(data["records"], variants, data["summary"], bench_dir, data["workers"],
+                      commit=data.get("commit"))
+
+
 def main(argv=None):
     args = parse_args(argv)
+    if args.replot:
+        for path in replot():
+            common.log(f"wrote {path}")
+        return
     sections = args.sections
     if args.write and not args.no_plots and "modes" in sections and not args.profile:
         require_matplotlib()  # before a long run, not after it
