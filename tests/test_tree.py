@@ -454,6 +454,46 @@ def test_nodes_with_nothing_to_join_pass_their_centroids_up_as_the_phases_would(
         assert np.array_equal(f.big_ray_gid, g.big_ray_gid)
 
 
+@pytest.mark.parametrize("gid_scale", [1, 10 ** 7])  # dense gids, and gids too sparse to offset
+def test_camera_pair_nodes_in_one_compiled_call_equal_the_phases(rng, monkeypatch, gid_scale):
+    # a node over two cameras with no hypotheses in (level 1) runs as one compiled call
+    # (`pair_round`); every node's output and counts are those of the three phases, array for
+    # array, on single frames and on a batch
+    import distmocap.reconstruct.node as node_mod
+    from distmocap.reconstruct.frame import stack_frames
+
+    rig = ring_rig(12)
+    params = ReconstructionParams(camera_error_px=0.5)
+    tables = []
+    for f in range(3):
+        X = spread_points(rng, 30, [-1, -1, 0.2], [1, 1, 1.8], min_sep=0.03)
+        cent, _, _ = frame_of(rig, X, sigma_px=0.5, rng=rng)
+        split = np.flatnonzero(rng.random(len(cent)) < 0.3)  # split blobs: candidates of one
+        uv = np.concatenate([cent.uv, cent.uv[split] + 0.4])  # point (dedupe) and centroids
+        cam = np.concatenate([cent.cam, cent.cam[split]])      # shared by two (one-to-one)
+        gid = np.arange(len(cam)) * gid_scale
+        tables.append(Centroids(np.full(len(cam), f), cam, uv, gid))
+    batch, _ = stack_frames(tables)
+    tree = TreeReconstructor(rig, index_plan(12), params)
+    taken = []
+    check = node_mod._is_camera_pair
+    for cent in tables[:1] + [batch]:
+        monkeypatch.setattr(node_mod, "_is_camera_pair",
+                            lambda *a: taken.append(check(*a)) or taken[-1])
+        fast_out, fast_stats = tree.run_nodes(cent)
+        monkeypatch.setattr(node_mod, "_is_camera_pair", lambda *a: False)
+        full_out, full_stats = tree.run_nodes(cent)
+        for f, g in zip(fast_out, full_out):
+            assert np.array_equal(f.cent.gid, g.cent.gid) and np.array_equal(f.cent.uv, g.cent.uv)
+            assert_same_hypotheses(f.hyp, g.hyp)
+        for f, g in zip(fast_stats, full_stats):
+            assert {k: v for k, v in f.to_dict().items() if k != "compute_s"} == \
+                {k: v for k, v in g.to_dict().items() if k != "compute_s"}
+            assert np.array_equal(f.claimed_gids, g.claimed_gids)
+        assert sum(s.n3d_small for s in fast_stats[:6]) > 0  # level 1 made two-ray points
+    assert sum(taken) == 12  # the six level-1 nodes, twice
+
+
 def assert_same_hypotheses(a, b):
     for f in ("frame", "X", "rms_px", "ray_ptr", "ray_gid", "ray_cam", "ray_uv"):
         assert np.array_equal(getattr(a, f), getattr(b, f)), f

@@ -56,12 +56,13 @@ import numpy as np
 from ..geometry.camera import Rig
 from ..geometry.epipolar import fundamental_matrices
 from . import intsets
+from .camera_pair import pair_round
 from .frame import Centroids, Hypotheses, by_frame, concat_centroids, concat_hypotheses
 from .kernels import (CentroidIndex, add_rays, gather_rays,
                       merge_close, refine, resolve)
 from .params import ReconstructionParams
-from .stages import (FIRST_GATHER_FACTOR, MERGE_RESIDUAL_FACTOR, RECOVERY_PASSES, borrow,
-                     round_candidates, settle)
+from .stages import (DEDUPE_RADIUS_M, FIRST_GATHER_FACTOR, MERGE_RESIDUAL_FACTOR,
+                     RECOVERY_PASSES, borrow, round_candidates, settle)
 
 __all__ = ["NodeOutput", "NodeSetup", "NodeStats", "camera_pairs", "cross_pairs", "node_setups",
            "node_step"]
@@ -290,6 +291,8 @@ def node_step(left: NodeOutput, right: NodeOutput, rig: Rig, params: Reconstruct
     alive_in = concat_centroids([left.cent, right.cent])
     if not is_root and _nothing_to_join(left, right):
         return _pass_through(alive_in, t0)
+    if not is_root and _is_camera_pair(left, right, mask_l, mask_r, pairs, p):
+        return _camera_pair_step(alive_in, rig, p, pairs, F, t0)
     hyp = concat_hypotheses([left.hyp, right.hyp])
     pool = _pool(alive_in, hyp)  # every centroid the node holds, alive or a ray
     n3d_in = len(hyp)
@@ -465,6 +468,34 @@ def _joined(parts, t0: float):
                      concat_hypotheses([o.hyp for o in outs]))
     stats.compute_s = time.perf_counter() - t0
     return out, stats
+
+
+def _is_camera_pair(left: NodeOutput, right: NodeOutput, mask_l, mask_r, pairs,
+                    p: ReconstructionParams) -> bool:
+    """True when `_camera_pair_step` gives a (non-root) node's result: a node over two cameras
+    (at most one camera pair) whose children hand up no hypotheses, with ``min_rays > 2``."""
+    return (len(left.hyp) == 0 and len(right.hyp) == 0 and len(pairs) <= 1 and p.min_rays > 2
+            and np.count_nonzero(mask_l) + np.count_nonzero(mask_r) == 2)
+
+
+def _camera_pair_step(alive: Centroids, rig: Rig, p: ReconstructionParams, pairs, F,
+                      t0: float):
+    """The output and stats of a node over two cameras whose children hand up no hypotheses
+    (level 1), with ``min_rays > 2``: its three phases are one 2D+2D round over its camera pair
+    (at most one) and SMALL points only, which `pair_round` computes in one compiled call, the
+    same as the general path of `node_step`. Its centroids all go up alive."""
+    none = np.zeros(0, np.int64)
+    small, n_candidates = Hypotheses.empty(), 0
+    if len(pairs) and len(alive) >= 2:
+        small, n_candidates = pair_round(alive, pairs[0], F[0], rig.P, p.sampson,
+                                         min(p.distance3d, DEDUPE_RADIUS_M))
+    stats = NodeStats(
+        node=-1, level=0, compute_s=0.0, n2d_in=len(alive), n2d_deleted=0, n2d_out=len(alive),
+        n3d_in=0, n3d_big=0, n3d_small=len(small), merged=0, associated=0,
+        candidates=n_candidates, claimed_gids=none, big_ray_ptr=np.zeros(1, np.int64),
+        big_ray_gid=none)
+    stats.compute_s = time.perf_counter() - t0
+    return NodeOutput(alive, small), stats
 
 
 def _nothing_to_join(left: NodeOutput, right: NodeOutput) -> bool:
