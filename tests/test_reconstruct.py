@@ -843,3 +843,112 @@ def test_take_accepts_negative_indices_as_numpy_does():
     assert t.X[:, 0].tolist() == [6.0, 0.0]
     with pytest.raises(IndexError):
         h.take(np.array([3]))
+
+
+def round_candidates_chain(alive, rig, p, pairs, F, grid):
+    """`round_candidates` as the chain of kernel calls it was before it became one compiled
+    call (`candidates.compiled_round`): the specification the compiled round must equal."""
+    from distmocap.reconstruct.kernels import (CentroidIndex, add_rays, dedupe_close,
+                                               pair_hypotheses)
+    from distmocap.reconstruct.stages import DEDUPE_RADIUS_M, FIRST_GATHER_FACTOR, GATHER_PASSES
+
+    C = len(rig)
+    if len(pairs) == 0 or len(alive) < 2:
+        return Hypotheses.empty(), 0
+    counts = np.bincount(alive.cam, minlength=C)
+    combos = counts[pairs[:, 0]] * counts[pairs[:, 1]]
+    use = np.flatnonzero(combos)
+    if len(use) == 0:
+        return Hypotheses.empty(), 0
+    csum = np.concatenate([[0], np.cumsum(combos[use])])
+    ia, ib = [], []
+    start = 0
+    while start < len(use):
+        end = max(start + 1, int(np.searchsorted(csum, csum[start] + p.pair_budget,
+                                                 side="right")) - 1)
+        a, b, _, _ = match_pairs(alive, F, pairs, p.sampson, C, only=use[start:end])
+        ia.append(a)
+        ib.append(b)
+        start = end
+    ia, ib = np.concatenate(ia), np.concatenate(ib)
+    if len(ia) == 0:
+        return Hypotheses.empty(), 0
+    hyp, _ = pair_hypotheses(alive, ia, ib, rig.P, with_rms=True)
+    search = np.count_nonzero(counts) > 2
+    index = CentroidIndex(alive, C) if search else None
+    moved = None
+    unfinished = np.zeros(len(hyp), dtype=bool)
+    for gather_pass in range(GATHER_PASSES):
+        radius = p.distance2d3d * (FIRST_GATHER_FACTOR if gather_pass == 0 else 1.0)
+        if search:
+            owner, rows, _ = gather_rays(hyp, alive, rig, radius, grid, index=index, only=moved)
+        else:
+            owner = rows = np.zeros(0, np.int64)
+        hyp = add_rays(hyp, owner, alive, rows)
+        redo = unfinished.copy()
+        redo[owner] = True
+        n_before = hyp.n_rays
+        hyp, kept = refine(hyp, rig.P, p.distance2d3d, max_drop=p.max_outlier_drops, only=redo,
+                           return_kept=True)
+        moved = redo[kept]
+        unfinished = moved & (n_before[kept] - hyp.n_rays >= max(p.max_outlier_drops, 1))
+        if gather_pass == 0:
+            rank = np.empty(len(hyp))
+            rank[score_order(hyp)] = np.arange(len(hyp))
+            keep = dedupe_close(hyp, min(p.distance3d, DEDUPE_RADIUS_M), rank)
+            hyp, moved, unfinished = hyp.take(keep), moved[keep], unfinished[keep]
+    return hyp, len(ia)
+
+
+@pytest.mark.parametrize("with_grid, budget, max_drops", [(True, 100_000, 2), (False, 60, 1)])
+def test_compiled_round_equals_the_chain_of_kernel_calls(rng, monkeypatch, with_grid, budget,
+                                                         max_drops):
+    # every round the centralized reconstructor and the tree run (rounds, recovery, borrow,
+    # each node's 2D+2D), on a single frame and on a batch, with and without a visibility grid,
+    # with pair groups of a few combinations: the same hypotheses, array for array
+    import distmocap.reconstruct.centralized as central_mod
+    import distmocap.reconstruct.node as node_mod
+    import distmocap.reconstruct.stages as stages_mod
+    from distmocap.plan.affinity import make_plan
+    from distmocap.plan.volume import visibility_grid
+    from distmocap.reconstruct.tree import TreeReconstructor
+
+    rig = ring_rig(10)
+    params = ReconstructionParams(camera_error_px=0.5, pair_budget=budget,
+                                  max_outlier_drops=max_drops)
+    grid = visibility_grid(rig, None, params.voxel_m) if with_grid else None
+    tables = []
+    for f in range(2):
+        X = spread_points(rng, 40, [-1, -1, 0.2], [1, 1, 1.8], min_sep=0.03)
+        cam, uv, _, _ = observe(rig, X, 0.5, rng)
+        keep = rng.random(len(cam)) > 0.1  # occlusions: markers with few views
+        spur = rng.uniform([0, 0], [1000, 1000], (15, 2))  # spurious centroids
+        cam = np.concatenate([cam[keep], rng.integers(0, 10, 15)])
+        uv = np.concatenate([uv[keep], spur])
+        tables.append(centroids_from_frame(f, cam, uv, rig))
+    batch, _ = stack_frames(tables)
+    calls = []
+    compiled = stages_mod.round_candidates
+
+    def recorded(alive, rig_, p, pairs, F, grid_):
+        calls.append((alive, pairs, F, grid_))
+        return compiled(alive, rig_, p, pairs, F, grid_)
+
+    for mod in (central_mod, node_mod, stages_mod):
+        monkeypatch.setattr(mod, "round_candidates", recorded)
+    central = CentralizedReconstructor(rig, params, grid=grid)
+    tree = TreeReconstructor(rig, make_plan(rig, "affinity", seed=0, grid=grid), params, grid)
+    for cent in (tables[0], batch):
+        central.reconstruct(cent)
+        tree.run_nodes(cent)
+    assert len(calls) > 10
+    found = 0
+    for alive, pairs, F, grid_ in calls:
+        got, n_got = compiled(alive, rig, params, pairs, F, grid_)
+        want, n_want = round_candidates_chain(alive, rig, params, pairs, F, grid_)
+        assert n_got == n_want
+        for f in ("frame", "X", "rms_px", "ray_ptr", "ray_gid", "ray_cam", "ray_uv"):
+            g, w = getattr(got, f), getattr(want, f)
+            assert g.dtype == w.dtype and np.array_equal(g, w), f
+        found += int((got.n_rays > 2).sum())
+    assert found > 0  # back-projection gathered rays

@@ -14,10 +14,10 @@ from scipy.stats import chi2
 from ..geometry.camera import Rig, project_ideal
 from ..geometry.triangulate import triangulate
 from . import intsets
+from .candidates import compiled_round
 from .frame import Centroids, Hypotheses, by_frame, concat_hypotheses
-from .kernels import (CentroidIndex, absorb, add_rays, carry_hits, dedupe_close, drop_rays,
-                      gather_rays, match_pairs, merge_close, pair_hypotheses, reassociate, refine,
-                      resolve, score_order)
+from .kernels import (CentroidIndex, absorb, add_rays, carry_hits, drop_rays, gather_rays,
+                      merge_close, reassociate, refine, resolve)
 from .params import ReconstructionParams
 
 __all__ = ["GATHER_PASSES", "FIRST_GATHER_FACTOR", "DEDUPE_RADIUS_M", "RECOVERY_PASSES",
@@ -56,64 +56,20 @@ def round_candidates(alive: Centroids, rig: Rig, p: ReconstructionParams, pairs,
     One round of the centralized C.1 over `pairs`: Sampson-gated centroid pairs, triangulated,
     back-projected into the node's cameras (the alive table holds no other) with a first radius
     of ``FIRST_GATHER_FACTOR * distance2d3d_px``, reduced to one per cluster of candidates of one
-    point, back-projected again from the better position. Returns (Hypotheses, candidates).
+    point, back-projected again from the better position (``GATHER_PASSES`` passes). A pass
+    back-projects the candidates that moved since the last one (a candidate that gained nothing
+    keeps its position and rays, and the next, smaller radius finds nothing) and
+    re-triangulates the ones that gained rays and the ones whose last refinement ran out of
+    drops (``max_outlier_drops`` rays dropped): refining any other again would change nothing,
+    as `refine` stops at a fit without outliers. The matching runs over groups of pairs of at
+    most ``pair_budget`` centroid combinations. One compiled call
+    (`candidates.compiled_round`). Returns (Hypotheses, candidates).
     """
-    C = len(rig)
     if len(pairs) == 0 or len(alive) < 2:
         return Hypotheses.empty(), 0
-    counts = np.bincount(alive.cam, minlength=C)
-    combos = counts[pairs[:, 0]] * counts[pairs[:, 1]]
-    use = np.flatnonzero(combos)
-    if len(use) == 0:
-        return Hypotheses.empty(), 0
-    # the candidate buffers hold every combination: bound them by pair_budget per call
-    csum = np.concatenate([[0], np.cumsum(combos[use])])
-    ia, ib = [], []
-    start = 0
-    while start < len(use):
-        end = max(start + 1, int(np.searchsorted(csum, csum[start] + p.pair_budget,
-                                                 side="right")) - 1)
-        a, b, _, _ = match_pairs(alive, F, pairs, p.sampson, C, only=use[start:end])
-        ia.append(a)
-        ib.append(b)
-        start = end
-    ia, ib = np.concatenate(ia), np.concatenate(ib)
-    if len(ia) == 0:
-        return Hypotheses.empty(), 0
-    # two-ray points as `refine` leaves them: only the ones that gain rays are re-triangulated
-    # below; refining the others again would give the same result
-    hyp, _ = pair_hypotheses(alive, ia, ib, rig.P, with_rms=True)
-    # with centroids in two cameras only (a node over two cameras), every candidate holds a ray
-    # in both: back-projection finds nothing
-    search = np.count_nonzero(counts) > 2
-    index = CentroidIndex(alive, C) if search else None
-    # A pass back-projects the candidates that moved since the last one: a candidate that
-    # gained nothing keeps its position and rays, and the next, smaller radius finds nothing.
-    # It re-triangulates the ones that gained rays, and the ones whose last refinement ran out of
-    # drops (max_outlier_drops rays dropped): refining any other again would change nothing, as
-    # `refine` stops at a fit without outliers.
-    moved = None
-    unfinished = np.zeros(len(hyp), dtype=bool)
-    for gather_pass in range(GATHER_PASSES):
-        radius = p.distance2d3d * (FIRST_GATHER_FACTOR if gather_pass == 0 else 1.0)
-        if search:
-            owner, rows, _ = gather_rays(hyp, alive, rig, radius, grid, index=index, only=moved)
-        else:
-            owner = rows = np.zeros(0, np.int64)
-        hyp = add_rays(hyp, owner, alive, rows)
-        redo = unfinished.copy()
-        redo[owner] = True
-        n_before = hyp.n_rays
-        hyp, kept = refine(hyp, rig.P, p.distance2d3d, max_drop=p.max_outlier_drops, only=redo,
-                           return_kept=True)
-        moved = redo[kept]
-        unfinished = moved & (n_before[kept] - hyp.n_rays >= max(p.max_outlier_drops, 1))
-        if gather_pass == 0:
-            rank = np.empty(len(hyp))
-            rank[score_order(hyp)] = np.arange(len(hyp))
-            keep = dedupe_close(hyp, min(p.distance3d, DEDUPE_RADIUS_M), rank)
-            hyp, moved, unfinished = hyp.take(keep), moved[keep], unfinished[keep]
-    return hyp, len(ia)
+    return compiled_round(alive, rig, pairs, F, grid, p.sampson, p.pair_budget,
+                          FIRST_GATHER_FACTOR * p.distance2d3d, p.distance2d3d,
+                          p.max_outlier_drops, min(p.distance3d, DEDUPE_RADIUS_M), GATHER_PASSES)
 
 
 def settle(points: Hypotheses, cent: Centroids, rig: Rig, params: ReconstructionParams,

@@ -1,0 +1,387 @@
+"""One round of C.1 (2D+2D) over camera pairs, compiled whole (issue 15: per-call cost).
+
+`round_candidates` (`stages`) is the round both modes run: every centralized round and
+recovery pass, every tree node's 2D+2D. As a chain of numpy and compiled calls it cost about
+0.4-0.6 ms a call whatever its data (thesis-256, single frames; a frame runs it about 70 times
+in the tree); `compiled_round` is the same chain in one compiled call over the CSR arrays,
+with the same compiled bodies (`_epipolar_candidates`, `_triangulate_csr`, `_cell_grid`,
+`_project_search`, `_add_rays_csr`, `_drop_worst_csr`, `_score_order`, `_close_components`)
+in the same order, so that its output is the same, array for array (tests/test_reconstruct.py
+compares it with the chain of calls it replaces).
+
+The round, for the centroids `cent` and the camera pairs ``pairs``:
+
+1. the pairs whose cameras both hold centroids, in groups of at most ``pair_budget`` centroid
+   combinations (`match_pairs` per group: every frame slot, every pair of the group);
+2. each candidate triangulated from its two rays (one refinement pass), the finite ones kept
+   with their RMS residual (`pair_hypotheses`);
+3. ``GATHER_PASSES`` passes (when more than two cameras hold centroids): back-projection into
+   every camera that may see the point and holds none of its rays (`gather_rays`, radius
+   ``first_radius`` then ``radius``) of the candidates that moved since the last pass, the
+   nearest centroid per camera joins; the candidates that gained rays (and those whose last
+   refinement ran out of drops) re-triangulated dropping outliers (`refine`), the ones that
+   cannot be triangulated removed; after the first pass, candidates closer than
+   ``dedupe_radius`` reduced to the best-scored (`dedupe_close`).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit
+
+from ..geometry.triangulate import (MIN_ANGLE_DEG, _drop_worst_csr, _rcond, _rig_table,
+                                    _rms_csr, _triangulate_csr)
+from .frame import Centroids, Hypotheses
+from .kernels import (CELLS_PER_CENTROID, FRAME_SEPARATION_M, _add_rays_csr, _cell_grid,
+                      _close_components, _epipolar_candidates, _project_search, _score_order)
+
+__all__ = ["compiled_round"]
+
+
+def compiled_round(cent: Centroids, rig, pairs, F, grid, sampson_px: float, pair_budget: int,
+                   first_radius_px: float, radius_px: float, max_drop: int,
+                   dedupe_radius_m: float, gather_passes: int):
+    """One round of C.1 over `pairs` (see the module's docstring).
+
+    Parameters
+    ----------
+    cent : Centroids, the free centroids (one frame or a batch)
+    rig : Rig
+    pairs : (P, 2) int64 camera pairs; F : (P, 3, 3) their fundamental matrices
+    grid : VisibilityGrid or None (None: every camera may see every point)
+    sampson_px : float, epipolar gate
+    pair_budget : int, most centroid combinations matched in one group of pairs
+    first_radius_px, radius_px : float, back-projection radius of the first and later passes
+    max_drop : int, most outlier rays a refinement drops (also the outlier threshold is
+        `radius_px`)
+    dedupe_radius_m : float
+    gather_passes : int
+
+    Returns
+    -------
+    hyp : Hypotheses
+    n_candidates : int, epipolar candidates
+    """
+    C = len(rig)
+    if grid is not None:
+        lo, voxel_m, shape = grid.lo, float(grid.voxel_m), np.asarray(grid.shape, np.int64)
+        indptr, indices = grid.sees.indptr, grid.sees.indices
+    else:  # one voxel seen by every camera
+        lo, voxel_m, shape = np.zeros(3), 1.0, np.ones(3, np.int64)
+        indptr, indices = np.array([0, C], np.int64), np.arange(C, dtype=np.int64)
+    P = np.asarray(rig.P, dtype=float)
+    (frame, X, rms, ptr, gid, cam, uv), n = _round(
+        cent.frame, cent.cam, np.ascontiguousarray(cent.uv), cent.gid,
+        np.asarray(pairs, np.int64).reshape(-1, 2), np.asarray(F, float).reshape(-1, 3, 3), C,
+        float(sampson_px), int(pair_budget), _rig_table(P), _rcond(MIN_ANGLE_DEG), P,
+        rig.centers, rig.d_min, rig.d_max, np.asarray(lo, dtype=float), voxel_m, shape,
+        indptr, indices, float(first_radius_px),
+        float(radius_px), int(max_drop), float(dedupe_radius_m), int(gather_passes))
+    return Hypotheses._raw(frame, X, rms, ptr, gid, cam, uv), int(n)
+
+
+@njit(cache=True, nogil=True)
+def _slots(frame):  # pragma: no cover
+    """`frame_slots` of one array: (sorted distinct frames (B,), slot of each element)."""
+    frames = np.unique(frame)
+    return frames, np.searchsorted(frames, frame)
+
+
+@njit(cache=True, nogil=True)
+def _slot_x_order(slot, x):  # pragma: no cover
+    """``np.lexsort((x, slot))``: by slot, then x, then index (a stable bottom-up merge sort)."""
+    m = len(x)
+    order = np.arange(m)
+    tmp = np.empty(m, np.int64)
+    width = 1
+    while width < m:
+        for lo in range(0, m, 2 * width):
+            mid, hi = min(lo + width, m), min(lo + 2 * width, m)
+            i, j, k = lo, mid, lo
+            while i < mid and j < hi:
+                a, b = order[i], order[j]
+                if slot[b] < slot[a] or (slot[b] == slot[a] and x[b] < x[a]):
+                    tmp[k] = b
+                    j += 1
+                else:
+                    tmp[k] = a
+                    i += 1
+                k += 1
+            while i < mid:
+                tmp[k] = order[i]
+                i += 1
+                k += 1
+            while j < hi:
+                tmp[k] = order[j]
+                j += 1
+                k += 1
+        order, tmp = tmp, order
+        width *= 2
+    return order
+
+
+@njit(cache=True, nogil=True)
+def _take(idx, frame, X, rms, ptr, gid, cam, uv):  # pragma: no cover
+    """Hypotheses `idx` of a CSR set (`Hypotheses.take`)."""
+    H = len(idx)
+    o_ptr = np.zeros(H + 1, np.int64)
+    for i in range(H):
+        o_ptr[i + 1] = o_ptr[i] + ptr[idx[i] + 1] - ptr[idx[i]]
+    R = o_ptr[H]
+    o_gid = np.empty(R, np.int64)
+    o_cam = np.empty(R, np.int32)
+    o_uv = np.empty((R, 2))
+    o_frame = np.empty(H, np.int64)
+    o_X = np.empty((H, 3))
+    o_rms = np.empty(H)
+    for i in range(H):
+        h = idx[i]
+        o_frame[i] = frame[h]
+        o_X[i, 0], o_X[i, 1], o_X[i, 2] = X[h, 0], X[h, 1], X[h, 2]
+        o_rms[i] = rms[h]
+        k = o_ptr[i]
+        for r in range(ptr[h], ptr[h + 1]):
+            o_gid[k], o_cam[k] = gid[r], cam[r]
+            o_uv[k, 0], o_uv[k, 1] = uv[r, 0], uv[r, 1]
+            k += 1
+    return o_frame, o_X, o_rms, o_ptr, o_gid, o_cam, o_uv
+
+
+@njit(cache=True, nogil=True)
+def _refine_flagged(redo, frame, X, rms, ptr, gid, cam, uv, table, rcond, outlier_px,
+                    max_drop):  # pragma: no cover
+    """`refine(..., only=redo, return_kept=True)` without a chi-square test on the whole fit:
+    the flagged hypotheses re-triangulated dropping outliers (`_drop_worst_csr` on them), the
+    others as they are; then those that cannot be triangulated removed. Returns the set
+    (frame, X, rms, ptr, gid, cam, uv) and kept (H,) bool."""
+    H = len(frame)
+    idx = np.flatnonzero(redo)
+    S = len(idx)
+    s_ptr = np.zeros(S + 1, np.int64)
+    for i in range(S):
+        s_ptr[i + 1] = s_ptr[i] + ptr[idx[i] + 1] - ptr[idx[i]]
+    s_cam = np.empty(s_ptr[S], np.int64)
+    s_uv = np.empty((s_ptr[S], 2))
+    for i in range(S):
+        k = s_ptr[i]
+        for r in range(ptr[idx[i]], ptr[idx[i] + 1]):
+            s_cam[k] = cam[r]
+            s_uv[k, 0], s_uv[k, 1] = uv[r, 0], uv[r, 1]
+            k += 1
+    sX, sres, skeep = _drop_worst_csr(table, s_ptr, s_cam, s_uv, 1, rcond, outlier_px,
+                                      max_drop, np.zeros(0))
+    # per hypothesis its new ray count, position and residual
+    n_new = ptr[1:] - ptr[:-1]
+    X2 = X.copy()
+    rms2 = rms.copy()
+    for i in range(S):
+        h = idx[i]
+        m, total = 0, 0.0
+        for k in range(s_ptr[i], s_ptr[i + 1]):
+            if skeep[k]:
+                m += 1
+                total += sres[k] * sres[k]
+        n_new[h] = m
+        X2[h, 0], X2[h, 1], X2[h, 2] = sX[i, 0], sX[i, 1], sX[i, 2]
+        rms2[h] = np.sqrt(total / m) if m > 0 else np.nan
+    kept = np.empty(H, np.bool_)
+    H2 = 0
+    R2 = 0
+    for h in range(H):
+        kept[h] = np.isfinite(X2[h, 0]) and np.isfinite(X2[h, 1]) and np.isfinite(X2[h, 2])
+        if kept[h]:
+            H2 += 1
+            R2 += n_new[h]
+    o_ptr = np.zeros(H2 + 1, np.int64)
+    o_gid = np.empty(R2, np.int64)
+    o_cam = np.empty(R2, np.int32)
+    o_uv = np.empty((R2, 2))
+    o_frame = np.empty(H2, np.int64)
+    o_X = np.empty((H2, 3))
+    o_rms = np.empty(H2)
+    j = 0
+    i = 0  # position of h among the flagged ones
+    for h in range(H):
+        flagged = redo[h]
+        if kept[h]:
+            o_frame[j] = frame[h]
+            o_X[j, 0], o_X[j, 1], o_X[j, 2] = X2[h, 0], X2[h, 1], X2[h, 2]
+            o_rms[j] = rms2[h]
+            k = o_ptr[j]
+            for t in range(ptr[h + 1] - ptr[h]):
+                if flagged and not skeep[s_ptr[i] + t]:
+                    continue
+                r = ptr[h] + t
+                o_gid[k], o_cam[k] = gid[r], cam[r]
+                o_uv[k, 0], o_uv[k, 1] = uv[r, 0], uv[r, 1]
+                k += 1
+            o_ptr[j + 1] = k
+            j += 1
+        if flagged:
+            i += 1
+    return (o_frame, o_X, o_rms, o_ptr, o_gid, o_cam, o_uv), kept
+
+
+@njit(cache=True, nogil=True)
+def _round(frame, cam, uv, gid, pairs, F, n_cameras, max_err, budget, table, rcond, P, centers,
+           d_min, d_max, lo, voxel_m, shape, indptr, indices, first_radius, radius, max_drop,
+           dedupe_radius, gather_passes):  # pragma: no cover
+    """Compiled body of `compiled_round`. Returns ((frame, X, rms, ptr, gid, cam, uv), number
+    of epipolar candidates)."""
+    C = n_cameras
+    K = len(cam)
+    none = (np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros(1, np.int64),
+            np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros((0, 2)))
+    if len(pairs) == 0 or K < 2:
+        return none, 0
+    per_cam = np.zeros(C, np.int64)
+    for k in range(K):
+        per_cam[cam[k]] += 1
+    combos = np.empty(len(pairs), np.int64)
+    for q in range(len(pairs)):
+        combos[q] = per_cam[pairs[q, 0]] * per_cam[pairs[q, 1]]
+    use = np.flatnonzero(combos)
+    U = len(use)
+    if U == 0:
+        return none, 0
+    # match_pairs, groups of pairs of at most `budget` combinations
+    csum = np.zeros(U + 1, np.int64)
+    for i in range(U):
+        csum[i + 1] = csum[i] + combos[use[i]]
+    frames, slot = _slots(frame)
+    B = len(frames)
+    keys = slot * C + cam
+    counts = np.zeros(B * C, np.int64)
+    for k in range(K):
+        counts[keys[k]] += 1
+    start = np.zeros(B * C, np.int64)
+    for v in range(1, B * C):
+        start[v] = start[v - 1] + counts[v - 1]
+    order = np.empty(K, np.int64)  # stable: table order within a key
+    fill = start.copy()
+    for k in range(K):
+        order[fill[keys[k]]] = k
+        fill[keys[k]] += 1
+    ia = np.empty(0, np.int64)
+    ib = np.empty(0, np.int64)
+    s0 = 0
+    while s0 < U:
+        e0 = max(s0 + 1, np.searchsorted(csum, csum[s0] + budget, side="right") - 1)
+        G = e0 - s0
+        va = np.empty(B * G, np.int64)
+        vb = np.empty(B * G, np.int64)
+        vp = np.empty(B * G, np.int64)
+        nv = 0
+        for b in range(B):
+            for g in range(G):
+                q = use[s0 + g]
+                a_, b_ = b * C + pairs[q, 0], b * C + pairs[q, 1]
+                if counts[a_] > 0 and counts[b_] > 0:
+                    va[nv], vb[nv], vp[nv] = a_, b_, q
+                    nv += 1
+        if nv:
+            a, bb, _, _ = _epipolar_candidates(uv, order, start, counts, va[:nv], vb[:nv],
+                                               vp[:nv], F, max_err)
+            ia = np.concatenate((ia, a))
+            ib = np.concatenate((ib, bb))
+        s0 = e0
+    N = len(ia)
+    if N == 0:
+        return none, 0
+    # pair_hypotheses (one refinement pass), with their RMS residual
+    ptr0 = np.arange(0, 2 * N + 1, 2)
+    rcam = np.empty(2 * N, np.int64)
+    ruv = np.empty((2 * N, 2))
+    for k in range(N):
+        rcam[2 * k], rcam[2 * k + 1] = cam[ia[k]], cam[ib[k]]
+        ruv[2 * k, 0], ruv[2 * k, 1] = uv[ia[k], 0], uv[ia[k], 1]
+        ruv[2 * k + 1, 0], ruv[2 * k + 1, 1] = uv[ib[k], 0], uv[ib[k], 1]
+    X0, res0 = _triangulate_csr(table, ptr0, rcam, ruv, 1, rcond)
+    H = 0
+    for k in range(N):
+        if np.isfinite(X0[k, 0]) and np.isfinite(X0[k, 1]) and np.isfinite(X0[k, 2]):
+            H += 1
+    h_frame = np.empty(H, np.int64)
+    h_X = np.empty((H, 3))
+    h_ptr = np.arange(0, 2 * H + 1, 2)
+    h_gid = np.empty(2 * H, np.int64)
+    h_cam = np.empty(2 * H, np.int32)
+    h_uv = np.empty((2 * H, 2))
+    h_res = np.empty(2 * H)
+    h = 0
+    for k in range(N):
+        if not (np.isfinite(X0[k, 0]) and np.isfinite(X0[k, 1]) and np.isfinite(X0[k, 2])):
+            continue
+        h_frame[h] = frame[ia[k]]
+        h_X[h, 0], h_X[h, 1], h_X[h, 2] = X0[k, 0], X0[k, 1], X0[k, 2]
+        for t in range(2):
+            r = ia[k] if t == 0 else ib[k]
+            h_gid[2 * h + t], h_cam[2 * h + t] = gid[r], cam[r]
+            h_uv[2 * h + t, 0], h_uv[2 * h + t, 1] = uv[r, 0], uv[r, 1]
+            h_res[2 * h + t] = res0[2 * k + t]
+        h += 1
+    h_rms = _rms_csr(h_res, h_ptr)
+    hyp = (h_frame, h_X, h_rms, h_ptr, h_gid, h_cam, h_uv)
+    # back-projection passes (only when a third camera holds centroids)
+    n_cams = 0
+    for c in range(C):
+        if per_cam[c] > 0:
+            n_cams += 1
+    search = n_cams > 2
+    if search:
+        box, dims, cell_ptr, cell_row, cell_uv = _cell_grid(keys, uv, B * C,
+                                                             CELLS_PER_CENTROID)
+    else:
+        box, dims = np.zeros((0, 5)), np.zeros((0, 3), np.int64)
+        cell_ptr, cell_row, cell_uv = np.zeros(1, np.int64), np.zeros(0, np.int64), \
+            np.zeros((0, 2))
+    cam_ok = np.ones(C, np.bool_)
+    H = len(hyp[0])
+    moved = np.ones(H, np.bool_)
+    unfinished = np.zeros(H, np.bool_)
+    for gather_pass in range(gather_passes):
+        rad = first_radius if gather_pass == 0 else radius
+        f_, X_, rms_, ptr_, gid_, cam_, uv_ = hyp
+        owner = np.zeros(0, np.int64)
+        rows = np.zeros(0, np.int64)
+        if search and H:
+            hslot = np.minimum(np.searchsorted(frames, f_), max(B - 1, 0))
+            o, r, _ = _project_search(X_, moved, hslot, ptr_, cam_, True, cam_ok, lo, voxel_m,
+                                      shape, indptr, indices, P, centers, d_min, d_max, C, uv,
+                                      box, dims, cell_ptr, cell_row, cell_uv, rad, True)
+            same = np.empty(len(o), np.bool_)
+            for i in range(len(o)):
+                same[i] = frame[r[i]] == f_[o[i]]
+            owner, rows = o[same], r[same]
+        if len(owner):
+            ptr_, gid_, cam_, uv_ = _add_rays_csr(ptr_, gid_, cam_, uv_, owner, rows, gid, cam,
+                                                  uv)
+        redo = unfinished.copy()
+        for i in range(len(owner)):
+            redo[owner[i]] = True
+        n_before = ptr_[1:] - ptr_[:-1]
+        if H:
+            hyp, kept = _refine_flagged(redo, f_, X_, rms_, ptr_, gid_, cam_, uv_, table, rcond,
+                                        radius, max_drop)
+        else:
+            hyp, kept = (f_, X_, rms_, ptr_, gid_, cam_, uv_), np.ones(H, np.bool_)
+        n_after = hyp[3][1:] - hyp[3][:-1]
+        moved = redo[kept]
+        unfinished = moved & (n_before[kept] - n_after >= max(max_drop, 1))
+        H = len(hyp[0])
+        if gather_pass == 0 and H > 1:
+            f_, X_, rms_ = hyp[0], hyp[1], hyp[2]
+            order_s = _score_order(np.arange(H), n_after, rms_)
+            rank = np.empty(H)
+            for i in range(H):
+                rank[order_s[i]] = i
+            _, hs = _slots(f_)
+            Y = X_.copy()
+            for i in range(H):
+                Y[i, 2] += hs[i] * FRAME_SEPARATION_M
+            keep = np.flatnonzero(_close_components(Y, _slot_x_order(hs, Y[:, 0].copy()), hs,
+                                                    dedupe_radius, rank))
+            hyp = _take(keep, *hyp)
+            moved, unfinished = moved[keep], unfinished[keep]
+            H = len(keep)
+    return hyp, N
