@@ -494,6 +494,67 @@ def test_camera_pair_nodes_in_one_compiled_call_equal_the_phases(rng, monkeypatc
     assert sum(taken) == 12  # the six level-1 nodes, twice
 
 
+def association_chain(hyp, alive, rig, grid, groups, cameras, radius_px, outlier_px,
+                      max_drop):
+    """A node's 3D+2D as the chain of kernel calls it was before it became one compiled call
+    (`candidates.compiled_association`): the specification the compiled one must equal."""
+    from distmocap.reconstruct.kernels import CentroidIndex, add_rays, gather_rays, refine
+
+    index = CentroidIndex(alive, len(rig))
+    owners, rows = [], []
+    for g in range(3):
+        idx = np.flatnonzero(groups == g)
+        if len(idx) == 0 or not cameras[g].any():
+            continue
+        o, r, _ = gather_rays(hyp.take(idx), alive, rig, radius_px, grid, cameras=cameras[g],
+                              index=index)
+        owners.append(idx[o])
+        rows.append(r)
+    if not owners:
+        return hyp, 0
+    owner, row = np.concatenate(owners), np.concatenate(rows)
+    hyp = add_rays(hyp, owner, alive, row)
+    changed = groups == 2
+    changed[owner] = True
+    return concat_hypotheses([hyp.take(~changed), refine(hyp.take(changed), rig.P, outlier_px,
+                                                         max_drop=max_drop)]), len(owner)
+
+
+@pytest.mark.parametrize("batch", [False, True])
+def test_compiled_association_equals_the_chain_of_kernel_calls(rng, monkeypatch, batch):
+    # every node's 3D+2D (groups: each side into the other's cameras, merged ones into all)
+    import distmocap.reconstruct.node as node_mod
+    from distmocap.reconstruct.frame import stack_frames
+
+    rig = ring_rig(12)
+    params = ReconstructionParams(camera_error_px=0.5)
+    tables = []
+    for f in range(2 if batch else 1):
+        X = spread_points(rng, 40, [-1, -1, 0.2], [1, 1, 1.8], min_sep=0.03)
+        cent, _, _ = frame_of(rig, X, sigma_px=0.5, rng=rng)
+        tables.append(Centroids(np.full(len(cent), f), cent.cam, cent.uv, cent.gid))
+    cent = stack_frames(tables)[0]
+    calls = []
+    compiled = node_mod.compiled_association
+
+    def recorded(*args):
+        calls.append(args)
+        return compiled(*args)
+
+    monkeypatch.setattr(node_mod, "compiled_association", recorded)
+    tree = TreeReconstructor(rig, make_plan(rig, "affinity", seed=0), params)
+    tree.run_nodes(cent)
+    assert len(calls) >= 3
+    gained = 0
+    for args in calls:
+        got, n_got = compiled(*args)
+        want, n_want = association_chain(*args)
+        assert n_got == n_want
+        assert_same_hypotheses(got, want)
+        gained += n_got
+    assert gained > 0
+
+
 def assert_same_hypotheses(a, b):
     for f in ("frame", "X", "rms_px", "ray_ptr", "ray_gid", "ray_cam", "ray_uv"):
         assert np.array_equal(getattr(a, f), getattr(b, f)), f

@@ -35,7 +35,7 @@ from .frame import Centroids, Hypotheses
 from .kernels import (CELLS_PER_CENTROID, FRAME_SEPARATION_M, _add_rays_csr, _cell_grid,
                       _close_components, _epipolar_candidates, _project_search, _score_order)
 
-__all__ = ["compiled_round"]
+__all__ = ["compiled_association", "compiled_round"]
 
 
 def compiled_round(cent: Centroids, rig, pairs, F, grid, sampson_px: float, pair_budget: int,
@@ -381,7 +381,106 @@ def _round(frame, cam, uv, gid, pairs, F, n_cameras, max_err, budget, table, rco
                 Y[i, 2] += hs[i] * FRAME_SEPARATION_M
             keep = np.flatnonzero(_close_components(Y, _slot_x_order(hs, Y[:, 0].copy()), hs,
                                                     dedupe_radius, rank))
-            hyp = _take(keep, *hyp)
+            hyp = _take(keep, hyp[0], hyp[1], hyp[2], hyp[3], hyp[4], hyp[5], hyp[6])
             moved, unfinished = moved[keep], unfinished[keep]
             H = len(keep)
     return hyp, N
+
+
+def compiled_association(hyp: Hypotheses, alive: Centroids, rig, grid, groups, cameras,
+                         radius_px: float, outlier_px: float, max_drop: int):
+    """A node's 3D+2D in one compiled call: hypotheses take the nearest alive centroid of the
+    cameras of their group, and those that gained rays (or must be refined anyway) are
+    re-triangulated.
+
+    The same as, in `node_step`: per group g (in order) with members and cameras, `gather_rays`
+    of its members into ``cameras[g]`` (nearest, cameras holding one of their rays skipped, the
+    node's `CentroidIndex`), `add_rays` of every hit; then, if some group was searched, the
+    hypotheses that gained a ray or are flagged in ``groups == 2`` re-triangulated dropping
+    outliers (`refine`), after the others: ``concat(unchanged, refine(changed))``.
+
+    Parameters
+    ----------
+    hyp : Hypotheses; alive : Centroids (not empty)
+    rig : Rig; grid : VisibilityGrid or None
+    groups : (H,) int64, the group of each hypothesis (0, 1 or 2; group 2 is refined whenever
+        a group was searched, as merged hypotheses are)
+    cameras : (3, C) bool, the cameras each group searches
+    radius_px : float, search radius; outlier_px : float; max_drop : int
+
+    Returns
+    -------
+    hyp : Hypotheses
+    associated : int, rays added
+    """
+    C = len(rig)
+    if grid is not None:
+        lo, voxel_m, shape = grid.lo, float(grid.voxel_m), np.asarray(grid.shape, np.int64)
+        indptr, indices = grid.sees.indptr, grid.sees.indices
+    else:
+        lo, voxel_m, shape = np.zeros(3), 1.0, np.ones(3, np.int64)
+        indptr, indices = np.array([0, C], np.int64), np.arange(C, dtype=np.int64)
+    P = np.asarray(rig.P, dtype=float)
+    (frame, X, rms, ptr, gid, cam, uv), n = _associate(
+        hyp.frame, np.ascontiguousarray(hyp.X), hyp.rms_px, hyp.ray_ptr, hyp.ray_gid,
+        hyp.ray_cam, hyp.ray_uv, alive.frame, alive.cam, np.ascontiguousarray(alive.uv),
+        alive.gid, np.asarray(groups, np.int64), np.ascontiguousarray(cameras, dtype=np.bool_),
+        C, _rig_table(P), _rcond(MIN_ANGLE_DEG), P, rig.centers, rig.d_min, rig.d_max,
+        np.asarray(lo, dtype=float), voxel_m, shape, indptr, indices, float(radius_px),
+        float(outlier_px), int(max_drop))
+    return Hypotheses._raw(frame, X, rms, ptr, gid, cam, uv), int(n)
+
+
+@njit(cache=True, nogil=True)
+def _associate(h_frame, h_X, h_rms, h_ptr, h_gid, h_cam, h_uv, frame, cam, uv, gid, groups,
+               cameras, n_cameras, table, rcond, P, centers, d_min, d_max, lo, voxel_m, shape,
+               indptr, indices, radius, outlier_px, max_drop):  # pragma: no cover
+    """Compiled body of `compiled_association`."""
+    C = n_cameras
+    H = len(h_frame)
+    frames, slot = _slots(frame)
+    B = len(frames)
+    box, dims, cell_ptr, cell_row, cell_uv = _cell_grid(slot * C + cam, uv, B * C,
+                                                         CELLS_PER_CENTROID)
+    hslot = np.minimum(np.searchsorted(frames, h_frame), max(B - 1, 0))
+    owner = np.zeros(0, np.int64)
+    rows = np.zeros(0, np.int64)
+    searched = False
+    for g in range(3):
+        active = groups == g
+        if not active.any() or not cameras[g].any():
+            continue
+        searched = True
+        o, r, _ = _project_search(h_X, active, hslot, h_ptr, h_cam, True, cameras[g], lo,
+                                  voxel_m, shape, indptr, indices, P, centers, d_min, d_max, C,
+                                  uv, box, dims, cell_ptr, cell_row, cell_uv, radius, True)
+        same = np.empty(len(o), np.bool_)
+        for i in range(len(o)):
+            same[i] = frame[r[i]] == h_frame[o[i]]
+        owner = np.concatenate((owner, o[same]))
+        rows = np.concatenate((rows, r[same]))
+    if not searched:
+        return (h_frame, h_X, h_rms, h_ptr, h_gid, h_cam, h_uv), 0
+    ptr, rgid, rcam, ruv = h_ptr, h_gid, h_cam, h_uv
+    if len(owner):
+        ptr, rgid, rcam, ruv = _add_rays_csr(h_ptr, h_gid, h_cam, h_uv, owner, rows, gid, cam,
+                                             uv)
+    changed = groups == 2
+    for i in range(len(owner)):
+        changed[owner[i]] = True
+    same_ = np.flatnonzero(~changed)
+    moved = np.flatnonzero(changed)
+    a = _take(same_, h_frame, h_X, h_rms, ptr, rgid, rcam, ruv)
+    b = _take(moved, h_frame, h_X, h_rms, ptr, rgid, rcam, ruv)
+    b, _ = _refine_flagged(np.ones(len(moved), np.bool_), b[0], b[1], b[2], b[3], b[4], b[5],
+                           b[6], table, rcond, outlier_px, max_drop)
+    # concat_hypotheses(a, b)
+    Ha, Hb = len(a[0]), len(b[0])
+    Ra, Rb = a[3][Ha], b[3][Hb]
+    o_ptr = np.empty(Ha + Hb + 1, np.int64)
+    o_ptr[:Ha + 1] = a[3]
+    o_ptr[Ha + 1:] = b[3][1:] + Ra
+    out = (np.concatenate((a[0], b[0])), np.concatenate((a[1], b[1])),
+           np.concatenate((a[2], b[2])), o_ptr, np.concatenate((a[4], b[4])),
+           np.concatenate((a[5], b[5])), np.concatenate((a[6], b[6])))
+    return out, len(owner)

@@ -57,9 +57,9 @@ from ..geometry.camera import Rig
 from ..geometry.epipolar import fundamental_matrices
 from . import intsets
 from .camera_pair import pair_round
+from .candidates import compiled_association
 from .frame import Centroids, Hypotheses, by_frame, concat_centroids, concat_hypotheses
-from .kernels import (CentroidIndex, add_rays, gather_rays,
-                      merge_close, refine, resolve)
+from .kernels import merge_close, resolve
 from .params import ReconstructionParams
 from .stages import (DEDUPE_RADIUS_M, FIRST_GATHER_FACTOR, MERGE_RESIDUAL_FACTOR,
                      RECOVERY_PASSES, borrow, round_candidates, settle)
@@ -314,28 +314,10 @@ def node_step(left: NodeOutput, right: NodeOutput, rig: Rig, params: Reconstruct
     associated = 0
     if H and len(alive):
         on_right = mask_r[hyp.ray_cam[hyp.ray_ptr[:-1]]]  # a side holds only its own cameras
-        index = CentroidIndex(alive, C)
-        owners, rows = [], []
-        for sel, cams in ((~is_merged & ~on_right, mask_r), (~is_merged & on_right, mask_l),
-                          (is_merged, mask_l | mask_r)):
-            idx = np.flatnonzero(sel)
-            if len(idx) == 0 or not cams.any():
-                continue
-            o, r, _ = gather_rays(hyp.take(idx), alive, rig,
-                                  FIRST_GATHER_FACTOR * p.distance2d3d, grid,
-                                  cameras=cams, index=index)
-            owners.append(idx[o])
-            rows.append(r)
-        if owners:
-            owner, row = np.concatenate(owners), np.concatenate(rows)
-            associated = len(owner)
-            hyp = add_rays(hyp, owner, alive, row)
-            changed = np.zeros(H, dtype=bool)
-            changed[owner] = True
-            changed |= is_merged
-            hyp = concat_hypotheses([hyp.take(~changed),
-                                     refine(hyp.take(changed), P, p.distance2d3d,
-                                            max_drop=p.max_outlier_drops)])
+        groups = np.where(is_merged, 2, np.where(on_right, 1, 0))
+        hyp, associated = compiled_association(
+            hyp, alive, rig, grid, groups, np.stack([mask_r, mask_l, mask_l | mask_r]),
+            FIRST_GATHER_FACTOR * p.distance2d3d, p.distance2d3d, p.max_outlier_drops)
     # claims: every centroid to at most one BIG hypothesis, best first
     big1, small, claimed = _resolve(hyp, P, p.min_rays, None)
     alive = _without(alive_in, claimed)
