@@ -555,6 +555,56 @@ def test_compiled_association_equals_the_chain_of_kernel_calls(rng, monkeypatch,
     assert gained > 0
 
 
+def claims_chain(hyp, alive, rig, grid, pairs, F, p):
+    """A node's claims, 2D+2D and claims as the chain of calls it was before it became one
+    compiled call (`candidates.compiled_claims`): the specification the compiled one must
+    equal."""
+    from distmocap.reconstruct.kernels import resolve
+    from distmocap.reconstruct.stages import round_candidates
+
+    big1, small, claimed = resolve(hyp, rig.P, p.min_rays, None)
+    alive = alive.take(~np.isin(alive.gid, claimed))
+    cand, n_candidates = round_candidates(alive, rig, p, pairs, F, grid)
+    big2, small, claimed = resolve(concat_hypotheses([cand, small]), rig.P, p.min_rays, claimed)
+    small, _, _ = resolve(small, rig.P, 2, claimed)
+    return concat_hypotheses([big1, big2]), small, n_candidates
+
+
+@pytest.mark.parametrize("batch, gid_scale", [(False, 1), (True, 1), (True, 10 ** 7)])
+def test_compiled_claims_equal_the_chain_of_calls(rng, monkeypatch, batch, gid_scale):
+    # every node's claims and 2D+2D, dense gids and gids too sparse to offset
+    import distmocap.reconstruct.node as node_mod
+    from distmocap.reconstruct.frame import stack_frames
+
+    rig = ring_rig(12)
+    params = ReconstructionParams(camera_error_px=0.5)
+    tables = []
+    for f in range(2 if batch else 1):
+        X = spread_points(rng, 40, [-1, -1, 0.2], [1, 1, 1.8], min_sep=0.03)
+        cent, _, _ = frame_of(rig, X, sigma_px=0.5, rng=rng)
+        tables.append(Centroids(np.full(len(cent), f), cent.cam, cent.uv, cent.gid * gid_scale))
+    cent = stack_frames(tables)[0]
+    calls = []
+    compiled = node_mod.compiled_claims
+
+    def recorded(*args):
+        calls.append(args)
+        return compiled(*args)
+
+    monkeypatch.setattr(node_mod, "compiled_claims", recorded)
+    tree = TreeReconstructor(rig, make_plan(rig, "affinity", seed=0), params)
+    tree.run_nodes(cent)
+    assert len(calls) >= 3
+    n_big = 0
+    for args in calls:
+        got, want = compiled(*args), claims_chain(*args)
+        assert got[2] == want[2]
+        assert_same_hypotheses(got[0], want[0])
+        assert_same_hypotheses(got[1], want[1])
+        n_big += len(got[0])
+    assert n_big > 0
+
+
 def assert_same_hypotheses(a, b):
     for f in ("frame", "X", "rms_px", "ray_ptr", "ray_gid", "ray_cam", "ray_uv"):
         assert np.array_equal(getattr(a, f), getattr(b, f)), f

@@ -33,9 +33,10 @@ from ..geometry.triangulate import (MIN_ANGLE_DEG, _drop_worst_csr, _rcond, _rig
                                     _rms_csr, _triangulate_csr)
 from .frame import Centroids, Hypotheses
 from .kernels import (CELLS_PER_CENTROID, FRAME_SEPARATION_M, _add_rays_csr, _cell_grid,
-                      _close_components, _epipolar_candidates, _project_search, _score_order)
+                      _close_components, _epipolar_candidates, _project_search, _resolve_passes,
+                      _score_order, _segment_rays)
 
-__all__ = ["compiled_association", "compiled_round"]
+__all__ = ["compiled_association", "compiled_claims", "compiled_round"]
 
 
 def compiled_round(cent: Centroids, rig, pairs, F, grid, sampson_px: float, pair_budget: int,
@@ -484,3 +485,133 @@ def _associate(h_frame, h_X, h_rms, h_ptr, h_gid, h_cam, h_uv, frame, cam, uv, g
            np.concatenate((a[2], b[2])), o_ptr, np.concatenate((a[4], b[4])),
            np.concatenate((a[5], b[5])), np.concatenate((a[6], b[6])))
     return out, len(owner)
+
+
+def compiled_claims(hyp: Hypotheses, alive: Centroids, rig, grid, pairs, F, p):
+    """A node's claims, 2D+2D and claims again in one compiled call.
+
+    The same as, in `node_step`: ``big1, small, claimed = resolve(hyp, P, min_rays)``; the
+    alive centroids without the claimed ones; ``cand = round_candidates(...)`` over `pairs`;
+    ``big2, small, claimed = resolve(cand + small, P, min_rays, claimed)``; ``small =
+    resolve(small, P, 2, claimed)[0]`` (SMALL hypotheses one-to-one too).
+
+    Parameters
+    ----------
+    hyp : Hypotheses, after 3D+3D and 3D+2D; alive : Centroids, the node's alive centroids
+    rig : Rig; grid : VisibilityGrid or None
+    pairs : (P, 2) int64, F : (P, 3, 3), the camera pairs across the children
+    p : ReconstructionParams
+
+    Returns
+    -------
+    big : Hypotheses, ``big1`` then ``big2``
+    small : Hypotheses
+    n_candidates : int, epipolar candidates of the 2D+2D
+    """
+    from .stages import DEDUPE_RADIUS_M, FIRST_GATHER_FACTOR, GATHER_PASSES
+
+    C = len(rig)
+    if grid is not None:
+        lo, voxel_m, shape = grid.lo, float(grid.voxel_m), np.asarray(grid.shape, np.int64)
+        indptr, indices = grid.sees.indptr, grid.sees.indices
+    else:
+        lo, voxel_m, shape = np.zeros(3), 1.0, np.ones(3, np.int64)
+        indptr, indices = np.array([0, C], np.int64), np.arange(C, dtype=np.int64)
+    P = np.asarray(rig.P, dtype=float)
+    big, small, n = _claims(
+        (hyp.frame, np.ascontiguousarray(hyp.X), hyp.rms_px, hyp.ray_ptr, hyp.ray_gid,
+         hyp.ray_cam, hyp.ray_uv),
+        alive.frame, alive.cam, np.ascontiguousarray(alive.uv), alive.gid,
+        np.asarray(pairs, np.int64).reshape(-1, 2), np.asarray(F, float).reshape(-1, 3, 3), C,
+        float(p.sampson), int(p.pair_budget), _rig_table(P), _rcond(MIN_ANGLE_DEG), P,
+        rig.centers, rig.d_min, rig.d_max, np.asarray(lo, dtype=float), voxel_m, shape, indptr,
+        indices, float(FIRST_GATHER_FACTOR * p.distance2d3d), float(p.distance2d3d),
+        int(p.max_outlier_drops), float(min(p.distance3d, DEDUPE_RADIUS_M)), int(GATHER_PASSES),
+        int(p.min_rays))
+    return Hypotheses._raw(*big), Hypotheses._raw(*small), int(n)
+
+
+_RESOLVE_SLACK, _RESOLVE_FLOOR = 64, 65536
+"""As `resolve`: the claim mask is indexed by gid minus the smallest gid when the gids span at
+most ``_RESOLVE_SLACK * n + _RESOLVE_FLOOR`` values, else by the rank of the gid (only their
+equality matters to the claims)."""
+
+
+@njit(cache=True, nogil=True)
+def _concat(a, b):  # pragma: no cover
+    """`concat_hypotheses` of two CSR sets (frame, X, rms, ptr, gid, cam, uv)."""
+    Ha = len(a[0])
+    o_ptr = np.empty(Ha + len(b[0]) + 1, np.int64)
+    o_ptr[:Ha + 1] = a[3]
+    o_ptr[Ha + 1:] = b[3][1:] + a[3][Ha]
+    return (np.concatenate((a[0], b[0])), np.concatenate((a[1], b[1])),
+            np.concatenate((a[2], b[2])), o_ptr, np.concatenate((a[4], b[4])),
+            np.concatenate((a[5], b[5])), np.concatenate((a[6], b[6])))
+
+
+@njit(cache=True, nogil=True)
+def _resolve_csr(h, claimed_in, table, rcond, min_rays):  # pragma: no cover
+    """`resolve(hyp, P, min_rays, claimed_in)` of a CSR set `h`: (accepted, demoted, claimed
+    (sorted distinct gids, `claimed_in`'s included))."""
+    frame, X, rms, ptr, gid, cam, uv = h
+    R, Q = len(gid), len(claimed_in)
+    if R + Q == 0:
+        return h, h, np.zeros(0, np.int64)
+    lo = np.iinfo(np.int64).max
+    hi = np.iinfo(np.int64).min
+    for i in range(R):
+        lo, hi = min(lo, gid[i]), max(hi, gid[i])
+    for i in range(Q):
+        lo, hi = min(lo, claimed_in[i]), max(hi, claimed_in[i])
+    if hi - lo + 1 <= _RESOLVE_SLACK * (R + Q) + _RESOLVE_FLOOR:
+        local = gid - lo
+        taken = np.zeros(hi - lo + 1, np.bool_)
+        for i in range(Q):
+            taken[claimed_in[i] - lo] = True
+        values = np.zeros(0, np.int64)
+    else:
+        both = np.concatenate((gid, claimed_in))
+        values = np.unique(both)
+        rank = np.searchsorted(values, both)
+        local = rank[:R]
+        taken = np.zeros(len(values), np.bool_)
+        for i in range(Q):
+            taken[rank[R + i]] = True
+    acc, dem, X2, rms2, n, rix = _resolve_passes(table, rcond, 1, ptr, local,
+                                                 cam.astype(np.int64), uv, X, rms, taken,
+                                                 min_rays, 64)
+    out = []
+    for ids in (acc, dem):
+        o_ptr, o_gid, o_cam, o_uv = _segment_rays(ids, ptr, n, rix, gid, cam, uv)
+        o_frame = np.empty(len(ids), np.int64)
+        o_X = np.empty((len(ids), 3))
+        o_rms = np.empty(len(ids))
+        for i in range(len(ids)):
+            k = ids[i]
+            o_frame[i] = frame[k]
+            o_X[i, 0], o_X[i, 1], o_X[i, 2] = X2[k, 0], X2[k, 1], X2[k, 2]
+            o_rms[i] = rms2[k]
+        out.append((o_frame, o_X, o_rms, o_ptr, o_gid, o_cam, o_uv))
+    held = np.flatnonzero(taken)
+    claimed = held + lo if len(values) == 0 else values[held]
+    return out[0], out[1], claimed
+
+
+@njit(cache=True, nogil=True)
+def _claims(h, frame, cam, uv, gid, pairs, F, n_cameras, max_err, budget, table, rcond, P,
+            centers, d_min, d_max, lo, voxel_m, shape, indptr, indices, first_radius, radius,
+            max_drop, dedupe_radius, gather_passes, min_rays):  # pragma: no cover
+    """Compiled body of `compiled_claims`. Returns (big, small, candidates)."""
+    big1, small, claimed = _resolve_csr(h, np.zeros(0, np.int64), table, rcond, min_rays)
+    # the alive centroids no BIG hypothesis claimed (claimed is sorted)
+    keep = np.empty(len(gid), np.bool_)
+    for k in range(len(gid)):
+        i = np.searchsorted(claimed, gid[k])
+        keep[k] = not (i < len(claimed) and claimed[i] == gid[k])
+    rows = np.flatnonzero(keep)
+    cand, N = _round(frame[rows], cam[rows], uv[rows], gid[rows], pairs, F, n_cameras, max_err,
+                     budget, table, rcond, P, centers, d_min, d_max, lo, voxel_m, shape, indptr,
+                     indices, first_radius, radius, max_drop, dedupe_radius, gather_passes)
+    big2, small, claimed = _resolve_csr(_concat(cand, small), claimed, table, rcond, min_rays)
+    small, _, _ = _resolve_csr(small, claimed, table, rcond, 2)
+    return _concat(big1, big2), small, N

@@ -57,7 +57,7 @@ from ..geometry.camera import Rig
 from ..geometry.epipolar import fundamental_matrices
 from . import intsets
 from .camera_pair import pair_round
-from .candidates import compiled_association
+from .candidates import compiled_association, compiled_claims
 from .frame import Centroids, Hypotheses, by_frame, concat_centroids, concat_hypotheses
 from .kernels import merge_close, resolve
 from .params import ReconstructionParams
@@ -318,17 +318,11 @@ def node_step(left: NodeOutput, right: NodeOutput, rig: Rig, params: Reconstruct
         hyp, associated = compiled_association(
             hyp, alive, rig, grid, groups, np.stack([mask_r, mask_l, mask_l | mask_r]),
             FIRST_GATHER_FACTOR * p.distance2d3d, p.distance2d3d, p.max_outlier_drops)
-    # claims: every centroid to at most one BIG hypothesis, best first
-    big1, small, claimed = _resolve(hyp, P, p.min_rays, None)
-    alive = _without(alive_in, claimed)
-
-    # 2D+2D: epipolar pairs across the children over the centroids still alive
-    cand, n_candidates = round_candidates(alive, rig, p, pairs, F, grid)
-    big2, small, claimed = _resolve(concat_hypotheses([cand, small]), P, p.min_rays, claimed)
-    # SMALL hypotheses lose the rays BIG ones claimed and are made one-to-one too (best residual
-    # first); their centroids stay alive
-    small, _, _ = _resolve(small, P, 2, claimed)
-    big = concat_hypotheses([big1, big2])
+    # claims: every centroid to at most one BIG hypothesis, best first; then 2D+2D: epipolar
+    # pairs across the children over the centroids still alive, and the claims of its BIG
+    # points; SMALL hypotheses lose the rays BIG ones claimed and are made one-to-one too (best
+    # residual first), their centroids stay alive
+    big, small, n_candidates = compiled_claims(hyp, alive_in, rig, grid, pairs, F, p)
 
     if is_root:
         if recovery_data is None:
