@@ -903,9 +903,10 @@ def round_candidates_chain(alive, rig, p, pairs, F, grid):
 @pytest.mark.parametrize("with_grid, budget, max_drops", [(True, 100_000, 2), (False, 60, 1)])
 def test_compiled_round_equals_the_chain_of_kernel_calls(rng, monkeypatch, with_grid, budget,
                                                          max_drops):
-    # every round the centralized reconstructor and the tree run (rounds, recovery, borrow,
-    # each node's 2D+2D), on a single frame and on a batch, with and without a visibility grid,
-    # with pair groups of a few combinations: the same hypotheses, array for array
+    # every round the centralized reconstructor and the tree's root run (rounds, recovery,
+    # borrow), on a single frame and on a batch, with and without a visibility grid, with pair
+    # groups of a few combinations: the same hypotheses, array for array (a node's 2D+2D runs
+    # the same compiled round inside `compiled_claims`, tests/test_tree.py)
     import distmocap.reconstruct.centralized as central_mod
     import distmocap.reconstruct.node as node_mod
     import distmocap.reconstruct.stages as stages_mod
@@ -941,7 +942,7 @@ def test_compiled_round_equals_the_chain_of_kernel_calls(rng, monkeypatch, with_
     for cent in (tables[0], batch):
         central.reconstruct(cent)
         tree.run_nodes(cent)
-    assert len(calls) > 10
+    assert len(calls) >= 6
     found = 0
     for alive, pairs, F, grid_ in calls:
         got, n_got = compiled(alive, rig, params, pairs, F, grid_)
