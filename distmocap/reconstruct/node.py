@@ -401,10 +401,11 @@ def _frame_chunks(left: NodeOutput, right: NodeOutput):
     """None, or (frames (B,) sorted, group (B,) int64) when the children hand up more than
     `CHUNK_CENTROIDS` centroids and rays over several frames: consecutive frames grouped
     while a group holds at most that many."""
+    if (len(left.cent) + len(right.cent) + len(left.hyp.ray_gid) + len(right.hyp.ray_gid)
+            <= CHUNK_CENTROIDS):  # most nodes: nothing to build
+        return None
     parts = (left.cent.frame, right.cent.frame, np.repeat(left.hyp.frame, left.hyp.n_rays),
              np.repeat(right.hyp.frame, right.hyp.n_rays))
-    if sum(len(f) for f in parts) <= CHUNK_CENTROIDS:
-        return None
     frames, count = np.unique(np.concatenate(parts), return_counts=True)
     if len(frames) < 2:
         return None
