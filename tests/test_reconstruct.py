@@ -953,3 +953,50 @@ def test_compiled_round_equals_the_chain_of_kernel_calls(rng, monkeypatch, with_
             assert g.dtype == w.dtype and np.array_equal(g, w), f
         found += int((got.n_rays > 2).sum())
     assert found > 0  # back-projection gathered rays
+
+
+@pytest.mark.parametrize("with_side, sigma", [(True, 0.5), (False, 0.5), (False, None)])
+def test_merge_close_compiled_equals_the_chain_of_calls(rng, with_side, sigma):
+    # markers split into two fragments over two frames, some sharing a centroid, some holding
+    # two centroids of one camera (a split blob): the compiled rounds give the chain's result,
+    # array for array
+    from distmocap.geometry.triangulate import rms_residual, triangulate
+    from distmocap.reconstruct.kernels import MERGE_CHI2_3DOF, _merge_close_rounds
+
+    rig = ring_rig(10)
+    X = spread_points(rng, 30, [-1, -1, 0.3], [1, 1, 1.7], min_sep=0.05)
+    cam, uv, marker, _ = observe(rig, X, 0.5, rng)
+    cent = centroids_from_frame(0, cam, uv, rig)
+    rays, frames = [], []  # per fragment: (gid, cam, uv) rows, frame (3 or 7 by marker)
+    extra = len(cent)
+    for m in range(len(X)):
+        rows = np.flatnonzero(marker == m)
+        rng.shuffle(rows)
+        if len(rows) < 6:
+            if len(rows) >= 2:
+                rays.append([(cent.gid[r], cent.cam[r], cent.uv[r]) for r in rows])
+                frames.append(3 + 4 * (m % 2))
+            continue
+        cut = len(rows) // 2
+        first = [(cent.gid[r], cent.cam[r], cent.uv[r]) for r in rows[:cut + (m % 3 == 0)]]
+        second = [(cent.gid[r], cent.cam[r], cent.uv[r]) for r in rows[cut:]]
+        if m % 4 == 1:  # the blob split in one camera: another centroid of first's camera
+            g, c, u = first[0]
+            second.append((extra, c, u + 0.6))
+            extra += 1
+        rays += [first, second]
+        frames += [3 + 4 * (m % 2)] * 2
+    ptr = np.concatenate([[0], np.cumsum([len(f) for f in rays])]).astype(np.int64)
+    gid = np.array([g for f in rays for g, _, _ in f], np.int64)
+    cams = np.array([c for f in rays for _, c, _ in f], np.int32)
+    uvs = np.array([u for f in rays for _, _, u in f], float)
+    Xh, res = triangulate(rig.P, ptr, cams, uvs)
+    hyp = Hypotheses(np.array(frames), Xh, rms_residual(res, ptr), ptr, gid, cams, uvs)
+    hyp = hyp.take(np.isfinite(hyp.X).all(axis=1))
+    side = np.arange(len(hyp)) % 2 if with_side else None  # a marker's fragments: both sides
+    got, n_got = merge_close(hyp, rig.P, 0.03, side=side, max_residual_px=2.0, sigma_px=sigma)
+    want, n_want = _merge_close_rounds(hyp, rig.P, 0.03, side, 2.0, 1, 1 if with_side else 4, 8,
+                                       sigma, MERGE_CHI2_3DOF, 1)
+    assert n_got == n_want and n_got > 0
+    for f in ("frame", "X", "rms_px", "ray_ptr", "ray_gid", "ray_cam", "ray_uv"):
+        assert np.array_equal(getattr(got, f), getattr(want, f)), f

@@ -19,7 +19,7 @@ from numba import njit
 
 from ..geometry.triangulate import MIN_ANGLE_DEG, _rcond, _rig_table
 from .frame import Centroids, Hypotheses
-from .candidates import _round
+from .candidates import _cent_arrays, _own, _round
 from .kernels import _resolve_passes, _segment_rays
 
 __all__ = ["pair_round"]
@@ -51,12 +51,11 @@ def pair_round(cent: Centroids, pair, F, P, sampson_px: float, dedupe_radius_m: 
     small : Hypotheses, two-ray points, no centroid in two, in `resolve`'s output order
     n_candidates : int, epipolar candidates
     """
-    P = np.asarray(P, dtype=float)
+    P = _own(P, np.float64)
     ptr, gid, cam, uv, frame, X, rms, n_cand = _pair_round(
-        cent.frame, cent.cam, np.ascontiguousarray(cent.uv), cent.gid,
-        np.asarray(pair, np.int64).reshape(1, 2), np.asarray(F, dtype=float).reshape(1, 3, 3),
-        len(P), _rig_table(P), _rcond(MIN_ANGLE_DEG), float(sampson_px),
-        float(dedupe_radius_m))
+        *_cent_arrays(cent), _own(pair, np.int64).reshape(1, 2),
+        _own(F, np.float64).reshape(1, 3, 3), len(P), _rig_table(P), _rcond(MIN_ANGLE_DEG),
+        float(sampson_px), float(dedupe_radius_m))
     return Hypotheses._raw(frame, X, rms, ptr, gid, cam, uv), int(n_cand)
 
 
@@ -70,7 +69,8 @@ def _pair_round(frame, cam, uv, gid, pairs, F, n_cameras, table, rcond, max_err,
     (h_frame, h_X, h_rms, h_ptr, h_gid, h_cam, h_uv), N = _round(
         frame, cam, uv, gid, pairs, F, C, max_err, 1 << 62, table, rcond,
         np.zeros((C, 3, 4)), np.zeros((C, 3)), np.zeros(C), np.zeros(C), np.zeros(3), 1.0,
-        np.ones(3, np.int64), np.array([0, C], np.int64), np.arange(C), 0.0, 0.0, 0, radius,
+        np.ones(3, np.int64), np.array([0, C], np.int32), np.arange(C).astype(np.int32), 0.0,
+        0.0, 0, radius,
         2)
     M = len(h_frame)
     if M == 0:

@@ -33,10 +33,40 @@ from ..geometry.triangulate import (MIN_ANGLE_DEG, _drop_worst_csr, _rcond, _rig
                                     _rms_csr, _triangulate_csr)
 from .frame import Centroids, Hypotheses
 from .kernels import (CELLS_PER_CENTROID, FRAME_SEPARATION_M, _add_rays_csr, _cell_grid,
-                      _close_components, _epipolar_candidates, _project_search, _resolve_passes,
-                      _score_order, _segment_rays)
+                      _close_components, _concat_csr, _epipolar_candidates, _own,
+                      _project_search, _resolve_passes, _score_order, _segment_rays,
+                      _slot_x_sort, _take_csr)
 
 __all__ = ["compiled_association", "compiled_claims", "compiled_round"]
+
+
+def _hyp_arrays(hyp: Hypotheses) -> tuple:
+    return (_own(hyp.frame, np.int64), _own(hyp.X, np.float64), _own(hyp.rms_px, np.float64),
+            _own(hyp.ray_ptr, np.int64), _own(hyp.ray_gid, np.int64),
+            _own(hyp.ray_cam, np.int32), _own(hyp.ray_uv, np.float64))
+
+
+def _cent_arrays(cent: Centroids) -> tuple:
+    return (_own(cent.frame, np.int64), _own(cent.cam, np.int32), _own(cent.uv, np.float64),
+            _own(cent.gid, np.int64))
+
+
+def _scene_arrays(rig, grid) -> tuple:
+    """(camera table, rcond, P, centers, d_min, d_max, lo, voxel_m, shape, indptr, indices) of
+    a rig and its visibility grid (None: one voxel every camera sees)."""
+    C = len(rig)
+    if grid is not None:
+        lo, voxel_m, shape = grid.lo, float(grid.voxel_m), grid.shape
+        indptr, indices = grid.sees.indptr, grid.sees.indices
+        itype = indptr.dtype
+    else:
+        lo, voxel_m, shape = np.zeros(3), 1.0, (1, 1, 1)
+        itype = np.int32  # scipy's index type: one compiled version for both
+        indptr, indices = np.array([0, C]), np.arange(C)
+    P = _own(rig.P, np.float64)
+    return (_rig_table(P), _rcond(MIN_ANGLE_DEG), P, _own(rig.centers, np.float64),
+            _own(rig.d_min, np.float64), _own(rig.d_max, np.float64), _own(lo, np.float64),
+            voxel_m, _own(shape, np.int64), _own(indptr, itype), _own(indices, itype))
 
 
 def compiled_round(cent: Centroids, rig, pairs, F, grid, sampson_px: float, pair_budget: int,
@@ -63,21 +93,14 @@ def compiled_round(cent: Centroids, rig, pairs, F, grid, sampson_px: float, pair
     hyp : Hypotheses
     n_candidates : int, epipolar candidates
     """
-    C = len(rig)
-    if grid is not None:
-        lo, voxel_m, shape = grid.lo, float(grid.voxel_m), np.asarray(grid.shape, np.int64)
-        indptr, indices = grid.sees.indptr, grid.sees.indices
-    else:  # one voxel seen by every camera
-        lo, voxel_m, shape = np.zeros(3), 1.0, np.ones(3, np.int64)
-        indptr, indices = np.array([0, C], np.int64), np.arange(C, dtype=np.int64)
-    P = np.asarray(rig.P, dtype=float)
+    table, rcond, P, centers, d_min, d_max, lo, voxel_m, shape, indptr, indices = \
+        _scene_arrays(rig, grid)
     (frame, X, rms, ptr, gid, cam, uv), n = _round(
-        cent.frame, cent.cam, np.ascontiguousarray(cent.uv), cent.gid,
-        np.asarray(pairs, np.int64).reshape(-1, 2), np.asarray(F, float).reshape(-1, 3, 3), C,
-        float(sampson_px), int(pair_budget), _rig_table(P), _rcond(MIN_ANGLE_DEG), P,
-        rig.centers, rig.d_min, rig.d_max, np.asarray(lo, dtype=float), voxel_m, shape,
-        indptr, indices, float(first_radius_px),
-        float(radius_px), int(max_drop), float(dedupe_radius_m), int(gather_passes))
+        *_cent_arrays(cent), _own(pairs, np.int64).reshape(-1, 2),
+        _own(F, np.float64).reshape(-1, 3, 3), len(rig), float(sampson_px), int(pair_budget),
+        table, rcond, P, centers, d_min, d_max, lo, voxel_m, shape, indptr, indices,
+        float(first_radius_px), float(radius_px), int(max_drop), float(dedupe_radius_m),
+        int(gather_passes))
     return Hypotheses._raw(frame, X, rms, ptr, gid, cam, uv), int(n)
 
 
@@ -86,66 +109,6 @@ def _slots(frame):  # pragma: no cover
     """`frame_slots` of one array: (sorted distinct frames (B,), slot of each element)."""
     frames = np.unique(frame)
     return frames, np.searchsorted(frames, frame)
-
-
-@njit(cache=True, nogil=True)
-def _slot_x_order(slot, x):  # pragma: no cover
-    """``np.lexsort((x, slot))``: by slot, then x, then index (a stable bottom-up merge sort)."""
-    m = len(x)
-    order = np.arange(m)
-    tmp = np.empty(m, np.int64)
-    width = 1
-    while width < m:
-        for lo in range(0, m, 2 * width):
-            mid, hi = min(lo + width, m), min(lo + 2 * width, m)
-            i, j, k = lo, mid, lo
-            while i < mid and j < hi:
-                a, b = order[i], order[j]
-                if slot[b] < slot[a] or (slot[b] == slot[a] and x[b] < x[a]):
-                    tmp[k] = b
-                    j += 1
-                else:
-                    tmp[k] = a
-                    i += 1
-                k += 1
-            while i < mid:
-                tmp[k] = order[i]
-                i += 1
-                k += 1
-            while j < hi:
-                tmp[k] = order[j]
-                j += 1
-                k += 1
-        order, tmp = tmp, order
-        width *= 2
-    return order
-
-
-@njit(cache=True, nogil=True)
-def _take(idx, frame, X, rms, ptr, gid, cam, uv):  # pragma: no cover
-    """Hypotheses `idx` of a CSR set (`Hypotheses.take`)."""
-    H = len(idx)
-    o_ptr = np.zeros(H + 1, np.int64)
-    for i in range(H):
-        o_ptr[i + 1] = o_ptr[i] + ptr[idx[i] + 1] - ptr[idx[i]]
-    R = o_ptr[H]
-    o_gid = np.empty(R, np.int64)
-    o_cam = np.empty(R, np.int32)
-    o_uv = np.empty((R, 2))
-    o_frame = np.empty(H, np.int64)
-    o_X = np.empty((H, 3))
-    o_rms = np.empty(H)
-    for i in range(H):
-        h = idx[i]
-        o_frame[i] = frame[h]
-        o_X[i, 0], o_X[i, 1], o_X[i, 2] = X[h, 0], X[h, 1], X[h, 2]
-        o_rms[i] = rms[h]
-        k = o_ptr[i]
-        for r in range(ptr[h], ptr[h + 1]):
-            o_gid[k], o_cam[k] = gid[r], cam[r]
-            o_uv[k, 0], o_uv[k, 1] = uv[r, 0], uv[r, 1]
-            k += 1
-    return o_frame, o_X, o_rms, o_ptr, o_gid, o_cam, o_uv
 
 
 @njit(cache=True, nogil=True)
@@ -380,9 +343,9 @@ def _round(frame, cam, uv, gid, pairs, F, n_cameras, max_err, budget, table, rco
             Y = X_.copy()
             for i in range(H):
                 Y[i, 2] += hs[i] * FRAME_SEPARATION_M
-            keep = np.flatnonzero(_close_components(Y, _slot_x_order(hs, Y[:, 0].copy()), hs,
+            keep = np.flatnonzero(_close_components(Y, _slot_x_sort(hs, Y[:, 0].copy()), hs,
                                                     dedupe_radius, rank))
-            hyp = _take(keep, hyp[0], hyp[1], hyp[2], hyp[3], hyp[4], hyp[5], hyp[6])
+            hyp = _take_csr(keep, hyp[0], hyp[1], hyp[2], hyp[3], hyp[4], hyp[5], hyp[6])
             moved, unfinished = moved[keep], unfinished[keep]
             H = len(keep)
     return hyp, N
@@ -414,21 +377,12 @@ def compiled_association(hyp: Hypotheses, alive: Centroids, rig, grid, groups, c
     hyp : Hypotheses
     associated : int, rays added
     """
-    C = len(rig)
-    if grid is not None:
-        lo, voxel_m, shape = grid.lo, float(grid.voxel_m), np.asarray(grid.shape, np.int64)
-        indptr, indices = grid.sees.indptr, grid.sees.indices
-    else:
-        lo, voxel_m, shape = np.zeros(3), 1.0, np.ones(3, np.int64)
-        indptr, indices = np.array([0, C], np.int64), np.arange(C, dtype=np.int64)
-    P = np.asarray(rig.P, dtype=float)
+    table, rcond, P, centers, d_min, d_max, lo, voxel_m, shape, indptr, indices = \
+        _scene_arrays(rig, grid)
     (frame, X, rms, ptr, gid, cam, uv), n = _associate(
-        hyp.frame, np.ascontiguousarray(hyp.X), hyp.rms_px, hyp.ray_ptr, hyp.ray_gid,
-        hyp.ray_cam, hyp.ray_uv, alive.frame, alive.cam, np.ascontiguousarray(alive.uv),
-        alive.gid, np.asarray(groups, np.int64), np.ascontiguousarray(cameras, dtype=np.bool_),
-        C, _rig_table(P), _rcond(MIN_ANGLE_DEG), P, rig.centers, rig.d_min, rig.d_max,
-        np.asarray(lo, dtype=float), voxel_m, shape, indptr, indices, float(radius_px),
-        float(outlier_px), int(max_drop))
+        *_hyp_arrays(hyp), *_cent_arrays(alive), _own(groups, np.int64),
+        _own(cameras, np.bool_), len(rig), table, rcond, P, centers, d_min, d_max, lo, voxel_m,
+        shape, indptr, indices, float(radius_px), float(outlier_px), int(max_drop))
     return Hypotheses._raw(frame, X, rms, ptr, gid, cam, uv), int(n)
 
 
@@ -471,20 +425,11 @@ def _associate(h_frame, h_X, h_rms, h_ptr, h_gid, h_cam, h_uv, frame, cam, uv, g
         changed[owner[i]] = True
     same_ = np.flatnonzero(~changed)
     moved = np.flatnonzero(changed)
-    a = _take(same_, h_frame, h_X, h_rms, ptr, rgid, rcam, ruv)
-    b = _take(moved, h_frame, h_X, h_rms, ptr, rgid, rcam, ruv)
+    a = _take_csr(same_, h_frame, h_X, h_rms, ptr, rgid, rcam, ruv)
+    b = _take_csr(moved, h_frame, h_X, h_rms, ptr, rgid, rcam, ruv)
     b, _ = _refine_flagged(np.ones(len(moved), np.bool_), b[0], b[1], b[2], b[3], b[4], b[5],
                            b[6], table, rcond, outlier_px, max_drop)
-    # concat_hypotheses(a, b)
-    Ha, Hb = len(a[0]), len(b[0])
-    Ra, Rb = a[3][Ha], b[3][Hb]
-    o_ptr = np.empty(Ha + Hb + 1, np.int64)
-    o_ptr[:Ha + 1] = a[3]
-    o_ptr[Ha + 1:] = b[3][1:] + Ra
-    out = (np.concatenate((a[0], b[0])), np.concatenate((a[1], b[1])),
-           np.concatenate((a[2], b[2])), o_ptr, np.concatenate((a[4], b[4])),
-           np.concatenate((a[5], b[5])), np.concatenate((a[6], b[6])))
-    return out, len(owner)
+    return _concat_csr(a, b), len(owner)  # the unchanged ones, then the refined
 
 
 def compiled_claims(hyp: Hypotheses, alive: Centroids, rig, grid, pairs, F, p):
@@ -510,22 +455,13 @@ def compiled_claims(hyp: Hypotheses, alive: Centroids, rig, grid, pairs, F, p):
     """
     from .stages import DEDUPE_RADIUS_M, FIRST_GATHER_FACTOR, GATHER_PASSES
 
-    C = len(rig)
-    if grid is not None:
-        lo, voxel_m, shape = grid.lo, float(grid.voxel_m), np.asarray(grid.shape, np.int64)
-        indptr, indices = grid.sees.indptr, grid.sees.indices
-    else:
-        lo, voxel_m, shape = np.zeros(3), 1.0, np.ones(3, np.int64)
-        indptr, indices = np.array([0, C], np.int64), np.arange(C, dtype=np.int64)
-    P = np.asarray(rig.P, dtype=float)
+    table, rcond, P, centers, d_min, d_max, lo, voxel_m, shape, indptr, indices = \
+        _scene_arrays(rig, grid)
     big, small, n = _claims(
-        (hyp.frame, np.ascontiguousarray(hyp.X), hyp.rms_px, hyp.ray_ptr, hyp.ray_gid,
-         hyp.ray_cam, hyp.ray_uv),
-        alive.frame, alive.cam, np.ascontiguousarray(alive.uv), alive.gid,
-        np.asarray(pairs, np.int64).reshape(-1, 2), np.asarray(F, float).reshape(-1, 3, 3), C,
-        float(p.sampson), int(p.pair_budget), _rig_table(P), _rcond(MIN_ANGLE_DEG), P,
-        rig.centers, rig.d_min, rig.d_max, np.asarray(lo, dtype=float), voxel_m, shape, indptr,
-        indices, float(FIRST_GATHER_FACTOR * p.distance2d3d), float(p.distance2d3d),
+        _hyp_arrays(hyp), *_cent_arrays(alive), _own(pairs, np.int64).reshape(-1, 2),
+        _own(F, np.float64).reshape(-1, 3, 3), len(rig), float(p.sampson), int(p.pair_budget),
+        table, rcond, P, centers, d_min, d_max, lo, voxel_m, shape, indptr, indices,
+        float(FIRST_GATHER_FACTOR * p.distance2d3d), float(p.distance2d3d),
         int(p.max_outlier_drops), float(min(p.distance3d, DEDUPE_RADIUS_M)), int(GATHER_PASSES),
         int(p.min_rays))
     return Hypotheses._raw(*big), Hypotheses._raw(*small), int(n)
@@ -535,18 +471,6 @@ _RESOLVE_SLACK, _RESOLVE_FLOOR = 64, 65536
 """As `resolve`: the claim mask is indexed by gid minus the smallest gid when the gids span at
 most ``_RESOLVE_SLACK * n + _RESOLVE_FLOOR`` values, else by the rank of the gid (only their
 equality matters to the claims)."""
-
-
-@njit(cache=True, nogil=True)
-def _concat(a, b):  # pragma: no cover
-    """`concat_hypotheses` of two CSR sets (frame, X, rms, ptr, gid, cam, uv)."""
-    Ha = len(a[0])
-    o_ptr = np.empty(Ha + len(b[0]) + 1, np.int64)
-    o_ptr[:Ha + 1] = a[3]
-    o_ptr[Ha + 1:] = b[3][1:] + a[3][Ha]
-    return (np.concatenate((a[0], b[0])), np.concatenate((a[1], b[1])),
-            np.concatenate((a[2], b[2])), o_ptr, np.concatenate((a[4], b[4])),
-            np.concatenate((a[5], b[5])), np.concatenate((a[6], b[6])))
 
 
 @njit(cache=True, nogil=True)
@@ -612,6 +536,6 @@ def _claims(h, frame, cam, uv, gid, pairs, F, n_cameras, max_err, budget, table,
     cand, N = _round(frame[rows], cam[rows], uv[rows], gid[rows], pairs, F, n_cameras, max_err,
                      budget, table, rcond, P, centers, d_min, d_max, lo, voxel_m, shape, indptr,
                      indices, first_radius, radius, max_drop, dedupe_radius, gather_passes)
-    big2, small, claimed = _resolve_csr(_concat(cand, small), claimed, table, rcond, min_rays)
+    big2, small, claimed = _resolve_csr(_concat_csr(cand, small), claimed, table, rcond, min_rays)
     small, _, _ = _resolve_csr(small, claimed, table, rcond, 2)
-    return _concat(big1, big2), small, N
+    return _concat_csr(big1, big2), small, N

@@ -31,8 +31,8 @@ from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
 from ..assignment import sparse_assignment, union
-from ..geometry.triangulate import (MIN_ANGLE_DEG, _ray_lines, _rcond, _rig_table,
-                                    _solve_point, rms_residual, triangulate,
+from ..geometry.triangulate import (MIN_ANGLE_DEG, _ray_lines, _rcond, _rig_table, _rms_csr,
+                                    _solve_point, _triangulate_csr, rms_residual, triangulate,
                                     triangulate_dropping)
 from ..plan.volume import voxel_index
 from . import intsets
@@ -327,6 +327,14 @@ class CentroidIndex:
         self.uv = np.ascontiguousarray(cent.uv)
         self.box, self.dims, self.cell_ptr, self.cell_row, self.cell_uv = _cell_grid(
             vcam, self.uv, B * C, CELLS_PER_CENTROID)
+
+
+def _own(a, dtype):
+    """`a` as a writable C-contiguous array of `dtype` (a copy only where it is not one): the
+    compiled calls then see one array type whatever made their inputs (a read-only view
+    decoded from the wire is another type to numba, compiled apart, in every node process)."""
+    a = np.asarray(a, dtype=dtype)
+    return a if a.flags.writeable and a.flags.c_contiguous else np.array(a, dtype=dtype)
 
 
 def frame_slots(*frame_arrays):
@@ -1261,6 +1269,28 @@ def merge_close(hyp: Hypotheses, P, radius_m, side=None, max_residual_px=np.inf,
     H0 = len(hyp)
     side = None if side is None else np.asarray(side)
     rounds = 1 if side is not None else max_rounds
+    if H0 > 1 and np.isfinite(radius_m) and radius_m > 0 and np.isfinite(hyp.X).all():
+        # the same rounds in one compiled call (positions finite: the neighbour sweep)
+        out = _merge_rounds(
+            _own(hyp.frame, np.int64), _own(hyp.X, np.float64), _own(hyp.rms_px, np.float64),
+            _own(hyp.ray_ptr, np.int64), _own(hyp.ray_gid, np.int64),
+            _own(hyp.ray_cam, np.int32), _own(hyp.ray_uv, np.float64),
+            _own(np.zeros(H0) if side is None else side, np.int64), side is not None,
+            _rig_table(_own(P, np.float64)), _rcond(MIN_ANGLE_DEG), float(radius_m),
+            float(max_residual_px), int(refine_passes), int(rounds), int(neighbours + 1),
+            sigma_px is not None, float(chi2_max * sigma_px ** 2) if sigma_px is not None else 0.0,
+            int(max_conflicts))
+        merged = Hypotheses._raw(*out)
+        return merged, H0 - len(merged)
+    return _merge_close_rounds(hyp, P, radius_m, side, max_residual_px, refine_passes, rounds,
+                               neighbours, sigma_px, chi2_max, max_conflicts)
+
+
+def _merge_close_rounds(hyp, P, radius_m, side, max_residual_px, refine_passes, rounds,
+                        neighbours, sigma_px, chi2_max, max_conflicts):
+    """`merge_close` as a chain of numpy and compiled calls (any positions: non-finite ones go
+    through a KD-tree); `_merge_rounds` is the same for finite positions in one call."""
+    H0 = len(hyp)
     for _ in range(rounds):
         H = len(hyp)
         if H <= 1:
@@ -1358,3 +1388,171 @@ def _one_ray_per_camera(hyp: Hypotheses, P, refine_passes=1) -> Hypotheses:
         return hyp
     _, res = triangulate(P, hyp.ray_ptr, hyp.ray_cam, hyp.ray_uv, refine=refine_passes)
     return drop_rays(hyp, _farther_rays(hyp.ray_ptr, hyp.ray_cam, res))
+
+
+@njit(cache=True, nogil=True)
+def _merge_rounds(frame, X, rms, ptr, gid, cam, uv, side, use_side, table, rcond, radius,
+                  max_residual, refine, rounds, k_max, use_chi2, chi2_limit,
+                  max_conflicts):  # pragma: no cover
+    """Compiled body of `merge_close` for finite positions: the same rounds (mutual nearest
+    neighbours, the union of their rays without repeated centroids and with one ray per camera,
+    re-triangulated, the consistency tests), each round's unmerged hypotheses first, then the
+    merged ones. Returns the set (frame, X, rms, ptr, gid, cam, uv)."""
+    for _ in range(rounds):
+        H = len(frame)
+        if H <= 1:
+            break
+        # _nearest_neighbours: frame slots, frame-offset points, sorted by slot then x
+        frames = np.unique(frame)
+        slot = np.searchsorted(frames, frame)
+        Y = X.copy()
+        for h in range(H):
+            Y[h, 2] += slot[h] * FRAME_SEPARATION_M
+        order = _slot_x_sort(slot, Y[:, 0].copy())
+        nn = _sweep_nearest(Y, order, slot, side, use_side, radius, min(H, k_max))
+        A = 0
+        for i in range(H):
+            j = nn[i]
+            if j >= 0 and nn[j] == i and i < j:
+                A += 1
+        if A == 0:
+            break
+        a = np.empty(A, np.int64)
+        b = np.empty(A, np.int64)
+        t = 0
+        for i in range(H):
+            j = nn[i]
+            if j >= 0 and nn[j] == i and i < j:
+                a[t], b[t] = i, j
+                t += 1
+        # the union of each pair's rays (a's, then b's), repeated centroids dropped
+        u_ptr = np.zeros(A + 1, np.int64)
+        for t in range(A):
+            u_ptr[t + 1] = u_ptr[t] + (ptr[a[t] + 1] - ptr[a[t]]) + (ptr[b[t] + 1] - ptr[b[t]])
+        R = u_ptr[A]
+        u_gid = np.empty(R, np.int64)
+        u_cam = np.empty(R, np.int32)
+        u_uv = np.empty((R, 2))
+        for t in range(A):
+            m = u_ptr[t]
+            for h in (a[t], b[t]):
+                for r in range(ptr[h], ptr[h + 1]):
+                    u_gid[m], u_cam[m] = gid[r], cam[r]
+                    u_uv[m, 0], u_uv[m, 1] = uv[r, 0], uv[r, 1]
+                    m += 1
+        rep = _repeated_rays(u_ptr, u_gid)
+        u_ptr, u_gid, u_cam, u_uv = _keep_rays(u_ptr, ~rep, u_gid, u_cam, u_uv)
+        n_union = u_ptr[1:] - u_ptr[:-1]
+        # one ray per camera: where two share one, the one nearer the point stays
+        if _shares_camera(u_ptr, u_cam):
+            _, res0 = _triangulate_csr(table, u_ptr, u_cam.astype(np.int64), u_uv, refine, rcond)
+            drop = _farther_rays(u_ptr, u_cam, res0)
+            if drop.any():
+                u_ptr, u_gid, u_cam, u_uv = _keep_rays(u_ptr, ~drop, u_gid, u_cam, u_uv)
+        n_after = u_ptr[1:] - u_ptr[:-1]
+        Xu, res = _triangulate_csr(table, u_ptr, u_cam.astype(np.int64), u_uv, refine, rcond)
+        _, worst = _worst_ray(res, u_ptr)
+        rms_u = _rms_csr(res, u_ptr)
+        n_rays = ptr[1:] - ptr[:-1]
+        ok = np.empty(A, np.bool_)
+        for t in range(A):
+            ok[t] = (np.isfinite(Xu[t, 0]) and np.isfinite(Xu[t, 1]) and np.isfinite(Xu[t, 2])
+                     and worst[t] <= max_residual and n_union[t] - n_after[t] <= max_conflicts)
+            if use_chi2:
+                ra, rb = rms[a[t]], rms[b[t]]
+                sse_parts = ra * ra * n_rays[a[t]] + rb * rb * n_rays[b[t]]
+                d_sse = rms_u[t] * rms_u[t] * n_after[t] - sse_parts
+                ok[t] = ok[t] and d_sse <= chi2_limit
+        if not ok.any():
+            break
+        gone = np.zeros(H, np.bool_)
+        for t in range(A):
+            if ok[t]:
+                gone[a[t]] = True
+                gone[b[t]] = True
+        stay = np.flatnonzero(~gone)
+        good = np.flatnonzero(ok)
+        s_set = _take_csr(stay, frame, X, rms, ptr, gid, cam, uv)
+        u_frame = np.empty(A, np.int64)
+        for t in range(A):
+            u_frame[t] = frame[a[t]]
+        m_set = _take_csr(good, u_frame, Xu, rms_u, u_ptr, u_gid, u_cam, u_uv)
+        frame, X, rms, ptr, gid, cam, uv = _concat_csr(s_set, m_set)
+        if use_side:
+            side2 = np.full(len(stay) + len(good), -1, np.int64)
+            for i in range(len(stay)):
+                side2[i] = side[stay[i]]
+            side = side2
+    return frame, X, rms, ptr, gid, cam, uv
+
+
+@njit(cache=True, nogil=True)
+def _slot_x_sort(slot, x):  # pragma: no cover
+    """``np.lexsort((x, slot))``: by slot, then x, then index (a stable bottom-up merge sort)."""
+    m = len(x)
+    order = np.arange(m)
+    tmp = np.empty(m, np.int64)
+    width = 1
+    while width < m:
+        for lo in range(0, m, 2 * width):
+            mid, hi = min(lo + width, m), min(lo + 2 * width, m)
+            i, j, k = lo, mid, lo
+            while i < mid and j < hi:
+                p, q = order[i], order[j]
+                if slot[q] < slot[p] or (slot[q] == slot[p] and x[q] < x[p]):
+                    tmp[k] = q
+                    j += 1
+                else:
+                    tmp[k] = p
+                    i += 1
+                k += 1
+            while i < mid:
+                tmp[k] = order[i]
+                i += 1
+                k += 1
+            while j < hi:
+                tmp[k] = order[j]
+                j += 1
+                k += 1
+        order, tmp = tmp, order
+        width *= 2
+    return order
+
+
+@njit(cache=True, nogil=True)
+def _take_csr(idx, frame, X, rms, ptr, gid, cam, uv):  # pragma: no cover
+    """Hypotheses `idx` of a CSR set (`Hypotheses.take`)."""
+    H = len(idx)
+    o_ptr = np.zeros(H + 1, np.int64)
+    for i in range(H):
+        o_ptr[i + 1] = o_ptr[i] + ptr[idx[i] + 1] - ptr[idx[i]]
+    R = o_ptr[H]
+    o_gid = np.empty(R, np.int64)
+    o_cam = np.empty(R, np.int32)
+    o_uv = np.empty((R, 2))
+    o_frame = np.empty(H, np.int64)
+    o_X = np.empty((H, 3))
+    o_rms = np.empty(H)
+    for i in range(H):
+        h = idx[i]
+        o_frame[i] = frame[h]
+        o_X[i, 0], o_X[i, 1], o_X[i, 2] = X[h, 0], X[h, 1], X[h, 2]
+        o_rms[i] = rms[h]
+        k = o_ptr[i]
+        for r in range(ptr[h], ptr[h + 1]):
+            o_gid[k], o_cam[k] = gid[r], cam[r]
+            o_uv[k, 0], o_uv[k, 1] = uv[r, 0], uv[r, 1]
+            k += 1
+    return o_frame, o_X, o_rms, o_ptr, o_gid, o_cam, o_uv
+
+
+@njit(cache=True, nogil=True)
+def _concat_csr(a, b):  # pragma: no cover
+    """`concat_hypotheses` of two CSR sets (frame, X, rms, ptr, gid, cam, uv)."""
+    Ha = len(a[0])
+    o_ptr = np.empty(Ha + len(b[0]) + 1, np.int64)
+    o_ptr[:Ha + 1] = a[3]
+    o_ptr[Ha + 1:] = b[3][1:] + a[3][Ha]
+    return (np.concatenate((a[0], b[0])), np.concatenate((a[1], b[1])),
+            np.concatenate((a[2], b[2])), o_ptr, np.concatenate((a[4], b[4])),
+            np.concatenate((a[5], b[5])), np.concatenate((a[6], b[6])))
