@@ -392,7 +392,6 @@ def _associate(h_frame, h_X, h_rms, h_ptr, h_gid, h_cam, h_uv, frame, cam, uv, g
                indptr, indices, radius, outlier_px, max_drop):  # pragma: no cover
     """Compiled body of `compiled_association`."""
     C = n_cameras
-    H = len(h_frame)
     frames, slot = _slots(frame)
     B = len(frames)
     box, dims, cell_ptr, cell_row, cell_uv = _cell_grid(slot * C + cam, uv, B * C,
