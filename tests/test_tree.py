@@ -454,6 +454,157 @@ def test_nodes_with_nothing_to_join_pass_their_centroids_up_as_the_phases_would(
         assert np.array_equal(f.big_ray_gid, g.big_ray_gid)
 
 
+@pytest.mark.parametrize("gid_scale", [1, 10 ** 7])  # dense gids, and gids too sparse to offset
+def test_camera_pair_nodes_in_one_compiled_call_equal_the_phases(rng, monkeypatch, gid_scale):
+    # a node over two cameras with no hypotheses in (level 1) runs as one compiled call
+    # (`pair_round`); every node's output and counts are those of the three phases, array for
+    # array, on single frames and on a batch
+    import distmocap.reconstruct.node as node_mod
+    from distmocap.reconstruct.frame import stack_frames
+
+    rig = ring_rig(12)
+    params = ReconstructionParams(camera_error_px=0.5)
+    tables = []
+    for f in range(3):
+        X = spread_points(rng, 30, [-1, -1, 0.2], [1, 1, 1.8], min_sep=0.03)
+        cent, _, _ = frame_of(rig, X, sigma_px=0.5, rng=rng)
+        split = np.flatnonzero(rng.random(len(cent)) < 0.3)  # split blobs: candidates of one
+        uv = np.concatenate([cent.uv, cent.uv[split] + 0.4])  # point (dedupe) and centroids
+        cam = np.concatenate([cent.cam, cent.cam[split]])      # shared by two (one-to-one)
+        gid = np.arange(len(cam)) * gid_scale
+        tables.append(Centroids(np.full(len(cam), f), cam, uv, gid))
+    batch, _ = stack_frames(tables)
+    tree = TreeReconstructor(rig, index_plan(12), params)
+    taken = []
+    check = node_mod._is_camera_pair
+    for cent in tables[:1] + [batch]:
+        monkeypatch.setattr(node_mod, "_is_camera_pair",
+                            lambda *a: taken.append(check(*a)) or taken[-1])
+        fast_out, fast_stats = tree.run_nodes(cent)
+        monkeypatch.setattr(node_mod, "_is_camera_pair", lambda *a: False)
+        full_out, full_stats = tree.run_nodes(cent)
+        for f, g in zip(fast_out, full_out):
+            assert np.array_equal(f.cent.gid, g.cent.gid) and np.array_equal(f.cent.uv, g.cent.uv)
+            assert_same_hypotheses(f.hyp, g.hyp)
+        for f, g in zip(fast_stats, full_stats):
+            assert {k: v for k, v in f.to_dict().items() if k != "compute_s"} == \
+                {k: v for k, v in g.to_dict().items() if k != "compute_s"}
+            assert np.array_equal(f.claimed_gids, g.claimed_gids)
+        assert sum(s.n3d_small for s in fast_stats[:6]) > 0  # level 1 made two-ray points
+    assert sum(taken) == 12  # the six level-1 nodes, twice
+
+
+def association_chain(hyp, alive, rig, grid, groups, cameras, radius_px, outlier_px,
+                      max_drop):
+    """A node's 3D+2D as the chain of kernel calls it was before it became one compiled call
+    (`candidates.compiled_association`): the specification the compiled one must equal."""
+    from distmocap.reconstruct.kernels import CentroidIndex, add_rays, gather_rays, refine
+
+    index = CentroidIndex(alive, len(rig))
+    owners, rows = [], []
+    for g in range(3):
+        idx = np.flatnonzero(groups == g)
+        if len(idx) == 0 or not cameras[g].any():
+            continue
+        o, r, _ = gather_rays(hyp.take(idx), alive, rig, radius_px, grid, cameras=cameras[g],
+                              index=index)
+        owners.append(idx[o])
+        rows.append(r)
+    if not owners:
+        return hyp, 0
+    owner, row = np.concatenate(owners), np.concatenate(rows)
+    hyp = add_rays(hyp, owner, alive, row)
+    changed = groups == 2
+    changed[owner] = True
+    return concat_hypotheses([hyp.take(~changed), refine(hyp.take(changed), rig.P, outlier_px,
+                                                         max_drop=max_drop)]), len(owner)
+
+
+@pytest.mark.parametrize("batch", [False, True])
+def test_compiled_association_equals_the_chain_of_kernel_calls(rng, monkeypatch, batch):
+    # every node's 3D+2D (groups: each side into the other's cameras, merged ones into all)
+    import distmocap.reconstruct.node as node_mod
+    from distmocap.reconstruct.frame import stack_frames
+
+    rig = ring_rig(12)
+    params = ReconstructionParams(camera_error_px=0.5)
+    tables = []
+    for f in range(2 if batch else 1):
+        X = spread_points(rng, 40, [-1, -1, 0.2], [1, 1, 1.8], min_sep=0.03)
+        cent, _, _ = frame_of(rig, X, sigma_px=0.5, rng=rng)
+        tables.append(Centroids(np.full(len(cent), f), cent.cam, cent.uv, cent.gid))
+    cent = stack_frames(tables)[0]
+    calls = []
+    compiled = node_mod.compiled_association
+
+    def recorded(*args):
+        calls.append(args)
+        return compiled(*args)
+
+    monkeypatch.setattr(node_mod, "compiled_association", recorded)
+    tree = TreeReconstructor(rig, make_plan(rig, "affinity", seed=0), params)
+    tree.run_nodes(cent)
+    assert len(calls) >= 3
+    gained = 0
+    for args in calls:
+        got, n_got = compiled(*args)
+        want, n_want = association_chain(*args)
+        assert n_got == n_want
+        assert_same_hypotheses(got, want)
+        gained += n_got
+    assert gained > 0
+
+
+def claims_chain(hyp, alive, rig, grid, pairs, F, p):
+    """A node's claims, 2D+2D and claims as the chain of calls it was before it became one
+    compiled call (`candidates.compiled_claims`): the specification the compiled one must
+    equal."""
+    from distmocap.reconstruct.kernels import resolve
+    from distmocap.reconstruct.stages import round_candidates
+
+    big1, small, claimed = resolve(hyp, rig.P, p.min_rays, None)
+    alive = alive.take(~np.isin(alive.gid, claimed))
+    cand, n_candidates = round_candidates(alive, rig, p, pairs, F, grid)
+    big2, small, claimed = resolve(concat_hypotheses([cand, small]), rig.P, p.min_rays, claimed)
+    small, _, _ = resolve(small, rig.P, 2, claimed)
+    return concat_hypotheses([big1, big2]), small, n_candidates
+
+
+@pytest.mark.parametrize("batch, gid_scale", [(False, 1), (True, 1), (True, 10 ** 7)])
+def test_compiled_claims_equal_the_chain_of_calls(rng, monkeypatch, batch, gid_scale):
+    # every node's claims and 2D+2D, dense gids and gids too sparse to offset
+    import distmocap.reconstruct.node as node_mod
+    from distmocap.reconstruct.frame import stack_frames
+
+    rig = ring_rig(12)
+    params = ReconstructionParams(camera_error_px=0.5)
+    tables = []
+    for f in range(2 if batch else 1):
+        X = spread_points(rng, 40, [-1, -1, 0.2], [1, 1, 1.8], min_sep=0.03)
+        cent, _, _ = frame_of(rig, X, sigma_px=0.5, rng=rng)
+        tables.append(Centroids(np.full(len(cent), f), cent.cam, cent.uv, cent.gid * gid_scale))
+    cent = stack_frames(tables)[0]
+    calls = []
+    compiled = node_mod.compiled_claims
+
+    def recorded(*args):
+        calls.append(args)
+        return compiled(*args)
+
+    monkeypatch.setattr(node_mod, "compiled_claims", recorded)
+    tree = TreeReconstructor(rig, make_plan(rig, "affinity", seed=0), params)
+    tree.run_nodes(cent)
+    assert len(calls) >= 3
+    n_big = 0
+    for args in calls:
+        got, want = compiled(*args), claims_chain(*args)
+        assert got[2] == want[2]
+        assert_same_hypotheses(got[0], want[0])
+        assert_same_hypotheses(got[1], want[1])
+        n_big += len(got[0])
+    assert n_big > 0
+
+
 def assert_same_hypotheses(a, b):
     for f in ("frame", "X", "rms_px", "ray_ptr", "ray_gid", "ray_cam", "ray_uv"):
         assert np.array_equal(getattr(a, f), getattr(b, f)), f
