@@ -497,7 +497,7 @@ def measure_distributed(tree_rec: dict, batch: int, credit_window: int,
 # --------------------------------------------------------------------------------------------
 
 BATCHES = (1, 2, 4, 8, 16, 32)
-IN_FLIGHT = (1, 2, 4)
+IN_FLIGHT = (1, 2)
 CORES = (2, 4, 8, 16, 32, 64, 128, 256)
 CORES_PER_HOST = 16
 
@@ -509,14 +509,19 @@ def machine_for(cores: int, hops: dict, cores_per_host: int = CORES_PER_HOST) ->
     return Machine(tuple(per), hops["ipc"], hops["remote"])
 
 
-def best_run(costs: TreeCosts, machine: Machine, n_frames: int = 400,
+SIM_BATCHES = 32
+"""Batches each prediction streams: enough for the pipeline's steady state."""
+
+
+def best_run(costs: TreeCosts, machine: Machine, n_frames: int | None = None,
              latency_budget_ms: float | None = None) -> SimResult | None:
     """The highest-throughput batching (frames per message, batches in flight) whose p95
-    latency is within the budget (any, without one)."""
+    latency is within the budget (any, without one); each tried over `n_frames` frames
+    (default `SIM_BATCHES` batches)."""
     best = None
     for B in BATCHES:
         for k in IN_FLIGHT:
-            r = simulate(costs, machine, B, k * B, n_frames)
+            r = simulate(costs, machine, B, k * B, n_frames or SIM_BATCHES * B)
             if latency_budget_ms is not None and r.latency_ms["p95"] > latency_budget_ms:
                 continue
             if best is None or r.fps > best.fps * 1.001 or (
@@ -526,7 +531,7 @@ def best_run(costs: TreeCosts, machine: Machine, n_frames: int = 400,
     return best
 
 
-def best_replicated(costs: TreeCosts, cores: int, hops: dict, n_frames: int = 400,
+def best_replicated(costs: TreeCosts, cores: int, hops: dict, n_frames: int | None = None,
                     latency_budget_ms: float | None = None) -> tuple:
     """A design the runtime does not have yet: R copies of the tree, each on cores / R cores
     (whole hosts when there are several), the source dealing batches to them in turn. A tree
@@ -549,21 +554,6 @@ def bottleneck_ms(costs: TreeCosts, batch: int) -> tuple:
     per = [costs.job_ms(n, batch) / batch for n in range(costs.n_nodes)]
     n = int(np.argmax(per))
     return n, per[n]
-
-
-def cores_for(costs: TreeCosts, hops: dict, rate_hz: float, latency_budget_ms: float,
-              cores=CORES, replicated: bool = False) -> tuple:
-    """The fewest cores (of `cores`) that stream `rate_hz` within the latency budget: (P,
-    replicas, SimResult of one tree, frames/s) or (None, None, None, None)."""
-    for P in cores:
-        if replicated:
-            R, r, fps = best_replicated(costs, P, hops, latency_budget_ms=latency_budget_ms)
-        else:
-            R, r = 1, best_run(costs, machine_for(P, hops), latency_budget_ms=latency_budget_ms)
-            fps = r.fps if r is not None else 0.0
-        if r is not None and fps >= rate_hz:
-            return P, R, r, fps
-    return None, None, None, None
 
 
 # --------------------------------------------------------------------------------------------
@@ -895,13 +885,18 @@ def run_scale(sigma_px: float = 0.25, quick: bool = False, netns: bool = True,
                          "parallel_fps": P * 1e3 / c.central_ms,
                          "centralized_latency_ms": c.central_ms})
         studio = {}
-        for rate in RATES_HZ:
-            P, _, r, _ = cores_for(c, hops, rate, LATENCY_BUDGET_MS)
-            Pr, R, rr, fr = cores_for(c, hops, rate, LATENCY_BUDGET_MS, replicated=True)
-            studio[rate] = {"cores": P, "hosts": machine_for(P, hops).n_hosts if P else None,
-                            "run": r.__dict__ if r else None,
-                            "replicated": {"cores": Pr, "trees": R, "fps": fr,
-                                           "run": rr.__dict__ if rr else None},
+        for rate in RATES_HZ:  # the fewest cores of the rows that stream the rate in budget
+            plain = next((r for r in rows if r["distributed_budget"]
+                          and r["distributed_budget"]["fps"] >= rate), None)
+            rep = next((r for r in rows if r["replicated"]["run"]
+                        and r["replicated"]["fps"] >= rate), None)
+            studio[rate] = {"cores": plain["cores"] if plain else None,
+                            "hosts": plain["hosts"] if plain else None,
+                            "run": plain["distributed_budget"] if plain else None,
+                            "replicated": {"cores": rep["cores"] if rep else None,
+                                           "trees": rep["replicated"]["trees"] if rep else None,
+                                           "fps": rep["replicated"]["fps"] if rep else None,
+                                           "run": rep["replicated"]["run"] if rep else None},
                             "parallel_cores": int(np.ceil(rate * c.central_ms / 1e3)),
                             "parallel_latency_ms": c.central_ms}
         node, per_frame = bottleneck_ms(c, 8)
