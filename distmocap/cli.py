@@ -264,8 +264,13 @@ def show(calibration_path, plan_path, recon_path, truth_path, frame, tolerance_m
 @main.command()
 @click.option("--calibration", "calibration_path", required=True, metavar="CAL.toml",
               help="Camera calibration: anipose-compatible TOML, Vicon .xcp or Qualisys .qca.txt.")
-@click.option("--centroids", "centroids_path", required=True, metavar="CENTROIDS.csv",
+@click.option("--centroids", "centroids_path", default=None, metavar="CENTROIDS.csv",
               help="2D centroids: CSV (frame,camera,x,y) or the .dmcb binary stream.")
+@click.option("--listen-cameras", "listen", default=None, metavar="tcp://ADDR:PORT",
+              help="Instead of --centroids: live cameras PUSH their centroids to a socket bound "
+                   "here (docs/formats.md, live camera stream; `distmocap replay` plays a file "
+                   "so); timeouts and keys: the [capture] table of --config. Ends when every "
+                   "camera sent its end of stream, or on Ctrl-C.")
 @click.option("--out", "out_path", required=True, metavar="OUT.csv|OUT.c3d|OUT.trc",
               help="Reconstructed points; the extension chooses CSV, C3D or TRC. A frame "
                    "log OUT.frames.csv is written beside it.")
@@ -295,9 +300,9 @@ def show(calibration_path, plan_path, recon_path, truth_path, frame, tolerance_m
               "CPU time of the steps and of the wire too.")
 @click.option("--json", "as_json", is_flag=True, help="Print the run summary as JSON.")
 @_report_errors
-def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, config_path,
-                rate_hz, stats_path, metrics_path, track, publish_endpoint, detail, quiet,
-                as_json):
+def reconstruct(calibration_path, centroids_path, listen, out_path, mode, plan_path,
+                config_path, rate_hz, stats_path, metrics_path, track, publish_endpoint, detail,
+                quiet, as_json):
     """Reconstruct 3D markers from calibrated 2D centroids, frame by frame.
 
     Every frame is accounted for in OUT.frames.csv: ok, empty (no centroids in the input) or
@@ -311,7 +316,10 @@ def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, con
     rig = read_calibration(_existing_file(calibration_path, "calibration"))
     params = load_reconstruction_params(
         _existing_file(config_path, "reconstruction config") if config_path else None)
-    _existing_file(centroids_path, "centroids")
+    if (centroids_path is None) == (listen is None):
+        raise DistmocapError("give --centroids FILE or --listen-cameras ENDPOINT (one of them)")
+    if centroids_path is not None:
+        _existing_file(centroids_path, "centroids")
     if stats_path is not None:
         if mode != "tree":
             raise DistmocapError("--stats holds the tree's per-level statistics: use it with "
@@ -331,8 +339,17 @@ def reconstruct(calibration_path, centroids_path, out_path, mode, plan_path, con
     plan = None
     if mode in ("tree", "distributed"):
         plan = plan_for(rig, _existing_file(plan_path, "plan") if plan_path else None)
-    done = reconstruct_capture(mode, rig, centroids_path, out_path, params, plan, runtime,
-                               rate_hz, not quiet and not as_json, tracking, publish)
+    if listen is not None:
+        from .runtime.cameras import LiveSource
+        with LiveSource(_live_config(config_path, listen), rig.names, "--listen-cameras") as src:
+            if not quiet and not as_json:
+                click.echo(f"listening for the cameras on {listen} (Ctrl-C ends the run)",
+                           err=True)
+            done = reconstruct_capture(mode, rig, src, out_path, params, plan, runtime,
+                                       rate_hz, False, tracking, publish)
+    else:
+        done = reconstruct_capture(mode, rig, centroids_path, out_path, params, plan, runtime,
+                                   rate_hz, not quiet and not as_json, tracking, publish)
     summary, metrics, levels = done.summary, done.metrics, done.levels
     if stats_path is not None:
         write_json(stats_path, levels.to_dict())
@@ -392,6 +409,18 @@ def _publish_config(config_path, endpoint):
     return config if config.publish else None
 
 
+def _live_config(config_path, endpoint):
+    """The live camera settings of the [capture] table of a --config file (key paths relative
+    to it), listening on `endpoint`."""
+    from .runtime.cameras import LiveConfig
+
+    config = _config_table(config_path, "capture", LiveConfig,
+                           ignore=("calibration", "centroids", "truth", "rate_hz"))
+    if config_path:
+        config = config.relative_to(Path(config_path).parent)
+    return config.model_copy(update={"source": endpoint})
+
+
 def _tracking_params(config_path):
     """The [tracking] table of a --config file, switched on."""
     from .track.params import TrackingParams
@@ -407,8 +436,12 @@ def _tracking_params(config_path):
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @click.option("--detail", is_flag=True, help="Distributed mode: the per-level table with the "
               "CPU time of the steps and of the wire too.")
+@click.option("--listen-cameras", "listen", default=None, metavar="tcp://ADDR:PORT",
+              help="Reconstruct live cameras that PUSH their centroids to a socket bound here "
+                   "(instead of the capture's centroid file; settings: the [capture] table). "
+                   "Ends when every camera sent its end of stream, or on Ctrl-C.")
 @_report_errors
-def run(config_path, quiet, detail):
+def run(config_path, quiet, detail, listen):
     """Run the whole job one config describes: generate (or read) -> reconstruct -> evaluate.
 
     Results go to the [run] out_dir (default distmocap-out/<config name>/): calibration,
@@ -418,7 +451,59 @@ def run(config_path, quiet, detail):
     from .jobs import run_job
 
     run_job(_existing_file(config_path, "run config"), echo=click.echo, progress=not quiet,
-            detailed=detail)
+            detailed=detail, listen=listen)
+
+
+@main.command()
+@click.option("--centroids", "centroids_path", required=True, metavar="CENTROIDS.csv",
+              help="The recorded capture: CSV or .dmcb.")
+@click.option("--calibration", "calibration_path", required=True, metavar="CAL.toml",
+              help="Its calibration (the camera names).")
+@click.option("--to", "endpoint", required=True, metavar="tcp://HOST:PORT",
+              help="Where the run listens for cameras ([capture] source, --listen-cameras).")
+@click.option("--rate-hz", type=click.FloatRange(min=0), default=0.0, show_default=True,
+              help="Frames per second; 0: as fast as the receiver takes them.")
+@click.option("--cameras", default=None, metavar="NAME,NAME",
+              help="Play only these cameras (e.g. one camera server's); default every camera.")
+@click.option("--secret-key", type=click.Path(dir_okay=False), default=None, metavar="FILE",
+              help="CURVE: this sender's key pair (NAME.key_secret; its public key in the "
+                   "run's capture.authorized folder).")
+@click.option("--server-key", type=click.Path(dir_okay=False), default=None, metavar="FILE",
+              help="CURVE: the run's public key (the .key of its capture.secret_key).")
+@_report_errors
+def replay(centroids_path, calibration_path, endpoint, rate_hz, cameras, secret_key,
+           server_key):
+    """Play a recorded capture as live cameras: one sender per camera, each PUSHing one
+    message per frame (docs/formats.md, live camera stream), then its end of stream.
+
+    At the capture's frame rate with --rate-hz (as fast as possible without); Ctrl-C stops
+    it and still sends the end of stream, so the run ends cleanly on what it received.
+
+    \b
+    Example (two terminals):
+      distmocap run --config configs/demo.toml --listen-cameras tcp://127.0.0.1:7300
+      distmocap replay --centroids distmocap-out/demo/centroids.csv \\
+          --calibration distmocap-out/demo/calibration.toml --to tcp://127.0.0.1:7300
+    """
+    import threading
+
+    from .interrupt import Interrupted
+    from .io.calibration import read_calibration
+    from .runtime.cameras import replay as play
+
+    rig = read_calibration(_existing_file(calibration_path, "calibration"))
+    _existing_file(centroids_path, "centroids")
+    names = [n.strip() for n in cameras.split(",") if n.strip()] if cameras else None
+    stop = threading.Event()
+    try:
+        done = play(centroids_path, rig, endpoint, rate_hz, names, secret_key, server_key,
+                    stop)
+    except Interrupted:
+        click.echo("distmocap replay: interrupted; end of stream sent", err=True)
+        return
+    sent = sum(done["messages"].values())
+    click.echo(f"replayed {done['frames']} frames of {done['cameras']} cameras to {endpoint}: "
+               f"{sent} messages in {done['wall_s']:.1f} s")
 
 
 @main.command()

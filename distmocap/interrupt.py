@@ -11,7 +11,7 @@ from __future__ import annotations
 import contextlib
 import signal
 
-__all__ = ["Interrupted", "install", "deferred", "check"]
+__all__ = ["Interrupted", "install", "deferred", "check", "take"]
 
 _pending: int | None = None
 _deferring = 0
@@ -61,3 +61,11 @@ def check():
     if _pending is not None:
         signum, _pending = _pending, None
         raise Interrupted(signum)
+
+
+def take() -> int | None:
+    """The signal noted while deferred, cleared (None when none): for a loop that ends cleanly
+    on Ctrl-C instead of failing (a live source stops and the run commits what it has)."""
+    global _pending
+    signum, _pending = _pending, None
+    return signum

@@ -22,12 +22,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal, Optional
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from .config import StrictModel, parse_model
 from .errors import ConfigError
 from .io._tables import write_json
 from .reconstruct.params import ReconstructionParams
+from .runtime.cameras import LiveConfig
 from .runtime.publish import PublishConfig
 from .runtime.topology import RuntimeConfig
 from .track.params import TrackingParams
@@ -63,14 +64,22 @@ class RunTable(StrictModel):
         None, ge=0, description="Seed of the random plan strategy.")
 
 
-class CaptureTable(StrictModel):
-    """``[capture]``: recorded files to reconstruct instead of a generated scene."""
+class CaptureTable(LiveConfig):
+    """``[capture]``: recorded files to reconstruct instead of a generated scene, or live
+    cameras (``source``, with the keys of `LiveConfig`)."""
 
     calibration: str = Field(description="Calibration TOML (relative to the config file).")
-    centroids: str = Field(description="Centroid CSV or .dmcb stream (relative to the config).")
+    centroids: Optional[str] = Field(None, description="Centroid CSV or .dmcb stream (relative "
+                                     "to the config); or source (live cameras).")
     truth: Optional[str] = Field(None, description="Ground truth CSV, if any (relative to the "
                                  "config file).")
     rate_hz: float = Field(100.0, gt=0, description="Frame rate of the capture (C3D output).")
+
+    @model_validator(mode="after")
+    def _one_input(self):
+        if (self.centroids is None) == (self.source is None):
+            raise ValueError("give centroids (a file) or source (live cameras), one of them")
+        return self
 
 
 class EvaluationTable(StrictModel):
@@ -198,11 +207,13 @@ def reconstruct_capture(mode, rig, centroids, out, params, plan=None, runtime=No
                         publish=None) -> Reconstruction:
     """Reconstruct a centroid file in any mode: the one dispatcher of `distmocap run` and
     `distmocap reconstruct` (`pipeline.make_stream`, `pipeline.stream_file`); `publish`: a
-    PublishConfig (the live points stream) or None.
+    PublishConfig (the live points stream) or None. `centroids` may be a
+    `runtime.cameras.LiveSource` (live cameras) instead of a file.
 
     The camera error is resolved first (`reconstruct.camera_error.resolve_camera_error` on
-    the file's first frames), so that every mode runs on the same numbers; the summary's
-    ``camera_error`` says what was measured and used."""
+    the file's first frames; a live source's first frames with centroids are received and
+    held back until it is measured, then reconstructed first), so that every mode runs on the
+    same numbers; the summary's ``camera_error`` says what was measured and used."""
     from . import pipeline
     from .errors import NodeFailed
 
@@ -211,7 +222,14 @@ def reconstruct_capture(mode, rig, centroids, out, params, plan=None, runtime=No
     t0 = time.perf_counter()
     # camera_error_px: "auto" measured (a configured value checked) on the first frames, the
     # same resolved parameters for every mode
-    params, camera_error = resolve_camera_error(params, rig, first_frames(rig, centroids))
+    if isinstance(centroids, (str, Path)):
+        first = first_frames(rig, centroids)
+    else:
+        from .reconstruct.camera_error import AUTO_FRAMES
+        from .reconstruct.centralized import centroids_from_frame
+        first = [centroids_from_frame(f.frame, f.cam, f.uv, rig)
+                 for f in centroids.first_frames(AUTO_FRAMES)]
+    params, camera_error = resolve_camera_error(params, rig, first)
     stream, points_filter = pipeline.make_stream(mode, rig, params, plan, runtime)
     levels = LevelStats() if mode == "tree" else None
     setup_s = time.perf_counter() - t0
@@ -293,9 +311,11 @@ def _reusable_capture(scene, out_dir: Path):
         return None
 
 
-def run_job(path, echo=print, progress=True, detailed=False) -> dict:
+def run_job(path, echo=print, progress=True, detailed=False, listen=None) -> dict:
     """Run the job a config describes; returns the summary (also written as summary.json).
-    `detailed`: the distributed mode's per-level table with its CPU columns."""
+    `detailed`: the distributed mode's per-level table with its CPU columns. `listen`: an
+    endpoint for live cameras (``--listen-cameras``), instead of the capture's centroids (the
+    generated scene's, or ``[capture]``'s)."""
     from .evaluate import evaluate
     from .io.calibration import read_calibration
     from .io.truth import iter_truth
@@ -342,11 +362,18 @@ def run_job(path, echo=print, progress=True, detailed=False) -> dict:
         cap = job.capture
         base = path.parent
         calibration = base / cap.calibration
-        centroids = base / cap.centroids
+        centroids = base / cap.centroids if cap.centroids else None
         truth = base / cap.truth if cap.truth else None
         rate_hz = cap.rate_hz
-        echo(f"[1/3] capture: {centroids}")
+        echo(f"[1/3] capture: {centroids or cap.source}")
     rig = read_calibration(calibration)
+    live = None
+    if listen is not None or (job.capture is not None and job.capture.source is not None):
+        base = job.capture if job.capture is not None else LiveConfig()
+        live = LiveConfig(**{k: getattr(base, k) for k in LiveConfig.model_fields})
+        if listen is not None:
+            live = live.model_copy(update={"source": listen})
+        live = live.relative_to(path.parent)
     recon_path = out_dir / f"recon.{job.run.output_format}"
     echo(f"[2/3] reconstruct ({job.run.mode}, {len(rig)} cameras) -> {recon_path}")
     plan = None
@@ -357,9 +384,20 @@ def run_job(path, echo=print, progress=True, detailed=False) -> dict:
             plan.write(out_dir / "plan.json")
             written.append("plan.json")
         echo(f"      plan: {plan.strategy}, {plan.n_levels} levels, {len(plan.nodes)} nodes")
-    done = reconstruct_capture(job.run.mode, rig, centroids, recon_path, job.reconstruction,
-                               plan, job.runtime.relative_to(path.parent), rate_hz, progress,
-                               job.tracking, job.output.relative_to(path.parent))
+    if live is not None:
+        from .runtime.cameras import LiveSource
+        with LiveSource(live, rig.names, "--listen-cameras" if listen else "capture.source") \
+                as source:
+            echo(f"      listening for the cameras on {live.source} (Ctrl-C ends the run)")
+            done = reconstruct_capture(job.run.mode, rig, source, recon_path,
+                                       job.reconstruction, plan,
+                                       job.runtime.relative_to(path.parent), rate_hz, False,
+                                       job.tracking, job.output.relative_to(path.parent))
+    else:
+        done = reconstruct_capture(job.run.mode, rig, centroids, recon_path,
+                                   job.reconstruction, plan,
+                                   job.runtime.relative_to(path.parent), rate_hz, progress,
+                                   job.tracking, job.output.relative_to(path.parent))
     run, metrics, levels, failure = done.summary, done.metrics, done.levels, done.failure
     written += [p.name for p in recon_outputs(recon_path, rig, job.tracking)]
     summary["setup_s"] = done.setup_s

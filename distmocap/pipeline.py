@@ -280,6 +280,7 @@ class RunSummary:
     tracking: dict | None = None  # TrackingWriter.stats when the points were tracked
     publish: dict | None = None  # PointsPublisher.stats when the points were published live
     camera_error: dict | None = None  # camera_error.CameraError.to_dict of the run
+    live: dict | None = None  # runtime.cameras.LiveSource.summary when read from live cameras
 
     def to_dict(self) -> dict:
         d = dict(self.__dict__)
@@ -306,6 +307,13 @@ class RunSummary:
             p = self.publish
             lines.append(f"published: {p['frames']} frames on {p['endpoint']}, {p['dropped']} "
                          "dropped (a subscriber's queue full)")
+        if self.live:
+            v = self.live
+            lines.append(f"live cameras on {v['endpoint']}: {v['frames']} frames assembled "
+                         f"({v['incomplete_frames']} with cameras missing) from "
+                         f"{v['messages']} messages, {v['refused']} refused ({v['late']} late)"
+                         f", ended by {v['ended_by']}" +
+                         (f"; silent: {', '.join(v['silent'])}" if v['silent'] else ""))
         if self.failure:
             lines.append(f"ended early: {self.failure}")
         if self.lost_frames:
@@ -352,8 +360,8 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
                 progress: bool = True, tracking=None, on_outcome=None, points_filter=None,
                 on_result=None, publish=None, frame_slice=None,
                 camera_error: dict | None = None):
-    """The one loop of every mode: read a centroid file frame by frame, run it through a
-    stream (`distmocap.reconstruct.stream`: `LocalStream` or the distributed `Coordinator`),
+    """The one loop of every mode: read a centroid file (or live cameras) frame by frame,
+    run it through a stream (`distmocap.reconstruct.stream`: `LocalStream` or the distributed `Coordinator`),
     write every outcome in frame order (points, frame log, summary), account for every frame.
 
     The frame log's ``compute_ms`` is the reconstruction's time of the frame where the stream
@@ -367,6 +375,12 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
 
     Parameters
     ----------
+    centroids_path : a centroid file, or a frame source: an iterable of frames (``frame``,
+        ``cam``, ``uv`` and ``missing``, the names of the cameras that did not report it; e.g.
+        `distmocap.runtime.cameras.LiveSource`), which then handles Ctrl-C itself (it ends,
+        and the run commits the frames it gave), and whose ``summary()`` goes into the
+        summary's ``live``; a frame with cameras missing is logged ``ok`` with the reason
+        ``cameras missing: NAME ...``
     stream : context manager with ``run(frames) -> iterator of FrameOutcome``
     on_outcome : callable(FrameOutcome) or None, called for every outcome
     points_filter : callable(Hypotheses) -> Hypotheses or None, applied to each frame's points
@@ -391,8 +405,16 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
     t_start = time.perf_counter()
     out_path = Path(out_path)
     summary = RunSummary(camera_error=camera_error)
-    frames = iter_centroids(centroids_path, rig)  # checks the header before anything is written
-    total = count_frames(centroids_path) if progress else None
+    live = not isinstance(centroids_path, (str, Path))
+    if live:
+        if frame_slice is not None:
+            raise ValueError("frame_slice needs a centroid file")
+        frames, total = iter(centroids_path), None
+        check = _no_check  # the source ends on Ctrl-C; the run then commits what it has
+    else:
+        frames = iter_centroids(centroids_path, rig)  # checks the header before any writing
+        total = count_frames(centroids_path) if progress else None
+        check = interrupt.check
     before = None  # the frame number just before the slice
     if frame_slice is not None:
         start, stop = frame_slice
@@ -402,13 +424,16 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
         if total is not None:
             total = max(0, min(total, stop if stop is not None else total) - start)
     n_in = {}
+    missing = {}  # frame -> the cameras a live source did not have for it
     measured = False  # a frame's compute time came with its outcome
 
     def source():
         for cf in frames:
-            interrupt.check()
+            check()
             cent = centroids_from_frame(cf.frame, cf.cam, cf.uv, rig)
             n_in[cf.frame] = (len(cf.cam), len(cf.cam) - len(cent))
+            if live and cf.missing:
+                missing[cf.frame] = "cameras missing: " + " ".join(cf.missing)
             yield cf.frame, cent
 
     failure = None
@@ -432,7 +457,7 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
         try:
             with stream:
                 for outcome in stream.run(source()):
-                    interrupt.check()
+                    check()
                     f = outcome.frame
                     out.next_frame(f)
                     k, dropped = n_in.pop(f, (0, 0))
@@ -442,11 +467,13 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
                             points = points_filter(points)
                         took = outcome.compute_s if outcome.compute_s is not None \
                             else (outcome.latency_s or 0.0)
-                        account(f, "ok", k, dropped, points, 1000.0 * took)
+                        account(f, "ok", k, dropped, points, 1000.0 * took,
+                                missing.pop(f, ""))
                         if outcome.compute_s is not None:
                             measured = True
                             summary.compute_s += outcome.compute_s
                     else:
+                        missing.pop(f, None)
                         account(f, "lost", k, dropped, Hypotheses.empty(), 0.0,
                                 (outcome.reason or "lost").splitlines()[0])
                     if on_outcome is not None:
@@ -459,11 +486,13 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
             # are written empty and logged lost, so that every frame is accounted for
             failure = exc
             reason = f"not reconstructed: the run ended early ({str(exc).splitlines()[0]})"
-            for cf in frames:
+            for cf in (() if live else frames):  # a live source's later frames never came
                 out.next_frame(cf.frame)
                 account(cf.frame, "lost", len(cf.cam), 0, Hypotheses.empty(), 0.0, reason)
                 out.tick()
     metrics = getattr(stream, "metrics", None)
+    if live and hasattr(centroids_path, "summary"):
+        summary.live = centroids_path.summary()
     summary.wall_s = time.perf_counter() - t_start
     if not measured:
         summary.compute_s = summary.wall_s
@@ -472,6 +501,10 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
         failure.summary, failure.metrics = summary, metrics
         raise failure
     return summary, metrics
+
+
+def _no_check():
+    pass
 
 
 class _Outputs:

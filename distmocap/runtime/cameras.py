@@ -1,0 +1,419 @@
+"""Live cameras: the source that assembles their stream into frames, and the replay that plays a
+recorded capture as cameras.
+
+`LiveSource` binds a ZeroMQ PULL socket (``[capture] source``, ``--listen-cameras``), decodes
+every camera message (`distmocap.io.camera_stream`) and feeds the `FrameAssembler`
+(`distmocap.runtime.assembly`); iterating it yields the assembled frames in order, each with
+the cameras it misses, until every camera has sent its end of stream (or the ones that did not
+are silent), or until Ctrl-C (the run then ends cleanly on the frames it has). Refusals and
+silent cameras are logged, one line each (a camera's further refusals of one kind are counted,
+and summed up at the end). Beyond loopback the socket is a CURVE server like the points
+publisher's: ``secret_key`` and ``authorized`` (the cameras' public keys), or ``insecure``.
+
+`replay` plays a centroid file as live cameras: one sender thread (its own PUSH socket) per
+camera, each frame at ``t0 + (frame - first) / rate_hz`` (rate 0: as fast as the receiver
+takes them), then every camera's end of stream.
+"""
+
+from __future__ import annotations
+
+import logging
+import queue
+import signal
+import threading
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Optional
+
+import zmq
+from pydantic import Field
+
+from .. import interrupt
+from ..config import StrictModel
+from ..errors import ConfigError, FormatError
+from ..io import camera_stream
+from .assembly import (AssembledFrame, CameraBack, CameraSilent, FrameAssembler, Refused,
+                       StreamEnded)
+from .keys import Authenticator, is_loopback, load_authorized, load_public, load_secret
+
+__all__ = ["LiveConfig", "LiveSource", "replay"]
+
+log = logging.getLogger(__name__)
+
+POLL_S = 0.02
+"""Longest wait on the socket between checks of the timeouts and of Ctrl-C."""
+
+
+class LiveConfig(StrictModel):
+    """The live camera stream's settings (keys of ``[capture]``)."""
+
+    source: Optional[str] = Field(
+        None, description="ZeroMQ endpoint a PULL socket binds to for the live cameras' "
+        "messages (e.g. tcp://0.0.0.0:7300; docs/formats.md, live camera stream), instead of "
+        "a centroid file.")
+    frame_timeout_ms: float = Field(
+        50.0, gt=0, description="A frame goes out this long after its first camera message "
+        "even if cameras are missing (the frame log names them).")
+    silent_ms: Optional[float] = Field(
+        None, gt=0, description="A camera that sent nothing this long is reported silent (and "
+        "not awaited until it is back); default the larger of 1 s and 10 frame timeouts.")
+    max_ahead: int = Field(1000, ge=1, description="A message for a frame further than this "
+                           "beyond the last frame assembled is refused (far out of order).")
+    secret_key: Optional[str] = Field(
+        None, description="This run's key pair (NAME.key_secret of `distmocap keys`): cameras "
+        "connect with CURVE. Needed beyond loopback.")
+    authorized: Optional[str] = Field(
+        None, description="Folder of the cameras' public keys (*.key); no other sender "
+        "completes a handshake.")
+    insecure: bool = Field(False, description="Listen beyond loopback without keys (anyone "
+                           "who reaches the port can send centroids): a trusted network only.")
+
+    def relative_to(self, base) -> "LiveConfig":
+        """The same settings with the key paths read relative to `base` (a config's folder)."""
+        fix = {k: str(Path(base) / v) for k in ("secret_key", "authorized")
+               if (v := getattr(self, k)) is not None}
+        return self.model_copy(update=fix)
+
+
+class LiveSource:
+    """Assembled frames from live cameras (see the module docstring); bind at construction.
+
+    Parameters
+    ----------
+    config : LiveConfig
+    camera_names : the rig's camera names
+    what : the setting named in one-line errors
+
+    Attributes
+    ----------
+    stats : dict, what the source saw (frames, messages, refusals, late messages, frames with
+        cameras missing, silent cameras, how it ended)
+    """
+
+    def __init__(self, config: LiveConfig, camera_names, what: str = "capture.source"):
+        endpoint = config.source
+        if endpoint is None:
+            raise ConfigError(f"{what}: no endpoint to listen on")
+        secure = config.secret_key is not None
+        if not endpoint.startswith(("tcp://", "ipc://", "inproc://")):
+            raise ConfigError(f"{what}: {endpoint!r} is not a ZeroMQ endpoint "
+                              "(tcp://ADDR:PORT)")
+        if not secure and not config.insecure and not is_loopback(endpoint):
+            raise ConfigError(f"{what}: {endpoint} listens beyond loopback: set "
+                              "capture.secret_key and capture.authorized (keys of `distmocap "
+                              "keys`), or capture.insecure = true on a trusted network")
+        if secure and config.authorized is None:
+            raise ConfigError("capture.secret_key needs capture.authorized (the cameras' "
+                              "public keys)")
+        keys = load_secret(config.secret_key, "capture.secret_key") if secure else None
+        allowed = load_authorized(config.authorized, "capture.authorized") if secure else None
+        self.endpoint, self.config, self.what = endpoint, config, what
+        self.assembler = FrameAssembler(camera_names, config.frame_timeout_ms,
+                                        config.silent_ms, config.max_ahead)
+        self._held: list = []  # frames read ahead (`first_frames`), yielded first
+        self._refusals = Counter()  # (camera, kind) -> count
+        self.stats = {"endpoint": endpoint, "frames": 0, "messages": 0, "refused": 0,
+                      "late": 0, "incomplete_frames": 0, "silent": [], "ended_by": None}
+        self._ctx = zmq.Context()
+        self._auth = Authenticator(self._ctx, allowed) if secure else None
+        self._sock = self._ctx.socket(zmq.PULL)
+        self._sock.linger = 0
+        self._sock.rcvhwm = 10000
+        if keys is not None:
+            keys.server(self._sock)
+        try:
+            self._sock.bind(endpoint)
+        except zmq.ZMQError as exc:
+            self.close()
+            raise ConfigError(f"{what}: cannot bind {endpoint}: {exc}") from None
+        self._ended = False
+
+    # -- reading -----------------------------------------------------------------------------
+
+    def _step(self) -> list:
+        """Wait up to `POLL_S` for messages, feed them and the time to the assembler; the
+        frames that came out (and the end, as None)."""
+        a = self.assembler
+        signum = interrupt.take()
+        if signum is not None:
+            log.warning("%s: %s: stopping; the frames received are reconstructed",
+                        self.what, signal.Signals(signum).name)
+            self.stats["ended_by"] = signal.Signals(signum).name
+            return self._act(a.finish(time.monotonic()))
+        actions = []
+        if self._sock.poll(int(POLL_S * 1000)):
+            for _ in range(1000):
+                try:
+                    data = self._sock.recv(zmq.NOBLOCK)
+                except zmq.Again:
+                    break
+                now = time.monotonic()
+                self.stats["messages"] += 1
+                try:
+                    msg = camera_stream.decode(data, self.endpoint)
+                except FormatError as exc:
+                    actions += a.malformed(exc.reason, now, exc.camera)
+                    continue
+                actions += a.message(msg, now)
+                if a.done:
+                    break
+        actions += a.tick(time.monotonic())
+        return self._act(actions)
+
+    def _act(self, actions) -> list:
+        out = []
+        for act in actions:
+            if isinstance(act, AssembledFrame):
+                self.stats["frames"] += 1
+                if act.missing:
+                    self.stats["incomplete_frames"] += 1
+                out.append(act)
+            elif isinstance(act, Refused):
+                self._refused(act)
+            elif isinstance(act, CameraSilent):
+                self.stats["silent"].append(act.camera)
+                log.warning("%s: camera %r silent (nothing for %.1f s): its frames go on "
+                            "without it", self.what, act.camera, act.silent_s)
+            elif isinstance(act, CameraBack):
+                log.warning("%s: camera %r back after %.1f s", self.what, act.camera,
+                            act.silent_s)
+            elif isinstance(act, StreamEnded):
+                if self.stats["ended_by"] is None:
+                    self.stats["ended_by"] = "end of stream"
+                if act.silent:
+                    log.warning("%s: ended without the end of stream of the silent cameras %s",
+                                self.what, ", ".join(map(repr, act.silent)))
+                out.append(None)
+        return out
+
+    def _refused(self, act: Refused) -> None:
+        self.stats["refused"] += 1
+        kind = act.reason.split(":")[0].split(" ")[0]
+        if act.reason.startswith("late"):
+            self.stats["late"] += 1
+        key = (act.camera, kind)
+        self._refusals[key] += 1
+        if self._refusals[key] == 1:
+            where = ", ".join(x for x in (act.camera and f"camera {act.camera!r}",
+                                          act.frame is not None and f"frame {act.frame}")
+                              if x)
+            log.warning("%s: message refused%s: %s%s", self.what, f" ({where})" if where else
+                        "", act.reason, " (further ones of this camera and kind counted)")
+
+    def _frames(self):
+        """Assembled frames as they come, then None at the end."""
+        while True:
+            for item in self._step():
+                yield item
+                if item is None:
+                    return
+
+    def first_frames(self, count: int) -> list:
+        """Read ahead up to `count` frames with centroids (they are yielded first when the
+        source is iterated): what ``camera_error_px = "auto"`` is measured on."""
+        if self._ended:
+            return [f for f in self._held if f is not None and len(f.cam)]
+        gen = self._frames()
+        self._gen = gen
+        n = 0
+        for item in gen:
+            self._held.append(item)
+            if item is None:
+                self._ended = True
+                break
+            if len(item.cam):
+                n += 1
+                if n >= count:
+                    break
+        return [f for f in self._held if f is not None and len(f.cam)]
+
+    def __iter__(self):
+        """The assembled frames (`AssembledFrame`: frame, cam, uv, missing), in order."""
+        held, self._held = self._held, []
+        for item in held:
+            if item is None:
+                return
+            yield item
+        gen = getattr(self, "_gen", None) or self._frames()
+        for item in gen:
+            if item is None:
+                return
+            yield item
+
+    def summary(self) -> dict:
+        """The stats with the refusals by camera and kind."""
+        d = dict(self.stats)
+        d["refusals"] = {f"{c or '?'}: {k}": n for (c, k), n in self._refusals.items()}
+        return d
+
+    def close(self) -> None:
+        if self._refusals:
+            more = {k: n for k, n in self._refusals.items() if n > 1}
+            if more:
+                log.warning("%s: messages refused: %s", self.what, ", ".join(
+                    f"{n} ({c or '?'}, {k})" for (c, k), n in sorted(more.items(),
+                                                                     key=str)))
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+        if self._auth is not None:
+            self._auth.stop()
+            self._auth = None
+        self._ctx.term()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+
+# -- replay ----------------------------------------------------------------------------------
+
+def replay(centroids_path, rig, endpoint: str, rate_hz: float = 0.0, cameras=None,
+           secret_key=None, server_key=None, stop=None, progress=None) -> dict:
+    """Play a centroid file as live cameras: one sender thread (its own PUSH socket connected
+    to `endpoint`) per camera of `cameras` (default: every camera of the rig), every frame of
+    the file at ``t0 + (frame - first frame) / rate_hz`` (`rate_hz` 0: as fast as the receiver
+    takes them), a camera with no centroids in a frame sending an empty message; then each
+    camera's end of stream. `stop` (threading.Event): set to end early (the end messages are
+    still sent). CURVE: `secret_key` (this sender's .key_secret) and `server_key` (the run's
+    public key file).
+
+    Returns
+    -------
+    dict: frames read, messages sent per camera, wall seconds, whether it was stopped
+    """
+    from ..io.centroids import iter_centroids
+
+    names = list(rig.names) if cameras is None else list(cameras)
+    unknown = [n for n in names if n not in rig.names]
+    if unknown:
+        raise ConfigError(f"replay --cameras: {', '.join(map(repr, unknown))} not in the "
+                          "calibration")
+    if (secret_key is None) != (server_key is None):
+        raise ConfigError("replay: --secret-key and --server-key go together")
+    if secret_key is None and not is_loopback(endpoint) and endpoint.startswith("tcp://"):
+        log.warning("replay: %s is beyond loopback and sent to without keys: the run must "
+                    "listen with capture.insecure", endpoint)
+    keys = load_secret(secret_key, "--secret-key") if secret_key else None
+    server = load_public(server_key, "--server-key") if server_key else None
+    frames = iter_centroids(centroids_path, rig)  # the header checked before anything is sent
+    index = {n: rig.names.index(n) for n in names}
+    stop = stop or threading.Event()
+    ctx = zmq.Context()
+    queues = {n: queue.Queue(maxsize=8) for n in names}
+    sent = dict.fromkeys(names, 0)
+    errors = []
+    t0 = [None]
+    first = [None]
+
+    def reader():
+        try:
+            for cf in frames:
+                if stop.is_set():
+                    break
+                if first[0] is None:
+                    first[0], t0[0] = cf.frame, time.monotonic()
+                for n in names:
+                    rows = cf.cam == index[n]
+                    item = (cf.frame, cf.uv[rows])
+                    while not stop.is_set():
+                        try:
+                            queues[n].put(item, timeout=0.1)
+                            break
+                        except queue.Full:
+                            pass
+        except Exception as exc:  # noqa: BLE001 - reported by the caller, in one line
+            errors.append(exc)
+            stop.set()
+        finally:
+            for q in queues.values():
+                _put_end(q, stop)
+
+    def sender(name):
+        sock = ctx.socket(zmq.PUSH)
+        sock.sndhwm = 16
+        sock.linger = 2000
+        if keys is not None:
+            keys.client(sock, server)
+        sock.connect(endpoint)
+        try:
+            while True:
+                item = queues[name].get()
+                if item is None or stop.is_set():
+                    break
+                frame, uv = item
+                if rate_hz > 0:
+                    wait = t0[0] + (frame - first[0]) / rate_hz - time.monotonic()
+                    if wait > 0 and stop.wait(wait):
+                        break
+                data = camera_stream.encode_frame(name, frame, (frame - first[0]) / (
+                    rate_hz or 100.0), uv)
+                while not stop.is_set():
+                    try:
+                        sock.send(data, zmq.NOBLOCK)
+                        sent[name] += 1
+                        break
+                    except zmq.Again:
+                        time.sleep(0.001)
+            _send_end(sock, camera_stream.encode_end(name, sent[name]), stop)
+        finally:
+            sock.close()
+
+    t_start = time.monotonic()
+    threads = [threading.Thread(target=reader, name="replay-reader", daemon=True)]
+    threads += [threading.Thread(target=sender, args=(n,), name=f"replay-{n}", daemon=True)
+                for n in names]
+    for t in threads:
+        t.start()
+    try:
+        for t in threads:
+            while t.is_alive():
+                t.join(0.1)
+                if progress is not None:
+                    progress(sent)
+    except BaseException:
+        stop.set()
+        for t in threads:
+            t.join(3.0)
+        ctx.term()
+        raise
+    ctx.term()
+    if errors:
+        raise errors[0]
+    return {"cameras": len(names), "messages": dict(sent),
+            "frames": max(sent.values()) if sent else 0,
+            "wall_s": time.monotonic() - t_start, "stopped": stop.is_set()}
+
+
+def _put_end(q, stop):
+    """The end marker into a sender's queue (waiting for room; when stopped, the frames the
+    sender will not send make room)."""
+    while True:
+        try:
+            q.put(None, timeout=0.1)
+            return
+        except queue.Full:
+            if stop.is_set():
+                try:
+                    q.get_nowait()
+                except queue.Empty:
+                    pass
+
+
+def _send_end(sock, data, stop):
+    """A camera's end of stream: waits for room while running; stopped, gives up after 1 s."""
+    deadline = None
+    while True:
+        try:
+            sock.send(data, zmq.NOBLOCK)
+            return
+        except zmq.Again:
+            if stop.is_set():
+                deadline = deadline or time.monotonic() + 1.0
+                if time.monotonic() > deadline:
+                    return
+            time.sleep(0.002)
