@@ -1,0 +1,398 @@
+"""Live cameras: the camera message schema, the frame assembler (a pure state machine, no
+sockets, time passed in), and runs over the live source on 127.0.0.1 fed by `replay`."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import textwrap
+import threading
+import time
+
+import msgpack
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from conftest import ring_scene_toml
+from distmocap.cli import main
+from distmocap.errors import ConfigError, FormatError
+from distmocap.io import camera_stream as cs
+from distmocap.runtime.assembly import (AssembledFrame, CameraBack, CameraSilent,
+                                        FrameAssembler, Refused, StreamEnded)
+
+CAMS = ("a", "b", "c")
+
+
+def frame_msg(camera, frame, uv=((1.0, 2.0),)):
+    return cs.decode(cs.encode_frame(camera, frame, frame / 100.0, np.array(uv, float)))
+
+
+def end_msg(camera, frames=0):
+    return cs.decode(cs.encode_end(camera, frames))
+
+
+def of(kind, actions):
+    return [a for a in actions if isinstance(a, kind)]
+
+
+# --------------------------------------------------------------------------------------------
+# the schema
+# --------------------------------------------------------------------------------------------
+
+
+def test_camera_message_round_trip():
+    uv = np.array([[1.5, 2.5], [100.25, 7.0]])
+    m = cs.decode(cs.encode_frame("cam_1", 12, 0.12, uv, size=[3.0, 4.0],
+                                  intensity=[10.0, 20.0]))
+    assert (m.kind, m.camera, m.frame, m.time_s) == ("frame", "cam_1", 12, 0.12)
+    np.testing.assert_array_equal(m.uv, uv)
+    np.testing.assert_array_equal(m.size, [3.0, 4.0])
+    np.testing.assert_array_equal(m.intensity, [10.0, 20.0])
+    e = cs.decode(cs.encode_end("cam_1", 13))
+    assert e.is_end and e.frames == 13 and e.camera == "cam_1"
+    empty = cs.decode(cs.encode_frame("cam_1", 13, 0.13, np.zeros((0, 2))))
+    assert empty.uv.shape == (0, 2) and empty.size is None
+
+
+def _raw(**over):
+    msg = {"schema": cs.SCHEMA, "version": cs.VERSION, "kind": "frame", "camera": "cam_7",
+           "frame": 5, "time_s": 0.05, "uv": np.zeros(4).tobytes()}
+    msg.update(over)
+    return msgpack.packb({k: v for k, v in msg.items() if v is not None}, use_bin_type=True)
+
+
+@pytest.mark.parametrize("data, needles", [
+    (b"\xc1garbage", ["not a msgpack message"]),
+    (msgpack.packb({"schema": "other"}), ["not a distmocap.camera message"]),
+    (_raw(version=2), ["camera 'cam_7'", "frame 5", "version 2", "reads version 1"]),
+    (_raw(uv=b"\x00" * 20), ["camera 'cam_7'", "frame 5", "uv holds 20 bytes"]),
+    (_raw(uv=[1.0, 2.0]), ["camera 'cam_7'", "frame 5", "uv must be bytes"]),
+    (_raw(frame=-1), ["camera 'cam_7'", "frame must be an int >= 0"]),
+    (_raw(time_s=float("nan")), ["frame 5", "time_s must be a finite number"]),
+    (_raw(camera=""), ["no camera name"]),
+    (_raw(kind="hello"), ["unknown kind 'hello'"]),
+    (_raw(size=np.zeros(3).tobytes()), ["size holds 24 bytes, expected 16 bytes for 2"]),
+])
+def test_malformed_camera_messages_are_one_line_format_errors(data, needles):
+    with pytest.raises(FormatError) as info:
+        cs.decode(data, "tcp://127.0.0.1:1")
+    text = str(info.value)
+    assert "\n" not in text and text.startswith("tcp://127.0.0.1:1")
+    for needle in needles:
+        assert needle in text, (needle, text)
+
+
+# --------------------------------------------------------------------------------------------
+# the assembler
+# --------------------------------------------------------------------------------------------
+
+
+def test_a_frame_goes_out_when_every_camera_reported_in_rig_order():
+    a = FrameAssembler(CAMS, frame_timeout_ms=50)
+    assert a.message(frame_msg("c", 0, [[5, 5]]), 0.0) == []
+    assert a.message(frame_msg("a", 0, [[1, 1], [2, 2]]), 0.001) == []
+    (f,) = a.message(frame_msg("b", 0, []), 0.002)
+    assert isinstance(f, AssembledFrame) and f.frame == 0 and f.missing == ()
+    np.testing.assert_array_equal(f.cam, [0, 0, 2])
+    np.testing.assert_array_equal(f.uv, [[1, 1], [2, 2], [5, 5]])
+    assert f.last_s == 0.002
+
+
+def test_a_late_camera_is_left_out_after_the_timeout_and_refused_when_it_comes():
+    a = FrameAssembler(CAMS, frame_timeout_ms=50)
+    a.message(frame_msg("a", 0), 0.0)
+    a.message(frame_msg("b", 0), 0.01)
+    assert a.tick(0.049) == []
+    (f,) = a.tick(0.05)
+    assert f.frame == 0 and f.missing == ("c",)
+    (r,) = a.message(frame_msg("c", 0), 0.06)
+    assert isinstance(r, Refused) and r.camera == "c" and r.reason.startswith("late")
+    # its next frame is taken again
+    a.message(frame_msg("a", 1), 0.07)
+    a.message(frame_msg("b", 1), 0.07)
+    (f1,) = a.message(frame_msg("c", 1), 0.08)
+    assert f1.frame == 1 and f1.missing == ()
+
+
+def test_frames_come_out_in_order():
+    a = FrameAssembler(("a", "b"), frame_timeout_ms=50)
+    a.message(frame_msg("a", 0), 0.0)
+    # frame 1 is complete before frame 0: it waits for frame 0
+    assert a.message(frame_msg("a", 1), 0.01) == []
+    assert a.message(frame_msg("b", 1), 0.01) == []
+    out = a.tick(0.05)
+    assert [f.frame for f in out] == [0, 1] and out[0].missing == ("b",) and out[1].missing == ()
+    # a frame number nobody reported is not made up
+    a.message(frame_msg("a", 3), 0.06)
+    (f3,) = a.message(frame_msg("b", 3), 0.06)
+    assert f3.frame == 3 and a.emitted == 3
+
+
+def test_a_silent_camera_is_reported_once_not_awaited_and_its_recovery_once():
+    a = FrameAssembler(("a", "b"), frame_timeout_ms=10, silent_ms=100)
+    events = []
+    t = 0.0
+    for frame in range(30):  # b stops after frame 4
+        t = frame * 0.01
+        events += a.message(frame_msg("a", frame), t)
+        if frame < 5:
+            events += a.message(frame_msg("b", frame), t)
+        events += a.tick(t + 0.005)
+    silent = of(CameraSilent, events)
+    assert len(silent) == 1 and silent[0].camera == "b"
+    assert a.silent == ("b",)
+    frames = of(AssembledFrame, events)
+    assert [f.frame for f in frames] == list(range(len(frames)))
+    assert all(f.missing == ("b",) for f in frames[5:])
+    # once silent, b is not awaited: a's frame goes out at once
+    (f,) = a.message(frame_msg("a", 30), t + 0.01)
+    assert f.frame == 30 and f.missing == ("b",)
+    back = a.message(frame_msg("b", 31), t + 0.02)
+    assert of(CameraBack, back) == [CameraBack("b", pytest.approx(t + 0.02 - 0.04))]
+    assert a.silent == ()
+    assert of(AssembledFrame, a.message(frame_msg("a", 31), t + 0.02))[0].missing == ()
+    assert of(CameraBack, a.tick(t + 0.03)) == []
+
+
+def test_refusals_unknown_camera_malformed_repeated_and_far_out_of_order():
+    a = FrameAssembler(("a", "b"), frame_timeout_ms=50, max_ahead=100)
+    (r,) = a.message(frame_msg("zz", 0), 0.0)
+    assert isinstance(r, Refused) and r.camera == "zz" and "unknown camera" in r.reason
+    (r,) = a.malformed("uv holds 3 bytes", 0.0, "a")
+    assert r == Refused("uv holds 3 bytes", "a")
+    a.message(frame_msg("a", 10), 0.0)
+    (r,) = a.message(frame_msg("a", 10), 0.001)
+    assert "out of order or repeated" in r.reason and r.frame == 10
+    (r,) = a.message(frame_msg("a", 9), 0.001)
+    assert "frame 9 after frame 10" in r.reason
+    (r,) = a.message(frame_msg("b", 500), 0.002)
+    assert "far out of order" in r.reason and r.frame == 500
+    (f,) = a.message(frame_msg("b", 10), 0.003)
+    assert f.frame == 10 and f.missing == ()
+    assert a.refused == 5 and not a.done
+
+
+def test_the_stream_ends_when_every_camera_ended_with_the_frames_held():
+    a = FrameAssembler(CAMS, frame_timeout_ms=50)
+    a.message(frame_msg("a", 0), 0.0)
+    a.message(frame_msg("b", 0), 0.0)
+    assert a.message(end_msg("a", 1), 0.01) == []
+    assert a.message(end_msg("b", 1), 0.01) == []
+    a.message(frame_msg("c", 1), 0.02)  # frame 0 complete now that a and b ended? c lacks it
+    out = a.message(end_msg("c", 1), 0.03)
+    frames, ends = of(AssembledFrame, out), of(StreamEnded, out)
+    assert [f.frame for f in frames] == [0, 1]
+    assert frames[0].missing == ("c",) and frames[1].missing == ("a", "b")
+    assert ends == [StreamEnded(("a", "b", "c"), ())] and a.done
+    (r,) = a.message(frame_msg("a", 2), 0.04)
+    assert "ended" in r.reason
+
+
+def test_the_stream_ends_when_the_cameras_that_did_not_end_are_silent():
+    a = FrameAssembler(("a", "b"), frame_timeout_ms=10, silent_ms=100)
+    a.message(frame_msg("a", 0), 0.0)
+    a.message(frame_msg("b", 0), 0.0)
+    a.message(frame_msg("a", 1), 0.01)
+    assert of(StreamEnded, a.message(end_msg("a", 2), 0.02)) == []
+    out = a.tick(0.2)
+    assert of(CameraSilent, out) and of(StreamEnded, out) == [StreamEnded(("a",), ("b",))]
+    assert [f.frame for f in of(AssembledFrame, out)] == [] and a.done
+
+
+def test_finish_flushes_what_is_held():
+    a = FrameAssembler(("a", "b"), frame_timeout_ms=1000)
+    a.message(frame_msg("a", 4), 0.0)
+    out = a.finish(0.01)
+    assert [f.frame for f in of(AssembledFrame, out)] == [4] and a.done
+    assert of(StreamEnded, out) == [StreamEnded((), ("a", "b"))]
+
+
+# --------------------------------------------------------------------------------------------
+# runs over the live source, on 127.0.0.1
+# --------------------------------------------------------------------------------------------
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def capture(tmp_path_factory):
+    from distmocap.io.calibration import read_calibration
+    from distmocap.jobs import plan_for
+    from distmocap.config import load_toml
+    from distmocap.scene.scenarios import parse_scene_config, write_scene
+
+    d = tmp_path_factory.mktemp("live")
+    (d / "scene.toml").write_text(ring_scene_toml(frames=30, noise_px=0.3))
+    write_scene(parse_scene_config(load_toml(d / "scene.toml"), "scene"), d)
+    rig = read_calibration(d / "calibration.toml")
+    return d, rig, plan_for(rig)
+
+
+def _file_run(capture, mode, out, params=None):
+    from distmocap.jobs import reconstruct_capture
+    from distmocap.reconstruct.params import ReconstructionParams
+    d, rig, plan = capture
+    return reconstruct_capture(mode, rig, d / "centroids.csv", out,
+                               params or ReconstructionParams(), plan, progress=False).summary
+
+
+def _live_run(capture, mode, out, endpoint, senders, **live):
+    from distmocap.jobs import reconstruct_capture
+    from distmocap.reconstruct.params import ReconstructionParams
+    from distmocap.runtime.cameras import LiveConfig, LiveSource
+    d, rig, plan = capture
+    with LiveSource(LiveConfig(source=endpoint, **live), rig.names) as src:
+        threads = [threading.Thread(target=s, daemon=True) for s in senders]
+        for t in threads:
+            t.start()
+        done = reconstruct_capture(mode, rig, src, out, ReconstructionParams(), plan,
+                                   progress=False)
+        for t in threads:
+            t.join(10)
+    return done.summary
+
+
+def _rows(path):
+    return [line.split(",") for line in path.read_text().splitlines()[1:]]
+
+
+@pytest.mark.parametrize("mode", ["centralized", "tree"])
+def test_a_replayed_capture_gives_the_points_of_the_file(capture, tmp_path, mode):
+    from distmocap.runtime.cameras import replay
+    d, rig, _ = capture
+    endpoint = f"tcp://127.0.0.1:{free_port()}"
+    file_sum = _file_run(capture, mode, tmp_path / "file.csv")
+    live_sum = _live_run(capture, mode, tmp_path / "live.csv", endpoint,
+                         [lambda: replay(d / "centroids.csv", rig, endpoint, 0.0)],
+                         frame_timeout_ms=5000)
+    assert (tmp_path / "live.csv").read_bytes() == (tmp_path / "file.csv").read_bytes()
+    live_log, file_log = _rows(tmp_path / "live.frames.csv"), _rows(tmp_path / "file.frames.csv")
+    assert [r[:4] + r[5:] for r in live_log] == [r[:4] + r[5:] for r in file_log]
+    assert live_sum.ok == file_sum.ok == 30
+    v = live_sum.live
+    assert v["frames"] == 30 and v["incomplete_frames"] == 0 and v["refused"] == 0
+    assert v["ended_by"] == "end of stream" and v["messages"] == 30 * len(rig) + len(rig)
+    assert "live cameras on" in live_sum.format()
+
+
+KILLED_SENDER = textwrap.dedent("""
+    import sys, time, zmq, numpy as np
+    from distmocap.io import camera_stream as cs
+    endpoint, camera = sys.argv[1], sys.argv[2]
+    sock = zmq.Context().socket(zmq.PUSH)
+    sock.connect(endpoint)
+    for frame in range(1000):
+        sock.send(cs.encode_frame(camera, frame, frame / 50, np.zeros((0, 2))))
+        print(frame, flush=True)
+        time.sleep(0.02)
+""")
+
+
+def test_a_killed_camera_sender_leaves_its_camera_missing_and_the_run_goes_on(capture,
+                                                                              tmp_path):
+    from distmocap.runtime.cameras import replay
+    d, rig, _ = capture
+    endpoint = f"tcp://127.0.0.1:{free_port()}"
+    victim = rig.names[3]
+    others = [n for n in rig.names if n != victim]
+    proc = subprocess.Popen([sys.executable, "-c", KILLED_SENDER, endpoint, victim],
+                            stdout=subprocess.PIPE, text=True)
+
+    def kill_after_a_few_frames():
+        for line in proc.stdout:
+            if int(line) >= 5:
+                break
+        proc.kill()
+        proc.wait()
+
+    try:
+        def play():
+            time.sleep(0.3)  # the victim is under way
+            replay(d / "centroids.csv", rig, endpoint, 50.0, others)
+
+        summary = _live_run(capture, "centralized", tmp_path / "live.csv", endpoint,
+                            [kill_after_a_few_frames, play], frame_timeout_ms=60,
+                            silent_ms=300)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert summary.frames == 30 and summary.lost == 0 and summary.ok == 30
+    log = _rows(tmp_path / "live.frames.csv")
+    missing = [r for r in log if r[5] == f"cameras missing: {victim}"]
+    assert missing and all(r[1] == "ok" for r in log)
+    assert int(log[-1][0]) == 29 and log[-1][5] == f"cameras missing: {victim}"
+    assert summary.live["silent"] == [victim]
+    assert summary.live["ended_by"] == "end of stream"
+
+
+def test_beyond_loopback_the_source_needs_keys_or_insecure(capture):
+    from distmocap.runtime.cameras import LiveConfig, LiveSource
+    _, rig, _ = capture
+    with pytest.raises(ConfigError, match="listens beyond loopback.*capture.insecure"):
+        LiveSource(LiveConfig(source="tcp://0.0.0.0:7399"), rig.names)
+    with pytest.raises(ConfigError, match="capture.secret_key needs capture.authorized"):
+        LiveSource(LiveConfig(source="tcp://0.0.0.0:7399", secret_key="x"), rig.names)
+
+
+def test_curve_keys_admit_an_authorized_camera(capture, tmp_path):
+    from distmocap.runtime.cameras import replay
+    from distmocap.runtime.keys import make_keys
+    d, rig, _ = capture
+    make_keys("run", tmp_path / "keys")
+    (tmp_path / "cams").mkdir()
+    make_keys("camera", tmp_path / "cams")
+    port = free_port()
+    endpoint = f"tcp://127.0.0.1:{port}"
+    summary = _live_run(capture, "centralized", tmp_path / "live.csv", endpoint,
+                        [lambda: replay(d / "centroids.csv", rig, endpoint, 0.0,
+                                        secret_key=tmp_path / "cams" / "camera.key_secret",
+                                        server_key=tmp_path / "keys" / "run.key")],
+                        frame_timeout_ms=5000, secret_key=str(tmp_path / "keys/run.key_secret"),
+                        authorized=str(tmp_path / "cams"))
+    assert summary.ok == 30 and summary.live["incomplete_frames"] == 0
+
+
+def test_cli_reconstruct_listen_cameras(capture, tmp_path):
+    from distmocap.runtime.cameras import replay
+    d, rig, _ = capture
+    endpoint = f"tcp://127.0.0.1:{free_port()}"
+    out = tmp_path / "cli.csv"
+    t = threading.Thread(target=lambda: replay(d / "centroids.csv", rig, endpoint, 200.0),
+                         daemon=True)
+    t.start()
+    r = CliRunner().invoke(main, ["reconstruct", "--calibration", str(d / "calibration.toml"),
+                                  "--listen-cameras", endpoint, "--out", str(out)])
+    t.join(10)
+    assert r.exit_code == 0, (r.output, r.exception)
+    assert "ended by end of stream" in r.stdout and "frames: 30 (ok 30" in r.stdout
+    both = CliRunner().invoke(main, ["reconstruct", "--calibration", str(d / "calibration.toml"),
+                                     "--out", str(out)])
+    assert both.exit_code == 1 and "--centroids FILE or --listen-cameras" in both.stderr
+
+
+def test_cli_replay_sends_every_camera_then_its_end(capture):
+    from distmocap.runtime.cameras import LiveConfig, LiveSource
+    d, rig, _ = capture
+    endpoint = f"tcp://127.0.0.1:{free_port()}"
+    got = []
+    with LiveSource(LiveConfig(source=endpoint, frame_timeout_ms=5000, silent_ms=500),
+                    rig.names) as src:
+        t = threading.Thread(target=lambda: got.extend(src), daemon=True)
+        t.start()
+        r = CliRunner().invoke(main, ["replay", "--centroids", str(d / "centroids.csv"),
+                                      "--calibration", str(d / "calibration.toml"),
+                                      "--to", endpoint, "--cameras",
+                                      ",".join(rig.names[:4])])
+        t.join(20)
+        assert not t.is_alive()
+    assert r.exit_code == 0, r.output
+    assert "replayed 30 frames of 4 cameras" in r.stdout
+    assert [f.frame for f in got] == list(range(30))
+    assert all(f.missing == tuple(rig.names[4:]) for f in got)
+    assert src.stats["silent"] == list(rig.names[4:])
