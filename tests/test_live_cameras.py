@@ -262,7 +262,7 @@ def _rows(path):
     return [line.split(",") for line in path.read_text().splitlines()[1:]]
 
 
-@pytest.mark.parametrize("mode", ["centralized", "tree"])
+@pytest.mark.parametrize("mode", ["centralized", "tree", "distributed"])
 def test_a_replayed_capture_gives_the_points_of_the_file(capture, tmp_path, mode):
     from distmocap.runtime.cameras import replay
     d, rig, _ = capture
@@ -331,6 +331,36 @@ def test_a_killed_camera_sender_leaves_its_camera_missing_and_the_run_goes_on(ca
     assert summary.live["ended_by"] == "end of stream"
 
 
+def test_ctrl_c_ends_a_live_run_cleanly_with_the_frames_received(capture, tmp_path):
+    import os
+    import signal
+
+    from distmocap import interrupt
+    from distmocap.runtime.cameras import replay
+    d, rig, _ = capture
+    endpoint = f"tcp://127.0.0.1:{free_port()}"
+    stop = threading.Event()
+
+    def ctrl_c():
+        time.sleep(0.35)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    old = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    interrupt.install()
+    try:
+        summary = _live_run(capture, "centralized", tmp_path / "live.csv", endpoint,
+                            [lambda: replay(d / "centroids.csv", rig, endpoint, 40.0,
+                                            stop=stop), ctrl_c], frame_timeout_ms=1000)
+    finally:
+        stop.set()
+        signal.signal(signal.SIGINT, old[0])
+        signal.signal(signal.SIGTERM, old[1])
+    assert summary.live["ended_by"] == "SIGINT"
+    assert 3 <= summary.frames < 30 and summary.lost == 0
+    log = _rows(tmp_path / "live.frames.csv")
+    assert len(log) == summary.frames and (tmp_path / "live.csv").is_file()
+
+
 def test_beyond_loopback_the_source_needs_keys_or_insecure(capture):
     from distmocap.runtime.cameras import LiveConfig, LiveSource
     _, rig, _ = capture
@@ -374,6 +404,46 @@ def test_cli_reconstruct_listen_cameras(capture, tmp_path):
     both = CliRunner().invoke(main, ["reconstruct", "--calibration", str(d / "calibration.toml"),
                                      "--out", str(out)])
     assert both.exit_code == 1 and "--centroids FILE or --listen-cameras" in both.stderr
+
+
+def test_run_config_capture_source_and_listen_cameras(capture, tmp_path):
+    import json
+
+    from distmocap.runtime.cameras import replay
+    d, rig, _ = capture
+    port = free_port()
+    cfg = tmp_path / "live.toml"
+    cfg.write_text(f"""
+[run]
+out_dir = "{tmp_path / 'out'}"
+[capture]
+calibration = "{d / 'calibration.toml'}"
+truth = "{d / 'truth.csv'}"
+source = "tcp://127.0.0.1:{port}"
+frame_timeout_ms = 5000
+""")
+    t = threading.Thread(target=lambda: replay(d / "centroids.csv", rig,
+                                               f"tcp://127.0.0.1:{port}", 0.0), daemon=True)
+    t.start()
+    r = CliRunner().invoke(main, ["run", "--config", str(cfg), "--quiet"])
+    t.join(10)
+    assert r.exit_code == 0, (r.output, r.exception)
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["reconstruction"]["live"]["frames"] == 30
+    assert summary["evaluation"]["found"] > 0
+    # --listen-cameras overrides the capture's input; both inputs or none: one line
+    port2 = free_port()
+    t = threading.Thread(target=lambda: replay(d / "centroids.csv", rig,
+                                               f"tcp://127.0.0.1:{port2}", 0.0), daemon=True)
+    t.start()
+    r = CliRunner().invoke(main, ["run", "--config", str(cfg), "--quiet", "--listen-cameras",
+                                  f"tcp://127.0.0.1:{port2}"])
+    t.join(10)
+    assert r.exit_code == 0, (r.output, r.exception)
+    assert f"listening for the cameras on tcp://127.0.0.1:{port2}" in r.stdout
+    cfg.write_text(cfg.read_text() + f'centroids = "{d / "centroids.csv"}"\n')
+    r = CliRunner().invoke(main, ["run", "--config", str(cfg), "--quiet"])
+    assert r.exit_code == 1 and "centroids (a file) or source" in r.stderr, r.output
 
 
 def test_cli_replay_sends_every_camera_then_its_end(capture):
