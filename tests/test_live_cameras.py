@@ -116,6 +116,17 @@ def test_a_late_camera_is_left_out_after_the_timeout_and_refused_when_it_comes()
     assert f1.frame == 1 and f1.missing == ()
 
 
+def test_timeouts_are_judged_at_ticks_so_a_busy_reader_loses_nothing_queued():
+    a = FrameAssembler(("a", "b"), frame_timeout_ms=50)
+    a.message(frame_msg("a", 0), 0.0)
+    # the reader was busy for a second; b's message was queued all along
+    (f,) = a.message(frame_msg("b", 0), 1.0)
+    assert f.frame == 0 and f.missing == ()
+    a.message(frame_msg("a", 1), 1.0)
+    (f,) = a.tick(1.05)
+    assert f.frame == 1 and f.missing == ("b",)
+
+
 def test_frames_come_out_in_order():
     a = FrameAssembler(("a", "b"), frame_timeout_ms=50)
     a.message(frame_msg("a", 0), 0.0)
@@ -198,7 +209,8 @@ def test_the_stream_ends_when_the_cameras_that_did_not_end_are_silent():
     assert of(StreamEnded, a.message(end_msg("a", 2), 0.02)) == []
     out = a.tick(0.2)
     assert of(CameraSilent, out) and of(StreamEnded, out) == [StreamEnded(("a",), ("b",))]
-    assert [f.frame for f in of(AssembledFrame, out)] == [] and a.done
+    (f1,) = of(AssembledFrame, out)
+    assert f1.frame == 1 and f1.missing == ("b",) and a.done
 
 
 def test_finish_flushes_what_is_held():

@@ -4,8 +4,10 @@
 and the time (it has no clock of its own: every event carries ``now``, seconds on any monotonic
 clock) and returns what to do:
 
-- `AssembledFrame`: a frame, once every awaited camera reported it, or ``frame_timeout_ms``
-  after its first message (it then names the cameras missing); frames come out in increasing
+- `AssembledFrame`: a frame, once every awaited camera reported it, or at the first `tick`
+  ``frame_timeout_ms`` or more after its first message (it then names the cameras missing;
+  timeouts are judged at ticks only, so that a reader that was busy hands over every message
+  it has queued before it ticks: a message is late only when it was not there); frames come out in increasing
   frame order, each once; a frame number no camera reported is not emitted (the pipeline logs
   it empty);
 - `CameraSilent` / `CameraBack`: a camera (not ended) that sent nothing for ``silent_ms`` while
@@ -140,7 +142,7 @@ class FrameAssembler:
         out = self._hear(c, now)
         if msg.is_end:
             self._ended[c] = True
-            out += self._emit_ready(now)
+            out += self._emit_ready(now, expire=False)
             return out + self._maybe_end(now)
         f = int(msg.frame)
         if f <= self._last_frame[c]:
@@ -165,7 +167,7 @@ class FrameAssembler:
             p = self._pending[f] = _Pending(now, now)
         p.parts[c] = np.asarray(msg.uv, dtype=np.float64).reshape(-1, 2)
         p.last_s = max(p.last_s, now)
-        return out + self._emit_ready(now)
+        return out + self._emit_ready(now, expire=False)
 
     def malformed(self, reason: str, now: float, camera: str | None = None) -> list:
         """A message that could not be decoded (`reason`: its one-line FormatError)."""
@@ -230,13 +232,15 @@ class FrameAssembler:
         awaited = np.flatnonzero(self._awaited())
         return all(c in p.parts for c in awaited.tolist())
 
-    def _emit_ready(self, now) -> list:
+    def _emit_ready(self, now, expire=True) -> list:
         """The frames that may go out now, in order: the lowest pending frame goes when it is
-        complete or timed out, or when a later frame timed out (order is kept)."""
+        complete or (`expire`: at a `tick`) timed out, or when a later frame timed out (order
+        is kept)."""
         if not self._pending:
             return []
         order = sorted(self._pending)
-        expired = [f for f in order if now - self._pending[f].first_s >= self.timeout_s]
+        expired = [f for f in order if now - self._pending[f].first_s >= self.timeout_s] \
+            if expire else []
         upto = expired[-1] if expired else None
         ready = []
         for f in order:

@@ -142,8 +142,10 @@ class LiveSource:
             self.stats["ended_by"] = signal.Signals(signum).name
             return self._act(a.finish(time.monotonic()))
         actions = []
+        # every message queued is handed over before the timeouts are judged (`tick`): while
+        # the reconstruction was busy they queued here, none of them late
         if self._sock.poll(int(POLL_S * 1000)):
-            for _ in range(1000):
+            for _ in range(100000):
                 try:
                     data = self._sock.recv(zmq.NOBLOCK)
                 except zmq.Again:
