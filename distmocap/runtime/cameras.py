@@ -41,6 +41,9 @@ __all__ = ["LiveConfig", "LiveSource", "replay"]
 
 log = logging.getLogger(__name__)
 
+SEND_QUEUE = 100000
+"""Messages a replayed camera at a frame rate queues for a busy receiver before it waits."""
+
 POLL_S = 0.02
 """Longest wait on the socket between checks of the timeouts and of Ctrl-C."""
 
@@ -337,7 +340,10 @@ def replay(centroids_path, rig, endpoint: str, rate_hz: float = 0.0, cameras=Non
 
     def sender(name):
         sock = ctx.socket(zmq.PUSH)
-        sock.sndhwm = 16
+        # as fast as the receiver takes them: a short queue holds the cameras together; at a
+        # frame rate the senders never wait for a busy receiver (as real cameras do not): its
+        # messages queue up, every camera's alike, and none of them turns late
+        sock.sndhwm = 16 if rate_hz <= 0 else SEND_QUEUE
         sock.linger = 2000
         if keys is not None:
             keys.client(sock, server)
