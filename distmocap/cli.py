@@ -316,8 +316,10 @@ def reconstruct(calibration_path, centroids_path, listen, out_path, mode, plan_p
     rig = read_calibration(_existing_file(calibration_path, "calibration"))
     params = load_reconstruction_params(
         _existing_file(config_path, "reconstruction config") if config_path else None)
-    if (centroids_path is None) == (listen is None):
-        raise DistmocapError("give --centroids FILE or --listen-cameras ENDPOINT (one of them)")
+    if centroids_path is None and listen is None:
+        raise click.UsageError("Missing option '--centroids' (or --listen-cameras ENDPOINT)")
+    if centroids_path is not None and listen is not None:
+        raise DistmocapError("give --centroids FILE or --listen-cameras ENDPOINT, not both")
     if centroids_path is not None:
         _existing_file(centroids_path, "centroids")
     if stats_path is not None:

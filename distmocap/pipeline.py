@@ -313,7 +313,10 @@ class RunSummary:
                          f"({v['incomplete_frames']} with cameras missing) from "
                          f"{v['messages']} messages, {v['refused']} refused ({v['late']} late)"
                          f", ended by {v['ended_by']}" +
-                         (f"; silent: {', '.join(v['silent'])}" if v['silent'] else ""))
+                         (f"; silent: {', '.join(v['silent'])}" if v['silent'] else "") +
+                         (f"; latency from the last camera's message to the frame written "
+                          f"p50 {v['latency_ms']['p50']:.1f} ms, p95 {v['latency_ms']['p95']:.1f}"
+                          " ms" if v.get("latency_ms") else ""))
         if self.failure:
             lines.append(f"ended early: {self.failure}")
         if self.lost_frames:
@@ -425,6 +428,8 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
             total = max(0, min(total, stop if stop is not None else total) - start)
     n_in = {}
     missing = {}  # frame -> the cameras a live source did not have for it
+    arrived = {}  # frame -> monotonic time of its last camera message (a live source)
+    latency = []  # seconds from a frame's last camera message to its outcome written
     measured = False  # a frame's compute time came with its outcome
 
     def source():
@@ -434,6 +439,8 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
             n_in[cf.frame] = (len(cf.cam), len(cf.cam) - len(cent))
             if live and cf.missing:
                 missing[cf.frame] = "cameras missing: " + " ".join(cf.missing)
+            if live and getattr(cf, "last_s", None) is not None:
+                arrived[cf.frame] = cf.last_s
             yield cf.frame, cent
 
     failure = None
@@ -476,6 +483,8 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
                         missing.pop(f, None)
                         account(f, "lost", k, dropped, Hypotheses.empty(), 0.0,
                                 (outcome.reason or "lost").splitlines()[0])
+                    if f in arrived:
+                        latency.append(time.monotonic() - arrived.pop(f))
                     if on_outcome is not None:
                         on_outcome(outcome)
                     if on_result is not None and outcome.result is not None:
@@ -493,6 +502,9 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
     metrics = getattr(stream, "metrics", None)
     if live and hasattr(centroids_path, "summary"):
         summary.live = centroids_path.summary()
+        summary.live["latency_ms"] = (
+            {"p50": 1000.0 * float(np.percentile(latency, 50)),
+             "p95": 1000.0 * float(np.percentile(latency, 95))} if latency else None)
     summary.wall_s = time.perf_counter() - t_start
     if not measured:
         summary.compute_s = summary.wall_s

@@ -290,7 +290,8 @@ def test_a_replayed_capture_gives_the_points_of_the_file(capture, tmp_path, mode
     v = live_sum.live
     assert v["frames"] == 30 and v["incomplete_frames"] == 0 and v["refused"] == 0
     assert v["ended_by"] == "end of stream" and v["messages"] == 30 * len(rig) + len(rig)
-    assert "live cameras on" in live_sum.format()
+    assert live_sum.live["latency_ms"]["p95"] >= live_sum.live["latency_ms"]["p50"] > 0
+    assert "live cameras on" in live_sum.format() and "p95" in live_sum.format()
 
 
 KILLED_SENDER = textwrap.dedent("""
@@ -415,7 +416,11 @@ def test_cli_reconstruct_listen_cameras(capture, tmp_path):
     assert "ended by end of stream" in r.stdout and "frames: 30 (ok 30" in r.stdout
     both = CliRunner().invoke(main, ["reconstruct", "--calibration", str(d / "calibration.toml"),
                                      "--out", str(out)])
-    assert both.exit_code == 1 and "--centroids FILE or --listen-cameras" in both.stderr
+    assert both.exit_code == 2 and "Missing option '--centroids'" in both.stderr
+    both = CliRunner().invoke(main, ["reconstruct", "--calibration", str(d / "calibration.toml"),
+                                     "--out", str(out), "--centroids", str(d / "centroids.csv"),
+                                     "--listen-cameras", endpoint])
+    assert both.exit_code == 1 and "not both" in both.stderr
 
 
 def test_run_config_capture_source_and_listen_cameras(capture, tmp_path):
