@@ -483,3 +483,35 @@ def test_cli_replay_sends_every_camera_then_its_end(capture):
     assert [f.frame for f in got] == list(range(30))
     assert all(f.missing == tuple(rig.names[4:]) for f in got)
     assert src.stats["silent"] == list(rig.names[4:])
+
+
+def test_a_live_run_refuses_bad_messages_in_one_line_each_and_goes_on(capture, tmp_path,
+                                                                      caplog):
+    import zmq
+
+    from distmocap.runtime.cameras import replay
+    d, rig, _ = capture
+    endpoint = f"tcp://127.0.0.1:{free_port()}"
+
+    def bad_sender():
+        ctx = zmq.Context()
+        sock = ctx.socket(zmq.PUSH)
+        sock.connect(endpoint)
+        for data in (b"\xc1junk", cs.encode_frame("stranger", 0, 0.0, np.zeros((1, 2))),
+                     cs.encode_frame("stranger", 1, 0.0, np.zeros((1, 2))),
+                     _raw(camera=rig.names[0], version=9)):
+            sock.send(data)
+        sock.close(linger=1000)
+        ctx.term()
+        replay(d / "centroids.csv", rig, endpoint, 0.0)
+
+    with caplog.at_level("WARNING", logger="distmocap.runtime.cameras"):
+        summary = _live_run(capture, "centralized", tmp_path / "live.csv", endpoint,
+                            [bad_sender], frame_timeout_ms=5000)
+    assert summary.ok == 30 and summary.live["refused"] == 4
+    refused = [r.getMessage() for r in caplog.records if "refused" in r.getMessage()]
+    assert any("not a msgpack message" in m for m in refused)
+    assert any("camera 'stranger'" in m and "unknown camera" in m for m in refused)
+    assert any("version 9" in m for m in refused)
+    assert sum("stranger" in m and "unknown camera" in m for m in refused) == 1  # then counted
+    assert all("\n" not in m for m in refused)
