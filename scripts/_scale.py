@@ -920,7 +920,14 @@ def _within(measured, model) -> str:
 def report_scale(rec: dict) -> str:
     """The docs/results.md section body (markdown)."""
     import _common as common
-    lines = [f"`python scripts/bench.py --sections scale` ({common.provenance()}).", ""]
+    lines = ["## The scaling model: the pipelined tree on many cores and hosts (issue 17)", "",
+             common.provenance(), "",
+             "A discrete-event simulation (`scripts/_scale.py`, its model in the module's "
+             "docstring) fed by what this machine measured in the same run; it predicts "
+             "frames/s and latency for P cores on hosts of "
+             f"{rec['cores_per_host']}, with whole subtrees per host. It is only as good as "
+             "its validation below: read the predictions as the shape of the curves, not as "
+             "figures, while the validation is outside +-25 %.", ""]
     h = rec["hops"]
     lines.append("Hops measured here (one-way time of a 64-byte message; bandwidth from 256 KiB "
                  "and 1 MiB messages): " + "; ".join(

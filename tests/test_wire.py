@@ -121,7 +121,14 @@ def test_wire_module_boundaries():
     package = SRC.parents[2]
     importers = [p.relative_to(package).as_posix() for p in package.rglob("*.py")
                  if re.search(r"^\s*(import|from)\s+msgpack", p.read_text(encoding="utf-8"), re.M)]
-    assert sorted(importers) == ["runtime/wire/codec.py", "runtime/wire/workers.py"]
+    # the wire between the run's processes, and the two documented streams with the world
+    # outside (docs/formats.md: the live points out, the cameras' centroids in)
+    assert sorted(importers) == ["io/camera_stream.py", "io/live.py", "runtime/wire/codec.py",
+                                 "runtime/wire/workers.py"]
+    for name in ("io/camera_stream.py", "io/live.py"):
+        text = (package / name).read_text(encoding="utf-8")
+        assert text.count("msgpack.unpackb(") == 1 and "strict_map_key=True" in text, name
+        assert not re.search(r"Unpacker\(|ext_hook|object_hook|pickle", text), name
 
 
 def test_every_kind_has_a_sample():
