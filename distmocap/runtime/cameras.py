@@ -35,7 +35,7 @@ from ..errors import ConfigError, FormatError
 from ..io import camera_stream
 from .assembly import (AssembledFrame, CameraBack, CameraSilent, FrameAssembler, Refused,
                        StreamEnded)
-from .keys import Authenticator, is_loopback, load_authorized, load_public, load_secret
+from .keys import Authenticator, is_loopback, listener_keys, load_public, load_secret
 
 __all__ = ["LiveConfig", "LiveSource", "replay"]
 
@@ -98,19 +98,12 @@ class LiveSource:
         endpoint = config.source
         if endpoint is None:
             raise ConfigError(f"{what}: no endpoint to listen on")
-        secure = config.secret_key is not None
         if not endpoint.startswith(("tcp://", "ipc://", "inproc://")):
             raise ConfigError(f"{what}: {endpoint!r} is not a ZeroMQ endpoint "
                               "(tcp://ADDR:PORT)")
-        if not secure and not config.insecure and not is_loopback(endpoint):
-            raise ConfigError(f"{what}: {endpoint} listens beyond loopback: set "
-                              "capture.secret_key and capture.authorized (keys of `distmocap "
-                              "keys`), or capture.insecure = true on a trusted network")
-        if secure and config.authorized is None:
-            raise ConfigError("capture.secret_key needs capture.authorized (the cameras' "
-                              "public keys)")
-        keys = load_secret(config.secret_key, "capture.secret_key") if secure else None
-        allowed = load_authorized(config.authorized, "capture.authorized") if secure else None
+        keys, allowed = listener_keys(endpoint, config.secret_key, config.authorized,
+                                      config.insecure, "capture", "cameras")
+        secure = keys is not None
         self.endpoint, self.config, self.what = endpoint, config, what
         self.assembler = FrameAssembler(camera_names, config.frame_timeout_ms,
                                         config.silent_ms, config.max_ahead)

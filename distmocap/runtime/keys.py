@@ -32,8 +32,8 @@ from zmq.utils import z85
 
 from ..errors import ConfigError
 
-__all__ = ["Authenticator", "CurveKeys", "is_loopback", "load_authorized", "load_public",
-           "load_secret", "make_keys", "valid_key"]
+__all__ = ["Authenticator", "CurveKeys", "is_loopback", "listener_keys", "load_authorized",
+           "load_public", "load_secret", "make_keys", "valid_key"]
 
 KEY_SUFFIX = ".key"
 SECRET_SUFFIX = ".key_secret"
@@ -197,6 +197,26 @@ def _quiet_log():
     log = logging.getLogger("distmocap.runtime.keys.zap")
     log.setLevel(logging.WARNING)  # a denied handshake per attempt is not worth a line
     return log
+
+
+def listener_keys(endpoint: str, secret_key, authorized, insecure: bool, table: str,
+                  peers: str) -> tuple:
+    """The CURVE keys of a socket that listens at `endpoint` for peers outside the run (the
+    live points stream's subscribers, the live cameras): (CurveKeys, allowed public keys), or
+    (None, None) without keys. On loopback or ipc keys are optional; beyond it they are needed
+    unless `insecure`. `table`: the config table named in the one-line errors (``output``,
+    ``capture``); `peers`: who connects (``subscribers``, ``cameras``)."""
+    if secret_key is None:
+        if not insecure and not is_loopback(endpoint):
+            raise ConfigError(f"{table}: {endpoint} listens beyond loopback: set "
+                              f"{table}.secret_key and {table}.authorized (keys of `distmocap "
+                              f"keys`), or {table}.insecure = true on a trusted network")
+        return None, None
+    if authorized is None:
+        raise ConfigError(f"{table}.secret_key needs {table}.authorized (the {peers}' public "
+                          "keys)")
+    return (load_secret(secret_key, f"{table}.secret_key"),
+            load_authorized(authorized, f"{table}.authorized"))
 
 
 def is_loopback(endpoint: str) -> bool:

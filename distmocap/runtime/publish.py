@@ -26,7 +26,7 @@ from pydantic import Field
 from ..config import StrictModel
 from ..errors import ConfigError
 from ..io import live
-from .keys import Authenticator, is_loopback, load_authorized, load_secret
+from .keys import Authenticator, listener_keys
 
 __all__ = ["PublishConfig", "PointsPublisher"]
 
@@ -78,16 +78,9 @@ class PointsPublisher:
 
     def __init__(self, config: PublishConfig, rate_hz: float):
         endpoint = config.publish
-        secure = config.secret_key is not None
-        if not secure and not config.insecure and not is_loopback(endpoint):
-            raise ConfigError(f"output.publish: {endpoint} listens beyond loopback: set "
-                              "output.secret_key and output.authorized (keys of `distmocap "
-                              "keys`), or output.insecure = true on a trusted network")
-        if secure and config.authorized is None:
-            raise ConfigError("output.secret_key needs output.authorized (the subscribers' "
-                              "public keys)")
-        keys = load_secret(config.secret_key, "output.secret_key") if secure else None
-        allowed = load_authorized(config.authorized, "output.authorized") if secure else None
+        keys, allowed = listener_keys(endpoint, config.secret_key, config.authorized,
+                                      config.insecure, "output", "subscribers")
+        secure = keys is not None
         self.endpoint, self.rate_hz, self.config = endpoint, float(rate_hz), config
         self.frames = self.dropped = 0
         self._seq = 0
