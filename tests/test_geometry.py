@@ -591,10 +591,10 @@ def test_triangulate_dropping_equals_dropping_one_point_at_a_time(seed):
 def test_conditioning_test_matches_eigenvalues_near_the_limit():
     """The shortcut of the conditioning test never changes its outcome: normal matrices of ray
     bundles with angles around the limit, against numpy's eigenvalues."""
-    from distmocap.geometry.triangulate import _rcond, _well_conditioned
+    from distmocap.geometry.triangulate import rcond_for_angle, _well_conditioned
 
     rng = np.random.default_rng(7)
-    rcond = _rcond(1.0)
+    rcond = rcond_for_angle(1.0)
     seen = set()
     for _ in range(3000):
         n = rng.integers(2, 6)

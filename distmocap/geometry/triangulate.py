@@ -14,7 +14,7 @@ squares solution solves, per point, the 3x3 normal equations::
     sum_i w_i (I - d_i d_i^T) X = sum_i w_i (I - d_i d_i^T) c_i
 
 accumulated and solved in closed form per point by one compiled (numba) loop over the rays
-(`_triangulate_csr`, per point `_solve_point`; about 3x the vectorized numpy version it
+(`triangulate_csr`, per point `solve_point`; about 3x the vectorized numpy version it
 replaced; `triangulate_dropping` adds the outlier drops of a refinement). The first pass
 uses ``w_i = 1``; each of the ``refine`` passes that follow sets ``w_i = (f_i / z_i)**2`` with
 ``z_i`` the depth of the current estimate in camera ``i`` and ``f_i`` its focal length in pixels,
@@ -36,7 +36,12 @@ import weakref
 import numpy as np
 from numba import njit
 
-__all__ = ["triangulate", "triangulate_dropping", "triangulate_pairs", "rms_residual"]
+__all__ = ["triangulate", "triangulate_dropping", "triangulate_pairs", "rms_residual",
+           # the compiled cores, for the reconstruction's own compiled kernels
+           # (distmocap.reconstruct): one implementation of the DLT, its refinement, its
+           # outlier drops and its residuals
+           "camera_table_of", "ray_lines", "solve_point", "triangulate_csr", "drop_worst_csr",
+           "rcond_for_angle", "rms_csr"]
 
 MIN_ANGLE_DEG = 1.0
 """Default smallest angle between two rays (degrees) for a point to be triangulated."""
@@ -61,7 +66,7 @@ def _check_P(P, name="P"):
 _TABLES: dict = {}
 
 
-def _rig_table(P):
+def camera_table_of(P):
     """`_camera_table` of a read-only P (a rig's), computed once per array and kept while the
     array lives; a writable P is recomputed every call."""
     if P.flags.writeable:
@@ -108,7 +113,7 @@ def _camera_table(P):
 
 
 @njit(cache=True, nogil=True)
-def _ray_lines(table, ray_cam, ray_uv):  # pragma: no cover
+def ray_lines(table, ray_cam, ray_uv):  # pragma: no cover
     """Per ray: unit direction ``d`` (R, 3), camera centre ``cen`` (R, 3) metres and whether
     both are finite ``ok`` (R,) (zeros where not)."""
     R = len(ray_cam)
@@ -135,10 +140,10 @@ def _ray_lines(table, ray_cam, ray_uv):  # pragma: no cover
 
 
 @njit(cache=True, nogil=True)
-def _solve_point(table, d, cen, ok, ray_cam, ray_uv, rays, m, refine, rcond,
+def solve_point(table, d, cen, ok, ray_cam, ray_uv, rays, m, refine, rcond,
                  res):  # pragma: no cover
     """Compiled: one point from its rays ``rays[:m]`` (indices into the ray arrays and the
-    `_ray_lines` output); returns its coordinates (NaN when it cannot be triangulated) and writes
+    `ray_lines` output); returns its coordinates (NaN when it cannot be triangulated) and writes
     the reprojection error of each of its rays into `res` (NaN for a NaN point).
 
     The reference point is the centre of its first ray; validity, refinement and front tests as
@@ -217,13 +222,13 @@ def _solve_point(table, d, cen, ok, ray_cam, ray_uv, rays, m, refine, rcond,
 
 
 @njit(cache=True, nogil=True)
-def _triangulate_csr(table, ray_ptr, ray_cam, ray_uv, refine, rcond):  # pragma: no cover
+def triangulate_csr(table, ray_ptr, ray_cam, ray_uv, refine, rcond):  # pragma: no cover
     """Compiled core of `triangulate`: the conditioned DLT, one point at a time
-    (`_solve_point`). `table` is `_camera_table(P)` (28, C)."""
+    (`solve_point`). `table` is `_camera_table(P)` (28, C)."""
     H = len(ray_ptr) - 1
     X = np.empty((H, 3))
     res = np.empty(len(ray_cam))
-    d, cen, ok = _ray_lines(table, ray_cam, ray_uv)
+    d, cen, ok = ray_lines(table, ray_cam, ray_uv)
     width = 0
     for h in range(H):
         width = max(width, ray_ptr[h + 1] - ray_ptr[h])
@@ -232,7 +237,7 @@ def _triangulate_csr(table, ray_ptr, ray_cam, ray_uv, refine, rcond):  # pragma:
         s, e = ray_ptr[h], ray_ptr[h + 1]
         for k in range(e - s):
             rays[k] = s + k
-        X[h, 0], X[h, 1], X[h, 2] = _solve_point(table, d, cen, ok, ray_cam, ray_uv, rays, e - s,
+        X[h, 0], X[h, 1], X[h, 2] = solve_point(table, d, cen, ok, ray_cam, ray_uv, rays, e - s,
                                                  refine, rcond, res)
     return X, res
 
@@ -325,20 +330,20 @@ def triangulate(P, ray_ptr, ray_cam, ray_uv, refine=1, min_angle_deg=MIN_ANGLE_D
     """
     P, ray_ptr, ray_cam, ray_uv = _check_rays(P, ray_ptr, ray_cam, ray_uv)
     refine = _check_refine(refine)
-    return _triangulate_csr(_rig_table(P), ray_ptr.astype(np.int64),
+    return triangulate_csr(camera_table_of(P), ray_ptr.astype(np.int64),
                             ray_cam.astype(np.int64), np.ascontiguousarray(ray_uv), refine,
-                            _rcond(min_angle_deg))
+                            rcond_for_angle(min_angle_deg))
 
 
 @njit(cache=True, nogil=True)
-def _drop_worst_csr(table, ray_ptr, ray_cam, ray_uv, refine, rcond, outlier_px, max_drop,
+def drop_worst_csr(table, ray_ptr, ray_cam, ray_uv, refine, rcond, outlier_px, max_drop,
                     fit_limit):  # pragma: no cover
     """Compiled body of `triangulate_dropping`, one point at a time."""
     H = len(ray_ptr) - 1
     X = np.empty((H, 3))
     res = np.empty(len(ray_cam))
     keep = np.ones(len(ray_cam), np.bool_)
-    d, cen, ok = _ray_lines(table, ray_cam, ray_uv)
+    d, cen, ok = ray_lines(table, ray_cam, ray_uv)
     width = 0
     for h in range(H):
         width = max(width, ray_ptr[h + 1] - ray_ptr[h])
@@ -349,7 +354,7 @@ def _drop_worst_csr(table, ray_ptr, ray_cam, ray_uv, refine, rcond, outlier_px, 
         m = e - s
         for k in range(m):
             rays[k] = s + k
-        x0, x1, x2 = _solve_point(table, d, cen, ok, ray_cam, ray_uv, rays, m, refine, rcond, res)
+        x0, x1, x2 = solve_point(table, d, cen, ok, ray_cam, ray_uv, rays, m, refine, rcond, res)
         for _ in range(max_drop):
             worst_k, worst = -1, -np.inf
             total = 0.0
@@ -369,7 +374,7 @@ def _drop_worst_csr(table, ray_ptr, ray_cam, ray_uv, refine, rcond, outlier_px, 
             for k in range(worst_k, m - 1):
                 rays[k] = rays[k + 1]
             m -= 1
-            x0, x1, x2 = _solve_point(table, d, cen, ok, ray_cam, ray_uv, rays, m, refine, rcond,
+            x0, x1, x2 = solve_point(table, d, cen, ok, ray_cam, ray_uv, rays, m, refine, rcond,
                                       res)
         X[h, 0], X[h, 1], X[h, 2] = x0, x1, x2
     return X, res, keep
@@ -402,12 +407,12 @@ def triangulate_dropping(P, ray_ptr, ray_cam, ray_uv, outlier_px, max_drop, fit_
     if len(fit_limit) and len(ray_ptr) > 1 and np.diff(ray_ptr).max() >= len(fit_limit):
         raise ValueError(f"fit_limit must cover {np.diff(ray_ptr).max()} rays, "
                          f"got {len(fit_limit)} values")
-    return _drop_worst_csr(_rig_table(P), ray_ptr.astype(np.int64), ray_cam.astype(np.int64),
+    return drop_worst_csr(camera_table_of(P), ray_ptr.astype(np.int64), ray_cam.astype(np.int64),
                            np.ascontiguousarray(ray_uv), _check_refine(refine),
-                           _rcond(min_angle_deg), float(outlier_px), int(max_drop), fit_limit)
+                           rcond_for_angle(min_angle_deg), float(outlier_px), int(max_drop), fit_limit)
 
 
-def _rcond(min_angle_deg):
+def rcond_for_angle(min_angle_deg):
     """Smallest eigenvalue ratio of the normal matrix for rays at least `min_angle_deg` apart."""
     return float(np.sin(np.radians(min_angle_deg) / 2.0) ** 2)
 
@@ -450,8 +455,8 @@ def triangulate_pairs(P_a, uv_a, P_b, uv_b, refine=1, min_angle_deg=MIN_ANGLE_DE
     cams = np.empty(2 * N, np.int64)
     cams[0::2] = np.arange(N)
     cams[1::2] = np.arange(N, 2 * N)
-    X, _ = _triangulate_csr(table, np.arange(0, 2 * N + 1, 2, dtype=np.int64), cams, uv, refine,
-                            _rcond(min_angle_deg))
+    X, _ = triangulate_csr(table, np.arange(0, 2 * N + 1, 2, dtype=np.int64), cams, uv, refine,
+                            rcond_for_angle(min_angle_deg))
     return X
 
 
@@ -475,11 +480,11 @@ def rms_residual(residual_px, ray_ptr):
     if len(ray_ptr) < 1 or ray_ptr[0] != 0 or ray_ptr[-1] != R or np.any(np.diff(ray_ptr) < 0):
         raise ValueError(f"ray_ptr must be non-decreasing from 0 to {R} (number of residuals), "
                          f"got {ray_ptr[:1]}..{ray_ptr[-1:]}")
-    return _rms_csr(residual_px, ray_ptr.astype(np.int64, copy=False))
+    return rms_csr(residual_px, ray_ptr.astype(np.int64, copy=False))
 
 
 @njit(cache=True, nogil=True)
-def _rms_csr(residual_px, ray_ptr):  # pragma: no cover
+def rms_csr(residual_px, ray_ptr):  # pragma: no cover
     """Compiled body of `rms_residual` (squares summed in ray order)."""
     H = len(ray_ptr) - 1
     rms = np.full(H, np.nan)

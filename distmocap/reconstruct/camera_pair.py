@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ..geometry.triangulate import MIN_ANGLE_DEG, _rcond, _rig_table
+from ..geometry.triangulate import MIN_ANGLE_DEG, rcond_for_angle, camera_table_of
 from .frame import Centroids, Hypotheses
 from .candidates import _cent_arrays, _own, _round
 from .kernels import _resolve_passes, _segment_rays
@@ -54,7 +54,7 @@ def pair_round(cent: Centroids, pair, F, P, sampson_px: float, dedupe_radius_m: 
     P = _own(P, np.float64)
     ptr, gid, cam, uv, frame, X, rms, n_cand = _pair_round(
         *_cent_arrays(cent), _own(pair, np.int64).reshape(1, 2),
-        _own(F, np.float64).reshape(1, 3, 3), len(P), _rig_table(P), _rcond(MIN_ANGLE_DEG),
+        _own(F, np.float64).reshape(1, 3, 3), len(P), camera_table_of(P), rcond_for_angle(MIN_ANGLE_DEG),
         float(sampson_px), float(dedupe_radius_m))
     return Hypotheses._raw(frame, X, rms, ptr, gid, cam, uv), int(n_cand)
 

@@ -4,8 +4,8 @@
 recovery pass, every tree node's 2D+2D. As a chain of numpy and compiled calls it cost about
 0.4-0.6 ms a call whatever its data (thesis-256, single frames; a frame runs it about 70 times
 in the tree); `compiled_round` is the same chain in one compiled call over the CSR arrays,
-with the same compiled bodies (`_epipolar_candidates`, `_triangulate_csr`, `_cell_grid`,
-`_project_search`, `_add_rays_csr`, `_drop_worst_csr`, `_score_order`, `_close_components`)
+with the same compiled bodies (`_epipolar_candidates`, `triangulate_csr`, `_cell_grid`,
+`_project_search`, `_add_rays_csr`, `drop_worst_csr`, `_score_order`, `_close_components`)
 in the same order, so that its output is the same, array for array (tests/test_reconstruct.py
 compares it with the chain of calls it replaces).
 
@@ -29,8 +29,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit
 
-from ..geometry.triangulate import (MIN_ANGLE_DEG, _drop_worst_csr, _rcond, _rig_table,
-                                    _rms_csr, _triangulate_csr)
+from ..geometry.triangulate import (MIN_ANGLE_DEG, drop_worst_csr, rcond_for_angle, camera_table_of,
+                                    rms_csr, triangulate_csr)
 from .frame import Centroids, Hypotheses
 from .kernels import (CELLS_PER_CENTROID, FRAME_SEPARATION_M, _add_rays_csr, _cell_grid,
                       _close_components, _concat_csr, _epipolar_candidates, _own,
@@ -64,7 +64,7 @@ def _scene_arrays(rig, grid) -> tuple:
         itype = np.int32  # scipy's index type: one compiled version for both
         indptr, indices = np.array([0, C]), np.arange(C)
     P = _own(rig.P, np.float64)
-    return (_rig_table(P), _rcond(MIN_ANGLE_DEG), P, _own(rig.centers, np.float64),
+    return (camera_table_of(P), rcond_for_angle(MIN_ANGLE_DEG), P, _own(rig.centers, np.float64),
             _own(rig.d_min, np.float64), _own(rig.d_max, np.float64), _own(lo, np.float64),
             voxel_m, _own(shape, np.int64), _own(indptr, itype), _own(indices, itype))
 
@@ -115,7 +115,7 @@ def _slots(frame):  # pragma: no cover
 def _refine_flagged(redo, frame, X, rms, ptr, gid, cam, uv, table, rcond, outlier_px,
                     max_drop):  # pragma: no cover
     """`refine(..., only=redo, return_kept=True)` without a chi-square test on the whole fit:
-    the flagged hypotheses re-triangulated dropping outliers (`_drop_worst_csr` on them), the
+    the flagged hypotheses re-triangulated dropping outliers (`drop_worst_csr` on them), the
     others as they are; then those that cannot be triangulated removed. Returns the set
     (frame, X, rms, ptr, gid, cam, uv) and kept (H,) bool."""
     H = len(frame)
@@ -132,7 +132,7 @@ def _refine_flagged(redo, frame, X, rms, ptr, gid, cam, uv, table, rcond, outlie
             s_cam[k] = cam[r]
             s_uv[k, 0], s_uv[k, 1] = uv[r, 0], uv[r, 1]
             k += 1
-    sX, sres, skeep = _drop_worst_csr(table, s_ptr, s_cam, s_uv, 1, rcond, outlier_px,
+    sX, sres, skeep = drop_worst_csr(table, s_ptr, s_cam, s_uv, 1, rcond, outlier_px,
                                       max_drop, np.zeros(0))
     # per hypothesis its new ray count, position and residual
     n_new = ptr[1:] - ptr[:-1]
@@ -260,7 +260,7 @@ def _round(frame, cam, uv, gid, pairs, F, n_cameras, max_err, budget, table, rco
         rcam[2 * k], rcam[2 * k + 1] = cam[ia[k]], cam[ib[k]]
         ruv[2 * k, 0], ruv[2 * k, 1] = uv[ia[k], 0], uv[ia[k], 1]
         ruv[2 * k + 1, 0], ruv[2 * k + 1, 1] = uv[ib[k], 0], uv[ib[k], 1]
-    X0, res0 = _triangulate_csr(table, ptr0, rcam, ruv, 1, rcond)
+    X0, res0 = triangulate_csr(table, ptr0, rcam, ruv, 1, rcond)
     H = 0
     for k in range(N):
         if np.isfinite(X0[k, 0]) and np.isfinite(X0[k, 1]) and np.isfinite(X0[k, 2]):
@@ -284,7 +284,7 @@ def _round(frame, cam, uv, gid, pairs, F, n_cameras, max_err, budget, table, rco
             h_uv[2 * h + t, 0], h_uv[2 * h + t, 1] = uv[r, 0], uv[r, 1]
             h_res[2 * h + t] = res0[2 * k + t]
         h += 1
-    h_rms = _rms_csr(h_res, h_ptr)
+    h_rms = rms_csr(h_res, h_ptr)
     hyp = (h_frame, h_X, h_rms, h_ptr, h_gid, h_cam, h_uv)
     # back-projection passes (only when a third camera holds centroids)
     n_cams = 0

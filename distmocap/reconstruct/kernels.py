@@ -31,8 +31,8 @@ from scipy.spatial import cKDTree
 from scipy.stats import chi2
 
 from ..assignment import sparse_assignment, union
-from ..geometry.triangulate import (MIN_ANGLE_DEG, _ray_lines, _rcond, _rig_table, _rms_csr,
-                                    _solve_point, _triangulate_csr, rms_residual, triangulate,
+from ..geometry.triangulate import (MIN_ANGLE_DEG, ray_lines, rcond_for_angle, camera_table_of, rms_csr,
+                                    solve_point, triangulate_csr, rms_residual, triangulate,
                                     triangulate_dropping)
 from ..plan.volume import voxel_index
 from . import intsets
@@ -897,7 +897,7 @@ def _triangulate_kept(table, rcond, refine, d, cen, ok, ray_cam, ray_uv, rix, s,
     """Triangulate hypothesis `h` from its rays ``rix[s:s + m]`` into ``X[h]``, ``rms[h]``
     (as `triangulate` and `rms_residual`); returns whether the point is finite."""
     rays = rix[s:s + m]
-    x0, x1, x2 = _solve_point(table, d, cen, ok, ray_cam, ray_uv, rays, m, refine, rcond, res)
+    x0, x1, x2 = solve_point(table, d, cen, ok, ray_cam, ray_uv, rays, m, refine, rcond, res)
     X[h, 0], X[h, 1], X[h, 2] = x0, x1, x2
     total = 0.0
     for k in range(m):
@@ -967,7 +967,7 @@ def _resolve_passes(table, rcond, refine, ray_ptr, gid, ray_cam, ray_uv, X, rms,
     rms = rms.copy()
     rix = np.arange(len(gid))
     n = ray_ptr[1:] - ray_ptr[:-1]
-    d, cen, ok = _ray_lines(table, ray_cam, ray_uv)
+    d, cen, ok = ray_lines(table, ray_cam, ray_uv)
     res = np.empty(len(gid))
     acc = np.empty(H, np.int64)
     dem = np.empty(H, np.int64)
@@ -1145,7 +1145,7 @@ def resolve(hyp: Hypotheses, P, min_rays, claimed_gids=None, max_passes=64, refi
         local = local[:len(hyp.ray_gid)]
     P = np.asarray(P, dtype=float)
     acc_ids, dem_ids, X, rms, n, rix = _resolve_passes(
-        _rig_table(P), _rcond(MIN_ANGLE_DEG), int(refine_passes), hyp.ray_ptr,
+        camera_table_of(P), rcond_for_angle(MIN_ANGLE_DEG), int(refine_passes), hyp.ray_ptr,
         local, hyp.ray_cam.astype(np.int64), hyp.ray_uv, hyp.X, hyp.rms_px,
         taken, int(min_rays), int(max_passes))
 
@@ -1276,7 +1276,7 @@ def merge_close(hyp: Hypotheses, P, radius_m, side=None, max_residual_px=np.inf,
             _own(hyp.ray_ptr, np.int64), _own(hyp.ray_gid, np.int64),
             _own(hyp.ray_cam, np.int32), _own(hyp.ray_uv, np.float64),
             _own(np.zeros(H0) if side is None else side, np.int64), side is not None,
-            _rig_table(_own(P, np.float64)), _rcond(MIN_ANGLE_DEG), float(radius_m),
+            camera_table_of(_own(P, np.float64)), rcond_for_angle(MIN_ANGLE_DEG), float(radius_m),
             float(max_residual_px), int(refine_passes), int(rounds), int(neighbours + 1),
             sigma_px is not None, float(chi2_max * sigma_px ** 2) if sigma_px is not None else 0.0,
             int(max_conflicts))
@@ -1445,14 +1445,14 @@ def _merge_rounds(frame, X, rms, ptr, gid, cam, uv, side, use_side, table, rcond
         n_union = u_ptr[1:] - u_ptr[:-1]
         # one ray per camera: where two share one, the one nearer the point stays
         if _shares_camera(u_ptr, u_cam):
-            _, res0 = _triangulate_csr(table, u_ptr, u_cam.astype(np.int64), u_uv, refine, rcond)
+            _, res0 = triangulate_csr(table, u_ptr, u_cam.astype(np.int64), u_uv, refine, rcond)
             drop = _farther_rays(u_ptr, u_cam, res0)
             if drop.any():
                 u_ptr, u_gid, u_cam, u_uv = _keep_rays(u_ptr, ~drop, u_gid, u_cam, u_uv)
         n_after = u_ptr[1:] - u_ptr[:-1]
-        Xu, res = _triangulate_csr(table, u_ptr, u_cam.astype(np.int64), u_uv, refine, rcond)
+        Xu, res = triangulate_csr(table, u_ptr, u_cam.astype(np.int64), u_uv, refine, rcond)
         _, worst = _worst_ray(res, u_ptr)
-        rms_u = _rms_csr(res, u_ptr)
+        rms_u = rms_csr(res, u_ptr)
         n_rays = ptr[1:] - ptr[:-1]
         ok = np.empty(A, np.bool_)
         for t in range(A):
