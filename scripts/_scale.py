@@ -63,6 +63,9 @@ class TreeCosts:
         (source: frames batched and encoded for every leaf; sink: the root's results decoded
         and split), scaled by the number of leaves
     central_ms : the centralized reconstructor's CPU per frame on the same frames, ms
+    cpu_factor, coord_factor : what a real stream's node processes and coordinator spend per
+        frame over what the parts above add up to (`calibrate`: one real stream fits them; 1.0
+        before)
     """
 
     name: str
@@ -77,6 +80,8 @@ class TreeCosts:
     coord_b_ms: float
     central_ms: float
     levels: list = field(default_factory=list)
+    cpu_factor: float = 1.0
+    coord_factor: float = 1.0
 
     @property
     def n_nodes(self) -> int:
@@ -89,7 +94,15 @@ class TreeCosts:
         """A node's whole CPU for one message of `batch` frames: step, runtime, wire."""
         nbytes = batch * (self.leaf_bytes[node] + self.out_bytes[node]
                           + sum(self.out_bytes[c] for c in self.children[node]))
-        return self.step_ms(node, batch) + self.msg_ms + nbytes * self.wire_ns_per_byte * 1e-6
+        return self.cpu_factor * (self.step_ms(node, batch) + self.msg_ms
+                                  + nbytes * self.wire_ns_per_byte * 1e-6)
+
+    def coordinator_ms(self, batch: int) -> float:
+        """The coordinator's CPU for one batch: the floor's cost per leaf message, and the
+        decoding of the root's result."""
+        leaves = int(np.count_nonzero(self.leaf_bytes))
+        return self.coord_factor * (leaves * (self.coord_a_ms + self.coord_b_ms * batch)
+                                    + batch * self.out_bytes[-1] * self.wire_ns_per_byte * 1e-6)
 
     def work_ms_per_frame(self, batch: int) -> float:
         return sum(self.job_ms(n, batch) for n in range(self.n_nodes)) / batch
@@ -219,10 +232,8 @@ def simulate(costs: TreeCosts, machine: Machine, batch: int, credit_window: int,
                 push(start, "retry", seq_push)
                 continue
             B = sizes[k]
-            if what == "source":  # the coordinator's whole CPU for the batch (the floor's,
-                # whose root result is empty, and the decoding of the real root result)
-                dur = (len(leaves) * (costs.coord_a_ms + costs.coord_b_ms * B)
-                       + B * costs.out_bytes[root] * costs.wire_ns_per_byte * 1e-6) / 1e3
+            if what == "source":  # the coordinator's whole CPU for the batch
+                dur = costs.coordinator_ms(B) / 1e3
             elif what == "sink":  # counted in the source's share
                 dur = 0.0
             else:
@@ -453,6 +464,20 @@ def tree_costs(tree_rec: dict, runtime_rec: dict) -> TreeCosts:
                      runtime_rec["msg_ms"], runtime_rec["wire_ns_per_byte"],
                      runtime_rec["coord_a_ms"], runtime_rec["coord_b_ms"],
                      tree_rec["central_ms"], tree_rec["levels"])
+
+
+def calibrate(costs: TreeCosts, run: dict) -> TreeCosts:
+    """The costs with `cpu_factor` and `coord_factor` fitted to a real stream (`run`, of
+    `measure_distributed`): what its node processes and its coordinator spent per frame over
+    what the model's parts add up to at its batching (the parts are measured apart, in this
+    process and on the floor; a real node also copies the wire's read-only arrays, warms its
+    caches on other data, records its timings...)."""
+    import dataclasses
+    B = run["batch_frames"]
+    nodes = costs.work_ms_per_frame(B) / costs.cpu_factor
+    coord = costs.coordinator_ms(B) / B / costs.coord_factor
+    return dataclasses.replace(costs, cpu_factor=run["nodes_cpu_ms_per_frame"] / nodes,
+                               coord_factor=run["coordinator_cpu_ms_per_frame"] / coord)
 
 
 def measure_distributed(tree_rec: dict, batch: int, credit_window: int,
@@ -812,7 +837,10 @@ def measure_netns_run(scenario: str, sigma_px: float, n_frames: int, batch: int,
 # The bench section: measure, validate, predict, report
 # --------------------------------------------------------------------------------------------
 
-VALIDATE = {"scenario": "thesis-256", "batch": 8, "credit_window": 16, "frames": 160}
+VALIDATE = {"scenario": "thesis-256", "batch": 4, "credit_window": 8, "frames": 160}
+CALIBRATE = {"batch": 8, "credit_window": 16}
+"""The real stream the model's CPU factors are fitted to (`calibrate`); the validation runs
+at another batching on one host, and at this one over two namespaced workers."""
 PREDICT = ("thesis-256", "thesis-512", "thesis-1024")
 RATES_HZ = (100.0, 200.0)
 LATENCY_BUDGET_MS = 100.0
@@ -844,7 +872,11 @@ def run_scale(sigma_px: float = 0.25, quick: bool = False, netns: bool = True,
     log(f"scale: {v['scenario']}: the runtime floor")
     runtime = measure_runtime(tree_rec, n_frames=v["frames"])
     costs = _costs_for(tree_rec, runtime)
-    log(f"scale: {v['scenario']}: a real stream on this machine")
+    log(f"scale: {v['scenario']}: a real stream on this machine, to calibrate")
+    cal_run = measure_distributed(tree_rec, CALIBRATE["batch"], CALIBRATE["credit_window"],
+                                  v["frames"])
+    costs = calibrate(costs, cal_run)
+    log(f"scale: {v['scenario']}: another real stream, to validate")
     measured = measure_distributed(tree_rec, v["batch"], v["credit_window"], v["frames"])
     import os
     cores = len(os.sched_getaffinity(0))
@@ -852,16 +884,17 @@ def run_scale(sigma_px: float = 0.25, quick: bool = False, netns: bool = True,
                      v["credit_window"], v["frames"])
     validation = [{"run": f"one host, {cores} cores", "measured": measured,
                    "model": model.__dict__}]
+    v_net = dict(v, batch=CALIBRATE["batch"], credit_window=CALIBRATE["credit_window"])
     if netns:
         log(f"scale: {v['scenario']}: two workers in network namespaces")
-        nets = measure_netns_run(v["scenario"], sigma_px, v["frames"], v["batch"],
-                                 v["credit_window"], workdir / "netns")
+        nets = measure_netns_run(v["scenario"], sigma_px, v["frames"], v_net["batch"],
+                                 v_net["credit_window"], workdir / "netns")
         if nets is not None:
             names = {"host1": 1, "host2": 2, "local": 0}
             hosts = tuple(names[nets["hosts"][i]] for i in range(costs.n_nodes))
             m = Machine((cores,), hops["ipc"], hops["remote"], hosts=hosts,
                         pool_of_host=(0, 0, 0))
-            model_n = simulate(costs, m, v["batch"], v["credit_window"], v["frames"])
+            model_n = simulate(costs, m, v_net["batch"], v_net["credit_window"], v["frames"])
             validation.append({"run": f"two workers in network namespaces, {cores} cores",
                                "measured": nets, "model": model_n.__dict__})
     predictions = {}
@@ -870,6 +903,7 @@ def run_scale(sigma_px: float = 0.25, quick: bool = False, netns: bool = True,
         rec = tree_rec if name == v["scenario"] else measure_tree(name, sigma_px,
                                                                   n_frames=8 if quick else 16)
         c = _costs_for(rec, runtime)
+        c.cpu_factor, c.coord_factor = costs.cpu_factor, costs.coord_factor
         rows = []
         for P in CORES:
             mach = machine_for(P, hops)
@@ -908,6 +942,8 @@ def run_scale(sigma_px: float = 0.25, quick: bool = False, netns: bool = True,
     return {"sigma_px": sigma_px, "hops": {k: (h.__dict__ if h else None)
                                            for k, h in hops.items()},
             "runtime": {k: v2 for k, v2 in runtime.items()}, "validate": v,
+            "calibration": {"run": cal_run, "cpu_factor": costs.cpu_factor,
+                            "coord_factor": costs.coord_factor},
             "validation": validation, "predictions": predictions,
             "cores_per_host": CORES_PER_HOST}
 
@@ -939,8 +975,17 @@ def report_scale(rec: dict) -> str:
     lines += ["", f"Runtime around a step, fitted to this machine's floor (`EmptyProgram`): "
               f"{rt['msg_ms']:.3f} ms per message per node, {rt['wire_ns_per_byte']:.2f} ns "
               f"per byte decoded or encoded; the coordinator {rt['coord_a_ms']:.3f} + "
-              f"{rt['coord_b_ms']:.3f} x B ms per batch and leaf.", "",
-              "**Validation** (predicted against measured, same scenario, plan, batching):", ""]
+              f"{rt['coord_b_ms']:.3f} x B ms per batch and leaf.", ""]
+    cal = rec["calibration"]
+    lines += [f"Calibration: a real stream of thesis-256 at {cal['run']['batch_frames']} frames "
+              f"per message ({cal['run']['fps']:.1f} frames/s) spent "
+              f"{cal['run']['nodes_cpu_ms_per_frame']:.1f} ms of node CPU and "
+              f"{cal['run']['coordinator_cpu_ms_per_frame']:.1f} ms of coordinator CPU per "
+              f"frame: {cal['cpu_factor']:.2f}x and {cal['coord_factor']:.2f}x what the parts "
+              "above add up to (a real node copies the wire's read-only arrays, runs on colder "
+              "caches, records its timings); every prediction below carries both factors.", "",
+              "**Validation** (predicted against measured: on one host at another batching than "
+              "the calibration's, over two namespaced workers at the calibration's):", ""]
     rows = []
     for v in rec["validation"]:
         me, mo = v["measured"], v["model"]

@@ -72,3 +72,13 @@ def test_subtree_placement_keeps_subtrees_together():
     host = scale.subtree_hosts(costs, 2)
     assert host[0] == host[1] == host[4] and host[2] == host[3] == host[5]
     assert host[4] != host[5]
+
+
+def test_calibration_fits_the_model_to_a_real_streams_cpu():
+    costs = three_nodes(leaf_ms=1.0, root_ms=1.0, msg_ms=0.5, coord_ms=0.1)
+    run = {"batch_frames": 4, "nodes_cpu_ms_per_frame": 2 * costs.work_ms_per_frame(4),
+           "coordinator_cpu_ms_per_frame": 3 * costs.coordinator_ms(4) / 4}
+    fitted = scale.calibrate(costs, run)
+    assert fitted.cpu_factor == pytest.approx(2.0) and fitted.coord_factor == pytest.approx(3.0)
+    assert fitted.work_ms_per_frame(4) == pytest.approx(run["nodes_cpu_ms_per_frame"])
+    assert scale.calibrate(fitted, run).cpu_factor == pytest.approx(2.0)  # idempotent
