@@ -202,6 +202,17 @@ class Reconstruction:
     setup_s: float = 0.0
 
 
+def _say_if_compiling() -> None:
+    """Tell the user when the kernels are about to compile (the first run after an install):
+    the camera error's measurement, or the first frame, compiles them in this process, and the
+    fork server then finds them cached."""
+    import logging
+
+    from .runtime.preload import COMPILING_NOTICE, kernel_cache_missing
+    if kernel_cache_missing():
+        logging.getLogger("distmocap.status").info(COMPILING_NOTICE)
+
+
 def reconstruct_capture(mode, rig, centroids, out, params, plan=None, runtime=None,
                         rate_hz=100.0, progress=True, tracking=None,
                         publish=None) -> Reconstruction:
@@ -220,6 +231,7 @@ def reconstruct_capture(mode, rig, centroids, out, params, plan=None, runtime=No
     from .reconstruct.camera_error import first_frames, resolve_camera_error
 
     t0 = time.perf_counter()
+    _say_if_compiling()
     # camera_error_px: "auto" measured (a configured value checked) on the first frames, the
     # same resolved parameters for every mode
     if isinstance(centroids, (str, Path)):

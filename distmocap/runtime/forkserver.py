@@ -45,7 +45,8 @@ import traceback
 
 from ..errors import NodeFailed
 from .liveness import NodeLiveness, read_proc_sample
-from .preload import kernel_cache_missing, rig_from_npz, rig_to_npz, warm_kernels  # noqa: F401
+from .preload import (COMPILING_NOTICE, kernel_cache_missing, rig_from_npz,  # noqa: F401
+                      rig_to_npz, warm_kernels)
 from .spawner import notice_of
 
 __all__ = [
@@ -518,8 +519,7 @@ class ForkServer:
         if not self._said_compiling and self._warming_since is not None and (
                 self._cold or (self._cold is None and now - self._warming_since > WARM_NOTICE_S)):
             self._said_compiling = True
-            status.info("compiling the reconstruction kernels (the first run after an install "
-                        "only: 30-40 s on a quiet 2-core machine, longer on a busy one) ...")
+            status.info(COMPILING_NOTICE)
         if now - wait.last_seen > STARTUP_LIMIT_S:  # never heard: last_seen is the start
             raise NodeFailed(f"the fork server (pid {self.pid}) did not answer {key!r} "
                              f"within {STARTUP_LIMIT_S:g} s")

@@ -9,7 +9,7 @@ import time
 
 import numpy as np
 
-__all__ = ["RIG_NPZ_MAX_BYTES", "kernel_cache_missing", "rig_from_npz", "rig_to_npz",
+__all__ = ["COMPILING_NOTICE", "RIG_NPZ_MAX_BYTES", "kernel_cache_missing", "rig_from_npz", "rig_to_npz",
            "warm_kernels"]
 
 
@@ -42,6 +42,11 @@ def rig_from_npz(path):
 
 RECONSTRUCTION_MODULES = ("distmocap.reconstruct.", "distmocap.geometry.", "distmocap.assignment")
 """Where the kernels of a node step live (their cache says whether a run compiles)."""
+
+
+COMPILING_NOTICE = ("compiling the reconstruction kernels (the first run after an install "
+                    "only: 30-40 s on a quiet 2-core machine, longer on a busy one) ...")
+"""What a user is told while the kernels compile (on the ``distmocap.status`` logger)."""
 
 
 def kernel_cache_missing() -> bool | None:
