@@ -23,7 +23,6 @@ import signal
 import threading
 import time
 from collections import Counter
-from pathlib import Path
 from typing import Optional
 
 import zmq
@@ -35,7 +34,8 @@ from ..errors import ConfigError, FormatError
 from ..io import camera_stream
 from .assembly import (AssembledFrame, CameraBack, CameraSilent, FrameAssembler, Refused,
                        StreamEnded)
-from .keys import Authenticator, is_loopback, listener_keys, load_public, load_secret
+from .keys import (Authenticator, is_loopback, key_paths_relative_to, listener_keys,
+                   load_public, load_secret)
 
 __all__ = ["LiveConfig", "LiveSource", "replay"]
 
@@ -74,9 +74,7 @@ class LiveConfig(StrictModel):
 
     def relative_to(self, base) -> "LiveConfig":
         """The same settings with the key paths read relative to `base` (a config's folder)."""
-        fix = {k: str(Path(base) / v) for k in ("secret_key", "authorized")
-               if (v := getattr(self, k)) is not None}
-        return self.model_copy(update=fix)
+        return key_paths_relative_to(self, base)
 
 
 class LiveSource:

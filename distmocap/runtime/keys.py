@@ -32,8 +32,8 @@ from zmq.utils import z85
 
 from ..errors import ConfigError
 
-__all__ = ["Authenticator", "CurveKeys", "is_loopback", "listener_keys", "load_authorized",
-           "load_public", "load_secret", "make_keys", "valid_key"]
+__all__ = ["Authenticator", "CurveKeys", "is_loopback", "key_paths_relative_to", "listener_keys",
+           "load_authorized", "load_public", "load_secret", "make_keys", "valid_key"]
 
 KEY_SUFFIX = ".key"
 SECRET_SUFFIX = ".key_secret"
@@ -217,6 +217,14 @@ def listener_keys(endpoint: str, secret_key, authorized, insecure: bool, table: 
                           "keys)")
     return (load_secret(secret_key, f"{table}.secret_key"),
             load_authorized(authorized, f"{table}.authorized"))
+
+
+def key_paths_relative_to(config, base, fields=("secret_key", "authorized")):
+    """`config` (a pydantic model) with its key paths `fields` read relative to `base` (the
+    folder of the config file that names them)."""
+    from pathlib import Path
+    fix = {k: str(Path(base) / v) for k in fields if (v := getattr(config, k)) is not None}
+    return config.model_copy(update=fix)
 
 
 def is_loopback(endpoint: str) -> bool:

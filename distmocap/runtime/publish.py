@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import logging
 import time
-from pathlib import Path
 from typing import Optional
 
 import zmq
@@ -26,7 +25,7 @@ from pydantic import Field
 from ..config import StrictModel
 from ..errors import ConfigError
 from ..io import live
-from .keys import Authenticator, listener_keys
+from .keys import Authenticator, key_paths_relative_to, listener_keys
 
 __all__ = ["PublishConfig", "PointsPublisher"]
 
@@ -58,9 +57,7 @@ class PublishConfig(StrictModel):
 
     def relative_to(self, base) -> "PublishConfig":
         """The same settings with the key paths read relative to `base` (the config's folder)."""
-        fix = {k: str(Path(base) / v) for k in ("secret_key", "authorized")
-               if (v := getattr(self, k)) is not None}
-        return self.model_copy(update=fix)
+        return key_paths_relative_to(self, base)
 
 
 class PointsPublisher:
