@@ -111,6 +111,19 @@ def correspondence_score(points, marker_of_centroid, X, n_views, min_rays=MIN_RA
     reconstructable = np.asarray(n_views) >= min_rays
     if H == 0:
         return {"missed": int(reconstructable.sum()), "ghosts": 0, "correct": 0, "sum_sq_mm2": 0.0}
+    _, won_marker, won_dist = _winners(points, marker_of_centroid, X)
+    correct_marker = np.zeros(M, dtype=bool)
+    correct_marker[won_marker] = True
+    n_correct = len(won_marker)
+    return {"missed": int((reconstructable & ~correct_marker).sum()),
+                "ghosts": H - n_correct, "correct": n_correct,
+                "sum_sq_mm2": float(np.sum((won_dist * 1000.0) ** 2))}
+
+
+def _winners(points, marker_of_centroid, X):
+    """The points scoring (c) counts correct: (point rows, their markers, their distances to
+    them in metres), one per marker at most."""
+    M = len(X)
     owner = points.ray_owner
     marker = np.asarray(marker_of_centroid)[points.ray_gid]
     real = marker >= 0
@@ -125,12 +138,7 @@ def correspondence_score(points, marker_of_centroid, X, n_views, min_rays=MIN_RA
     first = np.ones(len(order), dtype=bool)
     first[1:] = c_marker[order][1:] != c_marker[order][:-1]
     win = order[first]
-    correct_marker = np.zeros(M, dtype=bool)
-    correct_marker[c_marker[win]] = True
-    n_correct = len(win)
-    return {"missed": int((reconstructable & ~correct_marker).sum()),
-                "ghosts": H - n_correct, "correct": n_correct,
-                "sum_sq_mm2": float(np.sum((dist[win] * 1000.0) ** 2))}
+    return c_owner[win], c_marker[win], dist[win]
 
 
 def oracle_points(cent, marker_of_centroid, P, n_markers, min_rays=MIN_RAYS):
@@ -432,19 +440,7 @@ def _fragment_count(pts, fr, radius_m=0.03):
 
 def correspondence_winners(points, marker_of_centroid, X):
     """Rows of the points scoring (c) counts correct (see `correspondence_score`)."""
-    M = len(X)
-    owner = points.ray_owner
-    marker = np.asarray(marker_of_centroid)[points.ray_gid]
-    real = marker >= 0
-    key, count = np.unique(owner[real] * (M + 1) + marker[real], return_counts=True)
-    k_owner, k_marker = key // (M + 1), key % (M + 1)
-    majority = count * 2 > points.n_rays[k_owner]
-    c_owner, c_marker, c_count = k_owner[majority], k_marker[majority], count[majority]
-    dist = np.linalg.norm(points.X[c_owner] - X[c_marker], axis=1)
-    order = np.lexsort((dist, -c_count, c_marker))
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = c_marker[order][1:] != c_marker[order][:-1]
-    return c_owner[order[first]]
+    return _winners(points, marker_of_centroid, X)[0]
 
 
 def ring_case(name, sigma, given, modes, frames, seed, plan_cache):
