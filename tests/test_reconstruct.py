@@ -1000,3 +1000,103 @@ def test_merge_close_compiled_equals_the_chain_of_calls(rng, with_side, sigma):
     assert n_got == n_want and n_got > 0
     for f in ("frame", "X", "rms_px", "ray_ptr", "ray_gid", "ray_cam", "ray_uv"):
         assert np.array_equal(getattr(got, f), getattr(want, f)), f
+
+
+def _ray_set_list(hyp):
+    return sorted(tuple(sorted(hyp.ray_gid[hyp.ray_ptr[i]:hyp.ray_ptr[i + 1]].tolist()))
+                  for i in range(len(hyp)))
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_settle_of_the_contested_points_equals_settling_every_point(seed):
+    # a frame's points with a few faults that settling repairs (a marker split in two
+    # fragments, a point holding its neighbour's centroid, a ghost from three markers' rays)
+    # among many uncontested ones: settling only the contested points and those they reach
+    # gives the same ray sets as settling every point, and repairs every fault
+    from distmocap.reconstruct.stages import settle
+
+    rng = np.random.default_rng(seed)
+    rig = ring_rig(12)
+    X = spread_points(rng, 60, [-1, -1, 0.3], [1, 1, 1.7], min_sep=0.08)
+    X[1] = X[0] + [0.006, 0.0, 0.0]  # a close pair: 0 may take 1's centroid
+    cam, uv, marker, n_views = observe(rig, X, 0.2, rng)
+    cent = centroids_from_frame(0, cam, uv, rig)
+    rays = [np.flatnonzero(marker == m) for m in range(len(X))]
+    split = rays[5]
+    half = np.isin(cent.cam[split], np.arange(6))
+    fault_free = [r for m, r in enumerate(rays) if m not in (0, 1, 5, 7, 8, 9)]
+    r0, r1 = rays[0], rays[1]
+    in_cam = cent.cam[r1] == cent.cam[r1][0]
+    taken = np.concatenate([r0[cent.cam[r0] != cent.cam[r1][0]], r1[in_cam]])
+    ghost = np.concatenate([rays[7][:1], rays[8][:1], rays[9][:1]])
+    sets = fault_free + [taken, r1[~in_cam], split[half], split[~half], rays[7][1:],
+                         rays[8][1:], rays[9][1:], ghost]
+    points = hyp_from(rig, np.zeros((len(sets), 3)), sets, cent)
+    points = points.take(np.all(np.isfinite(points.X), axis=1))
+    params = ReconstructionParams(camera_error_px=0.2)
+    every, _ = settle(points, cent, rig, params, every_point=True)
+    contested, _ = settle(points, cent, rig, params)
+    assert _ray_set_list(contested) == _ray_set_list(every)
+    # the faults are repaired: the split marker whole, the close pair each with its own
+    # centroids, the ghost gone; no point mixes two markers' centroids
+    got = set(_ray_set_list(contested))
+    for m in (0, 1, 5):
+        assert tuple(sorted(cent.gid[rays[m]].tolist())) in got
+    marker_of = dict(zip(cent.gid.tolist(), marker.tolist()))
+    assert all(len({marker_of[g] for g in k}) == 1 for k in got)
+    assert len(got) >= len(X) - 2
+
+
+def test_settle_reaches_an_uncontested_point_that_holds_a_contested_ones_centroid():
+    # marker B is hidden from camera c, where it lies on marker A's line of sight: B's point
+    # holds A's centroid of camera c, the only centroid near its projection there, so B is
+    # uncontested; A, without its ray of camera c, is contested (its projection there hits
+    # the centroid B holds). Settling must take B along and give the centroid back to A.
+    from distmocap.reconstruct.stages import settle
+
+    rng = np.random.default_rng(3)
+    rig = ring_rig(12)
+    X = spread_points(rng, 40, [-1, -1, 0.3], [1, 1, 1.7], min_sep=0.1)
+    c = 0
+    sight = X[2] - rig.centers[c]
+    X[3] = X[2] + 0.02 * sight / np.linalg.norm(sight)
+    uv_c = rig.project(X[[2, 3]])[0][c]
+    assert np.linalg.norm(uv_c[0] - uv_c[1]) < 0.1  # one pixel in camera c
+    X[3] += rig.R[c][0] * 0.45 * np.linalg.norm(sight) / 1000.0  # 0.45 px apart there
+    cam, uv, marker, _ = observe(rig, X)
+    hidden = (marker == 3) & (cam == c)
+    cent = centroids_from_frame(0, cam[~hidden], uv[~hidden], rig)
+    marker = marker[~hidden]
+    rays = [np.flatnonzero(marker == m) for m in range(len(X))]
+    a_c = rays[2][cent.cam[rays[2]] == c]
+    sets = [r for m, r in enumerate(rays) if m not in (2, 3)]
+    sets += [rays[2][cent.cam[rays[2]] != c], np.concatenate([rays[3], a_c])]
+    points = hyp_from(rig, np.zeros((len(sets), 3)), sets, cent)
+    params = ReconstructionParams(camera_error_px=0.2)
+    every, _ = settle(points, cent, rig, params, every_point=True)
+    contested, _ = settle(points, cent, rig, params)
+    assert tuple(sorted(cent.gid[rays[2]].tolist())) in set(_ray_set_list(every))
+    assert _ray_set_list(contested) == _ray_set_list(every)
+
+
+def test_settle_refits_the_uncontested_points_as_settling_every_point_does():
+    # one marker's centroids are 0.45 px off in every camera, each within the 0.6 px radius of
+    # its projection (the point is uncontested), but too far together for one marker seen at
+    # 0.2 px: the whole-fit test drops rays of it whether or not it is settled
+    from distmocap.reconstruct.stages import settle
+
+    rng = np.random.default_rng(5)
+    rig = ring_rig(12)
+    X = spread_points(rng, 30, [-1, -1, 0.3], [1, 1, 1.7], min_sep=0.1)
+    cam, uv, marker, _ = observe(rig, X)
+    off = marker == 0
+    angle = rng.uniform(0, 2 * np.pi, off.sum())
+    uv[off] += 0.45 * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    cent = centroids_from_frame(0, cam, uv, rig)
+    points = hyp_from(rig, np.zeros((len(X), 3)), [np.flatnonzero(marker == m)
+                                                   for m in range(len(X))], cent)
+    params = ReconstructionParams(camera_error_px=0.2)
+    every, _ = settle(points, cent, rig, params, every_point=True)
+    contested, _ = settle(points, cent, rig, params)
+    assert _ray_set_list(contested) == _ray_set_list(every)
+    assert tuple(sorted(cent.gid[off].tolist())) not in set(_ray_set_list(every))

@@ -72,12 +72,22 @@ def round_candidates(alive: Centroids, rig: Rig, p: ReconstructionParams, pairs,
 
 
 def settle(points: Hypotheses, cent: Centroids, rig: Rig, params: ReconstructionParams,
-           grid=None):
+           grid=None, every_point=False):
     """The centralized reconstructor's settling of finished points over a frame's centroids.
 
     Merge split markers (`merge_close`, chi-square test), let the strong points absorb
     centroids near their projections (`absorb`), assign centroids one-to-one (`reassociate`),
     and merge again (the one-to-one assignment can split a marker between two close points).
+
+    Only the *contested* points and the points they reach go through these steps; the others
+    are kept as they are. A point is uncontested when, in every camera that may see it, the
+    centroids within ``distance2d3d_px`` of its projection are exactly its own rays: no step
+    can change it (`absorb` and `reassociate` would give it back the rays it holds; a fragment
+    of its marker or a ghost sharing its centroids would project onto them and be contested)
+    unless a contested point reaches it, so the holders of every centroid within that radius of
+    a contested point's projections are settled too, and the centroids the kept points hold
+    are left out of the search. At low noise most points are uncontested (thesis-256 at
+    0.25 px: docs/results.md, tree-cost section).
 
     The statistical tests run at ``params.settling()``: the camera error raised to the one
     measured from the data where that is larger (`measured_error_px`), so that an
@@ -90,20 +100,83 @@ def settle(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
     rig : Rig
     params : ReconstructionParams
     grid : VisibilityGrid or None
+    every_point : bool, settle every point, contested or not (what the restriction saves is
+        measured against this)
 
     Returns
     -------
-    points : Hypotheses
+    points : Hypotheses, the kept points first (in input order), then the settled ones
     n_merged : int, merges made
     """
+    if every_point or len(points) == 0 or len(cent) == 0:
+        return _settle_all(points, cent, rig, params, grid)
+    p = params.settling()
+    index = CentroidIndex(cent, len(rig))
+    owner, rows, dist = gather_rays(points, cent, rig, p.distance2d3d, grid, skip_held=False,
+                                    nearest=False, index=index)
+    # holder of each centroid row (-1: free); a point holds one ray per centroid at most
+    holder = _holders(points, cent)
+    own = holder[rows] == owner
+    contested = np.bincount(owner[own], minlength=len(points)) != points.n_rays
+    contested[owner[~own]] = True
+    if contested.all():
+        return _settle_all(points, cent, rig, params, grid, index=index,
+                           hits=(owner, rows, dist))
+    active = contested.copy()
+    reached = holder[rows[contested[owner]]]
+    active[reached[reached >= 0]] = True
+    # what the whole settling would do to a kept point: reassociate's refinement (its rays
+    # unchanged), with the whole-fit test at the settling camera error
+    kept = refine(points.take(~active), rig.P, p.distance2d3d, max_drop=p.max_outlier_drops,
+                  sigma_px=p.camera_error_px)
+    kept = kept.take(kept.n_rays >= p.min_rays)
+    free = cent.take(~intsets.isin(cent.gid, kept.ray_gid))
+    if not active.any():
+        return kept, 0
+    settled, n = _settle_all(points.take(active), free, rig, params, grid)
+    return concat_hypotheses([kept, settled]), n
+
+
+def _holders(points: Hypotheses, cent: Centroids) -> np.ndarray:
+    """(K,) int64: for each row of `cent`, the point of `points` that holds it as a ray, or -1
+    (a centroid is a ray of one point at most; rays that are not rows of `cent` are ignored)."""
+    gid = cent.gid
+    if len(gid) == 0:
+        return np.zeros(0, np.int64)
+    lo, hi = int(gid.min()), int(gid.max())
+    if hi - lo < 4 * len(gid) + 1024:  # dense gids (a frame's, a batch's): a direct map
+        row_of = np.full(hi - lo + 1, -1, np.int64)
+        row_of[gid - lo] = np.arange(len(gid))
+        g = points.ray_gid - lo
+        inside = (g >= 0) & (g <= hi - lo)
+        rows = np.where(inside, row_of[np.clip(g, 0, hi - lo)], -1)
+        holder = np.full(len(gid), -1, np.int64)
+        holder[rows[rows >= 0]] = points.ray_owner[rows >= 0]
+        return holder
+    order = np.argsort(gid, kind="stable")
+    sorted_gid = gid[order]
+    at = np.minimum(np.searchsorted(sorted_gid, points.ray_gid), max(len(cent) - 1, 0))
+    found = sorted_gid[at] == points.ray_gid
+    holder = np.full(len(cent), -1, np.int64)
+    holder[order[at[found]]] = points.ray_owner[found]
+    return holder
+
+
+def _settle_all(points: Hypotheses, cent: Centroids, rig: Rig, params: ReconstructionParams,
+                grid=None, index=None, hits=None):
+    """`settle` over every point: `hits` (and `index`), when given, are the all-hits
+    `gather_rays` of `points` over `cent` at the settling radius."""
     p = params.settling()
     n_merged = 0
     if p.merge_duplicates:
+        before_merge = len(points)
         points, n = merge_close(points, rig.P, MERGE_RADIUS_FACTOR * p.distance3d,
                                 max_residual_px=MERGE_RESIDUAL_FACTOR * p.distance2d3d,
                                 sigma_px=p.camera_error_px)
         n_merged += n
-    index = CentroidIndex(cent, len(rig))
+        if n or len(points) != before_merge:
+            hits = None
+    index = index if index is not None else CentroidIndex(cent, len(rig))
 
     def hits_of(hyp, only=None):
         return gather_rays(hyp, cent, rig, p.distance2d3d, grid, skip_held=False, nearest=False,
@@ -112,8 +185,9 @@ def settle(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
     # one search serves both: absorb takes the nearest hits, reassociate all of them for the
     # points absorb left where they were (most), searching again only for those it moved
     # in frame order (`by_frame`: a batch's searches stay within one frame's centroids)
-    before = by_frame(points)[0]
-    hits = hits_of(before)
+    before, order = by_frame(points, np.arange(len(points)))
+    if hits is None or not np.array_equal(order, np.arange(len(points))):
+        hits = hits_of(before)
     points, source = absorb(before, cent, rig, p.distance2d3d, p.min_rays, grid,
                             p.max_outlier_drops, index=index, hits=hits, return_source=True)
     points, source = by_frame(points, source)
