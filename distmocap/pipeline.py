@@ -336,6 +336,8 @@ def camera_error_line(d: dict) -> str:
     text = f"{measured:.3g} px measured ({d['points']} points in {d['frames']} frames{spread})"
     if configured is not None:
         text = f"{configured:.3g} px configured, {text}"
+    elif used > measured:
+        text = f"{used:.3g} px used (the smallest \"auto\" uses), {text}"
     return f"camera error: {text}"
 
 

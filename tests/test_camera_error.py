@@ -119,3 +119,21 @@ def test_a_configured_underestimate_settles_at_the_measured_error():
     assert auto.settling() is auto
     # what the distributed mode's nodes receive: the same numbers
     assert ReconstructionParams(**params.model_dump(mode="json")) == params
+
+
+def test_a_noise_free_rig_uses_the_floor_and_finds_every_marker():
+    # a simulated rig without noise measures rounding error (about 1e-13 px); "auto" uses
+    # FLOOR_PX instead, at which the fits' chi-square tests keep every true ray
+    from distmocap.evaluate import score_frame
+    from distmocap.reconstruct.camera_error import FLOOR_PX
+
+    cfg = load_scene_config(ROOT / "configs" / "small-5m.toml",
+                            {"detection": {"noise_px": 0.0}, "frames": 3, "seed": 2})
+    scene = generate_scene(cfg)
+    frames = [centroids_from_frame(f.frame, f.cam, f.uv, scene.rig) for f in scene.frames()]
+    params, error = resolve_camera_error(ReconstructionParams(), scene.rig, frames)
+    assert error.rig_px < 1e-6 and error.used_px == params.camera_error_px == FLOOR_PX
+    rec = CentralizedReconstructor(scene.rig, params)
+    for f, cent in zip(scene.frames(), frames):
+        s = score_frame(f.X, f.n_views, rec.reconstruct(cent).points.X)
+        assert s.missed == 0 and s.ghosts == 0

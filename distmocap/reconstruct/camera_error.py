@@ -39,7 +39,7 @@ from .frame import Centroids, concat_hypotheses
 from .params import ReconstructionParams
 
 __all__ = ["CameraError", "measure_camera_error", "resolve_camera_error", "AUTO_FRAMES",
-           "FIRST_GUESS_PX", "MEASURE_MIN_RAYS", "PRIOR_RAYS", "DISAGREEMENT"]
+           "FIRST_GUESS_PX", "FLOOR_PX", "MEASURE_MIN_RAYS", "PRIOR_RAYS", "DISAGREEMENT"]
 
 logger = logging.getLogger(__name__)
 
@@ -62,6 +62,10 @@ PRIOR_RAYS = 30
 """Weight of a camera's prior in its value, in rays."""
 DISAGREEMENT = 1.5
 """A configured camera error further than this factor from the measured one is warned about."""
+FLOOR_PX = 0.01
+"""Smallest camera error "auto" uses. Centroid detectors do not locate a blob better than a
+few hundredths of a pixel; a noise-free (simulated) rig measures 1e-13 px, rounding error, at
+which the chi-square tests of the fits compare rounding errors and drop true rays."""
 _CHI2_2_MEDIAN = 2.0 * math.log(2.0)
 
 
@@ -206,7 +210,7 @@ def resolve_camera_error(params: ReconstructionParams, rig: Rig, frames,
                          fallback_px: float | None = None):
     """The run's parameters with the camera error in pixels, and what was measured.
 
-    ``"auto"`` takes the measured rig value. A configured value is kept, but when the measured
+    ``"auto"`` takes the measured rig value (at least ``FLOOR_PX``). A configured value is kept, but when the measured
     one differs by more than ``DISAGREEMENT`` times, one warning line names both. When nothing
     can be measured (too few well-supported points), ``"auto"`` takes the median of the
     calibration's stated image errors, else `fallback_px` (default ``FIRST_GUESS_PX / 4``),
@@ -238,7 +242,7 @@ def resolve_camera_error(params: ReconstructionParams, rig: Rig, frames,
                            error.rig_px, error.frames, error.points)
         return params, error
     if error.rig_px is not None:
-        error.used_px = error.rig_px
+        error.used_px = max(error.rig_px, FLOOR_PX)
     else:
         stated = rig.image_error[np.isfinite(rig.image_error)]
         if len(stated):
