@@ -1100,3 +1100,59 @@ def test_settle_refits_the_uncontested_points_as_settling_every_point_does():
     contested, _ = settle(points, cent, rig, params)
     assert _ray_set_list(contested) == _ray_set_list(every)
     assert tuple(sorted(cent.gid[off].tolist())) not in set(_ray_set_list(every))
+
+
+def _fragment_scene(rng, n_cameras=40):
+    """A ring of cameras, marker 0 seen by all with 4 centroids 3.6 camera errors off (outside
+    distance2d3d_px = 3 errors, inside take_fragments' 4.3), and a few more markers."""
+    rig = ring_rig(n_cameras)
+    X = np.array([[0.0, 0.0, 1.0], [0.05, 0.0, 1.1], [0.4, 0.3, 1.2], [-0.3, 0.4, 0.8]])
+    cam, uv, marker, _ = observe(rig, X, 0.0)
+    sigma = 0.5
+    off = np.flatnonzero(marker == 0)[[3, 13, 23, 33]]
+    angle = rng.uniform(0, 2 * np.pi, len(off))
+    uv[off] += 3.6 * sigma * np.stack([np.cos(angle), np.sin(angle)], axis=1)
+    cent = centroids_from_frame(0, cam, uv, rig)
+    return rig, X, cent, marker, off, sigma
+
+
+def test_take_fragments_gives_a_marker_back_its_centroids_outside_the_gate(rng):
+    from distmocap.reconstruct.stages import take_fragments
+
+    rig, X, cent, marker, off, sigma = _fragment_scene(rng)
+    main = np.setdiff1d(np.flatnonzero(marker == 0), off)
+    sets = [main, off] + [np.flatnonzero(marker == m) for m in (1, 2, 3)]
+    points = hyp_from(rig, np.zeros((len(sets), 3)), sets, cent)
+    assert np.linalg.norm(points.X[1] - X[0]) > 0.001  # the fragment is off the marker
+    params = ReconstructionParams(camera_error_px=sigma)
+    out, n = take_fragments(points, cent, rig, params)
+    assert n == len(off)
+    want = sorted(tuple(sorted(cent.gid[marker == m].tolist())) for m in range(4))
+    assert _ray_set_list(out) == want
+    got = out.X[np.argmin(np.linalg.norm(out.X - X[0], axis=1))]
+    assert np.linalg.norm(got - X[0]) < 1e-3
+
+
+def test_take_fragments_leaves_centroids_of_other_markers_and_outside_the_gate():
+    from distmocap.reconstruct.stages import take_fragments
+
+    rig, X, cent, marker, off, sigma = _fragment_scene(np.random.default_rng(7))
+    params = ReconstructionParams(camera_error_px=sigma)
+    main = np.setdiff1d(np.flatnonzero(marker == 0), off)
+    # the off centroids held by a point of a marker 40 cm away (not a fragment of marker 0):
+    # it does not give them up
+    far = np.concatenate([off, np.flatnonzero(marker == 2)])
+    sets = [main, far, np.flatnonzero(marker == 1), np.flatnonzero(marker == 3)]
+    points = hyp_from(rig, np.zeros((len(sets), 3)), sets, cent)
+    assert np.linalg.norm(points.X[1] - X[0]) > 0.1
+    out, n = take_fragments(points, cent, rig, params)
+    assert n == 0 and _ray_set_list(out) == _ray_set_list(points)
+    # a centroid outside the gate stays free
+    cam, uv, mk, _ = observe(rig, X, 0.0)
+    uv[off[0]] += [6 * sigma, 0.0]
+    wide = centroids_from_frame(0, cam, uv, rig)
+    sets = [np.flatnonzero(mk == m) for m in range(4)]
+    sets[0] = np.setdiff1d(sets[0], off[:1])
+    points = hyp_from(rig, np.zeros((4, 3)), sets, wide)
+    out, n = take_fragments(points, wide, rig, params)
+    assert n == 0

@@ -48,7 +48,7 @@ from ..plan.volume import CaptureVolume, VisibilityGrid, visibility_grid
 from .frame import Centroids, Hypotheses, concat_hypotheses
 from .kernels import resolve
 from .params import ReconstructionParams
-from .stages import RECOVERY_PASSES, borrow, round_candidates, settle
+from .stages import RECOVERY_PASSES, borrow, round_candidates, settle, take_fragments
 
 __all__ = ["centroids_from_frame", "CentralizedReconstructor", "FrameResult", "pair_order"]
 
@@ -183,6 +183,7 @@ class CentralizedReconstructor:
                 break
             unchanged = None
             points = self._settle(concat_hypotheses([points, more]), cent, stats)
+        points, stats["fragments_taken"] = take_fragments(points, cent, self.rig, p, self.grid)
         points, stats["borrowed"] = borrow(points, cent, self.rig, p, self.pairs, self.F,
                                            self.grid, candidates=unchanged)
         if p.rays_out < p.min_rays and small:

@@ -62,7 +62,8 @@ from .frame import Centroids, Hypotheses, by_frame, concat_centroids, concat_hyp
 from .kernels import merge_close, resolve
 from .params import ReconstructionParams
 from .stages import (DEDUPE_RADIUS_M, FIRST_GATHER_FACTOR, MERGE_RESIDUAL_FACTOR,
-                     RECOVERY_PASSES, borrow, round_candidates, settle)
+                     RECOVERY_PASSES, borrow, round_candidates, settle,
+                     take_fragments)
 
 __all__ = ["NodeOutput", "NodeSetup", "NodeStats", "camera_pairs", "cross_pairs", "node_setups",
            "node_step"]
@@ -374,6 +375,7 @@ def _finish(big, small, pool, rig, p, grid, recovery_data):
             unchanged = more
             break
         big, _ = settle(concat_hypotheses([big, acc]), pool, rig, p, grid)
+    big, _ = take_fragments(big, pool, rig, p, grid)
     big, _ = borrow(big, pool, rig, p, recovery_data[0], recovery_data[1], grid,
                     candidates=unchanged)
     small = concat_hypotheses(smalls)

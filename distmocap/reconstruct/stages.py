@@ -203,6 +203,88 @@ def _settle_all(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstru
     return points, n_merged
 
 
+FRAGMENT_QUANTILE = 0.9999
+"""`take_fragments`: a strong point takes a centroid within this quantile of its projection's
+error (camera_error_px times the square root of a chi-square with 2 degrees of freedom: 4.3
+camera errors, against 3 for ``distance2d3d_px``)."""
+_FRAGMENT_CHI = float(np.sqrt(chi2.ppf(FRAGMENT_QUANTILE, 2)))
+FRAGMENT_HOST_FACTOR = 2
+"""`take_fragments`: a point takes centroids from a point with at most 1/this of its rays."""
+
+
+def take_fragments(points: Hypotheses, cent: Centroids, rig: Rig, params: ReconstructionParams,
+                   grid=None):
+    """Strong points take back the centroids of their marker that fell outside the gate.
+
+    A marker seen by many cameras has, at ``distance2d3d_px`` (3 camera errors), some of its
+    centroids outside the gate of its point (1 % of the views at the gate; a marker seen 40
+    times misses one in three frames). Those centroids stay free or make a fragment: a few-ray
+    point near the marker, placed by the centroids' errors 15-80 mm from it (ring-64 at 1 px:
+    half of the ghosts). Here every point with at least ``2 * min_rays`` rays is projected into
+    the cameras where it holds no ray and takes the nearest centroid within `FRAGMENT_QUANTILE`
+    of its projection error (4.3 camera errors) that is free or held by a point with at most
+    1/`FRAGMENT_HOST_FACTOR` of its rays within ``MERGE_RADIUS_FACTOR * distance3d_m`` of it
+    (a fragment or a ghost at the marker, not a neighbour); a centroid two points want goes to
+    the nearer. A point that took rays is re-triangulated with the outlier test at that gate and
+    the whole-fit test at the settling camera error (rays that fail go back); the points that
+    lost rays are re-triangulated from the rest and disappear below ``min_rays`` (their other
+    centroids go free).
+
+    Returns
+    -------
+    points : Hypotheses
+    n_taken : int, centroids taken
+    """
+    p = params.settling()
+    gate = p.camera_error_px * _FRAGMENT_CHI
+    hosts = points.n_rays >= 2 * p.min_rays
+    if gate <= 0 or not hosts.any() or len(cent) == 0:
+        return points, 0
+    owner, rows, dist = gather_rays(points, cent, rig, gate, grid, skip_held=True, nearest=True,
+                                    only=hosts)
+    if len(owner) == 0:
+        return points, 0
+    holder = _holders(points, cent)
+    h = holder[rows]
+    hh = np.maximum(h, 0)
+    near = np.linalg.norm(points.X[hh] - points.X[owner], axis=1) <= \
+        MERGE_RADIUS_FACTOR * p.distance3d
+    weak = points.n_rays[hh] * FRAGMENT_HOST_FACTOR <= points.n_rays[owner]
+    ok = (h < 0) | ((h != owner) & near & weak)
+    owner, rows, dist = owner[ok], rows[ok], dist[ok]
+    if len(owner) == 0:
+        return points, 0
+    order = np.lexsort((dist, rows))  # per centroid the nearest host first
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = rows[order[1:]] != rows[order[:-1]]
+    pick = order[first]
+    owner, rows = owner[pick], rows[pick]
+    sort = np.argsort(owner, kind="stable")
+    owner, rows = owner[sort], rows[sort]
+    gained = np.zeros(len(points), dtype=bool)
+    gained[owner] = True
+    grown = add_rays(points, owner, cent, rows)
+    grown = refine(grown, rig.P, gate, max_drop=p.max_outlier_drops,
+                   sigma_px=p.camera_error_px, only=gained)
+    # the rays a host kept after its refit (refine keeps every point here: each was
+    # triangulated before and gained rays); their former holders lose them
+    want_gid = cent.gid[rows]
+    sort = np.argsort(want_gid)
+    want_gid, taker = want_gid[sort], owner[sort]
+    at = np.minimum(np.searchsorted(want_gid, grown.ray_gid), len(want_gid) - 1)
+    wanted = want_gid[at] == grown.ray_gid
+    kept_by_taker = wanted & (grown.ray_owner == taker[at])
+    taken = grown.ray_gid[kept_by_taker]
+    if len(taken) == 0:
+        return points, 0
+    lose = wanted & ~kept_by_taker & intsets.isin(grown.ray_gid, taken)
+    losers = np.zeros(len(grown), dtype=bool)
+    losers[grown.ray_owner[lose]] = True
+    grown = drop_rays(grown, lose)
+    grown = refine(grown, rig.P, p.distance2d3d, max_drop=0, only=losers)
+    return grown.take(grown.n_rays >= p.min_rays), int(len(taken))
+
+
 def borrow(points: Hypotheses, cent: Centroids, rig: Rig, params: ReconstructionParams, pairs, F,
            grid=None, candidates=None):
     """Markers whose rays a stronger point took: a short candidate borrows the centroids it lacks.
