@@ -385,7 +385,8 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
         `distmocap.runtime.cameras.LiveSource`), which then handles Ctrl-C itself (it ends,
         and the run commits the frames it gave), and whose ``summary()`` goes into the
         summary's ``live``; a frame with cameras missing is logged ``ok`` with the reason
-        ``cameras missing: NAME ...``
+        ``cameras missing: NAME ...``; an item with a ``reason`` and no ``cam`` (a
+        `DroppedFrame`: the source did not hand it over) is logged lost with that reason
     stream : context manager with ``run(frames) -> iterator of FrameOutcome``
     on_outcome : callable(FrameOutcome) or None, called for every outcome
     points_filter : callable(Hypotheses) -> Hypotheses or None, applied to each frame's points
@@ -434,9 +435,14 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
     latency = []  # seconds from a frame's last camera message to its outcome written
     measured = False  # a frame's compute time came with its outcome
 
+    not_handed = {}  # frame -> why a live source did not hand it over (logged lost in order)
+
     def source():
         for cf in frames:
             check()
+            if getattr(cf, "cam", None) is None:
+                not_handed[cf.frame] = cf.reason
+                continue
             cent = centroids_from_frame(cf.frame, cf.cam, cf.uv, rig)
             n_in[cf.frame] = (len(cf.cam), len(cf.cam) - len(cent))
             if live and cf.missing:
@@ -463,11 +469,21 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
                 summary.lost += 1
                 summary.lost_frames.append((f, reason))
 
+        def account_dropped(before=None):
+            """The frames the source dropped, up to `before` (None: all), logged lost."""
+            for d in sorted(not_handed):
+                if before is not None and d >= before:
+                    break
+                out.next_frame(d)
+                account(d, "lost", 0, 0, Hypotheses.empty(), 0.0, not_handed.pop(d))
+                out.tick()
+
         try:
             with stream:
                 for outcome in stream.run(source()):
                     check()
                     f = outcome.frame
+                    account_dropped(before=f)
                     out.next_frame(f)
                     k, dropped = n_in.pop(f, (0, 0))
                     if outcome.ok:
@@ -492,6 +508,7 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
                     if on_result is not None and outcome.result is not None:
                         on_result(outcome.result)
                     out.tick()
+            account_dropped()
         except NodeFailed as exc:
             # the frames done before the failure are kept; the frames the run never reached
             # are written empty and logged lost, so that every frame is accounted for

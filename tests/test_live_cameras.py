@@ -127,6 +127,23 @@ def test_timeouts_are_judged_at_ticks_so_a_busy_reader_loses_nothing_queued():
     assert f.frame == 1 and f.missing == ("b",)
 
 
+def test_a_frame_carries_its_capture_time_on_the_receivers_clock():
+    # camera a's clock is 100 s ahead of the receiver's, b's 5 s behind; both deliver in 2 ms
+    # at best. Frame 1's messages queue 0.3 s (a busy receiver): it was captured at 0.01 on
+    # the receiver's clock, whatever the clocks say, and is 0.3 s old when it comes out
+    def msg(camera, frame, stamp):
+        return cs.decode(cs.encode_frame(camera, frame, stamp, np.zeros((1, 2))))
+
+    a = FrameAssembler(("a", "b"), frame_timeout_ms=50)
+    a.message(msg("a", 0, 100.0), 0.002)
+    (f0,) = a.message(msg("b", 0, -5.0), 0.002)
+    assert f0.capture_s == pytest.approx(0.002)
+    a.message(msg("a", 1, 100.01), 0.312)
+    (f1,) = a.message(msg("b", 1, -4.99), 0.313)
+    assert f1.capture_s == pytest.approx(0.012)
+    assert f1.last_s - f1.capture_s == pytest.approx(0.301)
+
+
 def test_frames_come_out_in_order():
     a = FrameAssembler(("a", "b"), frame_timeout_ms=50)
     a.message(frame_msg("a", 0), 0.0)
@@ -280,9 +297,11 @@ def test_a_replayed_capture_gives_the_points_of_the_file(capture, tmp_path, mode
     d, rig, _ = capture
     endpoint = f"tcp://127.0.0.1:{free_port()}"
     file_sum = _file_run(capture, mode, tmp_path / "file.csv")
+    # no frame dropped for its age: the distributed runtime's start (seconds) is longer than
+    # the default max_latency_ms, and the frames queued meanwhile would be (by design)
     live_sum = _live_run(capture, mode, tmp_path / "live.csv", endpoint,
                          [lambda: replay(d / "centroids.csv", rig, endpoint, 0.0)],
-                         frame_timeout_ms=5000)
+                         frame_timeout_ms=5000, max_latency_ms=600000)
     assert (tmp_path / "live.csv").read_bytes() == (tmp_path / "file.csv").read_bytes()
     live_log, file_log = _rows(tmp_path / "live.frames.csv"), _rows(tmp_path / "file.frames.csv")
     assert [r[:4] + r[5:] for r in live_log] == [r[:4] + r[5:] for r in file_log]
@@ -515,3 +534,65 @@ def test_a_live_run_refuses_bad_messages_in_one_line_each_and_goes_on(capture, t
     assert any("version 9" in m for m in refused)
     assert sum("stranger" in m and "unknown camera" in m for m in refused) == 1  # then counted
     assert all("\n" not in m for m in refused)
+
+
+def test_frames_older_than_max_latency_are_dropped_and_every_frame_accounted_for(capture):
+    # cameras at 100 Hz, a reader that takes 40 ms a frame: without a bound the latency grows
+    # by 30 ms a frame; with max_latency_ms = 150 the old frames are dropped, the ones handed
+    # over are recent, and every frame comes out once, handed over or dropped
+    from distmocap.runtime.cameras import DroppedFrame, LiveConfig, LiveSource, replay
+    d, rig, _ = capture
+    endpoint = f"tcp://127.0.0.1:{free_port()}"
+    got, ages = [], []
+    with LiveSource(LiveConfig(source=endpoint, max_latency_ms=150, frame_timeout_ms=1000),
+                    rig.names) as src:
+        t = threading.Thread(target=replay, args=(d / "centroids.csv", rig, endpoint, 100.0),
+                             daemon=True)
+        t.start()
+        for item in src:
+            got.append(item)
+            if not isinstance(item, DroppedFrame):
+                ages.append(time.monotonic() - item.capture_s)
+                time.sleep(0.04)
+        t.join(10)
+        summary = src.summary()
+    assert [item.frame for item in got] == list(range(30))
+    dropped = [item for item in got if isinstance(item, DroppedFrame)]
+    assert dropped and summary["dropped"] == len(dropped) < 30
+    assert all("max_latency_ms 150" in item.reason for item in dropped)
+    assert max(ages) < 0.15 + 0.05
+
+
+def test_a_run_logs_the_frames_a_live_source_dropped_as_lost(capture, tmp_path):
+    from distmocap.io.centroids import iter_centroids
+    from distmocap.jobs import reconstruct_capture
+    from distmocap.reconstruct.params import ReconstructionParams
+    from distmocap.runtime.cameras import DroppedFrame
+    d, rig, plan = capture
+
+    class Source:
+        def __init__(self):
+            self.items = []
+            for cf in iter_centroids(d / "centroids.csv", rig):
+                self.items.append(DroppedFrame(cf.frame, "dropped: too old") if cf.frame % 4 == 1
+                                  else AssembledFrame(cf.frame, cf.cam, cf.uv, (), 0.0, 0.0))
+
+        def __iter__(self):
+            return iter(self.items)
+
+        def first_frames(self, count):
+            return [i for i in self.items if isinstance(i, AssembledFrame)][:count]
+
+        def summary(self):
+            return {"dropped": 8}
+
+    for mode in ("centralized", "distributed"):
+        out = tmp_path / f"{mode}.csv"
+        summary = reconstruct_capture(mode, rig, Source(), out, ReconstructionParams(), plan,
+                                      progress=False).summary
+        log = _rows(out.with_name(f"{mode}.frames.csv"))
+        assert [int(r[0]) for r in log] == list(range(30))
+        lost = [int(r[0]) for r in log if r[1] == "lost"]
+        assert lost == [f for f in range(30) if f % 4 == 1]
+        assert all(r[5] == "dropped: too old" for r in log if r[1] == "lost")
+        assert summary.lost == len(lost) and summary.ok == 30 - len(lost)

@@ -20,6 +20,12 @@ clock) and returns what to do:
   camera's end;
 - `StreamEnded`: every camera has sent its end message, or the ones that did not are silent
   (and at least one ended): the frames still held go out first.
+
+Every frame also carries when it was captured, on the receiver's clock (``capture_s``): each
+camera's capture timestamps (``time_s``, on the camera's clock) shifted by that camera's
+offset, estimated as the smallest ``now - time_s`` it has shown (its clock's offset plus the
+quickest delivery: a camera whose messages queue behind a busy receiver shows a larger
+difference, and that is the age the receiver judges).
 """
 
 from __future__ import annotations
@@ -44,6 +50,8 @@ class AssembledFrame:
     uv : (K, 2) float64, distorted pixels
     missing : tuple of camera names that did not report this frame (rig order)
     last_s : float, time of the last message that went into the frame
+    capture_s : float, when the frame was captured on the receiver's clock (the earliest of
+        its cameras' estimates; see the module docstring)
     """
 
     frame: int
@@ -51,6 +59,7 @@ class AssembledFrame:
     uv: np.ndarray
     missing: tuple
     last_s: float
+    capture_s: float = float("nan")
 
 
 @dataclass(frozen=True)
@@ -85,6 +94,7 @@ class _Pending:
     first_s: float
     last_s: float
     parts: dict = field(default_factory=dict)  # camera index -> (K, 2) uv
+    stamps: dict = field(default_factory=dict)  # camera index -> its capture timestamp
 
 
 class FrameAssembler:
@@ -119,6 +129,7 @@ class FrameAssembler:
         self._last_emitted: int | None = None
         self._last_frame = np.full(C, -1, np.int64)  # each camera's last frame
         self._heard = np.full(C, np.nan)  # each camera's last message time
+        self._offset = np.full(C, np.inf)  # each camera's smallest now - time_s
         self._silent = np.zeros(C, bool)
         self._ended = np.zeros(C, bool)
         self._started_s: float | None = None
@@ -166,6 +177,8 @@ class FrameAssembler:
         if p is None:
             p = self._pending[f] = _Pending(now, now)
         p.parts[c] = np.asarray(msg.uv, dtype=np.float64).reshape(-1, 2)
+        p.stamps[c] = float(msg.time_s)
+        self._offset[c] = min(self._offset[c], now - float(msg.time_s))
         p.last_s = max(p.last_s, now)
         return out + self._emit_ready(now, expire=False)
 
@@ -262,7 +275,9 @@ class FrameAssembler:
             else:
                 uv, cam = np.zeros((0, 2)), np.zeros(0, np.int32)
             missing = tuple(n for c, n in enumerate(self.names) if c not in p.parts)
-            out.append(AssembledFrame(f, cam, uv, missing, p.last_s))
+            capture = min((t + self._offset[c] for c, t in p.stamps.items()),
+                          default=float("nan"))
+            out.append(AssembledFrame(f, cam, uv, missing, p.last_s, float(capture)))
             self._last_emitted = f
             self.emitted += 1
         return out

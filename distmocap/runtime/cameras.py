@@ -10,6 +10,13 @@ silent cameras are logged, one line each (a camera's further refusals of one kin
 and summed up at the end). Beyond loopback the socket is a CURVE server like the points
 publisher's: ``secret_key`` and ``authorized`` (the cameras' public keys), or ``insecure``.
 
+When the reconstruction is slower than the cameras, their messages queue (at the cameras,
+since this socket holds few: `RECEIVE_QUEUE`), and each frame is older when its turn comes. A
+frame captured more than ``max_latency_ms`` ago (`AssembledFrame.capture_s`) is not handed to
+the reconstruction: it comes out as a `DroppedFrame`, which the run logs lost with the reason,
+and the source reads on to the frames that are still recent. Latency stays bounded, and every
+frame is accounted for.
+
 `replay` plays a centroid file as live cameras: one sender thread (its own PUSH socket) per
 camera, each frame at ``t0 + (frame - first) / rate_hz`` (rate 0: as fast as the receiver
 takes them), then every camera's end of stream.
@@ -23,6 +30,7 @@ import signal
 import threading
 import time
 from collections import Counter
+from dataclasses import dataclass
 from typing import Optional
 
 import zmq
@@ -37,7 +45,7 @@ from .assembly import (AssembledFrame, CameraBack, CameraSilent, FrameAssembler,
 from .keys import (Authenticator, is_loopback, key_paths_relative_to, listener_keys,
                    load_public, load_secret)
 
-__all__ = ["LiveConfig", "LiveSource", "replay"]
+__all__ = ["DroppedFrame", "LiveConfig", "LiveSource", "replay"]
 
 log = logging.getLogger(__name__)
 
@@ -46,6 +54,21 @@ SEND_QUEUE = 100000
 
 POLL_S = 0.02
 """Longest wait on the socket between checks of the timeouts and of Ctrl-C."""
+
+RECEIVE_QUEUE = 8
+"""Messages of one camera the source's socket queues (ZeroMQ's receive high-water mark, per
+connected camera); beyond it they wait at the camera. Few: a replay "as fast as the receiver
+takes them" then waits for the reconstruction instead of filling this queue (and aging the
+frames in it), and the messages of one frame of every camera are delivered together, so that
+a frame of a busy run is not judged late for messages still queued at a camera."""
+
+
+@dataclass(frozen=True)
+class DroppedFrame:
+    """A frame the source did not hand to the reconstruction (logged lost with `reason`)."""
+
+    frame: int
+    reason: str
 
 
 class LiveConfig(StrictModel):
@@ -63,6 +86,10 @@ class LiveConfig(StrictModel):
         "not awaited until it is back); default the larger of 1 s and 10 frame timeouts.")
     max_ahead: int = Field(1000, ge=1, description="A message for a frame further than this "
                            "beyond the last frame assembled is refused (far out of order).")
+    max_latency_ms: float = Field(
+        1000.0, gt=0, description="A frame captured longer ago than this when its turn comes "
+        "(the reconstruction is slower than the cameras) is dropped and logged lost, so that "
+        "the latency stays bounded and the run catches up.")
     secret_key: Optional[str] = Field(
         None, description="This run's key pair (NAME.key_secret of `distmocap keys`): cameras "
         "connect with CURVE. Needed beyond loopback.")
@@ -108,12 +135,13 @@ class LiveSource:
         self._held: list = []  # frames read ahead (`first_frames`), yielded first
         self._refusals = Counter()  # (camera, kind) -> count
         self.stats = {"endpoint": endpoint, "frames": 0, "messages": 0, "refused": 0,
-                      "late": 0, "incomplete_frames": 0, "silent": [], "ended_by": None}
+                      "late": 0, "incomplete_frames": 0, "dropped": 0, "silent": [],
+                      "ended_by": None}
         self._ctx = zmq.Context()
         self._auth = Authenticator(self._ctx, allowed) if secure else None
         self._sock = self._ctx.socket(zmq.PULL)
         self._sock.linger = 0
-        self._sock.rcvhwm = 10000
+        self._sock.rcvhwm = RECEIVE_QUEUE
         if keys is not None:
             keys.server(self._sock)
         try:
@@ -198,18 +226,33 @@ class LiveSource:
                         "", act.reason, " (further ones of this camera and kind counted)")
 
     def _frames(self):
-        """Assembled frames as they come, then None at the end."""
+        """Assembled frames as they come (a `DroppedFrame` for one captured longer than
+        ``max_latency_ms`` ago), then None at the end."""
+        limit_s = self.config.max_latency_ms / 1000.0
         while True:
             for item in self._step():
+                if item is not None and time.monotonic() - item.capture_s > limit_s:
+                    item = self._dropped(item, limit_s)
                 yield item
                 if item is None:
                     return
+
+    def _dropped(self, frame: AssembledFrame, limit_s: float) -> DroppedFrame:
+        self.stats["dropped"] += 1
+        age = time.monotonic() - frame.capture_s
+        if self.stats["dropped"] == 1:
+            log.warning("%s: frame %d dropped, captured %.0f ms ago (max_latency_ms %g): the "
+                        "reconstruction is slower than the cameras; dropped frames are logged "
+                        "lost", self.what, frame.frame, 1000 * age, 1000 * limit_s)
+        return DroppedFrame(frame.frame, f"dropped: captured {1000 * age:.0f} ms before its "
+                            f"turn (capture.max_latency_ms {1000 * limit_s:g}); the "
+                            "reconstruction is slower than the cameras")
 
     def first_frames(self, count: int) -> list:
         """Read ahead up to `count` frames with centroids (they are yielded first when the
         source is iterated): what ``camera_error_px = "auto"`` is measured on."""
         if self._ended:
-            return [f for f in self._held if f is not None and len(f.cam)]
+            return [f for f in self._held if isinstance(f, AssembledFrame) and len(f.cam)]
         gen = self._frames()
         self._gen = gen
         n = 0
@@ -218,14 +261,15 @@ class LiveSource:
             if item is None:
                 self._ended = True
                 break
-            if len(item.cam):
+            if isinstance(item, AssembledFrame) and len(item.cam):
                 n += 1
                 if n >= count:
                     break
-        return [f for f in self._held if f is not None and len(f.cam)]
+        return [f for f in self._held if isinstance(f, AssembledFrame) and len(f.cam)]
 
     def __iter__(self):
-        """The assembled frames (`AssembledFrame`: frame, cam, uv, missing), in order."""
+        """The assembled frames (`AssembledFrame`: frame, cam, uv, missing; `DroppedFrame` for
+        one dropped), in order."""
         held, self._held = self._held, []
         for item in held:
             if item is None:
@@ -334,7 +378,7 @@ def replay(centroids_path, rig, endpoint: str, rate_hz: float = 0.0, cameras=Non
         # as fast as the receiver takes them: a short queue holds the cameras together; at a
         # frame rate the senders never wait for a busy receiver (as real cameras do not): its
         # messages queue up, every camera's alike, and none of them turns late
-        sock.sndhwm = 16 if rate_hz <= 0 else SEND_QUEUE
+        sock.sndhwm = 1 if rate_hz <= 0 else SEND_QUEUE
         sock.linger = 2000
         if keys is not None:
             keys.client(sock, server)
@@ -349,8 +393,11 @@ def replay(centroids_path, rig, endpoint: str, rate_hz: float = 0.0, cameras=Non
                     wait = t0[0] + (frame - first[0]) / rate_hz - time.monotonic()
                     if wait > 0 and stop.wait(wait):
                         break
-                data = camera_stream.encode_frame(name, frame, (frame - first[0]) / (
-                    rate_hz or 100.0), uv)
+                # the capture time: the frame's time in the capture at a rate, else now (as
+                # fast as the receiver takes them: when it takes them)
+                stamp = ((frame - first[0]) / rate_hz if rate_hz > 0
+                         else time.monotonic() - t0[0])
+                data = camera_stream.encode_frame(name, frame, stamp, uv)
                 while not stop.is_set():
                     try:
                         sock.send(data, zmq.NOBLOCK)
