@@ -10,12 +10,15 @@ silent cameras are logged, one line each (a camera's further refusals of one kin
 and summed up at the end). Beyond loopback the socket is a CURVE server like the points
 publisher's: ``secret_key`` and ``authorized`` (the cameras' public keys), or ``insecure``.
 
-When the reconstruction is slower than the cameras, their messages queue (at the cameras,
-since this socket holds few: `RECEIVE_QUEUE`), and each frame is older when its turn comes. A
+When the reconstruction is slower than the cameras, their messages queue (`RECEIVE_QUEUE`),
+and each frame is older when its turn comes. A
 frame captured more than ``max_latency_ms`` ago (`AssembledFrame.capture_s`) is not handed to
 the reconstruction: it comes out as a `DroppedFrame`, which the run logs lost with the reason,
 and the source reads on to the frames that are still recent. Latency stays bounded, and every
-frame is accounted for.
+frame is accounted for. The bound starts when the reconstruction takes its first frame (the
+frames read ahead to measure the camera error, and the start of a distributed runtime, come
+before): a frame captured earlier counts as captured then, so that a run that took seconds to
+start reconstructs the most recent of what queued meanwhile instead of dropping it all.
 
 `replay` plays a centroid file as live cameras: one sender thread (its own PUSH socket) per
 camera, each frame at ``t0 + (frame - first) / rate_hz`` (rate 0: as fast as the receiver
@@ -55,12 +58,12 @@ SEND_QUEUE = 100000
 POLL_S = 0.02
 """Longest wait on the socket between checks of the timeouts and of Ctrl-C."""
 
-RECEIVE_QUEUE = 8
+RECEIVE_QUEUE = 10000
 """Messages of one camera the source's socket queues (ZeroMQ's receive high-water mark, per
-connected camera); beyond it they wait at the camera. Few: a replay "as fast as the receiver
-takes them" then waits for the reconstruction instead of filling this queue (and aging the
-frames in it), and the messages of one frame of every camera are delivered together, so that
-a frame of a busy run is not judged late for messages still queued at a camera."""
+connected camera). Many: while the run is busy (a slow frame, the start of a distributed
+runtime) the cameras' messages wait here, every camera's alike, and come out together when it
+reads on (a short queue here leaves them at the cameras, which deliver them one camera after
+the other: frames then miss cameras); and a camera that ends and closes has delivered them."""
 
 
 @dataclass(frozen=True)
@@ -150,6 +153,7 @@ class LiveSource:
             self.close()
             raise ConfigError(f"{what}: cannot bind {endpoint}: {exc}") from None
         self._ended = False
+        self._ready_s = None  # when the reconstruction took its first frame
 
     # -- reading -----------------------------------------------------------------------------
 
@@ -231,7 +235,8 @@ class LiveSource:
         limit_s = self.config.max_latency_ms / 1000.0
         while True:
             for item in self._step():
-                if item is not None and time.monotonic() - item.capture_s > limit_s:
+                if (item is not None and self._ready_s is not None
+                        and time.monotonic() - max(item.capture_s, self._ready_s) > limit_s):
                     item = self._dropped(item, limit_s)
                 yield item
                 if item is None:
@@ -239,7 +244,7 @@ class LiveSource:
 
     def _dropped(self, frame: AssembledFrame, limit_s: float) -> DroppedFrame:
         self.stats["dropped"] += 1
-        age = time.monotonic() - frame.capture_s
+        age = time.monotonic() - max(frame.capture_s, self._ready_s)
         if self.stats["dropped"] == 1:
             log.warning("%s: frame %d dropped, captured %.0f ms ago (max_latency_ms %g): the "
                         "reconstruction is slower than the cameras; dropped frames are logged "
@@ -270,6 +275,7 @@ class LiveSource:
     def __iter__(self):
         """The assembled frames (`AssembledFrame`: frame, cam, uv, missing; `DroppedFrame` for
         one dropped), in order."""
+        self._ready_s = time.monotonic()  # the first frame is taken: the latency bound starts
         held, self._held = self._held, []
         for item in held:
             if item is None:
@@ -378,7 +384,7 @@ def replay(centroids_path, rig, endpoint: str, rate_hz: float = 0.0, cameras=Non
         # as fast as the receiver takes them: a short queue holds the cameras together; at a
         # frame rate the senders never wait for a busy receiver (as real cameras do not): its
         # messages queue up, every camera's alike, and none of them turns late
-        sock.sndhwm = 1 if rate_hz <= 0 else SEND_QUEUE
+        sock.sndhwm = 16 if rate_hz <= 0 else SEND_QUEUE
         sock.linger = 2000
         if keys is not None:
             keys.client(sock, server)
