@@ -23,7 +23,13 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import bench  # noqa: E402
+from _bench_centralized import _prepare  # noqa: E402
+from _bench_modes import _grid  # noqa: E402
+
+from distmocap.plan.affinity import make_plan  # noqa: E402
+from distmocap.reconstruct.centralized import centroids_from_frame  # noqa: E402
+from distmocap.reconstruct.params import ReconstructionParams  # noqa: E402
+from distmocap.reconstruct.tree import TreeReconstructor  # noqa: E402
 
 PHASES = ("compiled_claims", "_finish", "merge_close", "compiled_association",
           "_camera_pair_step", "_pool", "_without", "by_frame", "concat_hypotheses",
@@ -40,13 +46,13 @@ def main(argv=None):
     from distmocap.reconstruct import node as node_mod
     from distmocap.reconstruct.frame import stack_frames
 
-    prep = bench._prepare(args.scenario, args.frames, args.sigma)
+    prep = _prepare(args.scenario, args.frames, args.sigma)
     rig = prep["scene"].rig
-    params = bench.ReconstructionParams(camera_error_px=args.sigma)
-    grid = bench._grid(rig, params)
-    tree = bench.TreeReconstructor(rig, bench.make_plan(rig, "affinity", seed=0, grid=grid),
+    params = ReconstructionParams(camera_error_px=args.sigma)
+    grid = _grid(rig, params)
+    tree = TreeReconstructor(rig, make_plan(rig, "affinity", seed=0, grid=grid),
                                    params, grid)
-    tables = [bench.centroids_from_frame(fr.frame, fr.cam, fr.uv, rig) for fr in prep["frames"]]
+    tables = [centroids_from_frame(fr.frame, fr.cam, fr.uv, rig) for fr in prep["frames"]]
     batch = stack_frames(tables)[0]
     clock = time.thread_time
     spent = dict.fromkeys(PHASES, 0.0)
