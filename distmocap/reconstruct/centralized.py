@@ -13,9 +13,11 @@ Per frame:
 3. C.2 — points are taken best score first: a BIG point is accepted; a smaller one is accepted
    only if none of its rays is claimed by an accepted point, otherwise it loses those rays, is
    re-triangulated and re-queued, or deleted below two rays.
-4. Beyond the thesis: after settling and a recovery pass, a marker whose centroid a stronger
-   point took (a camera that does not see the stronger marker) borrows it back when that point
-   keeps ``min_rays`` without it (`stages.borrow`).
+4. Beyond the thesis, the end of the frame (`stages.finish_frame`, shared with the tree's
+   root): settling and a recovery pass; strong points take back their marker's centroids that
+   fell outside the gate and made fragments (`stages.take_fragments`); a marker whose centroid a
+   stronger point took (a camera that does not see the stronger marker) borrows it back when
+   that point keeps ``min_rays`` without it (`stages.borrow`).
 5. Output: points with at least ``min_rays_out`` rays.
 
 Vectorized, not a Python loop over centroid pairs: camera pairs are processed in *rounds*, the
@@ -27,12 +29,14 @@ candidates of one round that describe the same point (closer than ``distance3d_m
 to the one with the smallest Sampson error before back-projection. At the end, BIG points closer
 than ``distance3d_m`` whose rays agree with one point (a marker split in two) are merged (with
 the camera error raised to the measured one when the configured one is lower:
-`ReconstructionParams.settling`). What stays on ring rigs (docs/results.md, "Ring rigs"): a
-marker seen by 30-50 cameras can remain split in two fragments that share no camera, because
-each fragment's rays were chosen for agreeing with each other, so that the separate fits are too
-good and the chi-square test on the increase refuses the merge; and a point may keep one ray of
-a nearby marker that lies within ``distance2d3d_px`` (it is not split or rejected), which moves
-weakly constrained points (few views from one side) by more than 15 mm.
+`ReconstructionParams.settling`). A marker seen by 30-50 cameras has some centroids outside its
+point's gate (3 camera errors) in most frames; they made fragments 15-80 mm from it, which
+the chi-square test on the increase refuses to merge (each fragment's rays were chosen for
+agreeing with each other, so the separate fits are too good): `take_fragments` gives them back
+to the marker's point at a 4.3-error gate. What stays on ring rigs (docs/results.md, "Ring
+rigs"): a point may keep one ray of a nearby marker that lies within ``distance2d3d_px`` (it
+is not split or rejected), and a marker seen by 3-5 cameras whose rays span under 15 degrees is
+placed 17-105 mm off by that narrow baseline (at 1 px on ring-64, the oracle's 0.85 %).
 """
 
 from __future__ import annotations
@@ -48,7 +52,7 @@ from ..plan.volume import CaptureVolume, VisibilityGrid, visibility_grid
 from .frame import Centroids, Hypotheses, concat_hypotheses
 from .kernels import resolve
 from .params import ReconstructionParams
-from .stages import RECOVERY_PASSES, borrow, round_candidates, settle, take_fragments
+from .stages import finish_frame, round_candidates
 
 __all__ = ["centroids_from_frame", "CentralizedReconstructor", "FrameResult", "pair_order"]
 
@@ -167,29 +171,17 @@ class CentralizedReconstructor:
         frame = int(cent.frame[0]) if K else -1
         stats = {"rounds": 0, "pairs_tried": 0, "candidates": 0, "merged": 0}
         row_of_gid = _row_lookup(cent.gid)
-        # C.1 over all camera pairs, then settle the claims, then C.1 again over what the
-        # settling set free (centroids a wrong early claim had hidden), and settle once more
+        # C.1 over all camera pairs, then the end of the frame (settle, C.1 again over what the
+        # settling set free and settle once more, fragments, borrowing, C.2)
         points, small, _ = self._c1(cent, np.ones(K, dtype=bool), stats)
-        points = self._settle(points, cent, stats)
-        unchanged = None  # the candidates of a pass that changed nothing: those of the free ones
-        for _ in range(RECOVERY_PASSES):
-            free = np.ones(K, dtype=bool)
-            free[row_of_gid(points.ray_gid)] = False
-            if free.sum() < 2:
-                break
-            more, small_more, unchanged = self._c1(cent, free, stats)
-            small += small_more
-            if len(more) == 0:
-                break
-            unchanged = None
-            points = self._settle(concat_hypotheses([points, more]), cent, stats)
-        points, stats["fragments_taken"] = take_fragments(points, cent, self.rig, p, self.grid)
-        points, stats["borrowed"] = borrow(points, cent, self.rig, p, self.pairs, self.F,
-                                           self.grid, candidates=unchanged)
-        if p.rays_out < p.min_rays and small:
-            extra, _, _ = resolve(concat_hypotheses(small), self.P, p.rays_out, points.ray_gid)
-            points = concat_hypotheses([points, extra])
-        points = points.take(points.n_rays >= p.rays_out)
+
+        def recover(free: Centroids):
+            return self._c1(cent, np.isin(cent.gid, free.gid), stats)
+
+        points, _, done = finish_frame(points, cent, self.rig, p, self.pairs, self.F, recover,
+                                       self.grid, small)
+        stats["merged"] += done["merged"]
+        stats.update(fragments_taken=done["fragments_taken"], borrowed=done["borrowed"])
         free = np.ones(K, dtype=bool)
         free[row_of_gid(points.ray_gid)] = False
         stats.update(points=len(points), free_centroids=int(free.sum()),
@@ -240,12 +232,6 @@ class CentralizedReconstructor:
                 alive[row_of_gid(acc.ray_gid)] = False
                 cam_counts = np.bincount(cent.cam[alive], minlength=C)
         return concat_hypotheses(accepted), small, whole
-
-    def _settle(self, points: Hypotheses, cent: Centroids, stats) -> Hypotheses:
-        points, n = settle(points, cent, self.rig, self.params, self.grid)
-        stats["merged"] += n
-        return points
-
 
 def _row_lookup(gid):
     """A function mapping centroid gids to their rows in a table with these `gid` (K,)."""

@@ -33,12 +33,14 @@ their centroids stay alive. A ray a hypothesis drops (an outlier after re-triang
 back to the alive table: every centroid that enters a node leaves it, either alive or as a ray
 of exactly one BIG hypothesis. So the root holds the whole frame's centroids.
 
-The root then ends as the centralized reconstructor ends a frame: `settle` (merge split markers,
-let strong points absorb, one-to-one re-association over the whole frame, merge again), a
-recovery pass (C.1 over every camera pair for the centroids the settling set free, then settle
-again), `borrow` (a marker whose centroid a stronger point took gets it back when that point can
-spare it), C.2 for the SMALL hypotheses when two-ray output is wanted; it outputs the points with
-at least ``min_rays_out`` rays.
+The root then ends as the centralized reconstructor ends a frame (`stages.finish_frame`, the
+same function): `settle` (merge split markers, let strong points absorb, one-to-one
+re-association, merge again; over the contested points and those they reach), a recovery pass
+(C.1 over every camera pair for the centroids the settling set free, then settle again),
+`take_fragments` (strong points take back their centroids outside the gate), `borrow` (a marker
+whose centroid a stronger point took gets it back when that point can spare it), C.2 for the
+SMALL hypotheses when two-ray output is wanted; it outputs the points with at least
+``min_rays_out`` rays.
 
 Everything a node needs that does not depend on the frame (its cameras, its camera pairs across
 the children and their fundamental matrices; at the root every camera pair for the recovery) is
@@ -62,8 +64,7 @@ from .frame import Centroids, Hypotheses, by_frame, concat_centroids, concat_hyp
 from .kernels import merge_close, resolve
 from .params import ReconstructionParams
 from .stages import (DEDUPE_RADIUS_M, FIRST_GATHER_FACTOR, MERGE_RESIDUAL_FACTOR,
-                     RECOVERY_PASSES, borrow, round_candidates, settle,
-                     take_fragments)
+                     finish_frame, round_candidates)
 
 __all__ = ["NodeOutput", "NodeSetup", "NodeStats", "camera_pairs", "cross_pairs", "node_setups",
            "node_step"]
@@ -328,8 +329,7 @@ def node_step(left: NodeOutput, right: NodeOutput, rig: Rig, params: Reconstruct
     if is_root:
         if recovery_data is None:
             recovery_data = camera_pairs(rig, np.flatnonzero(mask_l | mask_r), grid)
-        big, small = _finish(big, small, pool, rig, p, grid, recovery_data)
-        points = big.take(big.n_rays >= p.rays_out)
+        points = _finish(big, small, pool, rig, p, grid, recovery_data)
         strong = points.n_rays >= p.min_rays
         out_hyp = points
         held = points.ray_gid
@@ -353,36 +353,20 @@ def node_step(left: NodeOutput, right: NodeOutput, rig: Rig, params: Reconstruct
 
 
 def _finish(big, small, pool, rig, p, grid, recovery_data):
-    """The root's final pass, as the centralized reconstructor ends a frame.
+    """The root's end of the frame: `stages.finish_frame` (the centralized reconstructor's),
+    its recovery one round of C.1 over every camera pair under the root (`recovery_data`) for
+    the centroids the settling set free, resolved. Returns the points (at least
+    ``params.rays_out`` rays)."""
+    pairs, F = recovery_data
 
-    Settle the BIG points over the whole frame (`settle`); then C.1 over every camera pair
-    (`recovery_data`) for the centroids the settling set free (a wrong claim below may have hidden
-    a marker whose every centroid is now free), and settle again; then C.2 for the SMALL ones when
-    two-ray output is wanted. Returns (points, small).
-    """
-    big, _ = settle(big, pool, rig, p, grid)
-    smalls = [small]
-    unchanged = None  # the candidates of a pass that changed nothing: those of the free centroids
-    for _ in range(RECOVERY_PASSES):
-        free = _without(pool, big.ray_gid)
-        if len(free) < 2:
-            break
-        more, _ = round_candidates(free, rig, p, recovery_data[0], recovery_data[1], grid)
+    def recover(free: Centroids):
+        more, _ = round_candidates(free, rig, p, pairs, F, grid)
         strong = more.n_rays >= p.min_rays
-        acc, demoted, _ = _resolve(more.take(strong), rig.P, p.min_rays, big.ray_gid)
-        smalls += [more.take(~strong), demoted]
-        if len(acc) == 0:
-            unchanged = more
-            break
-        big, _ = settle(concat_hypotheses([big, acc]), pool, rig, p, grid)
-    big, _ = take_fragments(big, pool, rig, p, grid)
-    big, _ = borrow(big, pool, rig, p, recovery_data[0], recovery_data[1], grid,
-                    candidates=unchanged)
-    small = concat_hypotheses(smalls)
-    if p.rays_out < p.min_rays and len(small):
-        extra, _, _ = resolve(small, rig.P, p.rays_out, big.ray_gid)
-        big = concat_hypotheses([big, extra])
-    return big, small
+        acc, demoted, _ = _resolve(more.take(strong), rig.P, p.min_rays, None)
+        return acc, [more.take(~strong), demoted], more
+
+    points, _, _ = finish_frame(big, pool, rig, p, pairs, F, recover, grid, [small])
+    return points
 
 
 # ---------------------------------------------------------------------------------------------

@@ -21,8 +21,8 @@ from .kernels import (CentroidIndex, absorb, add_rays, carry_hits, drop_rays, ga
 from .params import ReconstructionParams
 
 __all__ = ["GATHER_PASSES", "FIRST_GATHER_FACTOR", "DEDUPE_RADIUS_M", "RECOVERY_PASSES",
-           "MERGE_RADIUS_FACTOR", "MERGE_RESIDUAL_FACTOR", "LEND_QUANTILE", "round_candidates",
-           "settle", "borrow"]
+           "MERGE_RADIUS_FACTOR", "MERGE_RESIDUAL_FACTOR", "LEND_QUANTILE", "FRAGMENT_QUANTILE",
+           "round_candidates", "settle", "take_fragments", "borrow", "finish_frame"]
 
 GATHER_PASSES = 2
 """Back-projection passes of a 2D+2D candidate: the second from the re-triangulated point."""
@@ -387,3 +387,55 @@ def borrow(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
     redone = refine(points.take(lenders), rig.P, p.distance2d3d, max_drop=0)
     points = concat_hypotheses([points.take(~lenders), redone, cand.take(keep)])
     return points, int(keep.sum())
+
+
+def finish_frame(points: Hypotheses, cent: Centroids, rig: Rig, params: ReconstructionParams,
+                 pairs, F, recover, grid=None, small=()):
+    """The end of a frame, the same in both modes: settle, recover, take fragments, borrow, C.2.
+
+    `settle` the points over the frame's centroids; then up to ``RECOVERY_PASSES`` times,
+    ``recover(free)`` makes points from the centroids no point holds (a wrong claim may have
+    hidden a marker whose every centroid the settling set free) and the points are settled
+    again with them; then `take_fragments`, `borrow` (over `pairs`, reusing the last recovery's
+    candidates when it made no point), and C.2 for the SMALL hypotheses when two-ray output is
+    wanted (``min_rays_out < min_rays``); the points with ``min_rays_out`` rays or more go out.
+
+    Parameters
+    ----------
+    points : Hypotheses, BIG points (no centroid in two)
+    cent : Centroids, every centroid of the frame (or of the tree's root: the same)
+    rig, params, grid : as `settle`
+    pairs, F : (P, 2) camera pairs and their (P, 3, 3) fundamental matrices, for `borrow`
+    recover : callable(Centroids free) -> (BIG Hypotheses, list of SMALL Hypotheses,
+        Hypotheses candidates or None): the mode's C.1 over the free centroids (the centralized
+        rounds; the tree's root: one round over every camera pair, resolved)
+    small : sequence of Hypotheses, SMALL hypotheses made before (C.2 candidates)
+
+    Returns
+    -------
+    points : Hypotheses
+    small : list of Hypotheses, every SMALL hypothesis made
+    stats : dict, ``merged``, ``fragments_taken``, ``borrowed``
+    """
+    p = params
+    points, merged = settle(points, cent, rig, p, grid)
+    small = list(small)
+    unchanged = None  # the candidates of a pass that changed nothing: those of the free ones
+    for _ in range(RECOVERY_PASSES):
+        free = cent.take(~intsets.isin(cent.gid, points.ray_gid))
+        if len(free) < 2:
+            break
+        more, more_small, candidates = recover(free)
+        small += more_small
+        if len(more) == 0:
+            unchanged = candidates
+            break
+        points, n = settle(concat_hypotheses([points, more]), cent, rig, p, grid)
+        merged += n
+    points, taken = take_fragments(points, cent, rig, p, grid)
+    points, borrowed = borrow(points, cent, rig, p, pairs, F, grid, candidates=unchanged)
+    if p.rays_out < p.min_rays and small:
+        extra, _, _ = resolve(concat_hypotheses(small), rig.P, p.rays_out, points.ray_gid)
+        points = concat_hypotheses([points, extra])
+    points = points.take(points.n_rays >= p.rays_out)
+    return points, small, {"merged": merged, "fragments_taken": taken, "borrowed": borrowed}
