@@ -1147,12 +1147,16 @@ def test_take_fragments_leaves_centroids_of_other_markers_and_outside_the_gate()
     assert np.linalg.norm(points.X[1] - X[0]) > 0.1
     out, n = take_fragments(points, cent, rig, params)
     assert n == 0 and _ray_set_list(out) == _ray_set_list(points)
-    # a centroid outside the gate stays free
+    # a fragment's centroid outside the gate stays with it: of the four, one 6 errors off
     cam, uv, mk, _ = observe(rig, X, 0.0)
-    uv[off[0]] += [6 * sigma, 0.0]
+    uv[off] += [[6 * sigma, 0.0]] + [[3.6 * sigma, 0.0]] * 3
     wide = centroids_from_frame(0, cam, uv, rig)
-    sets = [np.flatnonzero(mk == m) for m in range(4)]
-    sets[0] = np.setdiff1d(sets[0], off[:1])
-    points = hyp_from(rig, np.zeros((4, 3)), sets, wide)
+    sets = [np.setdiff1d(np.flatnonzero(mk == 0), off), off] + [np.flatnonzero(mk == m)
+                                                              for m in (1, 2, 3)]
+    points = hyp_from(rig, np.zeros((5, 3)), sets, wide)
     out, n = take_fragments(points, wide, rig, params)
-    assert n == 0
+    assert n == 3
+    first = int(wide.gid[sets[0][0]])
+    host = out.take(np.array([int(out.ray_owner[np.flatnonzero(out.ray_gid == first)[0]])]))
+    assert set(host.ray_gid.tolist()) == set(wide.gid[np.flatnonzero(mk == 0)].tolist()) - {
+        int(wide.gid[off[0]])}

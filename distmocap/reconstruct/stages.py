@@ -220,7 +220,9 @@ def take_fragments(points: Hypotheses, cent: Centroids, rig: Rig, params: Recons
     centroids outside the gate of its point (1 % of the views at the gate; a marker seen 40
     times misses one in three frames). Those centroids stay free or make a fragment: a few-ray
     point near the marker, placed by the centroids' errors 15-80 mm from it (ring-64 at 1 px:
-    half of the ghosts). Here every point with at least ``2 * min_rays`` rays is projected into
+    half of the ghosts); free ones make ghosts later (borrowing starts from the free centroids:
+    taking only the fragments' centroids, not the free ones, kept most of the ghosts this step
+    removes). Here every point with at least ``2 * min_rays`` rays is projected into
     the cameras where it holds no ray and takes the nearest centroid within `FRAGMENT_QUANTILE`
     of its projection error (4.3 camera errors) that is free or held by a point with at most
     1/`FRAGMENT_HOST_FACTOR` of its rays within ``MERGE_RADIUS_FACTOR * distance3d_m`` of it
@@ -240,11 +242,19 @@ def take_fragments(points: Hypotheses, cent: Centroids, rig: Rig, params: Recons
     hosts = points.n_rays >= 2 * p.min_rays
     if gate <= 0 or not hosts.any() or len(cent) == 0:
         return points, 0
-    owner, rows, dist = gather_rays(points, cent, rig, gate, grid, skip_held=True, nearest=True,
-                                    only=hosts)
+    # only the cameras holding a centroid that some host could take (free, or held by a point
+    # with at most 1/FRAGMENT_HOST_FACTOR of the most rays) are searched: the same hits
+    holder = _holders(points, cent)
+    most_takeable = int(points.n_rays[hosts].max()) // FRAGMENT_HOST_FACTOR
+    takeable = (holder < 0) | (points.n_rays[np.maximum(holder, 0)] <= most_takeable)
+    cameras = np.zeros(len(rig), dtype=bool)
+    cameras[cent.cam[takeable]] = True
+    if not cameras.any():
+        return points, 0
+    owner, rows, dist = gather_rays(points, cent, rig, gate, grid, cameras=cameras,
+                                    skip_held=True, nearest=True, only=hosts)
     if len(owner) == 0:
         return points, 0
-    holder = _holders(points, cent)
     h = holder[rows]
     hh = np.maximum(h, 0)
     near = np.linalg.norm(points.X[hh] - points.X[owner], axis=1) <= \
