@@ -297,8 +297,9 @@ def test_a_replayed_capture_gives_the_points_of_the_file(capture, tmp_path, mode
     d, rig, _ = capture
     endpoint = f"tcp://127.0.0.1:{free_port()}"
     file_sum = _file_run(capture, mode, tmp_path / "file.csv")
-    # no frame dropped for its age: the distributed runtime's start (seconds) is longer than
-    # the default max_latency_ms, and the frames queued meanwhile would be (by design)
+    # no frame dropped for its age: the frames a rate-0 replay queues while the run starts are
+    # all there at once, and on a slow machine their reconstruction takes longer than the
+    # default max_latency_ms (they would be dropped, by design)
     live_sum = _live_run(capture, mode, tmp_path / "live.csv", endpoint,
                          [lambda: replay(d / "centroids.csv", rig, endpoint, 0.0)],
                          frame_timeout_ms=5000, max_latency_ms=600000)
@@ -350,7 +351,7 @@ def test_a_killed_camera_sender_leaves_its_camera_missing_and_the_run_goes_on(ca
 
         summary = _live_run(capture, "centralized", tmp_path / "live.csv", endpoint,
                             [kill_after_a_few_frames, play], frame_timeout_ms=60,
-                            silent_ms=300)
+                            silent_ms=300, max_latency_ms=600000)
     finally:
         proc.kill()
         proc.wait()
@@ -382,7 +383,8 @@ def test_ctrl_c_ends_a_live_run_cleanly_with_the_frames_received(capture, tmp_pa
     try:
         summary = _live_run(capture, "centralized", tmp_path / "live.csv", endpoint,
                             [lambda: replay(d / "centroids.csv", rig, endpoint, 40.0,
-                                            stop=stop), ctrl_c], frame_timeout_ms=1000)
+                                            stop=stop), ctrl_c], frame_timeout_ms=1000,
+                            max_latency_ms=600000)
     finally:
         stop.set()
         signal.signal(signal.SIGINT, old[0])

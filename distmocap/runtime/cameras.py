@@ -11,14 +11,16 @@ and summed up at the end). Beyond loopback the socket is a CURVE server like the
 publisher's: ``secret_key`` and ``authorized`` (the cameras' public keys), or ``insecure``.
 
 When the reconstruction is slower than the cameras, their messages queue (`RECEIVE_QUEUE`),
-and each frame is older when its turn comes. A
-frame captured more than ``max_latency_ms`` ago (`AssembledFrame.capture_s`) is not handed to
-the reconstruction: it comes out as a `DroppedFrame`, which the run logs lost with the reason,
-and the source reads on to the frames that are still recent. Latency stays bounded, and every
-frame is accounted for. The bound starts when the reconstruction takes its first frame (the
-frames read ahead to measure the camera error, and the start of a distributed runtime, come
-before): a frame captured earlier counts as captured then, so that a run that took seconds to
-start reconstructs the most recent of what queued meanwhile instead of dropping it all.
+and each frame is older when its turn comes. A frame captured more than ``max_latency_ms``
+ago (`AssembledFrame.capture_s`) while a newer frame is assembled is not handed to the
+reconstruction: it comes out as a `DroppedFrame`, which the run logs lost with the reason, and
+the source reads on to the newer ones (the newest frame read always goes: a run whose
+cameras themselves lag still reconstructs what comes). Latency stays bounded, and every
+frame is accounted for. The bound starts when the reconstruction asks for its first frame
+after those read ahead to measure the camera error (the start of a distributed runtime and the
+first reconstruction, with its one-time costs, come before): a frame captured earlier counts as
+captured then, so that a run that took seconds to start reconstructs what queued meanwhile
+before it drops any of it.
 
 `replay` plays a centroid file as live cameras: one sender thread (its own PUSH socket) per
 camera, each frame at ``t0 + (frame - first) / rate_hz`` (rate 0: as fast as the receiver
@@ -153,7 +155,7 @@ class LiveSource:
             self.close()
             raise ConfigError(f"{what}: cannot bind {endpoint}: {exc}") from None
         self._ended = False
-        self._ready_s = None  # when the reconstruction took its first frame
+        self._ready_s = None  # when the latency bound started (see the module docstring)
 
     # -- reading -----------------------------------------------------------------------------
 
@@ -234,8 +236,10 @@ class LiveSource:
         ``max_latency_ms`` ago), then None at the end."""
         limit_s = self.config.max_latency_ms / 1000.0
         while True:
-            for item in self._step():
-                if (item is not None and self._ready_s is not None
+            items = self._step()  # every message queued is read: the last frame is the newest
+            for i, item in enumerate(items):
+                newer = i + 1 < len(items) and items[i + 1] is not None
+                if (newer and self._ready_s is not None
                         and time.monotonic() - max(item.capture_s, self._ready_s) > limit_s):
                     item = self._dropped(item, limit_s)
                 yield item
@@ -275,12 +279,14 @@ class LiveSource:
     def __iter__(self):
         """The assembled frames (`AssembledFrame`: frame, cam, uv, missing; `DroppedFrame` for
         one dropped), in order."""
-        self._ready_s = time.monotonic()  # the first frame is taken: the latency bound starts
         held, self._held = self._held, []
         for item in held:
             if item is None:
                 return
             yield item
+        # the frames read ahead are done (the first reconstruction, with its one-time costs,
+        # among them): the latency bound starts
+        self._ready_s = time.monotonic()
         gen = getattr(self, "_gen", None) or self._frames()
         for item in gen:
             if item is None:
