@@ -210,11 +210,11 @@ def resolve_camera_error(params: ReconstructionParams, rig: Rig, frames,
                          fallback_px: float | None = None):
     """The run's parameters with the camera error in pixels, and what was measured.
 
-    ``"auto"`` takes the measured rig value (at least ``FLOOR_PX``). A configured value is kept, but when the measured
-    one differs by more than ``DISAGREEMENT`` times, one warning line names both. When nothing
-    can be measured (too few well-supported points), ``"auto"`` takes the median of the
-    calibration's stated image errors, else `fallback_px` (default ``FIRST_GUESS_PX / 4``),
-    with a warning.
+    ``"auto"`` takes the measured rig value (at least ``FLOOR_PX``). A configured value is kept,
+    but when the measured one differs by more than ``DISAGREEMENT`` times, one warning line
+    names both. When nothing can be measured (too few well-supported points), ``"auto"`` takes
+    the median of the calibration's stated image errors, else `fallback_px` (default
+    ``FIRST_GUESS_PX / 4``), with a warning.
 
     Parameters
     ----------

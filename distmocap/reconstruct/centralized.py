@@ -233,6 +233,7 @@ class CentralizedReconstructor:
                 cam_counts = np.bincount(cent.cam[alive], minlength=C)
         return concat_hypotheses(accepted), small, whole
 
+
 def _row_lookup(gid):
     """A function mapping centroid gids to their rows in a table with these `gid` (K,)."""
     K = len(gid)

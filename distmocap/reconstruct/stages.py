@@ -86,8 +86,9 @@ def settle(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
     of its marker or a ghost sharing its centroids would project onto them and be contested)
     unless a contested point reaches it, so the holders of every centroid within that radius of
     a contested point's projections are settled too, and the centroids the kept points hold
-    are left out of the search. At low noise most points are uncontested (thesis-256 at
-    0.25 px: docs/results.md, tree-cost section).
+    are left out of the search. At low noise most points are uncontested: thesis-256 at
+    0.25 px, 62 of 844 points are contested at the end of a centralized frame and 23 of 831 at
+    the tree's root, and settling takes 30 % less time.
 
     The statistical tests run at ``params.settling()``: the camera error raised to the one
     measured from the data where that is larger (`measured_error_px`), so that an
