@@ -669,6 +669,94 @@ def keys(name, out_dir, force):
     click.echo(f"wrote {public} (public) and {secret} (secret, mode 0600)")
 
 
+def _threshold(ctx, param, value):
+    if value is None or value.strip().lower() == "auto":
+        return None
+    try:
+        level = float(value)
+    except ValueError:
+        raise click.BadParameter(f"{value!r} is neither 'auto' nor a grey level") from None
+    if level != level or level in (float("inf"), float("-inf")):
+        raise click.BadParameter(f"{value!r} is not a finite grey level")
+    return level
+
+
+@main.command()
+@click.option("--video", "videos", multiple=True, required=True, metavar="[NAME=]CAM.mp4|DIR",
+              help="A camera's input: a video file or a folder of images (frame numbers: "
+                   "docs/formats.md). Repeat as NAME=PATH, one per camera; a single plain PATH "
+                   "takes its name from --camera.")
+@click.option("--camera", default=None, metavar="NAME",
+              help="The camera name of a single plain --video (its calibration name).")
+@click.option("--out", "out_path", required=True, metavar="CENTROIDS.csv|.dmcb",
+              help="The centroid file to write: every camera's centroids, frame by frame.")
+@click.option("--calibration", "calibration_path", default=None, metavar="CAL.toml",
+              help="Check that every camera is in this calibration and that its images have "
+                   "the calibration's size.")
+@click.option("--threshold", default="auto", show_default=True, callback=_threshold,
+              metavar="auto|LEVEL", help="Grey level a marker pixel exceeds; auto: per image, "
+              "the median plus --k-sigma robust noise sigmas.")
+@click.option("--k-sigma", type=click.FloatRange(min=0, min_open=True), default=6.0,
+              show_default=True, help="Noise sigmas above the background (--threshold auto).")
+@click.option("--min-area-px", type=click.IntRange(min=1), default=2, show_default=True,
+              help="Smallest blob kept, pixels.")
+@click.option("--max-area-px", type=click.IntRange(min=1), default=2000, show_default=True,
+              help="Largest blob kept, pixels.")
+@click.option("--min-roundness", type=click.FloatRange(0, 1), default=0.5, show_default=True,
+              help="Smallest minor/major axis ratio of a blob kept (1: round).")
+@click.option("--mask", "masks", multiple=True, metavar="[NAME=]MASK.png",
+              help="A camera's mask image: its non-zero pixels are ignored (static "
+                   "reflections). NAME=PATH per camera; a plain PATH with --camera.")
+@click.option("--mask-frames", type=click.IntRange(min=0), default=0, show_default=True,
+              help="Also mask what is bright in every one of each camera's first N frames "
+                   "(reflections, lamps; a marker that does not move in them too).")
+@click.option("--mask-grow-px", type=click.IntRange(min=0), default=2, show_default=True,
+              help="Grow the --mask-frames mask by this many pixels.")
+@click.option("--sizes", is_flag=True, help="Also write the columns area_px, intensity and "
+              "roundness (CSV only; readers ignore them).")
+@click.option("--quiet", is_flag=True, help="No summary.")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON object.")
+@_report_errors
+def centroids(videos, camera, out_path, calibration_path, threshold, k_sigma, min_area_px,
+              max_area_px, min_roundness, masks, mask_frames, mask_grow_px, sizes, quiet,
+              as_json):
+    """Find the markers in IR camera images or videos: one centroid file for every camera.
+
+    Per image: pixels above the threshold, not masked, form 8-connected blobs; a blob's
+    centroid is weighted by its grey levels minus the threshold; blobs outside the area range
+    or less round than --min-roundness are dropped. The cameras' centroids are merged by frame
+    number into the centroid CSV (frame,camera,x,y) that `distmocap reconstruct` reads.
+    Needs the video extra: pip install 'distmocap[video]'.
+
+    \b
+    Example:
+      distmocap centroids --video cam_000=take01/cam_000.mp4 \\
+          --video cam_001=take01/cam_001/ --calibration cal.toml --out take01.csv
+      distmocap reconstruct --calibration cal.toml --centroids take01.csv --out take01.c3d
+    """
+    from .centroiding import find_centroids, parse_inputs
+    from .detect import DetectionParams
+    from .io.calibration import read_calibration
+
+    inputs = parse_inputs(videos, camera, masks)
+    try:
+        params = DetectionParams(threshold=threshold, k_sigma=k_sigma, min_area_px=min_area_px,
+                                 max_area_px=max_area_px, min_roundness=min_roundness)
+    except ValueError as exc:
+        raise DistmocapError(str(exc)) from None
+    rig = None
+    if calibration_path is not None:
+        rig = read_calibration(_existing_file(calibration_path, "calibration"))
+    _writable_parent(out_path)
+    report = find_centroids(inputs, out_path, params, rig, mask_frames=mask_frames,
+                            mask_grow_px=mask_grow_px, sizes=sizes)
+    if as_json:
+        click.echo(json.dumps(report.to_dict()))
+    elif not quiet:
+        click.echo(report.format())
+        click.echo(f"wrote {out_path}")
+
+
 @main.group()
 def calibration():
     """Camera calibrations: convert between formats (see docs/formats.md)."""

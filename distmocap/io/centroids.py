@@ -313,6 +313,9 @@ class CentroidWriter(_FrameWriter):
     ----------
     path : str or Path
     camera_names : sequence of str, the cameras `write`'s indices refer to
+    extra_columns : sequence of str, CSV only: more columns after ``x,y`` (readers ignore
+        them), e.g. ``("area_px", "intensity")``; `write` then takes one value per centroid
+        for each
 
     Examples
     --------
@@ -320,7 +323,7 @@ class CentroidWriter(_FrameWriter):
     ...     out.write(0, cam, uv)
     """
 
-    def __init__(self, path, camera_names):
+    def __init__(self, path, camera_names, extra_columns=()):
         names = tuple(camera_names)
         for name in names:
             problem = _name_problem(name)
@@ -328,11 +331,21 @@ class CentroidWriter(_FrameWriter):
                 raise ValueError(f"camera name {problem}")
         if len(set(names)) != len(names):
             raise ValueError("camera names must be unique")
+        extra = tuple(extra_columns)
+        for column in extra:
+            problem = _name_problem(column)
+            if problem:
+                raise ValueError(f"column name {problem}")
+        if len(set(extra)) != len(extra) or set(extra) & set(_CSV_COLUMNS):
+            raise ValueError(f"extra columns must be unique and new, got {extra}")
         self.binary = Path(path).suffix.lower() == BINARY_SUFFIX
         if self.binary and len(names) > _MAX_CAMERAS:
             raise ValueError(f"the binary format holds at most {_MAX_CAMERAS} cameras")
+        if self.binary and extra:
+            raise ValueError("the binary format holds no extra columns (write a CSV)")
         super().__init__(path)
         self.camera_names = names
+        self.extra_columns = extra
         if self.binary:
             header = bytearray(_FILE_HEAD.pack(BINARY_MAGIC, BINARY_VERSION, 0, len(names)))
             for name in names:
@@ -341,9 +354,9 @@ class CentroidWriter(_FrameWriter):
             header += _U32.pack(zlib.crc32(header))
             self._out.write(bytes(header))
         else:
-            self._out.write((",".join(_CSV_COLUMNS) + "\n").encode())
+            self._out.write((",".join(_CSV_COLUMNS + extra) + "\n").encode())
 
-    def write(self, frame, cam, uv):
+    def write(self, frame, cam, uv, extra=()):
         """Append one frame.
 
         Parameters
@@ -351,8 +364,19 @@ class CentroidWriter(_FrameWriter):
         frame : int, >= 0, not written before
         cam : (K,) int ndarray, indices into `camera_names`
         uv : (K, 2) ndarray, distorted pixels, finite
+        extra : one (K,) ndarray per extra column (integers written as integers, floats in
+            their shortest round-trip form)
         """
         cf = CentroidFrame(frame, cam, uv)
+        extra = [np.asarray(v) for v in extra]
+        if len(extra) != len(self.extra_columns):
+            raise ValueError(f"extra must hold {len(self.extra_columns)} columns "
+                             f"{self.extra_columns}, got {len(extra)}")
+        for column, values in zip(self.extra_columns, extra):
+            if values.shape != (len(cf.cam),):
+                raise ValueError(f"{column} must be ({len(cf.cam)},), got {values.shape}")
+            if values.dtype.kind not in "iuf" or not np.isfinite(values).all():
+                raise ValueError(f"{column} of frame {cf.frame} must be finite numbers")
         if len(cf.cam) and (cf.cam.min() < 0 or cf.cam.max() >= len(self.camera_names)):
             raise ValueError(f"cam indices must be in [0, {len(self.camera_names)}), got "
                              f"[{cf.cam.min()}, {cf.cam.max()}]")
@@ -371,6 +395,8 @@ class CentroidWriter(_FrameWriter):
                 [names[c] for c in cf.cam.tolist()],
                 _float_texts(cf.uv[:, 0]),
                 _float_texts(cf.uv[:, 1]),
+                *(list(map(str, v.tolist())) if v.dtype.kind in "iu" else _float_texts(v)
+                  for v in extra),
             ]))
 
     def _finish(self):
