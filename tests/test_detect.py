@@ -7,6 +7,7 @@ plus sensor noise and static reflections), so the true centroid of every marker 
 from __future__ import annotations
 
 import csv
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -436,3 +437,17 @@ def test_command_line_mistakes(tmp_path):
     result = invoke(["centroids", "--video", f"a={folder}", "--threshold", "bright",
                      "--out", out])
     assert result.exit_code == 2 and "neither 'auto' nor a grey level" in result.output
+
+
+def test_without_the_video_extra_one_line_says_what_to_install(tmp_path, monkeypatch):
+    folder = write_frames(tmp_path / "cam", [np.zeros((H, W), np.uint8)])
+    video = tmp_path / "cam.mp4"
+    video.write_bytes(b"\0" * 64)
+    out = str(tmp_path / "c.csv")
+    monkeypatch.setitem(sys.modules, "imageio_ffmpeg", None)     # import fails
+    one_line_error(invoke(["centroids", "--video", f"c={video}", "--out", out]),
+                   "imageio-ffmpeg", "pip install 'distmocap[video]'")
+    monkeypatch.setitem(sys.modules, "imageio", None)
+    monkeypatch.setitem(sys.modules, "imageio.v3", None)
+    one_line_error(invoke(["centroids", "--video", f"c={folder}", "--out", out]),
+                   "needs imageio", "pip install 'distmocap[video]'")
