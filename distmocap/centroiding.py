@@ -54,6 +54,7 @@ class CameraReport:
     blobs: int = 0
     too_small: int = 0
     too_large: int = 0
+    too_dim: int = 0
     not_round: int = 0
     masked_px: int = 0
     threshold_min: float = math.inf
@@ -84,7 +85,7 @@ class CentroidsReport:
 
     def format(self) -> str:
         head = (f"{'camera':<12} {'size':>10} {'frames':>7} {'missing':>7} {'blobs':>7} "
-                f"{'per frame':>9} {'small':>6} {'large':>6} {'not round':>9} {'masked px':>9} "
+                f"{'per frame':>9} {'small':>6} {'large':>6} {'dim':>6} {'not round':>9} {'masked px':>9} "
                 f"{'threshold':>13}")
         lines = [head]
         for c in self.cameras:
@@ -93,7 +94,8 @@ class CentroidsReport:
                    else f"{c.threshold_min:.1f}-{c.threshold_max:.1f}")
             lines.append(f"{c.name:<12} {c.width:>4}x{c.height:<5} {c.frames:>7} "
                          f"{c.frames_missing:>7} {c.blobs:>7} {per:>9.2f} {c.too_small:>6} "
-                         f"{c.too_large:>6} {c.not_round:>9} {c.masked_px:>9} {thr:>13}")
+                         f"{c.too_large:>6} {c.too_dim:>6} {c.not_round:>9} {c.masked_px:>9} "
+                         f"{thr:>13}")
         lines.append(f"{self.frames} frames, {self.centroids} centroids of "
                      f"{len(self.cameras)} camera(s)")
         return "\n".join(lines)
@@ -205,6 +207,7 @@ def _detect(gray, params, mask, report: CameraReport):
     report.blobs += len(blobs)
     report.too_small += blobs.too_small
     report.too_large += blobs.too_large
+    report.too_dim += blobs.too_dim
     report.not_round += blobs.not_round
     report.threshold_min = min(report.threshold_min, blobs.threshold)
     report.threshold_max = max(report.threshold_max, blobs.threshold)

@@ -704,6 +704,9 @@ def _threshold(ctx, param, value):
               help="Largest blob kept, pixels.")
 @click.option("--min-roundness", type=click.FloatRange(0, 1), default=0.5, show_default=True,
               help="Smallest minor/major axis ratio of a blob kept (1: round).")
+@click.option("--min-intensity", type=click.FloatRange(min=0), default=0.0, show_default=True,
+              help="Smallest sum of (grey level - threshold) of a blob kept: drops dim specks "
+                   "such as a lossy video codec's ringing beside markers; 0 keeps all.")
 @click.option("--mask", "masks", multiple=True, metavar="[NAME=]MASK.png",
               help="A camera's mask image: its non-zero pixels are ignored (static "
                    "reflections). NAME=PATH per camera; a plain PATH with --camera.")
@@ -718,13 +721,13 @@ def _threshold(ctx, param, value):
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON object.")
 @_report_errors
 def centroids(videos, camera, out_path, calibration_path, threshold, k_sigma, min_area_px,
-              max_area_px, min_roundness, masks, mask_frames, mask_grow_px, sizes, quiet,
+              max_area_px, min_roundness, min_intensity, masks, mask_frames, mask_grow_px, sizes, quiet,
               as_json):
     """Find the markers in IR camera images or videos: one centroid file for every camera.
 
     Per image: pixels above the threshold, not masked, form 8-connected blobs; a blob's
-    centroid is weighted by its grey levels minus the threshold; blobs outside the area range
-    or less round than --min-roundness are dropped. The cameras' centroids are merged by frame
+    centroid is weighted by its grey levels minus the threshold; blobs outside the area range,
+    dimmer than --min-intensity or less round than --min-roundness are dropped. The cameras' centroids are merged by frame
     number into the centroid CSV (frame,camera,x,y) that `distmocap reconstruct` reads.
     Needs the video extra: pip install 'distmocap[video]'.
 
@@ -741,7 +744,8 @@ def centroids(videos, camera, out_path, calibration_path, threshold, k_sigma, mi
     inputs = parse_inputs(videos, camera, masks)
     try:
         params = DetectionParams(threshold=threshold, k_sigma=k_sigma, min_area_px=min_area_px,
-                                 max_area_px=max_area_px, min_roundness=min_roundness)
+                                 max_area_px=max_area_px, min_roundness=min_roundness,
+                                 min_intensity=min_intensity)
     except ValueError as exc:
         raise DistmocapError(str(exc)) from None
     rig = None

@@ -137,14 +137,17 @@ def test_filters_reject_a_streak_a_big_blob_and_a_hot_pixel():
     streak = render_spots((W, H), np.column_stack([np.linspace(150, 190, 41), np.full(41, 50.0)]),
                           1.5, PEAK / 4, dtype=np.float64)
     big = render_spots((W, H), [[120.0, 170.0]], 30.0, PEAK, dtype=np.float64)
-    image = image + np.minimum(streak, PEAK) + big
+    speck = render_spots((W, H), [[250.0, 200.0]], 1.5, 60.0, dtype=np.float64)  # 9 px, 71
+    image = image + np.minimum(streak, PEAK) + big + speck
     image[200, 300] = PEAK                                    # one hot pixel
-    blobs = detect_blobs(image, DetectionParams(threshold=20.0, max_area_px=500))
+    blobs = detect_blobs(image, DetectionParams(threshold=20.0, max_area_px=500,
+                                                min_intensity=200.0))
     assert len(blobs) == 1 and np.abs(blobs.uv - marker).max() < 0.05
-    assert (blobs.too_small, blobs.too_large, blobs.not_round) == (1, 1, 1)
+    assert (blobs.too_small, blobs.too_large, blobs.too_dim, blobs.not_round) == (1, 1, 1, 1)
+    assert blobs.intensity[0] > 500
     lenient = detect_blobs(image, DetectionParams(threshold=20.0, min_area_px=1,
                                                   max_area_px=10_000, min_roundness=0.0))
-    assert len(lenient) == 4
+    assert len(lenient) == 5
     streak_roundness = lenient.roundness.min()
     assert 0.0 < streak_roundness < 0.2                       # about 4 px wide, 43 long
 
@@ -242,15 +245,20 @@ def one_line_error(result, *needles):
 
 
 def spread_markers(rng, rig, n, min_px=14.0):
-    """n points near the rig's target whose images in every camera lie min_px apart."""
-    while True:
-        X = rng.uniform([-0.35, -0.35, 0.7], [0.35, 0.35, 1.3], (n, 3))
-        uv, depth = rig.project(X)
-        gaps = np.linalg.norm(uv[:, :, None] - uv[:, None, :], axis=3)
-        gaps[:, np.arange(n), np.arange(n)] = np.inf
-        inside = (uv[..., 0] > 8) & (uv[..., 0] < W - 8) & (uv[..., 1] > 8) & (uv[..., 1] < H - 8)
-        if (depth > 0).all() and inside.all() and gaps.min() > min_px:
-            return X
+    """n points near the rig's target whose images lie min_px apart, and 8 px inside the
+    image, in every camera: (n, 3) metres."""
+    X = np.empty((0, 3))
+    uv = np.empty((len(rig), 0, 2))
+    for _ in range(100 * n):
+        x = rng.uniform([-0.35, -0.35, 0.7], [0.35, 0.35, 1.3], (1, 3))
+        u, depth = rig.project(x)
+        inside = (u[..., 0] > 8) & (u[..., 0] < W - 8) & (u[..., 1] > 8) & (u[..., 1] < H - 8)
+        if (depth > 0).all() and inside.all() and (
+                not uv.shape[1] or np.linalg.norm(uv - u, axis=2).min() > min_px):
+            X, uv = np.vstack([X, x]), np.concatenate([uv, u], axis=1)
+            if len(X) == n:
+                return X
+    raise AssertionError(f"could not place {n} markers {min_px} px apart")
 
 
 def test_rendered_rig_to_centroids_to_reconstruct_within_a_few_mm(tmp_path, rng):

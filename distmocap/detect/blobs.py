@@ -37,6 +37,8 @@ class DetectionParams:
     min_area_px, max_area_px : int, a blob's pixel count must lie in [min, max]
     min_roundness : float in [0, 1], smallest minor/major axis ratio of a blob's pixels
         (1: round; 0.5: twice as long as wide)
+    min_intensity : float >= 0, smallest sum over a blob of (grey level - threshold): drops
+        dim specks (a lossy codec's ringing beside a marker); 0 keeps every blob
     """
 
     threshold: float | None = None
@@ -44,6 +46,7 @@ class DetectionParams:
     min_area_px: int = 2
     max_area_px: int = 2000
     min_roundness: float = 0.5
+    min_intensity: float = 0.0
 
     def __post_init__(self):
         if self.threshold is not None and not math.isfinite(self.threshold):
@@ -57,6 +60,8 @@ class DetectionParams:
                              f"({self.min_area_px})")
         if not 0.0 <= self.min_roundness <= 1.0:
             raise ValueError(f"min_roundness must be in [0, 1], got {self.min_roundness}")
+        if not (math.isfinite(self.min_intensity) and self.min_intensity >= 0):
+            raise ValueError(f"min_intensity must be >= 0, got {self.min_intensity}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -70,8 +75,8 @@ class Blobs:
     intensity : (K,) float64 ndarray, sum over the blob of (grey level - threshold)
     roundness : (K,) float64 ndarray, minor/major axis ratio of the blob's pixels, in (0, 1]
     threshold : float, the grey level used
-    too_small, too_large, not_round : int, blobs each filter rejected (area first, then
-        roundness)
+    too_small, too_large, too_dim, not_round : int, blobs each filter rejected (area first,
+        then intensity, then roundness)
     """
 
     uv: np.ndarray
@@ -81,6 +86,7 @@ class Blobs:
     threshold: float
     too_small: int = 0
     too_large: int = 0
+    too_dim: int = 0
     not_round: int = 0
 
     def __len__(self):
@@ -169,8 +175,8 @@ def detect_blobs(image, params: DetectionParams = DetectionParams(), mask=None) 
     pixels form a blob. A blob's centroid is the mean pixel position weighted by its grey level
     minus the threshold, so that a blob's light, not the flat background under it, sets the
     weights: for a symmetric spot the truncation at the threshold is symmetric and the centroid
-    unbiased. Blobs outside [min_area_px, max_area_px] pixels, then blobs less round than
-    `min_roundness`, are dropped and counted.
+    unbiased. Blobs outside [min_area_px, max_area_px] pixels, then blobs dimmer than
+    `min_intensity`, then blobs less round than `min_roundness`, are dropped and counted.
 
     Roundness is sqrt(lambda_min / lambda_max) of the covariance of the blob's pixel squares
     (each pixel a uniform unit square, so a one-pixel blob is round).
@@ -226,11 +232,13 @@ def detect_blobs(image, params: DetectionParams = DetectionParams(), mask=None) 
     small = area < params.min_area_px
     large = area > params.max_area_px
     sized = ~small & ~large
+    dim = sized & (weight < params.min_intensity)
+    bright = sized & ~dim
     round_enough = roundness >= params.min_roundness
-    keep = sized & round_enough
+    keep = bright & round_enough
     return Blobs(uv[keep], area[keep], weight[keep], roundness[keep], threshold,
                  too_small=int(small.sum()), too_large=int(large.sum()),
-                 not_round=int((sized & ~round_enough).sum()))
+                 too_dim=int(dim.sum()), not_round=int((bright & ~round_enough).sum()))
 
 
 def always_on_mask(images, params: DetectionParams = DetectionParams(), grow_px=2):
