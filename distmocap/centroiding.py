@@ -92,7 +92,8 @@ class CentroidsReport:
             per = c.blobs / c.frames if c.frames else 0.0
             thr = (f"{c.threshold_min:.1f}" if c.threshold_min == c.threshold_max
                    else f"{c.threshold_min:.1f}-{c.threshold_max:.1f}")
-            lines.append(f"{c.name:<12} {c.width:>4}x{c.height:<5} {c.frames:>7} "
+            size = f"{c.width}x{c.height}"
+            lines.append(f"{c.name:<12} {size:>10} {c.frames:>7} "
                          f"{c.frames_missing:>7} {c.blobs:>7} {per:>9.2f} {c.too_small:>6} "
                          f"{c.too_large:>6} {c.too_dim:>6} {c.not_round:>9} {c.masked_px:>9} "
                          f"{thr:>13}")

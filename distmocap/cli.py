@@ -723,7 +723,7 @@ def _threshold(ctx, param, value):
 def centroids(videos, camera, out_path, calibration_path, threshold, k_sigma, min_area_px,
               max_area_px, min_roundness, min_intensity, masks, mask_frames, mask_grow_px, sizes, quiet,
               as_json):
-    """Find the markers in IR camera images or videos: one centroid file for every camera.
+    """Find the markers in IR camera images or videos: one centroid file of all the cameras.
 
     Per image: pixels above the threshold, not masked, form 8-connected blobs; a blob's
     centroid is weighted by its grey levels minus the threshold; blobs outside the area range,

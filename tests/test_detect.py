@@ -22,7 +22,12 @@ from distmocap.io.calibration import write_calibration
 from distmocap.io.centroids import CentroidWriter
 from distmocap.scene.images import render_spots
 
-iio = pytest.importorskip("imageio.v3", reason="the video extra (imageio) is not installed")
+try:
+    import imageio.v3 as iio
+except ImportError:              # the kernels' tests run without it
+    iio = None
+needs_imageio = pytest.mark.skipif(iio is None, reason="the video extra (imageio) is not "
+                                   "installed: pip install -e '.[test]'")
 
 W, H = 320, 240
 BACKGROUND = 12.0
@@ -261,6 +266,7 @@ def spread_markers(rng, rig, n, min_px=14.0):
     raise AssertionError(f"could not place {n} markers {min_px} px apart")
 
 
+@needs_imageio
 def test_rendered_rig_to_centroids_to_reconstruct_within_a_few_mm(tmp_path, rng):
     rig = ring_rig(4, radius=3.0, height=2.0, focal_px=300.0, size=(W, H),
                    dist=[-0.05, 0.01, 0.0, 0.0, 0.0])
@@ -294,6 +300,7 @@ def test_rendered_rig_to_centroids_to_reconstruct_within_a_few_mm(tmp_path, rng)
         assert nearest_error(X, P).max() < 0.003                # metres: within 3 mm
 
 
+@needs_imageio
 def test_single_camera_folder_numbers_from_names_and_sizes(tmp_path, rng):
     truth = {5: grid_spots(rng), 7: grid_spots(rng)}
     folder = tmp_path / "cam"
@@ -319,6 +326,7 @@ def test_single_camera_folder_numbers_from_names_and_sizes(tmp_path, rng):
     assert all(int(r["area_px"]) >= 2 and 0.5 <= float(r["roundness"]) <= 1 for r in rows)
 
 
+@needs_imageio
 def test_names_without_numbers_are_frames_in_sorted_order(tmp_path, rng):
     uv = np.array([[50.0, 50.0]])
     image = render_spots((W, H), uv, 2.5, PEAK)
@@ -332,6 +340,7 @@ def test_names_without_numbers_are_frames_in_sorted_order(tmp_path, rng):
     assert [int(r["frame"]) for r in read_rows(out)] == [0, 1, 2]
 
 
+@needs_imageio
 def test_mask_options_from_the_command_line(tmp_path, rng):
     frames, truth = [], []
     for t in range(6):
@@ -363,6 +372,7 @@ def test_mask_options_from_the_command_line(tmp_path, rng):
     assert len(read_rows(out)) == sum(len(uv) for uv in truth)
 
 
+@needs_imageio
 def test_mp4_round_trip(tmp_path, rng):
     pytest.importorskip("imageio_ffmpeg", reason="imageio-ffmpeg (the video codec) is missing")
     w, h = 160, 128                                    # multiples of 16: no resize by ffmpeg
@@ -390,6 +400,7 @@ def test_mp4_round_trip(tmp_path, rng):
 # malformed input: one line naming the file, exit 1
 
 
+@needs_imageio
 def test_missing_input_empty_folder_and_unreadable_image(tmp_path, rng):
     out = str(tmp_path / "c.csv")
     missing = tmp_path / "nope.mp4"
@@ -412,6 +423,7 @@ def test_missing_input_empty_folder_and_unreadable_image(tmp_path, rng):
     assert not Path(out).exists()                       # nothing half-written
 
 
+@needs_imageio
 def test_inputs_checked_against_the_calibration(tmp_path):
     rig = ring_rig(2, size=(W, H), focal_px=300.0)
     cal = tmp_path / "cal.toml"
@@ -426,6 +438,7 @@ def test_inputs_checked_against_the_calibration(tmp_path):
                    f"calibration says {W}x{H}")
 
 
+@needs_imageio
 def test_command_line_mistakes(tmp_path):
     folder = write_frames(tmp_path / "cam", [np.zeros((H, W), np.uint8)] * 2)
     out = str(tmp_path / "c.csv")
@@ -447,6 +460,7 @@ def test_command_line_mistakes(tmp_path):
     assert result.exit_code == 2 and "neither 'auto' nor a grey level" in result.output
 
 
+@needs_imageio
 def test_without_the_video_extra_one_line_says_what_to_install(tmp_path, monkeypatch):
     folder = write_frames(tmp_path / "cam", [np.zeros((H, W), np.uint8)])
     video = tmp_path / "cam.mp4"
