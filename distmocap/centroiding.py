@@ -85,8 +85,8 @@ class CentroidsReport:
 
     def format(self) -> str:
         head = (f"{'camera':<12} {'size':>10} {'frames':>7} {'missing':>7} {'blobs':>7} "
-                f"{'per frame':>9} {'small':>6} {'large':>6} {'dim':>6} {'not round':>9} {'masked px':>9} "
-                f"{'threshold':>13}")
+                f"{'per frame':>9} {'small':>6} {'large':>6} {'dim':>6} {'not round':>9} "
+                f"{'masked px':>9} {'threshold':>13}")
         lines = [head]
         for c in self.cameras:
             per = c.blobs / c.frames if c.frames else 0.0

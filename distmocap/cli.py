@@ -721,14 +721,15 @@ def _threshold(ctx, param, value):
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as one JSON object.")
 @_report_errors
 def centroids(videos, camera, out_path, calibration_path, threshold, k_sigma, min_area_px,
-              max_area_px, min_roundness, min_intensity, masks, mask_frames, mask_grow_px, sizes, quiet,
-              as_json):
+              max_area_px, min_roundness, min_intensity, masks, mask_frames, mask_grow_px, sizes,
+              quiet, as_json):
     """Find the markers in IR camera images or videos: one centroid file of all the cameras.
 
     Per image: pixels above the threshold, not masked, form 8-connected blobs; a blob's
     centroid is weighted by its grey levels minus the threshold; blobs outside the area range,
-    dimmer than --min-intensity or less round than --min-roundness are dropped. The cameras' centroids are merged by frame
-    number into the centroid CSV (frame,camera,x,y) that `distmocap reconstruct` reads.
+    dimmer than --min-intensity or less round than --min-roundness are dropped. The cameras'
+    centroids are merged by frame number into the centroid CSV (frame,camera,x,y) that
+    `distmocap reconstruct` reads.
     Needs the video extra: pip install 'distmocap[video]'.
 
     \b

@@ -221,9 +221,11 @@ def main_():
     print("| radius px | blur px | noise | markers | found | spurious | RMS px | max px |")
     print("|---|---|---|---|---|---|---|---|")
     for r in acc:
-        print(f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]} | {r[5]} | {r[6]:.3f} | {r[7]:.3f} |")
+        print(f"| {r[0]} | {r[1]} | {r[2]} | {r[3]} | {r[4]} | {r[5]} | {r[6]:.3f} | "
+              f"{r[7]:.3f} |")
     print("\n(b) through mp4 (libx264, 320x240, radius 2 px, noise 2)\n")
-    print("| quality | min_intensity | bytes/frame | markers | found | spurious | RMS px | max px |")
+    print("| quality | min_intensity | bytes/frame | markers | found | spurious | RMS px | "
+          "max px |")
     print("|---|---|---|---|---|---|---|---|")
     for r in vid:
         print(f"| {r[0]} | {r[1]:g} | {r[2]} | {r[3]} | {r[4]} | {r[5]} | {r[6]:.3f} | "
