@@ -291,7 +291,7 @@ def run_batch(config_path, captures, out_dir, scheduler=None, workers=None,
     `rate_hz`: the captures' frame rate (C3D and TRC outputs, tracking).
     """
     from .jobs import load_job_tables
-    from .runtime.topology import usable_cores
+    from .runtime.config import usable_cores
 
     job = load_job_tables(config_path)
     mode = job.run.mode

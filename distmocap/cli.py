@@ -389,7 +389,7 @@ def _config_table(config_path, name: str, model, ignore=()):
 
 def _runtime_config(config_path):
     """The [runtime] table of a --config file, key paths relative to the file."""
-    from .runtime.topology import RuntimeConfig
+    from .runtime.config import RuntimeConfig
 
     config = _config_table(config_path, "runtime", RuntimeConfig)
     return config.relative_to(Path(config_path).parent) if config_path else config

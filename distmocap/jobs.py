@@ -30,7 +30,7 @@ from .io.files import write_json
 from .reconstruct.params import ReconstructionParams
 from .runtime.cameras import LiveConfig
 from .runtime.publish import PublishConfig
-from .runtime.topology import RuntimeConfig
+from .runtime.config import RuntimeConfig
 from .track.params import TrackingParams
 
 __all__ = ["JOB_TABLES", "RunTable", "CaptureTable", "EvaluationTable", "JobConfig",

@@ -14,17 +14,13 @@ import sys
 import time
 from pathlib import Path
 
-import msgpack
 import numpy as np
 import psutil
 import pytest
 from conftest import observe, ring_rig
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
 from test_runtime import CONCAT, FAULT, frames_of, seq_plan
 
 from distmocap.errors import ConfigError, NodeFailed
-from distmocap.runtime import wire
 from distmocap.runtime.coordinator import Coordinator
 from distmocap.runtime.topology import (
     LOCAL,
@@ -286,64 +282,6 @@ def test_remote_endpoints_bind_everywhere_and_connect_to_the_advertised_host():
 def test_worker_config_errors(kw, match):
     with pytest.raises(Exception, match=match):
         RuntimeConfig(**kw)
-
-
-# --- the worker protocol ------------------------------------------------------------------------
-
-def test_worker_messages_round_trip_and_bad_ones_are_named():
-    timings = {"heartbeat_interval_s": 0.25, "coordinator_timeout_s": 10.0}
-    parts = wire.encode_worker("setup", (b"rig", b"plan"), program={"name": "concat"},
-                               preload_kernels=False, **timings)
-    msg = wire.decode_worker(parts)
-    assert (msg.op, msg.blobs) == ("setup", (b"rig", b"plan"))
-    assert msg.fields == {"program": {"name": "concat"}, "preload_kernels": False, **timings}
-    with pytest.raises(ValueError, match="lacks pid"):
-        wire.encode_worker("kill")
-    with pytest.raises(ValueError, match="lacks heartbeat_interval_s"):
-        wire.encode_worker("setup", (b"", b""), program={}, preload_kernels=True)
-    with pytest.raises(ValueError, match="2 blobs"):
-        wire.encode_worker("setup", program={}, preload_kernels=True, **timings)
-    v = wire.WORKER_SCHEMA_VERSION
-    header = msgpack.packb({"v": v, "op": "kill", "pid": "7"})
-
-    def packed(**h):
-        return [wire.PROTOCOL, b"W", msgpack.packb({"v": v, **h})]
-
-    cases = [
-        ([wire.PROTOCOL, b"W", header], "pid must be int"),
-        ([b"DMC/2", b"W", header], "speaks DMC/2"),
-        ([wire.PROTOCOL, b"X", header], "not a worker message"),
-        (packed(op="rm -rf"), "unknown worker op"),
-        (packed(op=["hello"]), r"unknown worker op \['hello'\]"),
-        (packed(op={"op": 1}), "unknown worker op"),
-        ([wire.PROTOCOL, b"W", msgpack.packb({"v": 1, "op": "beat"})],
-         "speaks worker protocol v1, expected v2"),
-        (packed(op="beat", x=1), "unknown field"),
-        ([wire.PROTOCOL, b"W", b"\xc1"], "not valid msgpack"),
-        ([wire.PROTOCOL], "at least 3 parts"),
-        (packed(op="kill", pid=0), r"pid must be an integer in \[1, 2147483647\]"),
-        (packed(op="hello", run="r" * 65), "run has 65 characters, limit 64"),
-        (packed(op="setup", program={}, preload_kernels=False, heartbeat_interval_s=0.25,
-                coordinator_timeout_s=1e300), [b"", b""]),
-        (packed(op="setup", program={}, preload_kernels=False, heartbeat_interval_s=0.0,
-                coordinator_timeout_s=1.0), [b"", b""]),
-        (packed(op="setup", program={}, preload_kernels=False, heartbeat_interval_s=float("nan"),
-                coordinator_timeout_s=1.0), [b"", b""]),
-    ]
-    cases = [(parts + match, "must be|finite") if isinstance(match, list) else (parts, match)
-             for parts, match in cases]
-    for bad, match in cases:
-        with pytest.raises(wire.RejectedMessage, match=match):
-            wire.decode_worker(bad)
-
-
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(st.lists(st.binary(max_size=64), min_size=0, max_size=6))
-def test_worker_decoder_never_crashes(parts):
-    try:
-        wire.decode_worker([wire.PROTOCOL, b"W", *parts])
-    except wire.RejectedMessage:
-        pass
 
 
 # --- workers on loopback ------------------------------------------------------------------------

@@ -39,6 +39,7 @@ from distmocap.runtime.coordinator import Coordinator
 from distmocap.runtime.keys import load_public, load_secret, make_keys
 from distmocap.runtime.node import NodeSpec
 from distmocap.runtime.topology import NodePlace, RuntimeConfig, Topology
+from distmocap.runtime.wire.workers import Exited, Spawned
 from distmocap.runtime.worker import Worker
 
 V = wire.WORKER_SCHEMA_VERSION
@@ -66,8 +67,9 @@ class Peer:
         self.sock.send_multipart([wire.PROTOCOL, b"W", msgpack.packb(header, use_bin_type=True),
                                   *blobs])
 
-    def op(self, op, blobs=(), **fields):
-        self.send({"v": V, "op": op, **fields}, blobs)
+    def op(self, kind, blobs=(), **fields):
+        """Send a message of `kind` with these header fields, unchecked."""
+        self.send({"v": V, "kind": kind, **fields}, blobs)
 
     def recv(self, timeout_s=5.0):
         """The next message other than a beat, or None after `timeout_s`."""
@@ -77,24 +79,25 @@ class Peer:
             if left <= 0 or not self.sock.poll(int(left * 1000) + 1):
                 return None
             msg = wire.decode_worker(self.sock.recv_multipart())
-            if msg.op != "beat":
+            if msg.kind != "beat":
                 return msg
 
-    def wait(self, *ops, timeout_s=10.0):
-        """The next message of one of `ops` (others skipped); fails after `timeout_s`."""
+    def wait(self, *kinds, timeout_s=10.0):
+        """The next message of one of `kinds` (others skipped); fails after `timeout_s`."""
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
             msg = self.recv(deadline - time.monotonic())
-            if msg is not None and msg.op in ops:
+            if msg is not None and msg.kind in kinds:
                 return msg
-        raise AssertionError(f"no {'/'.join(ops)} within {timeout_s} s")
+        raise AssertionError(f"no {'/'.join(kinds)} within {timeout_s} s")
 
     def hello(self, run="attack"):
         self.op("hello", run=run)
         return self.wait("welcome", "busy")
 
     def set_up(self, program=None, **timings):
-        self.op("setup", (b"", b""), program=program or {"name": "concat"}, **{**SETUP, **timings})
+        self.op("setup", (b"", b""), program=program or {"name": "concat"},
+                **{**SETUP, **timings})
         return self.wait("ready", "refused", timeout_s=60.0)
 
     def notices(self, n, timeout_s=20.0) -> list:
@@ -102,8 +105,8 @@ class Peer:
         deadline = time.monotonic() + timeout_s
         while len(out) < n and time.monotonic() < deadline:
             msg = self.recv(deadline - time.monotonic())
-            if msg is not None and msg.op == "notice":
-                out.append(msg.fields["note"])
+            if isinstance(msg, (Spawned, Exited)):
+                out.append(msg)
         return out
 
 
@@ -149,10 +152,10 @@ def test_a_program_named_by_import_path_runs_nothing(workers, ctx, tmp_path):
                     {"name": "distmocap.runtime.forkserver:subprocess.run", "params": command},
                     {"name": "subprocess.run", "params": command},
                     {"name": "concat", "params": {"__class__": 1}}):
-        assert peer.hello().op == "welcome"
+        assert peer.hello().kind == "welcome"
         reply = peer.set_up(program)
-        assert reply.op == "refused", reply.fields
-        assert "program" in reply.fields["reason"]
+        assert reply.kind == "refused", reply
+        assert "program" in reply.reason
     time.sleep(0.5)
     assert not marker.exists()
     assert not w.descendants()  # not even a fork server was started
@@ -164,8 +167,8 @@ def test_a_program_named_by_import_path_runs_nothing(workers, ctx, tmp_path):
 def test_a_malformed_spec_is_refused_and_the_worker_goes_on(workers, ctx):
     w = workers()
     peer = Peer(ctx, w.endpoint)
-    assert peer.hello().op == "welcome"
-    assert peer.set_up().fields["ok"]
+    assert peer.hello().kind == "welcome"
+    assert peer.set_up().ok
     port = free_port_base(1)
     good = node_spec(0, port)
     bad_specs = [
@@ -183,9 +186,9 @@ def test_a_malformed_spec_is_refused_and_the_worker_goes_on(workers, ctx):
     for spec, match in bad_specs:
         peer.op("spawn", spec=spec)
         (note,) = peer.notices(1)
-        assert note["pid"] == 0 and note["returncode"] == 1, note
-        assert re.search(match, note["error"]), (match, note)
-    assert peer.hello().op == "welcome"  # the same run, still served
+        assert isinstance(note, Exited) and note.pid == 0 and note.returncode == 1, note
+        assert re.search(match, note.error), (match, note)
+    assert peer.hello().kind == "welcome"  # the same run, still served
     assert w.proc.poll() is None
     assert len(w.descendants()) == 1  # the fork server; no node was forked
     assert "Traceback" not in w.log.read_text()
@@ -200,13 +203,13 @@ def test_a_rig_that_expands_beyond_its_limit_is_refused_at_setup(workers, ctx):
     with zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as z:
         z.writestr("K.npy", b"\0" * (70 * 2**20))  # 70 MiB in about 70 KiB
     peer = Peer(ctx, w.endpoint)
-    assert peer.hello().op == "welcome"
+    assert peer.hello().kind == "welcome"
     peer.op("setup", (bomb.getvalue(), b""), program={"name": "concat"}, **SETUP)
     reply = peer.wait("ready", timeout_s=60)
-    assert not reply.fields["ok"]
-    assert "the rig file expands to 73400320 bytes, limit 67108864" in reply.fields["error"]
+    assert not reply.ok
+    assert "the rig file expands to 73400320 bytes, limit 67108864" in reply.error
     assert wait_until(lambda: not w.descendants(), 10)
-    assert Peer(ctx, w.endpoint).hello().op == "welcome" and w.proc.poll() is None
+    assert Peer(ctx, w.endpoint).hello().kind == "welcome" and w.proc.poll() is None
 
 
 def test_a_node_binds_only_its_workers_ports_and_private_folder(workers, ctx, tmp_path):
@@ -215,7 +218,7 @@ def test_a_node_binds_only_its_workers_ports_and_private_folder(workers, ctx, tm
     victim.write_text("precious")
     peer = Peer(ctx, w.endpoint)
     peer.hello()
-    assert peer.set_up().fields["ok"]
+    assert peer.set_up().ok
     port = free_port_base(1)
     bad = [({"bind_endpoint": f"ipc://{victim}"}, "ipc endpoints of a node here lie in"),
            ({"bind_endpoint": None, "endpoint": f"ipc://{victim}"}, "lie in"),
@@ -227,7 +230,7 @@ def test_a_node_binds_only_its_workers_ports_and_private_folder(workers, ctx, tm
     for place, match in bad:
         peer.op("spawn", spec=node_spec(0, port, **place))
         (note,) = peer.notices(1)
-        assert note.get("returncode") == 1 and re.search(match, note["error"]), \
+        assert note.returncode == 1 and re.search(match, note.error), \
             (place, note)
     assert stat.S_ISREG(os.lstat(victim).st_mode) and victim.read_text() == "precious"
     assert len(w.descendants()) == 1 and w.proc.poll() is None
@@ -250,15 +253,15 @@ def test_spawns_beyond_the_cap_are_refused(workers, ctx):
     w = workers("--max-nodes", "4")
     peer = Peer(ctx, w.endpoint)
     peer.hello()
-    assert peer.set_up().fields["ok"]
+    assert peer.set_up().ok
     base = free_port_base(30)
     for i in range(30):
         peer.op("spawn", spec=node_spec(i, base + i))
     notes = peer.notices(30)
-    spawned = [n for n in notes if "spawned" in n]
-    refused = [n for n in notes if n.get("pid") == 0]
+    spawned = [n for n in notes if isinstance(n, Spawned)]
+    refused = [n for n in notes if isinstance(n, Exited) and n.pid == 0]
     assert len(spawned) == 4 and len(refused) == 26, notes
-    assert all("at most 4 nodes at once (distmocap worker --max-nodes)" in n["error"]
+    assert all("at most 4 nodes at once (distmocap worker --max-nodes)" in n.error
                for n in refused)
     assert len(w.descendants()) <= 1 + 4
     peer.op("close")
@@ -272,17 +275,17 @@ def test_spawns_beyond_the_cap_are_refused(workers, ctx):
 def test_a_silent_coordinator_cannot_lock_the_worker_out(workers, ctx):
     w = workers()
     first = Peer(ctx, w.endpoint)
-    assert first.hello().op == "welcome"
+    assert first.hello().kind == "welcome"
     reply = first.set_up(coordinator_timeout_s=1e300)
-    assert reply.op == "refused"
-    assert "coordinator_timeout_s must be > 0 and <= 3600" in reply.fields["reason"]
+    assert reply.kind == "refused"
+    assert "coordinator_timeout_s must be > 0 and <= 3600" in reply.reason
     second = Peer(ctx, w.endpoint)
-    assert second.hello().op == "welcome"  # the refused run ended at once
-    assert second.set_up(coordinator_timeout_s=1.0).fields["ok"]
+    assert second.hello().kind == "welcome"  # the refused run ended at once
+    assert second.set_up(coordinator_timeout_s=1.0).ok
     third = Peer(ctx, w.endpoint)
-    assert third.hello().op == "busy"  # while the second is heard from
+    assert third.hello().kind == "busy"  # while the second is heard from
     t0 = time.monotonic()
-    while third.hello().op == "busy":  # the second goes silent: released within its timeout
+    while third.hello().kind == "busy":  # the second goes silent: released within its timeout
         assert time.monotonic() - t0 < 5.0
         time.sleep(0.2)
     assert 0.3 < time.monotonic() - t0 < 5.0
@@ -294,37 +297,37 @@ def test_a_peer_of_another_version_is_told_both_versions(ctx):
         old = Peer(ctx, w.endpoint)
         old.send({"v": 1, "op": "hello", "run": "old"})
         reply = old.wait("refused")
-        assert "speaks worker protocol v1, expected v2" in reply.fields["reason"]
+        assert "speaks worker protocol v1, expected v3" in reply.reason
         old.op("hello", run="bad\nrun id")
-        assert "is not 1 to 64 letters" in old.wait("refused").fields["reason"]
-        assert w.session is None and old.hello().op == "welcome"
+        assert "is not 1 to 64 letters" in old.wait("refused").reason
+        assert w.session is None and old.hello().kind == "welcome"
 
 
 def test_the_worker_serves_others_while_a_run_sets_up(workers, ctx):
     w = workers()
     first, second = Peer(ctx, w.endpoint), Peer(ctx, w.endpoint)
-    assert first.hello().op == "welcome"
+    assert first.hello().kind == "welcome"
     # preloading compiles or loads the kernels: seconds in which the worker is not stuck
     first.op("setup", (b"", b""), program={"name": "concat"},
              **{**SETUP, "preload_kernels": True})
     time.sleep(0.2)
     t0 = time.monotonic()
-    assert second.hello().op == "busy"
+    assert second.hello().kind == "busy"
     answered = time.monotonic() - t0
     ready = first.wait("ready", timeout_s=120)
-    assert ready.fields["ok"] and ready.fields["warm_s"] > 0
+    assert ready.ok and ready.warm_s > 0
     # answered at once (ms), not after the fork server's start (seconds: 2.6 s here)
-    assert answered < min(0.5, ready.fields["preload_s"] / 3), (answered, ready.fields)
+    assert answered < min(0.5, ready.preload_s / 3), (answered, ready)
     assert w.proc.poll() is None
 
 
 def test_a_coordinator_that_never_sets_up_is_released_after_the_setup_timeout(ctx):
     with thread_worker(setup_timeout_s=1.0) as (w, _):
-        assert Peer(ctx, w.endpoint).hello().op == "welcome"  # then nothing
+        assert Peer(ctx, w.endpoint).hello().kind == "welcome"  # then nothing
         late = Peer(ctx, w.endpoint)
-        assert late.hello().op == "busy"
+        assert late.hello().kind == "busy"
         assert wait_until(lambda: w.session is None, 5)
-        assert late.hello().op == "welcome"  # and it beats, but never sets up either
+        assert late.hello().kind == "welcome"  # and it beats, but never sets up either
         t0 = time.monotonic()
         while w.session is not None and time.monotonic() - t0 < 5:
             late.op("beat")
@@ -352,7 +355,7 @@ def test_without_the_right_key_a_client_gets_nothing(workers, ctx, tmp_path):
     confused.op("hello", run="confused")
     assert confused.recv(1.5) is None
     good = Peer(ctx, w.endpoint, coordinator, server)
-    assert good.hello("good").op == "welcome"
+    assert good.hello("good").kind == "welcome"
     assert w.proc.poll() is None
     # and a real coordinator with an unknown key is named, with what to check
     cfg = remote_config([w.endpoint], 3, keys=keys, worker_timeout_s=1.5)
@@ -531,8 +534,8 @@ def worker_messages(draw):
     if draw(st.booleans()):
         header["v"] = V
     if draw(st.booleans()):
-        header["op"] = draw(st.sampled_from(wire.WORKER_OPS) | _VALUES)
-    if header.get("op") == "spawn" and draw(st.booleans()):
+        header["kind"] = draw(st.sampled_from(wire.WORKER_KINDS) | _VALUES)
+    if header.get("kind") == "spawn" and draw(st.booleans()):
         header["spec"] = _mutated(node_spec(0, 30000), draw)
     if draw(st.integers(0, 9)) == 0:
         header = draw(_VALUES)  # not even a map
@@ -558,7 +561,7 @@ def test_a_fuzzed_worker_protocol_never_ends_the_daemon(ctx, caplog):
         attack()
         assert thread.is_alive()
         # the daemon still answers (welcome, or busy while the fuzzer's own run lasts)
-        assert probe.hello("probe").op in ("welcome", "busy")
+        assert probe.hello("probe").kind in ("welcome", "busy")
         assert w.bad_messages > 0
         # then spawns of mutated specs in a run that is set up: each is refused with an exit
         # notice or forked (and then exits: its coordinator is nowhere), the run goes on
@@ -566,8 +569,8 @@ def test_a_fuzzed_worker_protocol_never_ends_the_daemon(ctx, caplog):
         probe.op("close")
         assert wait_until(lambda: w.session is None, 5)
         owner = Peer(ctx, w.endpoint)
-        assert owner.hello("owner").op == "welcome"
-        assert owner.set_up().fields["ok"]
+        assert owner.hello("owner").kind == "welcome"
+        assert owner.set_up().ok
 
         @settings(max_examples=100, deadline=None, database=None,
                   suppress_health_check=list(HealthCheck))
@@ -579,8 +582,8 @@ def test_a_fuzzed_worker_protocol_never_ends_the_daemon(ctx, caplog):
 
         spawn()
         notes = owner.notices(100, timeout_s=20)
-        assert len(notes) >= 100 and all("spawned" in n or "exit" in n for n in notes)
-        assert owner.hello("owner").op == "welcome" and w.session is not None
+        assert len(notes) >= 100
+        assert owner.hello("owner").kind == "welcome" and w.session is not None
         assert thread.is_alive()
     assert not [r for r in caplog.records if r.exc_info], "a traceback was logged"
 
@@ -595,8 +598,7 @@ def test_a_mutated_spec_is_a_spec_or_a_one_line_value_error(data):
         assert "\n" not in str(exc)
 
 
-def test_the_coordinator_drops_a_workers_malformed_notices(ctx):
-    from distmocap.runtime.spawner import Spawned
+def test_the_coordinator_drops_a_workers_malformed_notices(ctx, caplog):
     from distmocap.runtime.topology import WorkerConfig
     from distmocap.runtime.worker import RemoteHost
 
@@ -609,14 +611,21 @@ def test_the_coordinator_drops_a_workers_malformed_notices(ctx):
     try:
         assert router.poll(5000)
         ident = router.recv_multipart()[0]
-        notes = [{"exit": "7", "pid": 1, "returncode": 0}, {"spawned": 3}, {"rm": 1},
-                 {"exit": 2, "pid": 5, "returncode": 1, "error": ["x"]},
-                 {"spawned": 3, "pid": 99, "attempt": 0}]
+        notes = [{"kind": "exited", "node": "7", "pid": 1, "returncode": 0},
+                 {"kind": "spawned", "node": 3}, {"kind": "rm", "node": 1},
+                 {"kind": "exited", "node": 2, "pid": 5, "returncode": 1, "error": ["x"]},
+                 {"kind": "spawned", "node": 3, "pid": 99, "attempt": 0}]
         for note in notes:
-            router.send_multipart([ident, *wire.encode_worker("notice", note=note)])
+            router.send_multipart([ident, wire.PROTOCOL, b"W",
+                                   msgpack.packb({"v": V, **note}, use_bin_type=True)])
         got = []
         assert wait_until(lambda: got.extend(host.notices()) or got, 5)
         time.sleep(0.3)  # anything after the good one would be here by now
         assert got + host.notices() == [Spawned(3, 99, 0)]
+        refused = [r.getMessage() for r in caplog.records if "rejected" in r.getMessage()]
+        assert len(refused) == 4 and all(
+            line.startswith(f"worker message from worker w1 (tcp://127.0.0.1:{port})")
+            for line in refused), refused
+        assert "(exited) rejected: node must be int" in refused[0]
     finally:
         host.sock.close(0)

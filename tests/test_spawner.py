@@ -1,7 +1,22 @@
-"""The spawner protocol and its typed notices, without processes."""
+"""The spawner protocol and its typed notices (the fork server's JSON lines), without
+processes."""
+
+import json
+
+import pytest
 
 from distmocap.runtime.forkserver import ForkServer
-from distmocap.runtime.spawner import Bye, Exited, Spawned, Spawner, notice_of
+from distmocap.runtime.forkserver.notices import (
+    ServerHello,
+    SetupAnswer,
+    SetupFiles,
+    Warming,
+    bye_record,
+    line_of,
+    message_of_line,
+)
+from distmocap.runtime.spawner import Bye, Exited, Spawned, Spawner
+from distmocap.runtime.wire.messages import SchemaError
 from distmocap.runtime.topology import RuntimeConfig, WorkerConfig
 from distmocap.runtime.worker import RemoteHost
 
@@ -18,10 +33,35 @@ def test_both_hosts_implement_the_spawner_protocol():
         assert not missing, (cls.__name__, missing)
 
 
-def test_notices_are_typed():
-    assert notice_of({"spawned": 3, "pid": 99, "attempt": 1}) == Spawned(3, 99, 1)
-    assert notice_of({"exit": 3, "pid": 99, "returncode": -9}) == Exited(3, 99, -9)
-    assert notice_of({"exit": 4, "pid": 0, "returncode": 1, "error": "bad spec"}) == \
-        Exited(4, 0, 1, "bad spec")
-    assert notice_of({"bye": 12, "cpu_user_s": 1.5}) == Bye({"bye": 12, "cpu_user_s": 1.5})
-    assert notice_of({"warming": True}) is None
+def test_fork_server_notices_are_typed_json_lines():
+    notes = [Spawned(3, 99, 1), Exited(3, 99, -9), Exited(4, 0, 1, "bad spec"),
+             Bye(12, cpu_user_s=1.5), ServerHello(12, 0.5, 0.1, "DMC/1"), SetupAnswer(True),
+             Warming(12, None), SetupFiles({"name": "concat"}, "rig.npz", None, None)]
+    for note in notes:
+        line = line_of(note)
+        assert line.endswith(b"\n") and line.count(b"\n") == 1
+        assert message_of_line(line) == note
+    assert json.loads(line_of(Exited(3, 99, -9))) == {"v": 1, "kind": "exited", "node": 3,
+                                                        "pid": 99, "returncode": -9}
+    assert bye_record(Bye(12, cpu_user_s=1.5)) == {"bye": 12, "cpu_user_s": 1.5}
+
+
+@pytest.mark.parametrize("line, match", [
+    (b'{"v": 1, "kind": "exited", "node": 3, "pid": 99}', "lacks returncode"),
+    (b'{"v": 1, "kind": "spawned", "node": "3", "pid": 99}', "node must be int"),
+    (b'{"v": 1, "kind": "exit", "node": 3}', "unknown fork server message kind 'exit'"),
+    (b'{"v": 2, "kind": "bye"}', "speaks fork server protocol v2, expected v1"),
+    (b'{"spawned": 3, "pid": 99}', "speaks fork server protocol vNone"),
+    (b'{"v": 1, "kind": "bye", "pid": 5, "extra": 1}', "unknown field 'extra'"),
+    (b'[1, 2]', "header must be a map"),
+    (b'{"v": 1,', "not a JSON line"),
+])
+def test_a_malformed_fork_server_line_is_one_line_error(line, match):
+    with pytest.raises(SchemaError, match=match) as info:
+        message_of_line(line)
+    assert "\n" not in str(info.value)
+
+
+def test_a_notice_that_breaks_the_schema_is_not_written():
+    with pytest.raises(ValueError, match="pid must be an integer in"):
+        line_of(Spawned(3, 0))

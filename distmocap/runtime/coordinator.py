@@ -43,16 +43,18 @@ from ..errors import NodeFailed
 from ..reconstruct.frame import Centroids
 from ..reconstruct.stream import FrameOutcome
 from . import wire
-from .forkserver import ForkServer, exit_text
-from .ledger import FrameDone, FrameLedger
-from .lifecycle import LIVE, NOT_STARTED, Exit, Lifecycle, Phase, Ready
-from .liveness import NodeLiveness
-from .metrics import NodeFailure, RunMetrics
-from .node import ProgramRef, identity_of, limits_of, node_of_identity
+from .control import ControlChannel
+from .forkserver import ForkServer
 from .hosts import close_hosts, start_hosts
+from .ledger import FrameDone, FrameLedger
+from .lifecycle import Lifecycle, Phase
+from .liveness import NodeLiveness
+from .metrics import RunMetrics
+from .node import ProgramRef, limits_of
 from .sockets import RunSockets
-from .spawner import Bye, Exited, Spawned
-from .topology import LOCAL, SCALED_TIMINGS, SOURCE, RuntimeConfig, Topology, scaled_for
+from .supervisor import Supervisor
+from .config import SCALED_TIMINGS, RuntimeConfig, scaled_for
+from .topology import SOURCE, Topology
 from .zmqio import recv_parts, send_parts
 
 __all__ = ["Coordinator", "FrameOutcome"]
@@ -69,8 +71,9 @@ class Coordinator:
 
     The decisions are made by two pure state machines that this class feeds with what its
     sockets and hosts report: the `FrameLedger` (credit, batching, in flight, order, losses) and
-    the `Lifecycle` (node phases, restarts). What is left here is I/O: sockets, spawn and kill
-    requests, logging and metrics.
+    the `Lifecycle` (node phases, restarts). What is left here is the pump: the data sockets
+    (source and sink), the control channel (`ControlChannel`) and what the nodes send on it,
+    and the `Supervisor`, which acts on the nodes' failures and restarts and reports them.
 
     Parameters
     ----------
@@ -102,16 +105,14 @@ class Coordinator:
         self.net: RunSockets | None = None
         self.ledger: FrameLedger | None = None
         self.nodes: Lifecycle | None = None
+        self.control: ControlChannel | None = None
+        self.supervisor: Supervisor | None = None
         self._started = False
         self._closed = False
         self._running = False
-        self._fatal: NodeFailed | None = None
-        self._next_heartbeat = 0.0
         self._next_liveness = 0.0
         self._ru0 = None
-        self._purge_floor = -1
         self._keeping_alive = False
-        self._later_failures = 0  # failures after the one that ended the run (one line)
         self._last_pump = 0.0
 
     # -- public ------------------------------------------------------------------------------
@@ -170,12 +171,17 @@ class Coordinator:
             self.net = RunSockets(c, self.topology)
             self.net.load_keys()
             self.net.open()
+            self.control = ControlChannel(self.net.ctrl, self.nodes, self.metrics, self.limits)
+            self.supervisor = Supervisor(c, self.nodes, self.ledger, self.metrics,
+                                         self.spawners, self.control, self.net, self._lose)
+            self.control.handlers = self._control_handlers
+            self.control.on_bad = self.supervisor.bad_control
             self.forkserver, t1 = start_hosts(self.spawners, self.net, self.topology, c,
                                               self.rig, self.plan, self.program, self.metrics,
                                               self._keep_alive)
             t2 = time.monotonic()
             for state in self.nodes:
-                self._spawn(state)
+                self.supervisor.spawn(state)
             t3 = time.monotonic()
             self._wait_ready(list(self.nodes.nodes), c.ready_timeout_s)
             self.metrics.startup_phases = {"sockets_forkserver_s": t1 - t0, "setup_s": t2 - t1,
@@ -184,7 +190,7 @@ class Coordinator:
             logger.debug("start-up phases: %s", self.metrics.startup_phases)
             start = wire.encode_control("start", SOURCE)
             for state in self.nodes:
-                self._to_node(state.id, start)
+                self.control.send(state.id, start)
                 state.to(Phase.RUNNING)
             self.nodes.all_started = True
         except BaseException:
@@ -193,17 +199,6 @@ class Coordinator:
         self.metrics.startup_s = time.monotonic() - t0
         logger.info("%d nodes ready and started in %.2f s", len(self.nodes.nodes),
                     self.metrics.startup_s)
-
-    def _spawn(self, state):
-        self.nodes.spawn(state, time.monotonic())
-        spawner = self.spawners[state.place.host]
-        spawner.spawn(self.net.node_spec(state.place, state.attempt, spawner.clock_offset_ns))
-
-    def _to_node(self, node_id, parts):
-        try:
-            send_parts(self.net.ctrl, [identity_of(node_id), *parts])
-        except zmq.Again:
-            logger.warning("control queue to node %d full; message dropped", node_id)
 
     def _done(self, records) -> None:
         """Frames that left the ledger, into the run's metrics."""
@@ -223,17 +218,17 @@ class Coordinator:
         events = dict(net.poller.poll(max(0, int(timeout_s * 1000))))
         self._last_pump = time.monotonic()
         if net.ctrl in events:
-            self._drain_control()
+            self.control.drain()
         if net.sink in events:
             self._drain_sink(closing)
         if closing or any(spawner.pollable in events for spawner in self.spawners.values()):
-            self._drain_notices()
+            self.supervisor.drain_notices(self._closed)
         now = time.monotonic()
         if closing or now < self._next_liveness:
             return
         self._next_liveness = now + min(0.05, self.config.heartbeat_timeout_s / 10)
         self._heartbeats(now)
-        self._check_liveness(now)
+        self.supervisor.check_liveness(now)
 
     def _serve_meanwhile(self):
         """Between the frames that the source reads and the messages `_send_batch` encodes:
@@ -244,16 +239,10 @@ class Coordinator:
             self._pump(0.0)
 
     def _heartbeats(self, now):
-        if now < self._next_heartbeat:
-            return
-        hb = wire.encode_control("heartbeat", SOURCE)
-        for state in self.nodes.in_phase(*LIVE):
-            self._to_node(state.id, hb)
-        for spawner in self.spawners.values():
-            spawner.beat()
         # nodes only need to know that their coordinator lives (coordinator_timeout_s)
-        self._next_heartbeat = now + max(self.config.heartbeat_interval_s,
-                                         self.config.coordinator_timeout_s / 4)
+        c = self.config
+        self.control.heartbeats(now, self.spawners.values(),
+                                max(c.heartbeat_interval_s, c.coordinator_timeout_s / 4))
 
     def _keep_alive(self):
         """While a spawn request waits for the fork server (busy forking hundreds of nodes):
@@ -263,183 +252,31 @@ class Coordinator:
             return
         self._keeping_alive = True
         try:
-            self._drain_control()
+            self.control.drain()
             self._heartbeats(time.monotonic())
         finally:
             self._keeping_alive = False
 
-    def _drain_control(self, budget=10000):
-        for _ in range(budget):
-            try:
-                parts = recv_parts(self.net.ctrl)
-            except zmq.Again:
-                return
-            node, beat = node_of_identity(parts[0])
-            state = self.nodes.get(node)
-            if state is None:
-                self.metrics.bad_messages += 1
-                logger.warning("control message from an unknown peer %r", parts[0][:16])
-                continue
-            try:
-                msg = wire.decode(parts[1:], self.limits)
-                if msg.node != node:
-                    raise wire.RejectedMessage(f"node {node} claims to be node {msg.node}",
-                                               node, msg.kind)
-            except wire.WireError as exc:
-                self._bad_control(state, exc)
-                continue
-            now = time.monotonic()
-            if beat:  # the heartbeat thread: alive, and how far the node loop got
-                state.live.heard(now, msg.fields.get("seq") if msg.kind == "heartbeat" else None)
-                continue
-            state.live.heard(now, loop=True)
-            handler = self._control_handlers.get(msg.kind)
-            if handler is None:
-                self._bad_control(state, f"unexpected control message {msg.kind!r}")
-            else:
-                handler(state, msg)
+    @property
+    def _fatal(self):
+        """The failure that ends the run (`Supervisor.fatal`), or None."""
+        return self.supervisor.fatal if self.supervisor is not None else None
 
-    def _drain_control_for(self, timeout_s):
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if self.net.ctrl.poll(int((deadline - time.monotonic()) * 1000) + 1):
-                self._drain_control()
-                return
+    # -- what the nodes send on the control channel ------------------------------------------
 
     @property
     def _control_handlers(self):
-        return {"ready": self._on_ready, "heartbeat": self._on_heartbeat,
-                "stats": self._on_stats, "error": self._on_error, "lost": self._on_node_lost}
-
-    def _bad_control(self, state, exc):
-        self.metrics.bad_messages += 1
-        reason = getattr(exc, "reason", str(exc))
-        if state.phase in NOT_STARTED:
-            # before START: a node we cannot understand (another protocol version...) is
-            # refused before any data flows
-            self._die(state, f"refused before any data flowed: {reason}")
-            return
-        logger.warning("bad control message from node %d: %s", state.id, reason)
-
-    def _on_ready(self, state, msg):
-        verdict = self.nodes.ready(state, msg.fields.get("pid"))
-        if verdict is Ready.STOP_AGAIN:
-            self._to_node(state.id, wire.encode_control("stop", SOURCE, reason="end of run"))
-        elif verdict is Ready.UNEXPECTED:
-            logger.warning("node %d: READY while %s", state.id, state.phase.value)
-        else:
-            self.metrics.nodes[state.id].ready_ns.append(wire.clock_ns())
-
-    def _on_heartbeat(self, state, msg):
-        pass
+        sup = self.supervisor
+        return {"ready": sup.on_ready, "heartbeat": sup.on_heartbeat, "stats": self._on_stats,
+                "error": sup.on_error, "lost": self._on_node_lost}
 
     def _on_stats(self, state, msg):
         self.metrics.nodes[state.id].add(msg.fields.get("stats", {}), msg.arrays)
 
-    def _on_error(self, state, msg):
-        f = msg.fields
-        words = f"{f['exc_type']}: {f['reason']}"
-        state.last_words = words
-        self.metrics.errors.append({"node": state.id, "pid": state.pid,
-                                    "exc_type": f["exc_type"], "reason": f["reason"],
-                                    "frames": list(msg.frames),
-                                    "traceback": f.get("traceback")})
-        logger.error("node %d (pid %s): %s", state.id, state.pid, words)
-        if msg.frames:
-            self._lose(msg.frames, f"node {state.id}: {words}")
-        if state.phase in NOT_STARTED:
-            self._die(state, f"failed before it was ready: {words}")
-
     def _on_node_lost(self, state, msg):
         self._lose(msg.frames, msg.fields.get("reason", f"lost at node {state.id}"))
 
-    # -- host notices (spawned, exit, bye): one handler, while running and while closing -------
-
-    def _drain_notices(self):
-        notes = [(h, note) for h, spawner in self.spawners.items() for note in spawner.notices()]
-        if not self._closed and any(isinstance(note, Exited) and note.returncode > 0
-                                    for _, note in notes):
-            # the last words of a node that exited with an error may still be on their way:
-            # wait for them once (not once per node: when the run ends, hundreds exit at once)
-            self._drain_control_for(0.2)
-        for host, note in notes:
-            if isinstance(note, Spawned):
-                state = self.nodes.get(note.node)
-                if state is not None and self.nodes.forked(state, note.pid):
-                    self.metrics.nodes[state.id].pids.append(note.pid)
-            elif isinstance(note, Exited):
-                self._on_exit(note)
-            elif isinstance(note, Bye) and host == LOCAL:
-                self.metrics.forkserver.update(note.fields)
-
-    def _on_exit(self, note: Exited):
-        state = self.nodes.get(note.node)
-        if state is None:
-            return
-        rc = note.returncode
-        self.metrics.nodes[state.id].exit_codes.append(rc)
-        verdict = self.nodes.exited(state, note.pid, rc)
-        if verdict is Exit.STOPPED:
-            if rc != 0:
-                logger.warning("node %d (pid %s) %s after STOP", state.id, state.pid,
-                               exit_text(rc))
-        elif verdict is Exit.KILLED:
-            self._after_death(state)
-        elif verdict is Exit.NOT_STARTED:
-            error = note.error if not note.pid else None
-            self._die(state, f"could not be started: {error}" if error  # refused, never forked
-                      else f"{exit_text(rc)} before it was ready")
-        elif verdict is Exit.FAILED:
-            self._failed(state, exit_text(rc), rc)
-
-    # -- liveness ----------------------------------------------------------------------------
-
-    def _check_liveness(self, now):
-        for host, spawner in self.spawners.items():
-            if self._fatal is None and not spawner.alive():
-                self._host_lost(host, spawner)
-                if not self.nodes.all_started:
-                    raise self._fatal
-                return
-        stalled, silent_s = self.ledger.stalled(now, self.config.stall_timeout_s)
-        if stalled:
-            reason = (f"no result for {silent_s:.0f} s while every node is alive (lost inside "
-                      "the tree)")
-            logger.error("%d frames in flight: %s", len(stalled), reason)
-            self._lose(stalled, reason)
-            self._broadcast_lost(stalled, reason)
-        hung = []
-        for state in self.nodes.in_phase(*LIVE):
-            live = state.live
-            if not live.overdue(now):
-                why = live.verdict(now)
-            else:  # silent too long: its host judges (the OS, or a worker that is heard)
-                why = self.spawners[state.place.host].node_verdict(live, state.pid, now)
-            if why is not None:
-                hung.append((state, why))
-        if hung:
-            self._fail_hung(hung)
-        never_ready, no_exit = self.nodes.overdue(now, self.config.ready_timeout_s)
-        for state in never_ready:
-            self._die(state, f"never became ready again within "
-                      f"{self.config.ready_timeout_s:g} s after its restart")
-        for state in no_exit:  # its exit notice never came: give up on it
-            self.nodes.gone(state)
-            self._after_death(state)
-
-    def _fail_hung(self, hung):
-        """Nodes judged hung in one look: one line for all of them (with what to change when
-        they were only slow), then each is failed like a dead node."""
-        if len(hung) > 1:
-            ids = [s.id for s, _ in hung]
-            nodes = ", ".join(map(str, ids[:8])) + (f" and {len(ids) - 8} more" if len(ids) > 8
-                                                    else "")
-            logger.error("%d nodes judged hung at once (nodes %s; node %d %s): every node "
-                         "stopped or starved together points at the machine, not the nodes; "
-                         "if they were only slow, raise runtime.heartbeat_timeout_s and "
-                         "runtime.step_timeout_s", len(hung), nodes, ids[0], hung[0][1])
-        for state, why in hung:
-            self._failed(state, why, None, quiet=len(hung) > 1)
+    # -- start -------------------------------------------------------------------------------
 
     def _wait_ready(self, ids, timeout_s):
         deadline = time.monotonic() + timeout_s
@@ -459,105 +296,6 @@ class Coordinator:
                 raise NodeFailed(f"node {waiting[0]} (pid {state.pid}) never became ready "
                                  f"within {timeout_s:g} s{more}")
             self._pump(min(left, self.config.heartbeat_interval_s))
-
-    # -- failures ----------------------------------------------------------------------------
-
-    def _kill(self, state):
-        if self.nodes.kill(state, time.monotonic()) and state.pid:
-            self.spawners[state.place.host].kill_node(state.pid)
-
-    def _die(self, state, message):
-        """A node that cannot take part: at start-up the start fails, later the run ends."""
-        failure = NodeFailure(state.id, state.pid, state.place.level, message,
-                              state.returncode, state.last_words, t_ns=wire.clock_ns(),
-                              host=state.place.host)
-        self.metrics.failures.append(failure)
-        self._kill(state)
-        if self._fatal is None:  # raised by _wait_ready at start-up, by run later
-            self._fatal = NodeFailed(failure.describe())
-
-    def _host_lost(self, host, spawner):
-        """A host whose nodes are all gone (its fork server died, a worker went silent): every
-        node there is named like a dead node, the frames in flight are lost, the run ends."""
-        text = spawner.death_text()
-        lost = sorted(self.ledger.inflight)
-        gone = [s for s in self.nodes if s.place.host == host and s.phase is not Phase.EXITED]
-        for state in gone:
-            self.nodes.gone(state)
-            self.metrics.failures.append(NodeFailure(
-                state.id, state.pid, state.place.level, f"is gone with its host: {text}",
-                None, None, len(lost), t_ns=wire.clock_ns(), host=host))
-        nodes = ", ".join(str(s.id) for s in gone[:8]) + \
-            (f" and {len(gone) - 8} more" if len(gone) > 8 else "")
-        logger.error("%s (nodes %s); %d frames in flight lost", text, nodes, len(lost))
-        if lost:
-            self._lose(lost, text)
-            self._broadcast_lost(lost, text)
-        self._fatal = NodeFailed(f"{text} (nodes {nodes}); {len(lost)} frames in flight lost"
-                                 if gone else text)
-
-    def _failed(self, state, what, returncode, quiet=False):
-        """A running node died or hung: name it, lose the frames in flight, restart or end.
-
-        Logged one line each, except `quiet` ones (judged with others in one line by
-        `_fail_hung`) and failures after the one that ends the run (nodes that exit because it
-        ends), which are counted and said in one line when the run ends."""
-        p = state.place
-        if not self.nodes.all_started:
-            state.returncode = returncode
-            self._die(state, what)
-            return
-        lost = sorted(self.ledger.inflight)
-        failure = NodeFailure(p.id, state.pid, p.level, what, returncode, state.last_words,
-                              len(lost), t_ns=wire.clock_ns(), host=p.host)
-        self.metrics.failures.append(failure)
-        text = failure.describe()
-        later = self._fatal is not None  # the run is ending already
-        if later:
-            self._later_failures += 1
-        if quiet or later:
-            logger.debug("%s; %d frames in flight lost", text, len(lost))
-        else:
-            logger.error("%s; %d frames in flight lost", text, len(lost))
-        if lost:
-            self._lose(lost, text)
-            self._broadcast_lost(lost, text, lost_node=p.id)
-        if not self.nodes.failed(state, failure) and self._fatal is None:
-            # the first failure ends the run (later ones are recorded)
-            self._fatal = NodeFailed(f"{text}; {len(lost)} frames in flight lost"
-                                     f"{self.nodes.restarts.describe()}")
-        if state.phase is Phase.EXITED:
-            self._after_death(state)
-        else:
-            self._kill(state)
-
-    def _broadcast_lost(self, frames, reason, lost_node=None):
-        """Every running node forgets these frames (and everything before them)."""
-        fields = {} if lost_node is None else {"lost_node": lost_node}
-        purge = wire.encode_control("lost", SOURCE, frames=frames,
-                                    reason=reason[:self.limits.max_text], **fields)
-        for state in self.nodes.in_phase(*LIVE):
-            if state.id != lost_node:
-                self._to_node(state.id, purge)
-        self._purge_floor = max(self._purge_floor, max(frames))
-
-    def _after_death(self, state):
-        if self.nodes.restart_due(state, self._fatal is not None):
-            logger.info("restarting node %d (attempt %d)", state.id, state.attempt)
-            self._spawn(state)
-
-    def _resume_restarted(self) -> bool:
-        """START restarted nodes that are back; True while one is not back yet (no new frames
-        are sent meanwhile)."""
-        back, waiting = self.nodes.resume()
-        for state in back:
-            if self._purge_floor >= 0:  # forget what was lost before it came back
-                self._to_node(state.id, wire.encode_control(
-                    "lost", SOURCE, frames=[self._purge_floor],
-                    reason="lost before the restart", lost_node=state.id))
-            self._to_node(state.id, wire.encode_control("start", SOURCE))
-            self.nodes.started(state, time.monotonic())
-        return waiting
 
     # -- frames ------------------------------------------------------------------------------
 
@@ -586,7 +324,7 @@ class Coordinator:
                           f"more than runtime.max_message_bytes ({self.config.max_message_bytes})")
                 logger.error("frames %d..%d: %s", frames[0], frames[-1], reason)
                 self._lose(frames, reason)
-                self._broadcast_lost(list(frames), reason)
+                self.supervisor.broadcast_lost(list(frames), reason)
                 return
             if not self._push(net.sources[place.id], msg, key):
                 return
@@ -664,7 +402,7 @@ class Coordinator:
                     self._done(ledger.fail(str(self._fatal), wire.clock_ns()))
                     yield from ledger.ready(every=True)
                     raise self._fatal
-                paused = self._resume_restarted()
+                paused = self.supervisor.resume_restarted()
                 if not paused:
                     while not exhausted and not ledger.blocked:
                         self._serve_meanwhile()
@@ -698,7 +436,7 @@ class Coordinator:
             self._done(done)
             if forgotten and self._fatal is None and not self._closed:
                 # the consumer stopped early (or an exception): every node forgets these frames
-                self._broadcast_lost(forgotten, "abandoned by the coordinator")
+                self.supervisor.broadcast_lost(forgotten, "abandoned by the coordinator")
 
     # -- end ---------------------------------------------------------------------------------
 
@@ -709,9 +447,10 @@ class Coordinator:
         self._closed = True
         if self.nodes is not None:
             self.nodes.closing = True
-        if self._later_failures:
+        later = self.supervisor.later_failures if self.supervisor is not None else 0
+        if later:
             logger.error("%d more node failures after the first (every one is in the run's "
-                         "metrics, failures)", self._later_failures)
+                         "metrics, failures)", later)
         try:
             if self.spawners and self.net is not None and self.net.ctx is not None:
                 self._stop_nodes()
@@ -734,7 +473,7 @@ class Coordinator:
     def _stop_nodes(self):
         stop = wire.encode_control("stop", SOURCE, reason="end of run")
         for state in self.nodes.stop():
-            self._to_node(state.id, stop)
+            self.control.send(state.id, stop)
         deadline = time.monotonic() + self.config.stop_timeout_s
         self._wait_exits(deadline)
         left = self.nodes.in_phase(Phase.STOPPING)
@@ -742,7 +481,7 @@ class Coordinator:
             logger.warning("%d nodes did not exit within %.1f s of STOP (first: node %d): "
                            "killing them", len(left), self.config.stop_timeout_s, left[0].id)
             for state in left:
-                self._kill(state)
+                self.supervisor.kill(state)
         self._wait_exits(time.monotonic() + 1.0)
 
     def _wait_exits(self, deadline):

@@ -14,7 +14,7 @@ import zmq
 
 from .forkserver import ForkServer
 from .lifecycle import Phase
-from .topology import LOCAL
+from .config import LOCAL
 from .remote import RemoteHost
 
 __all__ = ["close_hosts", "start_hosts"]

@@ -195,7 +195,7 @@ class NodeLiveness:
 def load_factor() -> float:
     """Runnable processes per core over the last minute (>= 1): how much longer than on a quiet
     machine a process may wait for a core."""
-    from .topology import usable_cores
+    from .config import usable_cores
 
     try:
         return max(1.0, os.getloadavg()[0] / usable_cores())

@@ -15,9 +15,27 @@ import zmq
 
 from ..errors import ConfigError, NodeFailed
 from . import wire
-from .forkserver import STARTUP_LIMIT_S, rig_to_npz
+from .forkserver import STARTUP_LIMIT_S
 from .liveness import load_factor
-from .spawner import notice_of
+from .preload import rig_to_npz
+from .wire.workers import (
+    Beat,
+    Busy,
+    Bye,
+    Clock,
+    Close,
+    Exited,
+    Hello,
+    Kill,
+    Ready,
+    Refused,
+    ServerDied,
+    Setup,
+    Spawn,
+    Spawned,
+    Welcome,
+    decode_worker,
+)
 from .zmqio import recv_parts, try_send
 
 __all__ = ["CLOCK_SAMPLES", "RemoteHost"]
@@ -26,24 +44,6 @@ logger = logging.getLogger("distmocap.runtime.worker")
 
 CLOCK_SAMPLES = 16
 """Round trips of the clock offset estimate."""
-
-
-_NOTE_INTS = {"spawned": ("spawned", "pid"), "exit": ("exit", "pid", "returncode"),
-              "server_exit": ()}
-
-
-def _bad_note(note) -> str | None:
-    """Why a worker's notice is not one the coordinator can use (None if it is): a spawned
-    or exit notice names its node and pid as integers, an error is text."""
-    kind = next((k for k in _NOTE_INTS if k in note), None)
-    if kind is None:
-        return f"none of {', '.join(_NOTE_INTS)} in {sorted(map(str, note))[:5]}"
-    for key in _NOTE_INTS[kind]:
-        if type(note.get(key)) is not int or not -2 ** 31 <= note[key] < 2 ** 31:
-            return f"{kind} notice: {key} must be an integer, got {note.get(key)!r:.40}"
-    if not isinstance(note.get("error", ""), str):
-        return f"{kind} notice: error must be text"
-    return None
 
 
 class RemoteHost:
@@ -97,38 +97,38 @@ class RemoteHost:
         except zmq.ZMQError as exc:
             raise ConfigError(f"runtime.workers: cannot connect to {self.name} at "
                               f"{self.address}: {zmq.strerror(exc.errno)}") from None
-        self._send("hello", run=self.run_id)
+        self._send(Hello(self.run_id))
 
     def wait_welcome(self) -> None:
         try:
-            reply = self._wait_for(("welcome", "busy"), self.config.worker_timeout_s, "hello")
+            reply = self._wait_for((Welcome, Busy), self.config.worker_timeout_s, "hello")
         except NodeFailed as exc:
             if self.keys is None:
                 raise
             raise NodeFailed(f"{exc} (with keys: is it started with --secret-key the pair of "
                              "this worker's public_key, and does its --authorized folder hold "
                              "this coordinator's public key?)") from None
-        if reply.op == "busy":
-            raise NodeFailed(f"{self} refused this run: {reply.fields['reason']}")
-        if reply.fields["protocol"] != wire.PROTOCOL.decode("ascii"):
-            raise NodeFailed(f"{self} speaks {reply.fields['protocol']}, expected "
+        if isinstance(reply, Busy):
+            raise NodeFailed(f"{self} refused this run: {reply.reason}")
+        if reply.protocol != wire.PROTOCOL.decode("ascii"):
+            raise NodeFailed(f"{self} speaks {reply.protocol}, expected "
                              f"{wire.PROTOCOL.decode('ascii')}")
-        self.hello = dict(reply.fields)
-        self.pid = reply.fields["pid"]
+        self.hello = reply.fields()
+        self.pid = reply.pid
 
     def measure_clock(self, samples: int = CLOCK_SAMPLES) -> None:
         """Estimate this worker's clock offset (module docstring)."""
         best = None
         for _ in range(samples):
             t0 = time.monotonic_ns()
-            self._send("clock", t0_ns=t0)
+            self._send(Clock(t0))
             while True:
-                reply = self._wait_for(("clock",), self.config.worker_timeout_s, "clock")
-                if reply.fields["t0_ns"] == t0:
+                reply = self._wait_for((Clock,), self.config.worker_timeout_s, "clock")
+                if reply.t0_ns == t0 and reply.t_host_ns is not None:
                     break
             t1 = time.monotonic_ns()
             rtt = t1 - t0
-            offset = reply.fields["t_host_ns"] - (t0 + t1) // 2
+            offset = reply.t_host_ns - (t0 + t1) // 2
             if best is None or rtt < best[0]:
                 best = (rtt, offset)
         self.clock_rtt_ns, self.clock_offset_ns = best
@@ -144,20 +144,19 @@ class RemoteHost:
             rig_blob = buf.getvalue()
         if plan is not None:
             plan_blob = json.dumps(plan.to_dict()).encode("utf-8")
-        self._send("setup", (rig_blob, plan_blob), program=program.to_dict(),
-                   preload_kernels=self.config.preload_kernels,
-                   heartbeat_interval_s=float(self.config.heartbeat_interval_s),
-                   coordinator_timeout_s=float(self.config.coordinator_timeout_s))
+        self._send(Setup(program.to_dict(), self.config.preload_kernels,
+                         float(self.config.heartbeat_interval_s),
+                         float(self.config.coordinator_timeout_s), rig_blob, plan_blob))
 
     def wait_setup(self) -> None:
         # the worker beats while its fork server starts (a cold compile on a busy host takes
         # minutes): it fails when it falls silent, not after a fixed time
-        reply = self._wait_for(("ready",), STARTUP_LIMIT_S, "setup",
+        reply = self._wait_for((Ready,), STARTUP_LIMIT_S, "setup",
                                silence_s=max(self.config.worker_timeout_s, 60.0))
-        if not reply.fields["ok"]:
-            raise NodeFailed(f"{self} cannot set up the run: {reply.fields.get('error')}")
-        self.hello.update(preload_s=reply.fields.get("preload_s", 0.0),
-                          warm_s=reply.fields.get("warm_s", 0.0))
+        if not reply.ok:
+            raise NodeFailed(f"{self} cannot set up the run: {reply.error}")
+        self.hello.update(preload_s=reply.preload_s if reply.preload_s is not None else 0.0,
+                          warm_s=reply.warm_s if reply.warm_s is not None else 0.0)
         self.last_heard = time.monotonic()
 
     # -- what the coordinator asks of every host -------------------------------------------
@@ -167,20 +166,19 @@ class RemoteHost:
         return self.sock
 
     def spawn(self, spec) -> None:
-        self._send("spawn", spec=spec.to_dict())
+        self._send(Spawn(spec.to_dict()))
 
     def kill_node(self, pid: int) -> None:
-        self._send("kill", pid=int(pid))
+        self._send(Kill(int(pid)))
 
     def beat(self) -> None:
-        self._send("beat")
+        self._send(Beat())
 
     def notices(self) -> list:
-        """Notices received so far, typed (`spawner.Spawned`, `Exited`), oldest first; clears
-        the queue."""
+        """Notices received so far (`Spawned`, `Exited`), oldest first; clears the queue."""
         self._read()
         out, self._queue = self._queue, []
-        return [n for n in map(notice_of, out) if n is not None]
+        return out
 
     def node_verdict(self, live, pid, now) -> str | None:
         """A node of this worker that fell silent. When the worker has gone quiet too, or has
@@ -222,9 +220,9 @@ class RemoteHost:
             return
         try:
             if self._lost_why is None:
-                self._send("close", reason="end of run")
+                self._send(Close("end of run"))
                 try:
-                    self._wait_for(("bye",), timeout_s, "close")
+                    self._wait_for((Bye,), timeout_s, "close")
                 except NodeFailed as exc:
                     logger.warning("%s", exc)
         finally:
@@ -233,13 +231,13 @@ class RemoteHost:
 
     def kill(self) -> None:
         if self.sock is not None:
-            self._send("close", reason="killed by the coordinator")
+            self._send(Close("killed by the coordinator"))
 
     # -- plumbing ----------------------------------------------------------------------------
 
-    def _send(self, op, blobs=(), **fields):
-        if self.sock is not None and not try_send(self.sock, wire.encode_worker(op, blobs, **fields)):
-            logger.warning("%s: %s not sent (queue full)", self, op)
+    def _send(self, msg):
+        if self.sock is not None and not try_send(self.sock, msg.to_wire()):
+            logger.warning("%s: %s not sent (queue full)", self, msg.kind)
 
     def _read(self):
         while self.sock is not None:
@@ -248,41 +246,35 @@ class RemoteHost:
             except zmq.Again:
                 return
             try:
-                msg = wire.decode_worker(parts)
+                msg = decode_worker(parts, peer=str(self))
             except wire.WireError as exc:
-                logger.warning("%s: %s", self, exc)
+                logger.warning("%s", exc)
                 continue
             self.last_heard = time.monotonic()
-            if msg.op == "notice":
-                note = msg.fields["note"]
-                why = _bad_note(note)
-                if why is not None:
-                    logger.warning("%s: notice refused: %s", self, why)
-                    continue
-                if "server_exit" in note:
-                    self._lost_why = note.get("error", "lost its fork server")
-                    continue
-                self._queue.append(note)
-            elif msg.op != "beat":
-                if msg.op == "bye":
-                    self.bye = dict(msg.fields)
-                if msg.op == "refused" and self._lost_why is None:  # it ended the run
-                    self._lost_why = f"refused a message and ended the run " \
-                                     f"({msg.fields['reason']})"
+            if isinstance(msg, (Spawned, Exited)):
+                self._queue.append(msg)
+            elif isinstance(msg, ServerDied):
+                self._lost_why = msg.error
+            elif not isinstance(msg, Beat):
+                if isinstance(msg, Bye):
+                    self.bye = msg.usage()
+                if isinstance(msg, Refused) and self._lost_why is None:  # it ended the run
+                    self._lost_why = f"refused a message and ended the run ({msg.reason})"
                 self._replies.append(msg)
 
-    def _wait_for(self, ops, timeout_s, what, silence_s=None):
-        """The first reply of one of `ops`; NodeFailed after `timeout_s`, or when nothing at
-        all was heard from the worker for `silence_s` (when given)."""
+    def _wait_for(self, kinds, timeout_s, what, silence_s=None):
+        """The first reply of one of the message classes `kinds`; NodeFailed after
+        `timeout_s`, or when nothing at all was heard from the worker for `silence_s` (when
+        given)."""
         deadline = time.monotonic() + timeout_s
         while True:
             self._read()
             for i, item in enumerate(self._replies):
-                if item.op in ops:
+                if isinstance(item, kinds):
                     return self._replies.pop(i)
-                if item.op == "refused":
+                if isinstance(item, Refused):
                     self._replies.pop(i)
-                    raise NodeFailed(f"{self} refused {what}: {item.fields['reason']}")
+                    raise NodeFailed(f"{self} refused {what}: {item.reason}")
             now = time.monotonic()
             left = deadline - now
             if left <= 0:

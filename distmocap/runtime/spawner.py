@@ -1,64 +1,35 @@
 """What the coordinator asks of every host that runs nodes, and what a host tells it.
 
-A host is the local `forkserver.ForkServer` or a `worker.RemoteHost` (a `distmocap worker` on
+A host is the local `forkserver.ForkServer` or a `remote.RemoteHost` (a `distmocap worker` on
 another machine); both implement `Spawner`, so the coordinator never asks which one it holds.
-A host reports what happened to its nodes as typed notices (`Spawned`, `Exited`, `Bye`), read
-from the JSON lines of the fork server's pipe or the ``notice`` messages of a worker by
-`notice_of`.
+A host reports what happened to its nodes as typed notices (`Spawned`, `Exited`, `Bye`): the
+messages of the worker protocol (`wire.workers`), which a fork server writes on its pipe
+(`forkserver.notices`) and a worker forwards as they are.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import signal
 from typing import Protocol, runtime_checkable
 
-__all__ = ["Bye", "Exited", "Notice", "Spawned", "Spawner", "notice_of"]
+from .wire.workers import Bye, Exited, Spawned
 
-
-@dataclass(frozen=True)
-class Spawned:
-    """A node process was forked (its pid is known before its READY)."""
-
-    node: int
-    pid: int
-    attempt: int = 0
-
-
-@dataclass(frozen=True)
-class Exited:
-    """A node process ended: `returncode` negative when killed by signal -returncode; `pid` 0
-    with `error` when the host refused to start it (nothing was forked)."""
-
-    node: int
-    pid: int
-    returncode: int
-    error: str | None = None
-
-
-@dataclass(frozen=True)
-class Bye:
-    """The host's fork server ended: its resource use (cpu_user_s, cpu_sys_s, maxrss_kb...)."""
-
-    fields: dict = field(default_factory=dict)
-
+__all__ = ["Bye", "Exited", "Notice", "Spawned", "Spawner", "exit_text"]
 
 Notice = Spawned | Exited | Bye
 
 
-def notice_of(note: dict) -> Notice | None:
-    """The typed notice of a fork server's JSON notice (None for one the coordinator does not
-    use: ``warming`` and the answers to commands).
-
-    ``{"spawned": node, "pid": pid, "attempt": n}``, ``{"exit": node, "pid": pid,
-    "returncode": rc[, "error": text]}``, ``{"bye": pid, ...resource use}``.
-    """
-    if "spawned" in note:
-        return Spawned(note["spawned"], note["pid"], note.get("attempt", 0))
-    if "exit" in note:
-        return Exited(note["exit"], note["pid"], note["returncode"], note.get("error"))
-    if "bye" in note:
-        return Bye(dict(note))
-    return None
+def exit_text(returncode) -> str:
+    """How a process ended, from its exit status (negative: killed by signal -status)."""
+    if returncode is None:
+        return "is gone"
+    if returncode < 0:
+        try:
+            name = signal.Signals(-returncode).name
+        except ValueError:
+            name = f"signal {-returncode}"
+        return f"was killed by {name}"
+    return f"exited with status {returncode}"
 
 
 @runtime_checkable

@@ -11,15 +11,16 @@ DEALER to it (`RemoteHost`) and, per run::
     setup(program, rig, plan)        ->         starts its own fork server, hands it the run
                                      <-         ready(ok, error?)
     spawn(spec) per node             ->         forks the node there
-                                     <-         notice(spawned / exit of a node)
+                                     <-         spawned(node, pid) / exited(node, pid, rc)
+                                     <-         server_died(error), when its fork server dies
     beat  (every heartbeat interval) <->        beat
     kill(pid)                        ->         SIGKILL one of its nodes
     close                            ->         kills what is left, bye(cpu, memory)
     (a message it refuses)           <-         refused(reason), and that run ends
 
 The nodes on a worker talk to each other, to nodes on other hosts and to the coordinator over
-tcp:// directly; the worker only forks them and reports their exits. Messages are those of
-`wire.encode_worker` (one versioned schema with the node protocol).
+tcp:// directly; the worker only forks them and reports their exits. Messages are the typed
+ones of `wire.workers` (one versioned schema, keyed by ``kind`` like the node messages).
 
 Clock offset: the coordinator sends its clock ``t0``, the worker answers with its own clock
 ``t_host``, the coordinator reads ``t1`` on receipt; offset = ``t_host - (t0 + t1) / 2``, taken
@@ -41,15 +42,15 @@ coordinators' keys (a peer without them gets no answer), and the worker's nodes 
 every socket with the run's keys (`distmocap.runtime.keys`); without keys it listens on loopback
 only unless ``--insecure``. Programs come from the registry by exact name (`node.PROGRAMS`,
 limited to ``programs``), every message is checked against the schema and every node spec by
-`NodeSpec.from_dict` and this worker's limits (ports, private ipc folder, node count) before
-use; a refused message is one rate-limited log line and never ends the daemon.
+`NodeSpec.from_dict` and this worker's limits (`admission.NodePolicy`: ports, private ipc
+folder, node count) before use; a refused message is one rate-limited log line
+(`admission.Refusals`) and never ends the daemon.
 """
 
 from __future__ import annotations
 
 import logging
 import os
-import re
 import shutil
 import socket
 import tempfile
@@ -59,10 +60,30 @@ import zmq
 
 from ..errors import ConfigError, NodeFailed
 from . import wire
+from .admission import RUN_ID, NodePolicy, Refusals
 from .forkserver import ForkServer
+from .forkserver.notices import ServerHello, SetupAnswer
 from .keys import Authenticator, is_loopback, load_authorized, load_secret
 from .node import DEFAULT_WORKER_PROGRAMS, PROGRAMS, NodeSpec, ProgramRef
 from .remote import CLOCK_SAMPLES, RemoteHost  # noqa: F401 (the handle, with its worker)
+from .wire.workers import (
+    Beat,
+    Busy,
+    Bye,
+    Clock,
+    Close,
+    Exited,
+    Hello,
+    Kill,
+    Ready,
+    Refused,
+    ServerDied,
+    Setup,
+    Spawn,
+    Spawned,
+    Welcome,
+    decode_worker,
+)
 from .zmqio import recv_parts, try_send
 
 __all__ = ["CLOCK_SAMPLES", "RemoteHost", "Worker"]  # RemoteHost lives in runtime.remote
@@ -78,10 +99,8 @@ MAX_NODES = 4096
 """Default most nodes of a run alive at once on one worker (``--max-nodes``)."""
 DEFAULT_PORTS = (1024, 65535)
 """Default tcp ports a worker's nodes may bind (``--ports``): any unprivileged port."""
+_MAX_TEXT = wire.DEFAULT_LIMITS.max_text
 
-
-# ------------------------------------------------------------------------------------------------
-# the worker daemon
 
 class _Session:
     """One coordinator's run on this worker."""
@@ -99,46 +118,6 @@ class _Session:
         self.coordinator_timeout_s = setup_timeout_s  # the run's own value once it is set up
         self.setup_by = self.last_heard + setup_timeout_s  # beats alone do not hold the worker
         self.next_beat = 0.0
-
-
-class _Refusals:
-    """Refused messages, logged one line each, at most `per_s` lines a second; the rest are
-    counted and summed up in one line when the second is over."""
-
-    def __init__(self, per_s: int = 5):
-        self.per_s = per_s
-        self.total = 0
-        self._window = 0.0
-        self._logged = 0
-        self._hidden = 0
-
-    def __call__(self, reason: str) -> None:
-        self.total += 1
-        now = time.monotonic()
-        self.flush(now)
-        if self._logged < self.per_s:
-            self._logged += 1
-            logger.warning("worker: refused %s", reason)
-        else:
-            self._hidden += 1
-
-    def flush(self, now: float) -> None:
-        if now - self._window < 1.0:
-            return
-        if self._hidden:
-            logger.warning("worker: %d more messages refused in the last %.0f s (not logged "
-                           "one by one)", self._hidden, now - self._window)
-        self._window, self._logged, self._hidden = now, 0, 0
-
-
-def _port_of(endpoint: str) -> int | None:
-    m = _TCP.fullmatch(endpoint)
-    return int(m["port"]) if m else None
-
-
-_RUN_ID = re.compile(r"[A-Za-z0-9_.\-]{1,64}")
-_TCP = re.compile(r"tcp://(?P<host>\*|[A-Za-z0-9_.\-]{1,253}|\[[0-9A-Fa-f:.]{2,45}\]):"
-                  r"(?P<port>\d{1,5})")
 
 
 class Worker:
@@ -206,7 +185,8 @@ class Worker:
         self.setup_timeout_s = float(setup_timeout_s)
         self.session: _Session | None = None
         self.runs = 0
-        self.refuse = _Refusals()
+        self.refuse = Refusals()
+        self.policy = NodePolicy(self.ports, bind_host, self.keys is not None)
         self._stop = False
         self.endpoint: str | None = None
 
@@ -296,7 +276,7 @@ class Worker:
 
     def _message(self, ident, parts):
         try:
-            msg = wire.decode_worker(parts)
+            msg = decode_worker(parts)
         except wire.WireError as exc:
             # a peer of another version is told so (in this version's words) even before its
             # hello: its log then names both versions
@@ -305,73 +285,85 @@ class Worker:
         try:
             self._handle(ident, msg)
         except Exception as exc:  # noqa: BLE001 - a bug must not end the daemon either
-            self._refused(ident, msg.op, f"internal error {type(exc).__name__}: {exc}")
+            self._refused(ident, msg.kind, f"internal error {type(exc).__name__}: {exc}")
 
-    def _refused(self, ident, op, reason, tell=False):
+    def _refused(self, ident, kind, reason, tell=False):
         """Refuse a message: one line (rate-limited); the run's own coordinator is told and its
         run ends (a coordinator of this protocol sends nothing the schema refuses); another
         peer is told only when `tell`."""
         s = self.session
         mine = s is not None and s.ident == ident
-        self.refuse(f"{op or 'a message'} from {'the run' if mine else 'a peer'}"
+        self.refuse(f"{kind or 'a message'} from {'the run' if mine else 'a peer'}"
                     f"{f' {s.run}' if mine else ''}: {reason}")
         if mine or tell:
-            self._reply(ident, "refused", reason=reason[:wire.DEFAULT_LIMITS.max_text])
+            self._reply(ident, Refused(reason[:_MAX_TEXT]))
         if mine:
             self._end_session(f"refused: {reason}")
 
-    def _reply(self, ident, op, blobs=(), **fields):
-        try_send(self.sock, wire.encode_worker(op, blobs, **fields), ident)
+    def _reply(self, ident, msg):
+        try_send(self.sock, msg.to_wire(), ident)
 
     def _handle(self, ident, msg):
         s = self.session
-        if msg.op == "hello":
-            if _RUN_ID.fullmatch(msg.fields["run"]) is None:
-                self._refused(ident, "hello", f"run id {msg.fields['run']!r} is not 1 to 64 "
-                              "letters, digits, '_', '.' or '-'", tell=True)
-                return
-            if s is not None and s.ident != ident:
-                if time.monotonic() - s.last_heard < s.coordinator_timeout_s:
-                    self._reply(ident, "busy", reason=f"busy with run {s.run}")
-                    return
-                self._end_session("a new coordinator took over")
-            if self.session is None:
-                self.session = _Session(ident, msg.fields["run"], self.setup_timeout_s)
-                logger.info("run %s: coordinator connected", msg.fields["run"])
-            self._reply(ident, "welcome", pid=os.getpid(), host=socket.gethostname()[:64],
-                        cpus=os.cpu_count() or 1,
-                        protocol=wire.PROTOCOL.decode("ascii"))
+        if isinstance(msg, Hello):
+            self._on_hello(ident, msg)
             return
         if s is None or s.ident != ident:
-            if msg.op == "close":  # a run that ended here already: nothing is left
-                self._reply(ident, "bye")
-            elif msg.op != "beat":
-                self.refuse(f"{msg.op} from a peer that did not say hello")
+            if isinstance(msg, Close):  # a run that ended here already: nothing is left
+                self._reply(ident, Bye())
+            elif not isinstance(msg, Beat):
+                self.refuse(f"{msg.kind} from a peer that did not say hello")
             return
         s.last_heard = time.monotonic()
-        if msg.op == "clock":
-            self._reply(ident, "clock", t0_ns=msg.fields["t0_ns"], t_host_ns=wire.host_clock_ns())
-        elif msg.op == "setup":
-            self._setup(s, msg)
-        elif msg.op == "spawn":
-            self._spawn(s, msg.fields["spec"])
-        elif msg.op == "kill":
-            pid = msg.fields["pid"]
-            if pid in s.pids and s.server is not None:
-                s.server.kill_node(pid)
-        elif msg.op == "close":
-            bye = self._end_session(msg.fields.get("reason", "end of run"))
-            self._reply(ident, "bye", **bye)
-        elif msg.op != "beat":
-            self._refused(ident, msg.op, "not an op a coordinator sends")
+        handler = self._handlers.get(type(msg))
+        if handler is None:
+            self._refused(ident, msg.kind, "not a message a coordinator sends")
+        else:
+            handler(s, msg)
 
-    def _setup(self, s, msg):
+    @property
+    def _handlers(self):
+        """What a coordinator sends, once it said hello (`Hello` is `_on_hello`)."""
+        return {Clock: self._on_clock, Setup: self._setup, Spawn: self._spawn,
+                Kill: self._on_kill, Close: self._on_close, Beat: self._on_beat}
+
+    def _on_hello(self, ident, msg: Hello):
+        s = self.session
+        if RUN_ID.fullmatch(msg.run) is None:
+            self._refused(ident, "hello", f"run id {msg.run!r} is not 1 to 64 letters, digits, "
+                          "'_', '.' or '-'", tell=True)
+            return
+        if s is not None and s.ident != ident:
+            if time.monotonic() - s.last_heard < s.coordinator_timeout_s:
+                self._reply(ident, Busy(f"busy with run {s.run}"))
+                return
+            self._end_session("a new coordinator took over")
+        if self.session is None:
+            self.session = _Session(ident, msg.run, self.setup_timeout_s)
+            logger.info("run %s: coordinator connected", msg.run)
+        self._reply(ident, Welcome(os.getpid(), socket.gethostname()[:64], os.cpu_count() or 1,
+                                   wire.PROTOCOL.decode("ascii")))
+
+    def _on_clock(self, s, msg: Clock):
+        self._reply(s.ident, Clock(msg.t0_ns, wire.host_clock_ns()))
+
+    def _on_kill(self, s, msg: Kill):
+        if msg.pid in s.pids and s.server is not None:
+            s.server.kill_node(msg.pid)
+
+    def _on_close(self, s, msg: Close):
+        bye = self._end_session(msg.reason or "end of run")
+        self._reply(s.ident, Bye(**bye))
+
+    def _on_beat(self, s, msg: Beat):
+        pass
+
+    def _setup(self, s, msg: Setup):
         if s.server is not None:
             self._refused(s.ident, "setup", "this run was set up already")
             return
-        f = msg.fields
         try:
-            ref = ProgramRef.from_dict(f["program"])
+            ref = ProgramRef.from_dict(msg.program)
         except ValueError as exc:
             self._refused(s.ident, "setup", str(exc))
             return
@@ -380,7 +372,7 @@ class Worker:
                           f"worker (it runs {', '.join(self.programs)}; see distmocap worker "
                           "--allow-program)")
             return
-        rig_blob, plan_blob = msg.blobs
+        rig_blob, plan_blob = msg.rig, msg.plan
         try:
             s.tmp = tempfile.mkdtemp(prefix="dmc-worker-")  # 0700: this user only
             os.mkdir(os.path.join(s.tmp, "ipc"), 0o700)
@@ -395,14 +387,14 @@ class Worker:
                     fh.write(plan_blob)
             # the fork server starts (and compiles, maybe for many seconds) while this loop
             # goes on serving: `_advance_setup` takes it through hello and setup
-            s.server = ForkServer(f["preload_kernels"], FORKSERVER_START_S).launch()
+            s.server = ForkServer(msg.preload_kernels, FORKSERVER_START_S).launch()
         except (NodeFailed, OSError) as exc:
             self._setup_failed(s, exc)
             return
-        s.setting_up = {"step": "hello", "files": (rig_path, plan_path, ref.to_dict()),
+        s.setting_up = {"step": ServerHello, "files": (rig_path, plan_path, ref.to_dict()),
                         "wait": s.server.waiting(FORKSERVER_START_S),
-                        "heartbeat_interval_s": f["heartbeat_interval_s"],  # bounded (schema)
-                        "coordinator_timeout_s": f["coordinator_timeout_s"]}
+                        "heartbeat_interval_s": msg.heartbeat_interval_s,  # bounded (schema)
+                        "coordinator_timeout_s": msg.coordinator_timeout_s}
 
     def _advance_setup(self, s):
         """One step of a run's setup, when its fork server has answered: hello -> send the
@@ -412,10 +404,10 @@ class Worker:
             note = s.server.poll_for(step["step"], step["wait"])
             if note is None:
                 return
-            if step["step"] == "hello":
-                s.server.hello = note
+            if step["step"] is ServerHello:
+                s.server.took_hello(note)
                 s.server.send_setup_files(*step["files"], self.secret_key)
-                step["step"] = "setup"
+                step["step"] = SetupAnswer
                 step["wait"] = s.server.waiting(FORKSERVER_START_S)
                 return
             s.server.check_setup(note, step["files"][2])
@@ -427,15 +419,16 @@ class Worker:
         s.coordinator_timeout_s = step["coordinator_timeout_s"]
         hello = s.server.hello
         s.last_heard = time.monotonic()
-        self._reply(s.ident, "ready", ok=True, preload_s=float(hello.get("preload_s", 0.0)),
-                    warm_s=float(hello.get("warm_s", 0.0)))
+        self._reply(s.ident, Ready(True, preload_s=float(hello.get("preload_s", 0.0)),
+                                   warm_s=float(hello.get("warm_s", 0.0))))
 
     def _setup_failed(self, s, exc):
         logger.error("run %s: setup failed: %s", s.run, exc)
-        self._reply(s.ident, "ready", ok=False, error=str(exc)[:wire.DEFAULT_LIMITS.max_text])
+        self._reply(s.ident, Ready(False, str(exc)[:_MAX_TEXT]))
         self._end_session("its setup failed")
 
-    def _spawn(self, s, spec):
+    def _spawn(self, s, msg: Spawn):
+        spec = msg.spec
         place = spec.get("place")
         node = place.get("id") if isinstance(place, dict) else None
         node = node if type(node) is int and 0 <= node < 2 ** 31 else -1
@@ -446,78 +439,34 @@ class Worker:
                 raise ValueError(f"this worker runs at most {self.max_nodes} nodes at once "
                                  "(distmocap worker --max-nodes)")
             parsed = NodeSpec.from_dict(spec)
-            self._check_spec(s, parsed)
+            self.policy.check(parsed, os.path.join(s.tmp, "ipc"), self.endpoint)
         except ValueError as exc:
             self.refuse(f"spawn of node {node} in run {s.run}: {exc}")
-            self._reply(s.ident, "notice", note={"exit": node, "pid": 0, "returncode": 1,
-                                                 "error": str(exc)[:wire.DEFAULT_LIMITS.max_text]})
+            self._reply(s.ident, Exited(node, 0, 1, str(exc)[:_MAX_TEXT]))
             return
-        bound = parsed.place.binds
-        if self.bind_host != "*" and bound.startswith("tcp://*:"):
-            spec["place"]["bind_endpoint"] = f"tcp://{self.bind_host}:{_port_of(bound)}"
+        self.policy.bound_here(spec, parsed.place.binds)
         s.live += 1
         try:
             s.server.spawn_dict(spec)
         except NodeFailed as exc:
             s.live -= 1
-            self._reply(s.ident, "notice", note={"exit": node, "pid": 0, "returncode": 1,
-                                                 "error": str(exc)})
-
-    def _check_spec(self, s, spec) -> None:
-        """What this worker lets a node do: bind a tcp port of its range (on every interface
-        or its --bind-host) or an ipc path in the run's private folder; connect only to tcp
-        endpoints; keys exactly when this worker has them. ValueError (one line) otherwise."""
-        if (spec.curve is None) != (self.keys is None):
-            raise ValueError("this worker has CURVE keys: a node spec must carry the run's "
-                             "public keys (runtime.secret_key)" if self.keys is not None else
-                             "the spec carries CURVE keys but this worker has none "
-                             "(--secret-key)")
-        bound = spec.place.binds
-        lo, hi = self.ports
-        if bound.startswith("ipc://"):
-            self._check_ipc(s, bound, new=True)
-        else:
-            m = _TCP.fullmatch(bound)
-            if m is None or m["host"] not in ("*", self.bind_host):
-                also = "" if self.bind_host == "*" else f" or tcp://{self.bind_host}:PORT"
-                raise ValueError(f"a node here binds tcp://*:PORT{also}, not {bound[:80]!r}")
-            port = int(m["port"])
-            if not lo <= port <= hi or port == _port_of(self.endpoint or ""):
-                raise ValueError(f"port {port} is outside the ports of this worker's nodes "
-                                 f"({lo}-{hi}, distmocap worker --ports)")
-        for ep in (spec.control_endpoint, *spec.connect_endpoints):
-            if ep.startswith("ipc://"):
-                self._check_ipc(s, ep, new=False)
-            elif _TCP.fullmatch(ep) is None or _port_of(ep) == 0:
-                raise ValueError(f"a node here connects to tcp://host:port endpoints, not "
-                                 f"{ep[:80]!r}")
-
-    @staticmethod
-    def _check_ipc(s, endpoint, new):
-        folder = os.path.realpath(os.path.join(s.tmp, "ipc"))
-        path = endpoint[len("ipc://"):]
-        real = os.path.realpath(path)
-        if os.path.dirname(real) != folder or os.path.basename(real) != os.path.basename(path):
-            raise ValueError(f"ipc endpoints of a node here lie in {folder}, not "
-                             f"{endpoint[:80]!r}")
-        if new and os.path.lexists(real):
-            raise ValueError(f"{endpoint[:80]!r} exists already")
+            self._reply(s.ident, Exited(node, 0, 1, str(exc)[:_MAX_TEXT]))
 
     def _forward(self, server):
         s = self.session
         if s is None or s.server is not server:
             return
-        for note in server.raw_notices():
-            if "spawned" in note:
-                s.pids.add(note["pid"])
-            if "exit" in note:
-                s.pids.discard(note.get("pid"))
+        for note in server.notices():  # forwarded as they are (the bye: at close)
+            if isinstance(note, Spawned):
+                s.pids.add(note.pid)
+            elif isinstance(note, Exited):
+                s.pids.discard(note.pid)
                 s.live = max(0, s.live - 1)
-            if "bye" not in note:
-                self._reply(s.ident, "notice", note=note)
+            if isinstance(note, (Spawned, Exited)):
+                self._reply(s.ident, note)
         if not server.alive():
-            self._reply(s.ident, "notice", note={"server_exit": server.proc.returncode,
-                                                 "error": server.death_text()})
+            self._reply(s.ident, ServerDied(server.death_text()[:_MAX_TEXT],
+                                            server.proc.returncode))
             self._end_session("its fork server died")
 
     def _tick(self):
@@ -538,7 +487,7 @@ class Worker:
             self._end_session("no setup")
             return
         if now >= s.next_beat:
-            self._reply(s.ident, "beat")
+            self._reply(s.ident, Beat())
             s.next_beat = now + s.heartbeat_interval_s
 
     def _end_session(self, why) -> dict:

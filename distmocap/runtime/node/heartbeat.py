@@ -54,11 +54,11 @@ class _Heartbeat(threading.Thread):
 
     def run(self):
         p = self.proc
-        sock = p.ctx.socket(zmq.DEALER)
+        sock = p.net.ctx.socket(zmq.DEALER)
         sock.linger = 0
         sock.setsockopt(zmq.ROUTING_ID, identity_of(p.node, heartbeat=True))
         sock.sndhwm = 16
-        p._connect(sock, p.spec.control_endpoint)
+        p.net.connect(sock, p.spec.control_endpoint)
         try:
             interval = p.config.heartbeat_interval_s
             while True:

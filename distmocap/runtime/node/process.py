@@ -1,4 +1,4 @@
-"""The node process: its loop (`NodeProcess`)."""
+"""The node process: its loop (`NodeProcess`); its sockets are `sockets.NodeSockets`."""
 
 from __future__ import annotations
 
@@ -19,6 +19,7 @@ from ..zmqio import recv_parts, send_parts
 from .heartbeat import _Heartbeat, memory_kb
 from .joiner import JoinEvent, Joiner, _Input
 from .programs import NodeProgram
+from .sockets import BindError, NodeSockets
 from .spec import (
     EXIT_COORDINATOR_GONE,
     EXIT_FAILED,
@@ -28,9 +29,10 @@ from .spec import (
     NodeSpec,
     _empty_pair,
     child_input,
-    identity_of,
     limits_of,
 )
+
+__all__ = ["BindError", "NodeProcess"]
 
 logger = logging.getLogger("distmocap.runtime.node")
 
@@ -73,84 +75,22 @@ class NodeProcess:
         self.next_stats = 0.0
         self.progress = 0
         self.poll_ms = int(max(spec.config.heartbeat_interval_s, 0.5) * 1000)
-        self.socks: list = []
-        self.ctx = None
-        self.ctrl = None
-        self.auth = None
+        self.net = NodeSockets(spec, alive_fd)
+        self.ctrl = self.din = self.dout = self.poller = None
         self.heartbeat: _Heartbeat | None = None
 
-    # -- sockets -----------------------------------------------------------------------------
-
-    def _socket(self, kind, hwm=None):
-        s = self.ctx.socket(kind)
-        s.linger = self.config.linger_ms
-        if hwm is not None:
-            s.sndhwm = hwm
-            s.rcvhwm = hwm
-        self.socks.append(s)
-        return s
-
-    def _bind(self, sock, endpoint):
-        try:
-            sock.bind(endpoint)
-        except zmq.ZMQError as exc:
-            raise BindError(f"cannot bind {endpoint}: {zmq.strerror(exc.errno)}") \
-                from None
-
-    def _connect(self, sock, endpoint):
-        """Connect `sock`, a CURVE client of the endpoint's host when the run has keys."""
-        curve = self.spec.curve
-        if curve is not None:
-            server = curve["servers"].get(endpoint)
-            if server is None:
-                raise BindError(f"no public key for {endpoint} in the spec (spec.curve.servers)")
-            self.spec.keys.client(sock, server)
-        sock.connect(endpoint)
-
     def _open(self):
-        c = self.config
-        self.ctx = zmq.Context(io_threads=1)
-        self.ctx.linger = c.linger_ms
-        if self.spec.curve is not None:
-            if self.spec.keys is None:
-                raise BindError("the run has CURVE keys but this host has no key pair")
-            from ..keys import Authenticator
-
-            # before any socket binds: without a ZAP handler a CURVE server admits any key
-            self.auth = Authenticator(self.ctx, self.spec.curve["allowed"])
-        self.ctrl = self._socket(zmq.DEALER)
-        self.ctrl.setsockopt(zmq.ROUTING_ID, identity_of(self.node))
-        self.ctrl.rcvhwm = 0
-        self.ctrl.sndhwm = 10000
-        self._connect(self.ctrl, self.spec.control_endpoint)
-        self.din = self._socket(zmq.PULL, c.hwm)
-        self.din.setsockopt(zmq.MAXMSGSIZE, c.max_message_bytes)
-        self.dout = self._socket(zmq.PUSH, c.hwm)
-        bound, connecting = (self.din, self.dout) if c.bind == "receiver" else \
-            (self.dout, self.din)
-        if self.spec.curve is not None:
-            self.spec.keys.server(bound)
-        self._bind(bound, self.place.binds)
-        for ep in self.spec.connect_endpoints:
-            self._connect(connecting, ep)
-        self.poller = zmq.Poller()
-        self.poller.register(self.ctrl, zmq.POLLIN)
-        if self.alive_fd is not None:
-            self.poller.register(self.alive_fd, zmq.POLLIN)
+        try:
+            self.net.open()
+        finally:  # a bind that failed: the control socket is there for the last words
+            self.ctrl, self.din, self.dout = self.net.ctrl, self.net.din, self.net.dout
+            self.poller = self.net.poller
 
     def _close(self):
         if self.heartbeat is not None:
             self.heartbeat.stop.set()
             self.heartbeat.join(2.0)
-        for s in self.socks:
-            try:
-                s.close(linger=self.config.linger_ms)
-            except zmq.ZMQError:
-                pass
-        if self.auth is not None:
-            self.auth.stop()
-        if self.ctx is not None:
-            self.ctx.term()
+        self.net.close()
 
     # -- control -----------------------------------------------------------------------------
 
@@ -506,7 +446,3 @@ def _check_output(cent, hyp):
                     ("hypothesis rms_px", hyp.rms_px), ("ray uv", hyp.ray_uv)):
         if a.size and not np.isfinite(a).all():
             raise ValueError(f"program output holds non-finite {name}")
-
-
-class BindError(Exception):
-    """A node could not bind its endpoint (its last words name it)."""

@@ -11,7 +11,8 @@ from pydantic import ValidationError
 
 from ...reconstruct.frame import Centroids, Hypotheses
 from .. import wire
-from ..topology import LOCAL, NodePlace, RuntimeConfig
+from ..config import LOCAL, RuntimeConfig
+from ..topology import NodePlace
 
 logger = logging.getLogger("distmocap.runtime.node")
 

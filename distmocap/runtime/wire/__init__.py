@@ -24,8 +24,9 @@ nothing else, on any input. Headers are parsed with one-shot ``msgpack.unpackb``
 The modules: `protocol` (id and version, kinds, sender ids, `Limits`, `Message`,
 `RejectedMessage`), `schema` (header fields and array templates of every kind, content checks),
 `codec` (`decode`, `encode_message`, `encode_control`: the only msgpack parsing), `tables`
-(`Centroids` and `Hypotheses` as messages and back), `workers` (the coordinator <-> worker
-messages). The run clock is `distmocap.runtime.clock` (re-exported here).
+(`Centroids` and `Hypotheses` as messages and back), `messages` (typed messages checked
+against a versioned schema), `workers` (the coordinator <-> worker messages, typed: `Hello`,
+`Setup`, `Spawned`, ...). The run clock is `distmocap.runtime.clock` (re-exported here).
 """
 
 from ..clock import clock_ns, host_clock_ns, set_clock_offset, set_host_clock_skew
@@ -54,12 +55,12 @@ from .tables import (
 )
 from .workers import (
     MAX_TIMEOUT_S,
-    WORKER_OPS,
+    WORKER_KINDS,
     WORKER_SCHEMA_VERSION,
     WORKER_TAG,
+    RejectedWorkerMessage,
     WorkerMessage,
     decode_worker,
-    encode_worker,
 )
 
 __all__ = [
@@ -68,6 +69,6 @@ __all__ = [
     "encode_centroids", "encode_node_output", "encode_points", "encode_control", "decode",
     "message_centroids", "message_hypotheses", "parts_nbytes", "WireError", "clock_ns",
     "host_clock_ns", "set_clock_offset", "set_host_clock_skew", "CENTROID_ARRAYS",
-    "HYPOTHESIS_ARRAYS", "MAX_TIMEOUT_S", "WORKER_OPS", "WORKER_SCHEMA_VERSION", "WORKER_TAG",
-    "WorkerMessage", "encode_worker", "decode_worker",
+    "HYPOTHESIS_ARRAYS", "MAX_TIMEOUT_S", "WORKER_KINDS", "WORKER_SCHEMA_VERSION", "WORKER_TAG",
+    "RejectedWorkerMessage", "WorkerMessage", "decode_worker",
 ]

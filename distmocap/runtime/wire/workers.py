@@ -1,82 +1,241 @@
-"""The coordinator <-> worker protocol (see the section comment): typed ops, each field checked."""
+"""The coordinator <-> worker protocol: typed messages, one versioned schema, each field checked.
+
+Between a coordinator and a `distmocap worker` (a host that runs a share of the tree's nodes):
+``[PROTOCOL, b"W", header, *blobs]``, the header a msgpack map ``{"v", "kind", ...fields}``
+keyed by ``kind`` like the node messages. Every kind is a frozen dataclass below (`Hello`,
+`Welcome`, ...): ``msg.to_wire()`` encodes it (ValueError when a field breaks the schema: the
+sender's bug), `decode_worker` validates what arrived and returns the typed message, or raises
+`RejectedMessage`, one line naming the peer, the kind and the field. Nested maps (a node spec, a
+program reference) are bounded by the header size limit and checked by their own parsers
+(`NodeSpec.from_dict`, `ProgramRef.from_dict`); blobs (the rig, the plan) by
+`Limits.max_array_bytes` each. docs/wire.md lists the kinds.
+
+`Spawned`, `Exited` and `Bye` are also the notices of a fork server (its JSON lines,
+`runtime.forkserver.notices`) and the typed notices every host reports to the coordinator
+(`runtime.spawner`): a worker forwards its fork server's notices as they are.
+"""
 
 from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from math import isfinite
+from typing import ClassVar
 
 import msgpack
 
 from . import protocol
 from .codec import _as_view, _protocol_error, _unpack
-from .protocol import _INT64_MAX, _UNLIMITED, DEFAULT_LIMITS, Limits, RejectedMessage
-from .schema import _Bad, _show
+from .messages import Schema, SchemaError, TypedMessage, optional, required
+from .protocol import DEFAULT_LIMITS, Limits, RejectedMessage
+from .schema import _Bad
+
+__all__ = ["MAX_TIMEOUT_S", "WORKER_KINDS", "WORKER_SCHEMA", "WORKER_SCHEMA_VERSION",
+           "WORKER_TAG", "Beat", "Busy", "Bye", "Clock", "Close", "Exited", "Hello", "Kill",
+           "Ready", "Refused", "RejectedWorkerMessage", "ServerDied", "Setup", "Spawn",
+           "Spawned", "Welcome", "WorkerMessage", "decode_worker"]
 
 log = logging.getLogger("distmocap.runtime.wire")
 
-# --- worker messages ---------------------------------------------------------------------------
-# Between a coordinator and a `distmocap worker` (a host that runs a share of the tree's nodes):
-# ``[PROTOCOL, b"W", header, *blobs]``, the header a msgpack map ``{"v", "op", ...fields}``. The
-# fields of each op are checked by type; nested maps (a node spec, a fork-server notice, a
-# program reference) are bounded by the header size limit; blobs (the rig, the plan) by
-# `Limits.max_array_bytes` each. docs/wire.md lists the ops.
-
 WORKER_TAG = b"W"
-WORKER_SCHEMA_VERSION = 2
+WORKER_SCHEMA_VERSION = 3
 """Version of the worker messages (``v`` of their header), apart from the node messages' own:
-2 names programs by registry name and bounds every field; a v1 message is refused naming both."""
+2 named programs by registry name and bounded every field; 3 keys the header by ``kind`` (like
+the node messages) and reports nodes as ``spawned``/``exited``/``server_died`` messages. A
+message of another version is refused naming both."""
 MAX_TIMEOUT_S = 3600.0
 """Longest heartbeat interval or coordinator timeout a worker accepts, seconds."""
-_ANY_MAP = dict
 _SECONDS = (float, 0.0, MAX_TIMEOUT_S)  # > 0 and <= MAX_TIMEOUT_S
 _PID = (int, 1, 2 ** 31 - 1)
+_PID_OR_NONE = (int, 0, 2 ** 31 - 1)  # 0: nothing was forked
+_NODE = (int, -1, 2 ** 31 - 1)  # -1: a spec that named no node
+_STATUS = (int, -2 ** 31, 2 ** 31 - 1)
 _NAME = (str, 64)
-# op -> (required {field: kind}, optional {field: kind}, number of blobs); a kind is a type, or
-# (int, lo, hi) inclusive, (float, lo, hi) for lo < x <= hi, (str, most characters)
-_WORKER_SCHEMA = {
-    "hello": ({"run": _NAME}, {}, 0),                                     # coordinator -> worker
-    "welcome": ({"pid": _PID, "host": str, "cpus": (int, 1, 2 ** 20), "protocol": _NAME}, {},
-                0),                                                       # reply
-    "busy": ({"reason": str}, {}, 0),                                     # reply: refused
-    "refused": ({"reason": str}, {}, 0),                # reply: a message refused, run ended
-    "clock": ({"t0_ns": int}, {"t_host_ns": int}, 0),                     # both ways
-    "setup": ({"program": _ANY_MAP, "preload_kernels": bool, "heartbeat_interval_s": _SECONDS,
-               "coordinator_timeout_s": _SECONDS},
-              {}, 2),                                                     # blobs: rig npz, plan
-    "ready": ({"ok": bool}, {"error": str, "preload_s": float, "warm_s": float}, 0),
-    "spawn": ({"spec": _ANY_MAP}, {}, 0),
-    "notice": ({"note": _ANY_MAP}, {}, 0),                                # spawned / exit / bye
-    "kill": ({"pid": _PID}, {}, 0),
-    "beat": ({}, {}, 0),                                                  # both ways
-    "close": ({}, {"reason": str}, 0),
-    "bye": ({}, {"cpu_user_s": float, "cpu_sys_s": float, "maxrss_kb": int}, 0),
-}
-WORKER_OPS = tuple(_WORKER_SCHEMA)
 
 
-@dataclass(frozen=True, eq=False)
-class WorkerMessage:
-    """A decoded coordinator <-> worker message: ``op``, its ``fields`` and its ``blobs``."""
+class WorkerMessage(TypedMessage):
+    """Base of the worker messages."""
 
-    op: str
-    fields: dict
-    blobs: tuple = ()
-
-
-def encode_worker(op: str, blobs=(), **fields) -> list:
-    """Encode a worker message (see the section comment); ValueError if the schema forbids it."""
-    blobs = tuple(blobs)
-    header = {"v": WORKER_SCHEMA_VERSION, "op": op, **fields}
-    try:
-        _check_worker(header, len(blobs), _UNLIMITED)
-    except _Bad as e:
-        raise ValueError(f"cannot encode a worker {op!r} message: {e}") from None
-    return [protocol.PROTOCOL, WORKER_TAG, msgpack.packb(header, use_bin_type=True), *blobs]
+    def to_wire(self) -> list:
+        """``[PROTOCOL, WORKER_TAG, header, *blobs]``; ValueError if the schema forbids it."""
+        header = WORKER_SCHEMA.header(self)
+        return [protocol.PROTOCOL, WORKER_TAG, msgpack.packb(header, use_bin_type=True),
+                *self.blobs()]
 
 
-def decode_worker(parts, limits: Limits = DEFAULT_LIMITS) -> WorkerMessage:
-    """Decode and validate a worker message; raises `RejectedMessage` (one line) on any input."""
+# -- coordinator -> worker ----------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Hello(WorkerMessage):
+    """A coordinator asks for a run (`run`: its id, letters, digits, ``_.-``)."""
+
+    kind: ClassVar[str] = "hello"
+    run: str = required(_NAME)
+
+
+@dataclass(frozen=True)
+class Setup(WorkerMessage):
+    """The run: its program (`ProgramRef.to_dict`), timings, and the rig (npz) and plan (JSON)
+    as blobs (empty when the run has none)."""
+
+    kind: ClassVar[str] = "setup"
+    program: dict = required(dict)
+    preload_kernels: bool = required(bool)
+    heartbeat_interval_s: float = required(_SECONDS)
+    coordinator_timeout_s: float = required(_SECONDS)
+    rig: bytes = required(bytes, blob=True)
+    plan: bytes = required(bytes, blob=True)
+
+
+@dataclass(frozen=True)
+class Spawn(WorkerMessage):
+    """Fork one node (`spec`: `NodeSpec.to_dict`)."""
+
+    kind: ClassVar[str] = "spawn"
+    spec: dict = required(dict)
+
+
+@dataclass(frozen=True)
+class Kill(WorkerMessage):
+    """SIGKILL one of the run's nodes."""
+
+    kind: ClassVar[str] = "kill"
+    pid: int = required(_PID)
+
+
+@dataclass(frozen=True)
+class Close(WorkerMessage):
+    """End the run: the worker kills what is left and answers `Bye`."""
+
+    kind: ClassVar[str] = "close"
+    reason: str | None = optional(str)
+
+
+# -- worker -> coordinator ----------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Welcome(WorkerMessage):
+    """The answer to `Hello`: the worker's pid, host name, cores and node protocol."""
+
+    kind: ClassVar[str] = "welcome"
+    pid: int = required(_PID)
+    host: str = required(str)
+    cpus: int = required((int, 1, 2 ** 20))
+    protocol: str = required(_NAME)
+
+
+@dataclass(frozen=True)
+class Busy(WorkerMessage):
+    """The answer to `Hello` while another coordinator's run lasts."""
+
+    kind: ClassVar[str] = "busy"
+    reason: str = required(str)
+
+
+@dataclass(frozen=True)
+class Refused(WorkerMessage):
+    """A message was refused; from the run's own coordinator that ends the run."""
+
+    kind: ClassVar[str] = "refused"
+    reason: str = required(str)
+
+
+@dataclass(frozen=True)
+class Ready(WorkerMessage):
+    """The answer to `Setup`: its fork server is up (`ok`) or why not (`error`)."""
+
+    kind: ClassVar[str] = "ready"
+    ok: bool = required(bool)
+    error: str | None = optional(str)
+    preload_s: float | None = optional(float)
+    warm_s: float | None = optional(float)
+
+
+@dataclass(frozen=True)
+class Spawned(WorkerMessage):
+    """A node process was forked (its pid is known before its READY)."""
+
+    kind: ClassVar[str] = "spawned"
+    node: int = required(_NODE)
+    pid: int = required(_PID)
+    attempt: int = optional((int, 0, 2 ** 31 - 1), 0)
+
+
+@dataclass(frozen=True)
+class Exited(WorkerMessage):
+    """A node process ended: `returncode` negative when killed by signal -returncode; `pid` 0
+    with `error` when the host refused to start it (nothing was forked)."""
+
+    kind: ClassVar[str] = "exited"
+    node: int = required(_NODE)
+    pid: int = required(_PID_OR_NONE)
+    returncode: int = required(_STATUS)
+    error: str | None = optional(str)
+
+
+@dataclass(frozen=True)
+class ServerDied(WorkerMessage):
+    """The worker's fork server died: every node of the run there is gone."""
+
+    kind: ClassVar[str] = "server_died"
+    error: str = required(str)
+    returncode: int | None = optional(_STATUS)
+
+
+@dataclass(frozen=True)
+class Bye(WorkerMessage):
+    """A fork server (or a worker's run) ended: its pid and resource use."""
+
+    kind: ClassVar[str] = "bye"
+    pid: int | None = optional(_PID)
+    cpu_user_s: float | None = optional(float)
+    cpu_sys_s: float | None = optional(float)
+    maxrss_kb: int | None = optional(int)
+
+    def usage(self) -> dict:
+        """The resource use that was reported (cpu_user_s, cpu_sys_s, maxrss_kb)."""
+        return {k: v for k, v in self.fields().items() if k != "pid"}
+
+
+# -- both ways ----------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Clock(WorkerMessage):
+    """Clock offset sample: the coordinator's `t0_ns`, echoed with the worker's `t_host_ns`."""
+
+    kind: ClassVar[str] = "clock"
+    t0_ns: int = required(int)
+    t_host_ns: int | None = optional(int)
+
+
+@dataclass(frozen=True)
+class Beat(WorkerMessage):
+    """The sender lives."""
+
+    kind: ClassVar[str] = "beat"
+
+
+WORKER_SCHEMA = Schema("worker", WORKER_SCHEMA_VERSION, (
+    Hello, Welcome, Busy, Refused, Clock, Setup, Ready, Spawn, Spawned, Exited, ServerDied, Kill,
+    Beat, Close, Bye))
+WORKER_KINDS = WORKER_SCHEMA.kinds
+
+
+class RejectedWorkerMessage(RejectedMessage):
+    """A worker message `decode_worker` refused: one line naming the peer (when the caller
+    told it) and the kind (when the header told it)."""
+
+    def __init__(self, reason: str, peer: str | None = None, kind: str | None = None):
+        super().__init__(reason, None, kind)
+        self.peer = peer
+        who = "worker message" + (f" from {peer}" if peer else "") + \
+            (f" ({kind})" if kind else "")
+        self.args = (f"{who} rejected: {reason}",)
+
+
+def decode_worker(parts, limits: Limits = DEFAULT_LIMITS, peer: str | None = None):
+    """The typed message of `parts` (one of the classes above), validated; raises
+    `RejectedWorkerMessage` (one line naming `peer`, the kind and the field) on any input."""
+    kind = None
     try:
         if not isinstance(parts, (list, tuple)) or len(parts) < 3:
             raise _Bad("a worker message has at least 3 parts (protocol, tag, header)")
@@ -98,59 +257,11 @@ def decode_worker(parts, limits: Limits = DEFAULT_LIMITS) -> WorkerMessage:
             raise
         except Exception as e:
             raise _Bad(f"header is not valid msgpack ({type(e).__name__})") from None
-        _check_worker(header, len(views) - 3, limits)
-    except _Bad as e:
-        raise RejectedMessage(str(e), None, "worker") from None
+        WORKER_SCHEMA.check_version(header)
+        kind = WORKER_SCHEMA.kind_of(header)
+        return WORKER_SCHEMA.parse(header, tuple(bytes(v) for v in views[3:]), limits.max_text)
+    except (_Bad, SchemaError) as e:
+        raise RejectedWorkerMessage(str(e), peer, kind) from None
     except Exception as e:  # never let a malformed message crash a worker
         log.exception("decoder fault on a worker message")
-        raise RejectedMessage(f"decoder fault ({type(e).__name__})", None, "worker") from e
-    fields = {k: v for k, v in header.items() if k not in ("v", "op")}
-    return WorkerMessage(header["op"], fields, tuple(bytes(v) for v in views[3:]))
-
-
-def _check_worker(header, n_blobs, limits):
-    if type(header) is not dict:
-        raise _Bad(f"header must be a map, got {type(header).__name__}")
-    v = header.get("v")
-    if v != WORKER_SCHEMA_VERSION or type(v) is not int:
-        raise _Bad(f"speaks worker protocol v{_show(v)}, expected v{WORKER_SCHEMA_VERSION} "
-                   "(coordinator and worker run different distmocap versions)")
-    op = header.get("op")
-    if type(op) is not str or op not in _WORKER_SCHEMA:
-        raise _Bad(f"unknown worker op {_show(op)}, expected one of {', '.join(WORKER_OPS)}")
-    required, optional, blobs = _WORKER_SCHEMA[op]
-    missing = [k for k in required if k not in header]
-    if missing:
-        raise _Bad(f"worker {op} lacks {', '.join(missing)}")
-    for key, value in header.items():
-        if key in ("v", "op"):
-            continue
-        want = required.get(key) or optional.get(key) if type(key) is str else None
-        if want is None:
-            raise _Bad(f"unknown field {_show(key)} in a worker {op} message")
-        _check_worker_field(op, key, value, want, limits)
-    if n_blobs != blobs:
-        raise _Bad(f"a worker {op} message carries {blobs} blobs, got {n_blobs}")
-
-
-def _check_worker_field(op, key, value, want, limits):
-    kind, bounds = (want[0], want[1:]) if type(want) is tuple else (want, ())
-    ok = type(value) is kind or (kind is float and type(value) is int)
-    if kind is int and type(value) is int:
-        lo, hi = bounds or (-_INT64_MAX - 1, _INT64_MAX)
-        ok = lo <= value <= hi
-        if not ok:
-            raise _Bad(f"worker {op}: {key} must be an integer in [{lo}, {hi}], got "
-                       f"{_show(value)}")
-    if not ok:
-        raise _Bad(f"worker {op}: {key} must be {kind.__name__}, got {_show(value)}")
-    if kind is float:
-        if not isfinite(value):
-            raise _Bad(f"worker {op}: {key} must be finite, got {_show(value)}")
-        if bounds and not bounds[0] < value <= bounds[1]:
-            raise _Bad(f"worker {op}: {key} must be > {bounds[0]:g} and <= {bounds[1]:g}, "
-                       f"got {_show(value)}")
-    if kind is str:
-        most = min(bounds[0], limits.max_text) if bounds else limits.max_text
-        if len(value) > most:
-            raise _Bad(f"worker {op}: {key} has {len(value)} characters, limit {most}")
+        raise RejectedWorkerMessage(f"decoder fault ({type(e).__name__})", peer, kind) from e
