@@ -44,16 +44,15 @@ only unless ``--insecure``. Programs come from the registry by exact name (`node
 limited to ``programs``), every message is checked against the schema and every node spec by
 `NodeSpec.from_dict` and this worker's limits (`admission.NodePolicy`: ports, private ipc
 folder, node count) before use; a refused message is one rate-limited log line
-(`admission.Refusals`) and never ends the daemon.
+(`admission.Refusals`) and never ends the daemon. Each coordinator's run is a
+`worker_session.Session` (its private folder, its fork server and the steps of its setup).
 """
 
 from __future__ import annotations
 
 import logging
 import os
-import shutil
 import socket
-import tempfile
 import time
 
 import zmq
@@ -61,11 +60,10 @@ import zmq
 from ..errors import ConfigError, NodeFailed
 from . import wire
 from .admission import RUN_ID, NodePolicy, Refusals
-from .forkserver import ForkServer
-from .forkserver.notices import ServerHello, SetupAnswer
 from .keys import Authenticator, is_loopback, load_authorized, load_secret
 from .node import DEFAULT_WORKER_PROGRAMS, PROGRAMS, NodeSpec, ProgramRef
 from .remote import CLOCK_SAMPLES, RemoteHost  # noqa: F401 (the handle, with its worker)
+from .worker_session import Session
 from .wire.workers import (
     Beat,
     Busy,
@@ -100,24 +98,6 @@ MAX_NODES = 4096
 DEFAULT_PORTS = (1024, 65535)
 """Default tcp ports a worker's nodes may bind (``--ports``): any unprivileged port."""
 _MAX_TEXT = wire.DEFAULT_LIMITS.max_text
-
-
-class _Session:
-    """One coordinator's run on this worker."""
-
-    def __init__(self, ident: bytes, run: str, setup_timeout_s: float):
-        self.ident = ident
-        self.run = run
-        self.last_heard = time.monotonic()
-        self.server: ForkServer | None = None
-        self.tmp: str | None = None
-        self.pids: set = set()
-        self.live = 0  # spawns accepted whose exit was not reported yet
-        self.setting_up: dict | None = None  # while its fork server starts and sets up
-        self.heartbeat_interval_s = 0.25
-        self.coordinator_timeout_s = setup_timeout_s  # the run's own value once it is set up
-        self.setup_by = self.last_heard + setup_timeout_s  # beats alone do not hold the worker
-        self.next_beat = 0.0
 
 
 class Worker:
@@ -183,7 +163,7 @@ class Worker:
         self.max_nodes = int(max_nodes)
         self.ports = (int(lo), int(hi))
         self.setup_timeout_s = float(setup_timeout_s)
-        self.session: _Session | None = None
+        self.session: Session | None = None
         self.runs = 0
         self.refuse = Refusals()
         self.policy = NodePolicy(self.ports, bind_host, self.keys is not None)
@@ -339,7 +319,7 @@ class Worker:
                 return
             self._end_session("a new coordinator took over")
         if self.session is None:
-            self.session = _Session(ident, msg.run, self.setup_timeout_s)
+            self.session = Session(ident, msg.run, self.setup_timeout_s)
             logger.info("run %s: coordinator connected", msg.run)
         self._reply(ident, Welcome(os.getpid(), socket.gethostname()[:64], os.cpu_count() or 1,
                                    wire.PROTOCOL.decode("ascii")))
@@ -372,55 +352,23 @@ class Worker:
                           f"worker (it runs {', '.join(self.programs)}; see distmocap worker "
                           "--allow-program)")
             return
-        rig_blob, plan_blob = msg.rig, msg.plan
         try:
-            s.tmp = tempfile.mkdtemp(prefix="dmc-worker-")  # 0700: this user only
-            os.mkdir(os.path.join(s.tmp, "ipc"), 0o700)
-            rig_path = plan_path = None
-            if rig_blob:
-                rig_path = os.path.join(s.tmp, "rig.npz")
-                with open(rig_path, "wb") as fh:
-                    fh.write(rig_blob)
-            if plan_blob:
-                plan_path = os.path.join(s.tmp, "plan.json")
-                with open(plan_path, "wb") as fh:
-                    fh.write(plan_blob)
             # the fork server starts (and compiles, maybe for many seconds) while this loop
             # goes on serving: `_advance_setup` takes it through hello and setup
-            s.server = ForkServer(msg.preload_kernels, FORKSERVER_START_S).launch()
+            s.set_up(msg, ref.to_dict(), FORKSERVER_START_S)
         except (NodeFailed, OSError) as exc:
             self._setup_failed(s, exc)
-            return
-        s.setting_up = {"step": ServerHello, "files": (rig_path, plan_path, ref.to_dict()),
-                        "wait": s.server.waiting(FORKSERVER_START_S),
-                        "heartbeat_interval_s": msg.heartbeat_interval_s,  # bounded (schema)
-                        "coordinator_timeout_s": msg.coordinator_timeout_s}
 
     def _advance_setup(self, s):
-        """One step of a run's setup, when its fork server has answered: hello -> send the
-        run's files -> setup answer -> ``ready`` to the coordinator."""
-        step = s.setting_up
+        """One step of a run's setup, when its fork server has answered (`Session.advance`):
+        at the end, ``ready`` to the coordinator."""
         try:
-            note = s.server.poll_for(step["step"], step["wait"])
-            if note is None:
-                return
-            if step["step"] is ServerHello:
-                s.server.took_hello(note)
-                s.server.send_setup_files(*step["files"], self.secret_key)
-                step["step"] = SetupAnswer
-                step["wait"] = s.server.waiting(FORKSERVER_START_S)
-                return
-            s.server.check_setup(note, step["files"][2])
+            ready = s.advance(self.secret_key)
         except (NodeFailed, OSError) as exc:
             self._setup_failed(s, exc)
             return
-        s.setting_up = None
-        s.heartbeat_interval_s = step["heartbeat_interval_s"]
-        s.coordinator_timeout_s = step["coordinator_timeout_s"]
-        hello = s.server.hello
-        s.last_heard = time.monotonic()
-        self._reply(s.ident, Ready(True, preload_s=float(hello.get("preload_s", 0.0)),
-                                   warm_s=float(hello.get("warm_s", 0.0))))
+        if ready is not None:
+            self._reply(s.ident, ready)
 
     def _setup_failed(self, s, exc):
         logger.error("run %s: setup failed: %s", s.run, exc)
@@ -439,7 +387,7 @@ class Worker:
                 raise ValueError(f"this worker runs at most {self.max_nodes} nodes at once "
                                  "(distmocap worker --max-nodes)")
             parsed = NodeSpec.from_dict(spec)
-            self.policy.check(parsed, os.path.join(s.tmp, "ipc"), self.endpoint)
+            self.policy.check(parsed, s.ipc_folder, self.endpoint)
         except ValueError as exc:
             self.refuse(f"spawn of node {node} in run {s.run}: {exc}")
             self._reply(s.ident, Exited(node, 0, 1, str(exc)[:_MAX_TEXT]))
@@ -457,12 +405,8 @@ class Worker:
         if s is None or s.server is not server:
             return
         for note in server.notices():  # forwarded as they are (the bye: at close)
-            if isinstance(note, Spawned):
-                s.pids.add(note.pid)
-            elif isinstance(note, Exited):
-                s.pids.discard(note.pid)
-                s.live = max(0, s.live - 1)
             if isinstance(note, (Spawned, Exited)):
+                s.took(note)
                 self._reply(s.ident, note)
         if not server.alive():
             self._reply(s.ident, ServerDied(server.death_text()[:_MAX_TEXT],
@@ -494,13 +438,7 @@ class Worker:
         s, self.session = self.session, None
         if s is None:
             return {}
-        bye = {}
-        if s.server is not None:
-            s.server.close(timeout_s=5.0)
-            bye = {k: s.server.bye[k] for k in ("cpu_user_s", "cpu_sys_s", "maxrss_kb")
-                   if k in s.server.bye}
-        if s.tmp is not None:
-            shutil.rmtree(s.tmp, ignore_errors=True)
+        bye = s.end()
         self.runs += 1
         logger.info("run %s ended (%s)", s.run, why)
         return bye
