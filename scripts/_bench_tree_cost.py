@@ -31,9 +31,11 @@ from _bench_modes import _grid
 
 COST_SCENARIO, COST_FRAMES, COST_BATCH = "thesis-256", 8, 8
 COST_REPS, QUICK_COST_REPS = 5, 2
-ROOT_PHASES = ("settle", "round_candidates", "resolve", "borrow")
-"""The functions of the root's `_finish` timed apart (`node.py` namespace): settling, the C.1
-recovery over camera pairs, its claims and C.2, the borrowing."""
+ROOT_PHASES = ("settle", "round_candidates", "resolve", "take_fragments", "borrow")
+"""The functions of the root's `_finish` timed apart: settling, the C.1 recovery over camera
+pairs, its claims and C.2, the fragments taken back, the borrowing. They are wrapped where the
+root's end of the frame looks them up: `node.py`'s namespace, and `stages.py`'s (its
+`finish_frame`) where they are there; a revision without a name is not timed for it."""
 
 
 def _node_costs(tree, stats, n_frames: int) -> dict:
@@ -65,9 +67,10 @@ def _mean_costs(runs: list) -> dict:
 
 def profile_root(tree, outputs) -> dict:
     """The root's step re-run alone on its children's `outputs`, with the functions of
-    `ROOT_PHASES` timed (wrapped in the `node` module for this call only): ms per phase, the
-    whole step and its `_finish`."""
+    `ROOT_PHASES` timed (wrapped for this call only): ms per phase (a phase called from
+    another is that one's), the whole step and its `_finish`."""
     from distmocap.reconstruct import node as node_mod
+    from distmocap.reconstruct import stages as stages_mod
 
     setup = tree.setups[tree.plan.root.id]
     inputs = [outputs[ref] for _, ref in setup.children]
@@ -75,33 +78,32 @@ def profile_root(tree, outputs) -> dict:
         inputs.append(type(inputs[0]).empty())
     spent = dict.fromkeys(ROOT_PHASES + ("_finish",), 0.0)
     calls = dict.fromkeys(spent, 0)
-    saved = {name: getattr(node_mod, name) for name in spent}
-    in_finish = [False]
+    saved = [(mod, name, getattr(mod, name)) for mod in (node_mod, stages_mod)
+             for name in spent if hasattr(mod, name)]
+    depth = [0]  # wrapped calls under way: a phase counts only directly under `_finish`
 
     def timed(name, fn):
         def wrapper(*a, **k):
             t0 = time.perf_counter()
-            if name == "_finish":
-                in_finish[0] = True
+            depth[0] += 1
             try:
                 return fn(*a, **k)
             finally:
-                if name == "_finish":
-                    in_finish[0] = False
-                if name == "_finish" or in_finish[0]:
+                depth[0] -= 1
+                if name == "_finish" or depth[0] == 1:
                     spent[name] += time.perf_counter() - t0
                     calls[name] += 1
         return wrapper
 
-    for name, fn in saved.items():
-        setattr(node_mod, name, timed(name, fn))
+    for mod, name, fn in saved:
+        setattr(mod, name, timed(name, fn))
     try:
         t0 = time.perf_counter()
         setup.step(inputs[0], inputs[1], tree.rig, tree.params, tree.grid)
         step_s = time.perf_counter() - t0
     finally:
-        for name, fn in saved.items():
-            setattr(node_mod, name, fn)
+        for mod, name, fn in saved:
+            setattr(mod, name, fn)
     return {"step_ms": step_s * 1e3, **{f"{k}_ms": v * 1e3 for k, v in spent.items()},
             "calls": calls}
 
