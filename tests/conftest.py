@@ -15,6 +15,16 @@ import pytest
 from distmocap.geometry.camera import Rig, look_at  # noqa: E402
 
 
+def pytest_configure(config):
+    config.addinivalue_line("markers", "first: run before every other test of the session")
+
+
+def pytest_collection_modifyitems(config, items):
+    # the cold-cache demo (tests/test_main_job.py) first: on a fresh checkout it finds the
+    # session's kernel cache cold, and what it compiles every later test loads
+    items.sort(key=lambda item: item.get_closest_marker("first") is None)
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(20110314)

@@ -38,9 +38,41 @@ def demo_config(tmp_path: Path, frames: int) -> Path:
     return path
 
 
-def cache_entries(cache: Path) -> dict:
-    """Every numba cache file and its size: a new compile adds or grows one."""
-    return {str(p.relative_to(cache)): p.stat().st_size for p in cache.rglob("*.nb[ic]")}
+def cache_entries(cache: Path | list) -> dict:
+    """Every numba cache file (in folder `cache` and below, or in the folders of a list) and its
+    size: a new compile adds or grows one."""
+    folders = [cache] if isinstance(cache, Path) else cache
+    return {str(p): p.stat().st_size for d in folders if d.exists()
+            for p in d.rglob("*.nb[ic]")}
+
+
+def kernel_index_paths() -> list:
+    """Where numba looks for the cache index of every cached kernel of distmocap in this
+    environment (NUMBA_CACHE_DIR, else the package's __pycache__ folders), found or not."""
+    import importlib
+
+    from numba.core.registry import CPUDispatcher
+
+    for name in ("distmocap.reconstruct.kernels", "distmocap.plan.volume",
+                 "distmocap.assignment", "distmocap.geometry.triangulate"):
+        importlib.import_module(name)
+    paths = set()
+    for name, module in list(sys.modules.items()):
+        if module is None or not name.startswith("distmocap."):
+            continue
+        for obj in list(vars(module).values()):
+            cache = getattr(obj, "_cache", None) if isinstance(obj, CPUDispatcher) else None
+            index = getattr(getattr(cache, "_cache_file", None), "_index_path", None)
+            if index is not None:
+                paths.add(Path(index))
+    assert len(paths) > 20, paths  # numba's cache layout is not public: it still holds
+    return sorted(paths)
+
+
+def session_cache_folders() -> list:
+    """The folders of the numba cache of distmocap's kernels that this session's processes
+    use."""
+    return sorted({p.parent for p in kernel_index_paths()})
 
 
 class CpuHogs:
@@ -60,15 +92,23 @@ class CpuHogs:
             p.wait(10)
 
 
+@pytest.mark.first  # tests/conftest.py: first in the session, while the session's cache is cold
 @pytest.mark.timeout(900)
 def test_demo_succeeds_from_a_cold_cache_and_warm_while_two_cpu_hogs_run(tmp_path):
     cfg = demo_config(tmp_path, frames=40)
-    cache = tmp_path / "numba-cache"
-    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache))
+    if not cache_entries(session_cache_folders()):
+        # a fresh checkout (CI): the kernels compile into the cache that every later test and
+        # subprocess of the session loads, as a new user's first run fills theirs
+        cache = session_cache_folders()
+        env = dict(os.environ)
+    else:  # an earlier run filled the session's cache: a cache of its own, cold
+        cache = tmp_path / "numba-cache"
+        env = dict(os.environ, NUMBA_CACHE_DIR=str(cache))
+    assert cache_entries(cache) == {}
     runs = []
     with CpuHogs(2):
         for what in ("cold", "warm"):
-            before = cache_entries(cache) if cache.exists() else {}
+            before = cache_entries(cache)
             t0 = time.monotonic()
             proc = subprocess.run([*DISTMOCAP, "run", "--config", str(cfg)], env=env,
                                   capture_output=True, text=True, timeout=800, cwd=tmp_path)

@@ -340,17 +340,19 @@ def test_without_the_right_key_a_client_gets_nothing(workers, ctx, tmp_path):
     server = load_public(keys.public("w1"), "w1")
     plain = Peer(ctx, w.endpoint)
     plain.op("hello", run="plain")
-    assert plain.recv(1.5) is None
     make_keys("stranger", tmp_path / "other")
     stranger = load_secret(tmp_path / "other" / "stranger.key_secret", "stranger")
     wrong = Peer(ctx, w.endpoint, stranger, server)
     wrong.op("hello", run="stranger")
-    assert wrong.recv(1.5) is None
     # a client that has the coordinator's key but the wrong idea of the worker's key: nothing
     coordinator = load_secret(keys.coordinator, "coordinator")
     confused = Peer(ctx, w.endpoint, coordinator, load_public(keys.coordinator_public, "c"))
     confused.op("hello", run="confused")
-    assert confused.recv(1.5) is None
+    # none of the three hears anything in the 1.5 s after its hello (waited for together)
+    t0 = time.monotonic()
+    for peer in (plain, wrong, confused):
+        assert peer.recv(max(0.01, t0 + 1.5 - time.monotonic())) is None  # 10 ms: a poll
+    assert time.monotonic() - t0 >= 1.5
     good = Peer(ctx, w.endpoint, coordinator, server)
     assert good.hello("good").op == "welcome"
     assert w.proc.poll() is None
