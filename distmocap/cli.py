@@ -271,6 +271,11 @@ def show(calibration_path, plan_path, recon_path, truth_path, frame, tolerance_m
                    "here (docs/formats.md, live camera stream; `distmocap replay` plays a file "
                    "so); timeouts and keys: the [capture] table of --config. Ends when every "
                    "camera sent its end of stream, or on Ctrl-C.")
+@click.option("--max-latency-ms", "max_latency_ms", type=click.FloatRange(min=0, min_open=True),
+              default=None, metavar="MS",
+              help="With --listen-cameras: a frame older than this when its turn comes, while a "
+                   "newer one is there, is dropped and logged lost (default 1000, or "
+                   "[capture] max_latency_ms).")
 @click.option("--out", "out_path", required=True, metavar="OUT.csv|OUT.c3d|OUT.trc",
               help="Reconstructed points; the extension chooses CSV, C3D or TRC. A frame "
                    "log OUT.frames.csv is written beside it.")
@@ -300,9 +305,9 @@ def show(calibration_path, plan_path, recon_path, truth_path, frame, tolerance_m
               "CPU time of the steps and of the wire too.")
 @click.option("--json", "as_json", is_flag=True, help="Print the run summary as JSON.")
 @_report_errors
-def reconstruct(calibration_path, centroids_path, listen, out_path, mode, plan_path,
-                config_path, rate_hz, stats_path, metrics_path, track, publish_endpoint, detail,
-                quiet, as_json):
+def reconstruct(calibration_path, centroids_path, listen, max_latency_ms, out_path, mode,
+                plan_path, config_path, rate_hz, stats_path, metrics_path, track,
+                publish_endpoint, detail, quiet, as_json):
     """Reconstruct 3D markers from calibrated 2D centroids, frame by frame.
 
     Every frame is accounted for in OUT.frames.csv: ok, empty (no centroids in the input) or
@@ -320,6 +325,8 @@ def reconstruct(calibration_path, centroids_path, listen, out_path, mode, plan_p
         raise click.UsageError("Missing option '--centroids' (or --listen-cameras ENDPOINT)")
     if centroids_path is not None and listen is not None:
         raise DistmocapError("give --centroids FILE or --listen-cameras ENDPOINT, not both")
+    if max_latency_ms is not None and listen is None:
+        raise DistmocapError("--max-latency-ms goes with --listen-cameras")
     if centroids_path is not None:
         _existing_file(centroids_path, "centroids")
     if stats_path is not None:
@@ -343,7 +350,10 @@ def reconstruct(calibration_path, centroids_path, listen, out_path, mode, plan_p
         plan = plan_for(rig, _existing_file(plan_path, "plan") if plan_path else None)
     if listen is not None:
         from .runtime.cameras import LiveSource
-        with LiveSource(_live_config(config_path, listen), rig.names, "--listen-cameras") as src:
+        live = _live_config(config_path, listen)
+        if max_latency_ms is not None:
+            live = live.model_copy(update={"max_latency_ms": max_latency_ms})
+        with LiveSource(live, rig.names, "--listen-cameras") as src:
             if not quiet and not as_json:
                 click.echo(f"listening for the cameras on {listen} (Ctrl-C ends the run)",
                            err=True)
@@ -442,8 +452,13 @@ def _tracking_params(config_path):
               help="Reconstruct live cameras that PUSH their centroids to a socket bound here "
                    "(instead of the capture's centroid file; settings: the [capture] table). "
                    "Ends when every camera sent its end of stream, or on Ctrl-C.")
+@click.option("--max-latency-ms", "max_latency_ms", type=click.FloatRange(min=0, min_open=True),
+              default=None, metavar="MS",
+              help="Live cameras: a frame older than this when its turn comes, while a newer "
+                   "one is there, is dropped and logged lost (default 1000, or [capture] "
+                   "max_latency_ms).")
 @_report_errors
-def run(config_path, quiet, detail, listen):
+def run(config_path, quiet, detail, listen, max_latency_ms):
     """Run the whole job one config describes: generate (or read) -> reconstruct -> evaluate.
 
     Results go to the [run] out_dir (default distmocap-out/<config name>/): calibration,
@@ -453,7 +468,7 @@ def run(config_path, quiet, detail, listen):
     from .jobs import run_job
 
     run_job(_existing_file(config_path, "run config"), echo=click.echo, progress=not quiet,
-            detailed=detail, listen=listen)
+            detailed=detail, listen=listen, max_latency_ms=max_latency_ms)
 
 
 @main.command()

@@ -323,11 +323,13 @@ def _reusable_capture(scene, out_dir: Path):
         return None
 
 
-def run_job(path, echo=print, progress=True, detailed=False, listen=None) -> dict:
+def run_job(path, echo=print, progress=True, detailed=False, listen=None,
+            max_latency_ms=None) -> dict:
     """Run the job a config describes; returns the summary (also written as summary.json).
     `detailed`: the distributed mode's per-level table with its CPU columns. `listen`: an
     endpoint for live cameras (``--listen-cameras``), instead of the capture's centroids (the
-    generated scene's, or ``[capture]``'s)."""
+    generated scene's, or ``[capture]``'s); `max_latency_ms`: the live source's bound instead
+    of ``[capture] max_latency_ms``."""
     from .evaluate import evaluate
     from .io.calibration import read_calibration
     from .io.truth import iter_truth
@@ -385,6 +387,11 @@ def run_job(path, echo=print, progress=True, detailed=False, listen=None) -> dic
         live = LiveConfig(**{k: getattr(base, k) for k in LiveConfig.model_fields})
         if listen is not None:
             live = live.model_copy(update={"source": listen})
+        if max_latency_ms is not None:
+            live = live.model_copy(update={"max_latency_ms": float(max_latency_ms)})
+    elif max_latency_ms is not None:
+        raise ConfigError("--max-latency-ms: this run reads no live cameras (--listen-cameras or "
+                          "[capture] source)")
         live = live.relative_to(path.parent)
     recon_path = out_dir / f"recon.{job.run.output_format}"
     echo(f"[2/3] reconstruct ({job.run.mode}, {len(rig)} cameras) -> {recon_path}")

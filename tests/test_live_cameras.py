@@ -598,3 +598,24 @@ def test_a_run_logs_the_frames_a_live_source_dropped_as_lost(capture, tmp_path):
         assert lost == [f for f in range(30) if f % 4 == 1]
         assert all(r[5] == "dropped: too old" for r in log if r[1] == "lost")
         assert summary.lost == len(lost) and summary.ok == 30 - len(lost)
+
+
+def test_max_latency_ms_needs_live_cameras(capture, tmp_path):
+    d, _, _ = capture
+    r = CliRunner().invoke(main, ["reconstruct", "--calibration", str(d / "calibration.toml"),
+                                  "--centroids", str(d / "centroids.csv"), "--out",
+                                  str(tmp_path / "x.csv"), "--max-latency-ms", "200"])
+    assert r.exit_code == 1 and "--max-latency-ms goes with --listen-cameras" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.output
+    cfg = tmp_path / "file.toml"
+    cfg.write_text(f"""
+[run]
+out_dir = "{tmp_path / 'out'}"
+[capture]
+calibration = "{d / 'calibration.toml'}"
+centroids = "{d / 'centroids.csv'}"
+""")
+    r = CliRunner().invoke(main, ["run", "--config", str(cfg), "--quiet", "--max-latency-ms",
+                                  "200"])
+    assert r.exit_code == 1 and "reads no live cameras" in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.output

@@ -57,6 +57,10 @@ log = logging.getLogger(__name__)
 SEND_QUEUE = 100000
 """Messages a replayed camera at a frame rate queues for a busy receiver before it waits."""
 
+LINGER_MS = 60000
+"""How long a replayed camera's socket, closing, still delivers what a busy receiver has not
+taken yet (stopped: nothing more)."""
+
 POLL_S = 0.02
 """Longest wait on the socket between checks of the timeouts and of Ctrl-C."""
 
@@ -64,8 +68,8 @@ RECEIVE_QUEUE = 10000
 """Messages of one camera the source's socket queues (ZeroMQ's receive high-water mark, per
 connected camera). Many: while the run is busy (a slow frame, the start of a distributed
 runtime) the cameras' messages wait here, every camera's alike, and come out together when it
-reads on (a short queue here leaves them at the cameras, which deliver them one camera after
-the other: frames then miss cameras); and a camera that ends and closes has delivered them."""
+reads on. (A short queue here does not hold a fast sender back anyway: over TCP the kernel's
+socket buffers take thousands of small messages more.)"""
 
 
 @dataclass(frozen=True)
@@ -391,7 +395,7 @@ def replay(centroids_path, rig, endpoint: str, rate_hz: float = 0.0, cameras=Non
         # frame rate the senders never wait for a busy receiver (as real cameras do not): its
         # messages queue up, every camera's alike, and none of them turns late
         sock.sndhwm = 16 if rate_hz <= 0 else SEND_QUEUE
-        sock.linger = 2000
+        sock.linger = LINGER_MS  # what is queued for a busy receiver is delivered before the close
         if keys is not None:
             keys.client(sock, server)
         sock.connect(endpoint)
@@ -419,7 +423,7 @@ def replay(centroids_path, rig, endpoint: str, rate_hz: float = 0.0, cameras=Non
                         time.sleep(0.001)
             _send_end(sock, camera_stream.encode_end(name, sent[name]), stop)
         finally:
-            sock.close()
+            sock.close(linger=0 if stop.is_set() else None)
 
     t_start = time.monotonic()
     threads = [threading.Thread(target=reader, name="replay-reader", daemon=True)]
