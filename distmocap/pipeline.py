@@ -386,7 +386,8 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
         and the run commits the frames it gave), and whose ``summary()`` goes into the
         summary's ``live``; a frame with cameras missing is logged ``ok`` with the reason
         ``cameras missing: NAME ...``; an item with a ``reason`` and no ``cam`` (a
-        `DroppedFrame`: the source did not hand it over) is logged lost with that reason
+        `DroppedFrame`: the source did not hand it over) is logged lost with that reason; an
+        item with ``waiting`` set (`cameras.WAITING`) goes to the stream as None (no frame yet)
     stream : context manager with ``run(frames) -> iterator of FrameOutcome``
     on_outcome : callable(FrameOutcome) or None, called for every outcome
     points_filter : callable(Hypotheses) -> Hypotheses or None, applied to each frame's points
@@ -415,7 +416,9 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
     if live:
         if frame_slice is not None:
             raise ValueError("frame_slice needs a centroid file")
-        frames, total = iter(centroids_path), None
+        # a live source that says when it has no frame yet (`LiveSource.with_waiting`)
+        waiting = getattr(centroids_path, "with_waiting", None)
+        frames, total = (waiting() if waiting is not None else iter(centroids_path)), None
         check = _no_check  # the source ends on Ctrl-C; the run then commits what it has
     else:
         frames = iter_centroids(centroids_path, rig)  # checks the header before any writing
@@ -440,6 +443,9 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
     def source():
         for cf in frames:
             check()
+            if getattr(cf, "waiting", False):  # a live source with no frame yet
+                yield None
+                continue
             if getattr(cf, "cam", None) is None:
                 not_handed[cf.frame] = cf.reason
                 continue

@@ -619,3 +619,65 @@ centroids = "{d / 'centroids.csv'}"
                                   "200"])
     assert r.exit_code == 1 and "reads no live cameras" in r.stderr
     assert len(r.stderr.strip().splitlines()) == 1 and "Traceback" not in r.output
+
+
+PAUSING_SENDER = textwrap.dedent("""
+    import sys, time, zmq
+    from distmocap.io import camera_stream as cs
+    from distmocap.io.calibration import read_calibration
+    from distmocap.io.centroids import iter_centroids
+    folder, endpoint, pause = sys.argv[1], sys.argv[2], float(sys.argv[3])
+    rig = read_calibration(folder + "/calibration.toml")
+    ctx = zmq.Context()
+    socks = {n: ctx.socket(zmq.PUSH) for n in rig.names}
+    for s in socks.values():
+        s.linger = 10000
+        s.connect(endpoint)
+    t0 = time.monotonic()
+    for cf in iter_centroids(folder + "/centroids.csv", rig):
+        if cf.frame == 10:
+            time.sleep(pause)  # every camera silent: between two takes
+        for i, n in enumerate(rig.names):
+            socks[n].send(cs.encode_frame(n, cf.frame, time.monotonic() - t0,
+                                          cf.uv[cf.cam == i]))
+        time.sleep(0.01)
+    for n, s in socks.items():
+        s.send(cs.encode_end(n, 30))
+        s.close()  # linger: what is queued is delivered first
+    ctx.term()
+""")
+
+
+def test_a_distributed_live_run_outlives_a_pause_of_its_cameras(capture, tmp_path):
+    # the cameras fall silent for longer than the nodes wait for their coordinator (1 s here):
+    # the coordinator keeps serving its sockets while the source has no frame (before, it
+    # waited in the source, and every node exited after coordinator_timeout_s)
+    from distmocap.jobs import reconstruct_capture
+    from distmocap.reconstruct.params import ReconstructionParams
+    from distmocap.runtime.cameras import LiveConfig, LiveSource
+    from distmocap.runtime.config import RuntimeConfig
+    d, rig, plan = capture
+    endpoint = f"tcp://127.0.0.1:{free_port()}"
+    runtime = RuntimeConfig(coordinator_timeout_s=1.0, max_restarts=0)
+    with LiveSource(LiveConfig(source=endpoint, frame_timeout_ms=500, silent_ms=20000,
+                               max_latency_ms=600000), rig.names) as src:
+        # the runtime starts in 1.5-5 s here (after the first frames): the pause outlasts it
+        proc = subprocess.Popen([sys.executable, "-c", PAUSING_SENDER, str(d), endpoint, "8"])
+        try:
+            done = reconstruct_capture("distributed", rig, src, tmp_path / "live.csv",
+                                       ReconstructionParams(), plan, runtime, progress=False)
+        finally:
+            try:
+                proc.wait(20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+    assert proc.returncode == 0
+    assert done.failure is None and done.summary.ok == 30 and done.summary.lost == 0
+    # the tree's points of the file (row order and the last bits depend on the batching)
+    _file_run(capture, "tree", tmp_path / "file.csv")
+
+    def points(path):
+        return sorted((int(r[0]), *(round(float(v), 6) for v in r[1:4]), int(r[4]))
+                      for r in _rows(path))
+    assert points(tmp_path / "live.csv") == points(tmp_path / "file.csv")

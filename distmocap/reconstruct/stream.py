@@ -73,7 +73,12 @@ class LocalStream:
         return False
 
     def run(self, frames):
-        for frame, cent in frames:
+        """`frames`: ``(frame, Centroids)`` items, or None where a live source has no frame yet
+        (skipped)."""
+        for item in frames:
+            if item is None:
+                continue
+            frame, cent = item
             t0 = time.perf_counter()
             try:
                 result = self.reconstructor.reconstruct(cent)

@@ -50,7 +50,7 @@ from .assembly import (AssembledFrame, CameraBack, CameraSilent, FrameAssembler,
 from .keys import (Authenticator, is_loopback, key_paths_relative_to, listener_keys,
                    load_public, load_secret)
 
-__all__ = ["DroppedFrame", "LiveConfig", "LiveSource", "replay"]
+__all__ = ["WAITING", "DroppedFrame", "LiveConfig", "LiveSource", "replay"]
 
 log = logging.getLogger(__name__)
 
@@ -70,6 +70,21 @@ connected camera). Many: while the run is busy (a slow frame, the start of a dis
 runtime) the cameras' messages wait here, every camera's alike, and come out together when it
 reads on. (A short queue here does not hold a fast sender back anyway: over TCP the kernel's
 socket buffers take thousands of small messages more.)"""
+
+
+class _Waiting:
+    """The type of `WAITING`."""
+
+    waiting = True
+
+    def __repr__(self) -> str:
+        return "WAITING"
+
+
+WAITING = _Waiting()
+"""What `LiveSource.with_waiting` yields when no frame came within `POLL_S`: the consumer may
+serve its own sockets (the distributed runtime's coordinator keeps its nodes alive while the
+cameras pause) and ask again."""
 
 
 @dataclass(frozen=True)
@@ -237,10 +252,13 @@ class LiveSource:
 
     def _frames(self):
         """Assembled frames as they come (a `DroppedFrame` for one captured longer than
-        ``max_latency_ms`` ago), then None at the end."""
+        ``max_latency_ms`` ago; `WAITING` when none came within `POLL_S`), then None at the
+        end."""
         limit_s = self.config.max_latency_ms / 1000.0
         while True:
             items = self._step()  # every message queued is read: the last frame is the newest
+            if not items:
+                yield WAITING
             for i, item in enumerate(items):
                 newer = i + 1 < len(items) and items[i + 1] is not None
                 if (newer and self._ready_s is not None
@@ -270,6 +288,8 @@ class LiveSource:
         self._gen = gen
         n = 0
         for item in gen:
+            if item is WAITING:
+                continue
             self._held.append(item)
             if item is None:
                 self._ended = True
@@ -283,6 +303,11 @@ class LiveSource:
     def __iter__(self):
         """The assembled frames (`AssembledFrame`: frame, cam, uv, missing; `DroppedFrame` for
         one dropped), in order."""
+        return (item for item in self.with_waiting() if item is not WAITING)
+
+    def with_waiting(self):
+        """`iter(self)`, and `WAITING` whenever no frame came within `POLL_S` (what a
+        consumer with sockets of its own to serve iterates: `pipeline.stream_file`)."""
         held, self._held = self._held, []
         for item in held:
             if item is None:

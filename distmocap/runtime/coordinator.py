@@ -378,7 +378,8 @@ class Coordinator:
         Parameters
         ----------
         frames : iterable of Centroids (one frame each, ideal pixels, gids unique in the frame)
-            or of ``(frame, Centroids)``; frame numbers >= 0 and increasing (across runs too)
+            or of ``(frame, Centroids)``; frame numbers >= 0 and increasing (across runs too);
+            None where a live source has no frame yet (the sockets are served meanwhile)
 
         Raises
         ------
@@ -413,6 +414,8 @@ class Coordinator:
                         except StopIteration:
                             exhausted = True
                             break
+                        if item is None:
+                            break  # a live source has no frame yet: serve the sockets
                         frame, cent = ledger.check(item)
                         out = ledger.take(frame, cent, wire.clock_ns(), time.monotonic())
                         if isinstance(out, FrameDone):
