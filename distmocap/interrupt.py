@@ -3,7 +3,9 @@
 `install` routes SIGINT and SIGTERM to `Interrupted` (exit codes 130 and 143 in the CLI). Inside
 `deferred()` — the frame loops, which spend their time in compiled kernels where an exception
 cannot land safely — a signal only sets a flag; the loop calls `check()` between frames and stops
-there. A second signal while one is pending raises at once.
+there. A second signal while one is pending raises at once. Inside `delegated()` — a run over
+live cameras, whose source ends it cleanly on Ctrl-C — `check()` leaves the signal to the
+source, which takes it (`take()`) and ends the stream; the run then commits what it has.
 """
 
 from __future__ import annotations
@@ -11,10 +13,11 @@ from __future__ import annotations
 import contextlib
 import signal
 
-__all__ = ["Interrupted", "install", "deferred", "check", "take"]
+__all__ = ["Interrupted", "install", "deferred", "delegated", "check", "take"]
 
 _pending: int | None = None
 _deferring = 0
+_delegating = 0
 
 
 class Interrupted(BaseException):
@@ -55,10 +58,21 @@ def deferred():
     check()
 
 
+@contextlib.contextmanager
+def delegated():
+    """Within the block `check()` does not raise: a pending signal waits for `take()`."""
+    global _delegating
+    _delegating += 1
+    try:
+        yield
+    finally:
+        _delegating -= 1
+
+
 def check():
-    """Raise `Interrupted` if a signal arrived while deferred."""
+    """Raise `Interrupted` if a signal arrived while deferred (not within `delegated()`)."""
     global _pending
-    if _pending is not None:
+    if _pending is not None and not _delegating:
         signum, _pending = _pending, None
         raise Interrupted(signum)
 

@@ -485,7 +485,8 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
                 out.tick()
 
         try:
-            with stream:
+            # a live source ends the stream on Ctrl-C itself: nothing else raises for it
+            with interrupt.delegated() if live else contextlib.nullcontext(), stream:
                 for outcome in stream.run(source()):
                     check()
                     f = outcome.frame

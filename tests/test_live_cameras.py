@@ -681,3 +681,38 @@ def test_a_distributed_live_run_outlives_a_pause_of_its_cameras(capture, tmp_pat
         return sorted((int(r[0]), *(round(float(v), 6) for v in r[1:4]), int(r[4]))
                       for r in _rows(path))
     assert points(tmp_path / "live.csv") == points(tmp_path / "file.csv")
+
+
+def test_ctrl_c_ends_a_distributed_live_run_cleanly(capture, tmp_path):
+    # SIGINT while the cameras pause: the live source takes it and ends the stream; the
+    # coordinator does not raise it, so the run commits the frames received
+    import os
+    import signal
+
+    from distmocap import interrupt
+    from distmocap.jobs import reconstruct_capture
+    from distmocap.reconstruct.params import ReconstructionParams
+    from distmocap.runtime.cameras import LiveConfig, LiveSource
+    d, rig, plan = capture
+    endpoint = f"tcp://127.0.0.1:{free_port()}"
+    old = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    interrupt.install()
+    proc = subprocess.Popen([sys.executable, "-c", PAUSING_SENDER, str(d), endpoint, "30"])
+    try:
+        with LiveSource(LiveConfig(source=endpoint, frame_timeout_ms=500, silent_ms=60000,
+                                   max_latency_ms=600000), rig.names) as src:
+            def ctrl_c():
+                time.sleep(7)  # the runtime is up, the cameras pause
+                os.kill(os.getpid(), signal.SIGINT)
+            threading.Thread(target=ctrl_c, daemon=True).start()
+            done = reconstruct_capture("distributed", rig, src, tmp_path / "live.csv",
+                                       ReconstructionParams(), plan, progress=False)
+    finally:
+        proc.kill()
+        proc.wait()
+        signal.signal(signal.SIGINT, old[0])
+        signal.signal(signal.SIGTERM, old[1])
+    summary = done.summary
+    assert done.failure is None and summary.live["ended_by"] == "SIGINT"
+    assert summary.frames == summary.ok == 10 and summary.lost == 0
+    assert len(_rows(tmp_path / "live.frames.csv")) == 10 and (tmp_path / "live.csv").is_file()
