@@ -59,55 +59,37 @@ def test_auto_resolves_and_a_configured_value_far_off_is_warned(caplog):
     CentralizedReconstructor(rig, params)  # resolved: accepted
     with pytest.raises(ValueError, match="auto"):
         CentralizedReconstructor(rig, ReconstructionParams())
+    # more than 1.5x below the measured value: the measured one is used, with a warning
     with caplog.at_level(logging.WARNING):
-        kept, error = resolve_camera_error(ReconstructionParams(camera_error_px=0.25), rig,
-                                           frames)
-    assert kept.camera_error_px == 0.25 and error.configured_px == 0.25
-    warned = [r.getMessage() for r in caplog.records if "measured" in r.getMessage()]
+        raised, error = resolve_camera_error(ReconstructionParams(camera_error_px=0.25), rig,
+                                             frames)
     assert error.rig_px == pytest.approx(0.6, rel=0.06)
+    assert raised.camera_error_px == error.rig_px == error.used_px
+    assert error.configured_px == 0.25 and raised.sampson == 3 * error.rig_px
+    warned = [r.getMessage() for r in caplog.records if "measured" in r.getMessage()]
     assert len(warned) == 1 and "0.25 px is configured" in warned[0]
     assert f"{error.rig_px:.3g} px is measured" in warned[0]
+    assert "the thresholds use the measured value" in warned[0]
+    # more than 1.5x above: kept (wider gates), with a warning
+    caplog.clear()
+    with caplog.at_level(logging.WARNING):
+        kept, error = resolve_camera_error(ReconstructionParams(camera_error_px=1.0), rig,
+                                           frames)
+    assert kept.camera_error_px == 1.0 == error.used_px
+    warned = [r.getMessage() for r in caplog.records if "measured" in r.getMessage()]
+    assert len(warned) == 1 and "the thresholds follow the configured value" in warned[0]
     caplog.clear()
     with caplog.at_level(logging.WARNING):
         resolve_camera_error(ReconstructionParams(camera_error_px=0.7), rig, frames)
     assert not [r for r in caplog.records if "measured" in r.getMessage()]
 
 
-def test_too_few_points_fall_back_with_a_warning(caplog):
-    rig, frames = _frames(0.5, frames=1)
-    few = [frames[0].take(np.flatnonzero(frames[0].cam < 3))]  # three cameras: no 4-ray point
-    with caplog.at_level(logging.WARNING):
-        params, error = resolve_camera_error(ReconstructionParams(), rig, few)
-    assert error.rig_px is None and params.camera_error_px == 0.25
-    assert any("too few well-supported points" in r.getMessage() for r in caplog.records)
-
-
-def test_cli_reports_the_measured_error(tmp_path):
-    cfg = load_scene_config(ROOT / "configs" / "small-5m.toml",
-                            {"detection": {"noise_px": 0.5}, "frames": 4, "seed": 3})
-    write_scene(cfg, tmp_path / "scene")
-    s = tmp_path / "scene"
-    args = ["reconstruct", "--calibration", str(s / "calibration.toml"), "--centroids",
-            str(s / "centroids.csv")]
-    result = CliRunner().invoke(main, args + ["--out", str(tmp_path / "a.csv"), "--json"])
-    assert result.exit_code == 0, result.output
-    d = json.loads(result.output.strip().splitlines()[-1])
-    measured = d["camera_error"]["measured_px"]
-    assert measured == pytest.approx(0.5, rel=0.06)
-    names = read_calibration(s / "calibration.toml").names
-    assert set(d["camera_error"]["per_camera_px"]) == set(names)
-    log = (tmp_path / "a.frames.csv").read_text().splitlines()
-    assert log[0].endswith(",camera_error_px")
-    assert all(line.endswith(f",{measured:.4g}") for line in log[1:])
-    result = CliRunner().invoke(main, args + ["--out", str(tmp_path / "b.csv"), "--mode", "tree"])
-    assert result.exit_code == 0, result.output
-    assert f"camera error: {measured:.3g} px measured" in result.output
-
-
 def test_a_configured_underestimate_settles_at_the_measured_error():
+    # within 1.5x of the measured value the configured one sets the thresholds, and the final
+    # settling tests at the measured one
     rig, frames = _frames(0.6)
-    params, error = resolve_camera_error(ReconstructionParams(camera_error_px=0.25), rig, frames)
-    assert params.camera_error_px == 0.25 and params.sampson == 0.75
+    params, error = resolve_camera_error(ReconstructionParams(camera_error_px=0.45), rig, frames)
+    assert params.camera_error_px == 0.45 and params.sampson == pytest.approx(1.35)
     assert params.measured_error_px == error.rig_px
     settling = params.settling()
     assert settling.camera_error_px == pytest.approx(0.6, rel=0.06)

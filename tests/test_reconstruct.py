@@ -1133,6 +1133,113 @@ def test_take_fragments_gives_a_marker_back_its_centroids_outside_the_gate(rng):
     assert np.linalg.norm(got - X[0]) < 1e-3
 
 
+def test_point_information_is_the_projection_jacobians_product_and_flags_elongated_points(rng):
+    from distmocap.geometry.triangulate import point_information
+
+    rig = ring_rig(12)
+    X = rng.uniform([-0.5, -0.5, 0.5], [0.5, 0.5, 1.5], (6, 3))
+    # points 0-2 seen by 4 neighbouring cameras (a narrow baseline), 3-5 by every 3rd camera
+    sets = [[0, 1], [0, 1, 2], [3, 4, 5, 6], [0, 3, 6], [1, 5, 9], [0, 2, 4, 6, 8, 10]]
+    cam = np.concatenate(sets).astype(np.int64)
+    ptr = np.r_[0, np.cumsum([len(c) for c in sets])].astype(np.int64)
+    info, elongated = point_information(rig.P, ptr, cam, X)
+
+    def project(P, x):
+        y = P[:, :3] @ x + P[:, 3]
+        return y[:2] / y[2]
+
+    for h in range(len(X)):
+        want = np.zeros((3, 3))
+        for c in cam[ptr[h]:ptr[h + 1]]:
+            J = np.stack([(project(rig.P[c], X[h] + e) - project(rig.P[c], X[h] - e)) / 2e-6
+                          for e in 1e-6 * np.eye(3)], axis=1)
+            want += J.T @ J
+        np.testing.assert_allclose(info[h], want, rtol=1e-5)
+        lam = np.linalg.eigvalsh(want)
+        assert elongated[h] == (lam[2] > (ptr[h + 1] - ptr[h]) * lam[0])
+    assert elongated[0] and not elongated[3] and not elongated[5]
+
+
+def test_covariance_gate_is_the_mahalanobis_distance_of_the_projected_covariance(rng):
+    from distmocap.geometry.triangulate import covariance_gate
+
+    rig = ring_rig(8)
+    X = rng.uniform([-0.5, -0.5, 0.5], [0.5, 0.5, 1.5], (3, 3))
+    A = rng.normal(size=(3, 3, 3)) * 0.01
+    cov = A @ A.transpose(0, 2, 1)
+    point = np.array([0, 1, 2, 2])
+    cam = np.array([0, 3, 5, 7])
+    uv = rng.uniform(900, 1100, (4, 2))
+    got = covariance_gate(rig.P, X, cov, 0.5, point, cam, uv)
+    for n in range(4):
+        P = rig.P[cam[n]]
+        y = P[:, :3] @ X[point[n]] + P[:, 3]
+        J = (P[:2, :3] - np.outer(y[:2] / y[2], P[2, :3])) / y[2]
+        S = J @ cov[point[n]] @ J.T + 0.25 * np.eye(2)
+        r = uv[n] - y[:2] / y[2]
+        assert got[n] == pytest.approx(r @ np.linalg.solve(S, r), rel=1e-9)
+    behind = covariance_gate(rig.P, np.array([[8.0, 0.0, 2.5]]), cov[:1], 0.5, [0], [0],
+                             uv[:1])
+    assert np.isinf(behind[0])  # camera 0 sits at (4, 0, 2.5) and looks away from x = 8
+
+
+def _narrow_baseline_scene(shift_m=0.02):
+    """Marker 0 seen by four cameras 8 degrees apart and by one camera looking across, its four
+    close centroids those of a point `shift_m` further along their rays (a narrow baseline's
+    error), the one across its true centroid; marker 1 seen by every camera, 60 cm away."""
+    angles = np.radians([0.0, 2.7, 5.3, 8.0, 90.0])
+    pos = np.stack([4 * np.cos(angles), 4 * np.sin(angles), np.ones(5)], axis=1)
+    rig = make_rig(pos, np.tile([0.0, 0.0, 1.0], (5, 1)))
+    X = np.array([[0.0, 0.0, 1.0], [0.6, 0.0, 1.2]])
+    away = np.array([np.cos(np.radians(4.0)), np.sin(np.radians(4.0)), 0.0])
+    cam, uv, marker, _ = observe(rig, X, 0.0)
+    close = np.flatnonzero((marker == 0) & (cam < 4))
+    uv_shifted, _ = rig.project((X[0] - shift_m * away)[None])
+    uv[close] = uv_shifted[cam[close], 0]
+    cent = centroids_from_frame(0, cam, uv, rig)
+    return rig, X, cent, marker, close
+
+
+def test_take_along_depth_gives_a_narrow_baseline_point_its_centroid_from_across():
+    from distmocap.reconstruct.stages import take_along_depth, take_fragments
+
+    rig, X, cent, marker, close = _narrow_baseline_scene()
+    points = hyp_from(rig, np.zeros((2, 3)), [close, np.flatnonzero(marker == 1)], cent)
+    assert np.linalg.norm(points.X[0] - X[0]) > 0.015  # placed 2 cm off along its rays
+    params = ReconstructionParams(camera_error_px=0.5)
+    # the centroid across lies 5 px (10 camera errors) from the point's projection: the
+    # isotropic gate of take_fragments does not reach it
+    same, n = take_fragments(points, cent, rig, params)
+    assert n == 0
+    out, n = take_along_depth(points, cent, rig, params)
+    assert n == 1
+    want = sorted(tuple(sorted(cent.gid[marker == m].tolist())) for m in (0, 1))
+    assert _ray_set_list(out) == want
+    got = out.X[np.argmin(np.linalg.norm(out.X - X[0], axis=1))]
+    assert np.linalg.norm(got - X[0]) < 0.005
+
+
+def test_take_along_depth_leaves_well_placed_points_and_centroids_beyond_the_gate():
+    from distmocap.reconstruct.stages import take_along_depth
+
+    params = ReconstructionParams(camera_error_px=0.5)
+    # shifted 40 cm along its rays the point's centroid across is beyond its gate
+    rig, X, cent, marker, close = _narrow_baseline_scene(shift_m=0.4)
+    points = hyp_from(rig, np.zeros((2, 3)), [close, np.flatnonzero(marker == 1)], cent)
+    out, n = take_along_depth(points, cent, rig, params)
+    assert n == 0 and _ray_set_list(out) == _ray_set_list(points)
+    # a point seen from all around is not elongated and does not search: a free centroid 4
+    # errors off its projection, inside the gate, stays free (take_fragments' work)
+    rig = ring_rig(12)
+    Xr = np.array([[0.0, 0.0, 1.0]])
+    cam, uv, marker, _ = observe(rig, Xr, 0.0)
+    uv[5] += [4.0 * 0.5, 0.0]
+    cent = centroids_from_frame(0, cam, uv, rig)
+    points = hyp_from(rig, np.zeros((1, 3)), [np.setdiff1d(np.arange(len(cam)), [5])], cent)
+    out, n = take_along_depth(points, cent, rig, params)
+    assert n == 0
+
+
 def test_take_fragments_leaves_centroids_of_other_markers_and_outside_the_gate():
     from distmocap.reconstruct.stages import take_fragments
 

@@ -36,7 +36,7 @@ import weakref
 import numpy as np
 from numba import njit
 
-__all__ = ["triangulate", "triangulate_dropping", "triangulate_pairs", "rms_residual",
+__all__ = ["point_information", "covariance_gate", "triangulate", "triangulate_dropping", "triangulate_pairs", "rms_residual",
            # the compiled cores, for the reconstruction's own compiled kernels
            # (distmocap.reconstruct): one implementation of the DLT, its refinement, its
            # outlier drops and its residuals
@@ -497,3 +497,144 @@ def rms_csr(residual_px, ray_ptr):  # pragma: no cover
             total += residual_px[r] * residual_px[r]
         rms[h] = np.sqrt(total / n)
     return rms
+
+
+def point_information(P, ray_ptr, ray_cam, X):
+    """Each point's information matrix from its rays, and whether it is elongated.
+
+    The information matrix is ``sum_k J_k^T J_k``, ``J_k`` the 2 x 3 Jacobian of ray k's
+    pinhole projection at the point; for centroids of error ``sigma`` on each axis the point's
+    position covariance is ``sigma^2`` times its inverse (the linearized least-squares
+    covariance). A point is elongated when its longest axis of uncertainty exceeds ``sqrt(n)``
+    times its shortest (n rays): the eigenvalues of the information, largest over smallest,
+    exceed n.
+
+    Parameters
+    ----------
+    P : (C, 3, 4) float64 projection matrices (undistorted pixels)
+    ray_ptr : (H + 1,) int64 CSR offsets of the points' rays
+    ray_cam : (R,) int64 camera of each ray
+    X : (H, 3) float64 point positions, metres
+
+    Returns
+    -------
+    info : (H, 3, 3) float64, square pixels per square metre
+    elongated : (H,) bool (False where the information is singular)
+    """
+    P = np.ascontiguousarray(P, dtype=np.float64)
+    return _point_information(P, np.asarray(ray_ptr, dtype=np.int64),
+                              np.asarray(ray_cam, dtype=np.int64),
+                              np.ascontiguousarray(X, dtype=np.float64))
+
+
+@njit(cache=True, nogil=True)
+def _point_information(P, ray_ptr, ray_cam, X):  # pragma: no cover
+    H = len(ray_ptr) - 1
+    info = np.zeros((H, 3, 3))
+    elongated = np.zeros(H, dtype=np.bool_)
+    for h in range(H):
+        a = info[h]
+        for r in range(ray_ptr[h], ray_ptr[h + 1]):
+            Pc = P[ray_cam[r]]
+            x0 = Pc[0, 0] * X[h, 0] + Pc[0, 1] * X[h, 1] + Pc[0, 2] * X[h, 2] + Pc[0, 3]
+            x1 = Pc[1, 0] * X[h, 0] + Pc[1, 1] * X[h, 1] + Pc[1, 2] * X[h, 2] + Pc[1, 3]
+            w = Pc[2, 0] * X[h, 0] + Pc[2, 1] * X[h, 1] + Pc[2, 2] * X[h, 2] + Pc[2, 3]
+            u = x0 / w
+            v = x1 / w
+            for i in range(3):
+                ji = (Pc[0, i] - u * Pc[2, i]) / w
+                ki = (Pc[1, i] - v * Pc[2, i]) / w
+                for j in range(i, 3):
+                    a[i, j] += ji * (Pc[0, j] - u * Pc[2, j]) / w + ki * (Pc[1, j] - v * Pc[2, j]) / w
+        for i in range(3):
+            for j in range(i):
+                a[i, j] = a[j, i]
+        lo, hi = _extreme_eigenvalues(a)
+        elongated[h] = lo > 0.0 and hi > (ray_ptr[h + 1] - ray_ptr[h]) * lo
+    return info, elongated
+
+
+@njit(cache=True, nogil=True)
+def _extreme_eigenvalues(a):  # pragma: no cover
+    """Smallest and largest eigenvalue of a symmetric 3 x 3 matrix (the trigonometric solution
+    of its characteristic cubic); (nan, nan) when it is not finite."""
+    p1 = a[0, 1] ** 2 + a[0, 2] ** 2 + a[1, 2] ** 2
+    q = (a[0, 0] + a[1, 1] + a[2, 2]) / 3.0
+    if not np.isfinite(p1 + q):
+        return np.nan, np.nan
+    p2 = (a[0, 0] - q) ** 2 + (a[1, 1] - q) ** 2 + (a[2, 2] - q) ** 2 + 2.0 * p1
+    if p2 <= 0.0:  # a multiple of the identity
+        return q, q
+    p = np.sqrt(p2 / 6.0)
+    b00, b11, b22 = (a[0, 0] - q) / p, (a[1, 1] - q) / p, (a[2, 2] - q) / p
+    b01, b02, b12 = a[0, 1] / p, a[0, 2] / p, a[1, 2] / p
+    r = 0.5 * (b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02)
+               + b02 * (b01 * b12 - b11 * b02))
+    phi = np.arccos(min(1.0, max(-1.0, r))) / 3.0
+    hi = q + 2.0 * p * np.cos(phi)
+    lo = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
+    return lo, hi
+
+
+def covariance_gate(P, X, cov, sigma_px, point, cam, uv):
+    """Squared Mahalanobis distance of centroids from uncertain points' projections.
+
+    For pair i, point ``point[i]`` (position ``X``, covariance ``cov``) is projected by camera
+    ``cam[i]``; its offset ``r`` from centroid ``uv[i]`` is weighed by the projected covariance
+    plus the centroid's own error: ``r^T (J cov J^T + sigma^2 I)^-1 r``, ``J`` the 2 x 3
+    Jacobian of the projection at the point. For a Gaussian point and centroid it is a
+    chi-square with 2 degrees of freedom.
+
+    Parameters
+    ----------
+    P : (C, 3, 4) float64 projection matrices (undistorted pixels)
+    X : (H, 3) float64 positions, metres; cov : (H, 3, 3) float64 their covariances, m^2
+    sigma_px : float, a centroid's error on each axis, pixels
+    point, cam : (N,) int64 pairs (point row, camera); uv : (N, 2) float64 centroids, pixels
+
+    Returns
+    -------
+    (N,) float64 squared distances (inf where the point is not in front of the camera)
+    """
+    return _covariance_gate(np.ascontiguousarray(P, dtype=np.float64),
+                            np.ascontiguousarray(X, dtype=np.float64),
+                            np.ascontiguousarray(cov, dtype=np.float64), float(sigma_px),
+                            np.asarray(point, dtype=np.int64), np.asarray(cam, dtype=np.int64),
+                            np.ascontiguousarray(uv, dtype=np.float64))
+
+
+@njit(cache=True, nogil=True)
+def _covariance_gate(P, X, cov, sigma_px, point, cam, uv):  # pragma: no cover
+    N = len(point)
+    d2 = np.full(N, np.inf)
+    s2 = sigma_px * sigma_px
+    J = np.empty((2, 3))
+    for n in range(N):
+        Pc = P[cam[n]]
+        h = point[n]
+        x0 = Pc[0, 0] * X[h, 0] + Pc[0, 1] * X[h, 1] + Pc[0, 2] * X[h, 2] + Pc[0, 3]
+        x1 = Pc[1, 0] * X[h, 0] + Pc[1, 1] * X[h, 1] + Pc[1, 2] * X[h, 2] + Pc[1, 3]
+        w = Pc[2, 0] * X[h, 0] + Pc[2, 1] * X[h, 1] + Pc[2, 2] * X[h, 2] + Pc[2, 3]
+        if not w > 0.0:
+            continue
+        u = x0 / w
+        v = x1 / w
+        for i in range(3):
+            J[0, i] = (Pc[0, i] - u * Pc[2, i]) / w
+            J[1, i] = (Pc[1, i] - v * Pc[2, i]) / w
+        c = cov[h]
+        s00 = s2
+        s01 = 0.0
+        s11 = s2
+        for i in range(3):
+            for j in range(3):
+                s00 += J[0, i] * c[i, j] * J[0, j]
+                s01 += J[0, i] * c[i, j] * J[1, j]
+                s11 += J[1, i] * c[i, j] * J[1, j]
+        det = s00 * s11 - s01 * s01
+        if not det > 0.0:
+            continue
+        du = uv[n, 0] - u
+        dv = uv[n, 1] - v
+        d2[n] = (s11 * du * du - 2.0 * s01 * du * dv + s00 * dv * dv) / det
+    return d2

@@ -210,9 +210,12 @@ def resolve_camera_error(params: ReconstructionParams, rig: Rig, frames,
                          fallback_px: float | None = None):
     """The run's parameters with the camera error in pixels, and what was measured.
 
-    ``"auto"`` takes the measured rig value (at least ``FLOOR_PX``). A configured value is kept,
-    but when the measured one differs by more than ``DISAGREEMENT`` times, one warning line
-    names both. When nothing can be measured (too few well-supported points), ``"auto"`` takes
+    ``"auto"`` takes the measured rig value (at least ``FLOOR_PX``). A configured value is kept
+    when it is at most ``DISAGREEMENT`` times below the measured one (an overestimate widens the
+    gates, a cautious choice; one warning line names both values when it is more than
+    ``DISAGREEMENT`` times above); further below, the measured value is used instead, with one
+    warning line naming both: an underestimate makes every gate too tight and splits markers
+    into fragments (docs/results.md, ring rigs, the misestimate rows). When nothing can be measured (too few well-supported points), ``"auto"`` takes
     the median of the calibration's stated image errors, else `fallback_px` (default
     ``FIRST_GUESS_PX / 4``), with a warning.
 
@@ -232,14 +235,24 @@ def resolve_camera_error(params: ReconstructionParams, rig: Rig, frames,
     error.configured_px = configured
     if configured is not None:
         error.used_px = configured
-        if error.rig_px is not None:
-            params = params.model_copy(update={"measured_error_px": error.rig_px})
-        if error.rig_px is not None and not (1 / DISAGREEMENT <= configured / error.rig_px
-                                             <= DISAGREEMENT):
+        measured = error.rig_px
+        if measured is not None:
+            params = params.model_copy(update={"measured_error_px": measured})
+        if measured is not None and configured * DISAGREEMENT < measured:
+            # an underestimate splits markers into fragments (every gate too tight); the data
+            # say the error is larger, so the thresholds follow them
+            error.used_px = measured
+            logger.warning("camera_error_px = %.3g px is configured, but %.3g px is measured "
+                           "from the first %d frames (%d points): the thresholds use the "
+                           "measured value (a configured value below the measured one by more "
+                           "than %gx splits markers)", configured, measured, error.frames,
+                           error.points, DISAGREEMENT)
+            return params.model_copy(update={"camera_error_px": measured}), error
+        if measured is not None and configured > DISAGREEMENT * measured:
             logger.warning("camera_error_px = %.3g px is configured, but %.3g px is measured "
                            "from the first %d frames (%d points): the thresholds follow the "
                            "configured value; \"auto\" would use the measured one", configured,
-                           error.rig_px, error.frames, error.points)
+                           measured, error.frames, error.points)
         return params, error
     if error.rig_px is not None:
         error.used_px = max(error.rig_px, FLOOR_PX)

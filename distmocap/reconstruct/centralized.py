@@ -17,7 +17,9 @@ Per frame:
    root): settling and a recovery pass; strong points take back their marker's centroids that
    fell outside the gate and made fragments (`stages.take_fragments`); a marker whose centroid a
    stronger point took (a camera that does not see the stronger marker) borrows it back when
-   that point keeps ``min_rays`` without it (`stages.borrow`).
+   that point keeps ``min_rays`` without it (`stages.borrow`); a point placed from a narrow
+   baseline takes its marker's free centroids seen from elsewhere, searched within its own
+   position uncertainty projected into each camera (`stages.take_along_depth`).
 5. Output: points with at least ``min_rays_out`` rays.
 
 Vectorized, not a Python loop over centroid pairs: camera pairs are processed in *rounds*, the
@@ -33,10 +35,15 @@ the camera error raised to the measured one when the configured one is lower:
 point's gate (3 camera errors) in most frames; they made fragments 15-80 mm from it, which
 the chi-square test on the increase refuses to merge (each fragment's rays were chosen for
 agreeing with each other, so the separate fits are too good): `take_fragments` gives them back
-to the marker's point at a 4.3-error gate. What stays on ring rigs (docs/results.md, "Ring
-rigs"): a point may keep one ray of a nearby marker that lies within ``distance2d3d_px`` (it
-is not split or rejected), and a marker seen by 3-5 cameras whose rays span under 15 degrees is
-placed 17-105 mm off by that narrow baseline (at 1 px on ring-64, the oracle's 0.85 %).
+to the marker's point at a 4.3-error gate. A marker seen by 3-8 cameras whose rays span
+under 15 degrees is placed well across its rays but 15-50 mm off along them (a ring rig's
+marker on the far side of a subject); its centroid in a camera that looks from elsewhere lies
+outside every isotropic gate, so `take_along_depth` searches, for such elongated points, with
+the point's covariance projected into the camera (a Mahalanobis gate), and the point refits
+with the whole-fit test. What stays on ring rigs (docs/results.md, "Ring rigs"): a point may
+keep one ray of a nearby marker that lies within ``distance2d3d_px`` (it is not split or
+rejected), and a marker whose every centroid lies within a narrow cone stays placed off by
+that baseline (at 1 px on ring-64, the oracle's 0.85 %).
 """
 
 from __future__ import annotations

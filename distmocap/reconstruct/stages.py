@@ -12,7 +12,7 @@ import numpy as np
 from scipy.stats import chi2
 
 from ..geometry.camera import Rig, project_ideal
-from ..geometry.triangulate import triangulate
+from ..geometry.triangulate import covariance_gate, point_information, triangulate
 from . import intsets
 from .candidates import compiled_round
 from .frame import Centroids, Hypotheses, by_frame, concat_hypotheses
@@ -22,7 +22,8 @@ from .params import ReconstructionParams
 
 __all__ = ["GATHER_PASSES", "FIRST_GATHER_FACTOR", "DEDUPE_RADIUS_M", "RECOVERY_PASSES",
            "MERGE_RADIUS_FACTOR", "MERGE_RESIDUAL_FACTOR", "LEND_QUANTILE", "FRAGMENT_QUANTILE",
-           "round_candidates", "settle", "take_fragments", "borrow", "finish_frame"]
+           "round_candidates", "settle", "take_fragments", "borrow", "take_along_depth",
+           "finish_frame"]
 
 GATHER_PASSES = 2
 """Back-projection passes of a 2D+2D candidate: the second from the re-triangulated point."""
@@ -296,6 +297,79 @@ def take_fragments(points: Hypotheses, cent: Centroids, rig: Rig, params: Recons
     return grown.take(grown.n_rays >= p.min_rays), int(len(taken))
 
 
+def take_along_depth(points: Hypotheses, cent: Centroids, rig: Rig,
+                     params: ReconstructionParams):
+    """Points placed from a narrow baseline take the free centroids of their marker.
+
+    A marker seen by a few cameras close together (a ring rig's marker on a subject's far side:
+    3-8 rays spanning 7-13 degrees) is placed well across its rays but poorly along them, 15-50
+    mm off at 0.5 px. Its centroid in a camera that looks from elsewhere is then further from
+    the point's projection than the isotropic gates of `take_fragments` and `borrow` (a few
+    camera errors), and stays free. A point is loose when its longest axis of uncertainty
+    exceeds ``sqrt(n)`` times its shortest (n rays; `point_information`): its across-ray
+    uncertainty is about one camera error over ``sqrt(n)``, so its along-ray uncertainty projects
+    to more than one camera error in a camera that looks across. A loose point searches the free
+    centroids of the cameras where it holds no ray with its projected covariance: centroid u in
+    camera c is within the gate when ``r^T S^-1 r <= chi2_2(FRAGMENT_QUANTILE)``, ``r`` its offset
+    from the projection and ``S = J_c cov J_c^T + sigma^2 I``. It takes its nearest
+    (Mahalanobis) centroid per camera, a centroid two points want goes to the nearer, and it is
+    re-triangulated with the outlier test at the `take_fragments` gate and the whole-fit test
+    (rays that fail go free again).
+
+    Returns
+    -------
+    points : Hypotheses
+    n_taken : int, centroids the points hold after their refit that they did not hold before
+    """
+    p = params.settling()
+    sigma = p.camera_error_px
+    if len(points) == 0 or sigma <= 0:
+        return points, 0
+    free = np.flatnonzero(~intsets.isin(cent.gid, points.ray_gid))
+    if len(free) == 0:
+        return points, 0
+    info, elongated = point_information(rig.P, points.ray_ptr, points.ray_cam, points.X)
+    loose = np.flatnonzero(elongated)
+    if len(loose) == 0:
+        return points, 0
+    cov = sigma ** 2 * np.linalg.inv(info[loose])
+    # every (loose point, free centroid) pair in a camera the point holds no ray of
+    k = np.repeat(np.arange(len(loose)), len(free))
+    rows = np.tile(free, len(loose))
+    owner, cam = loose[k], cent.cam[rows]
+    local = np.full(len(points), -1)
+    local[loose] = np.arange(len(loose))
+    mine = local[points.ray_owner] >= 0
+    holds = np.zeros((len(loose), len(rig)), dtype=bool)
+    holds[local[points.ray_owner[mine]], points.ray_cam[mine]] = True
+    held = holds[k, cam]
+    k, owner, rows, cam = k[~held], owner[~held], rows[~held], cam[~held]
+    d2 = covariance_gate(rig.P, points.X[loose], cov, sigma, k, cam, cent.uv[rows])
+    inside = d2 <= _FRAGMENT_CHI ** 2
+    owner, rows, cam, d2 = owner[inside], rows[inside], cam[inside], d2[inside]
+    if len(owner) == 0:
+        return points, 0
+    # the nearest per (point, camera), then per centroid the nearest point
+    order = np.lexsort((d2, cam, owner))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = (owner[order[1:]] != owner[order[:-1]]) | (cam[order[1:]] != cam[order[:-1]])
+    pick = order[first]
+    owner, rows, d2 = owner[pick], rows[pick], d2[pick]
+    order = np.lexsort((d2, rows))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = rows[order[1:]] != rows[order[:-1]]
+    pick = order[first]
+    owner, rows = owner[pick], rows[pick]
+    sort = np.argsort(owner, kind="stable")
+    owner, rows = owner[sort], rows[sort]
+    gained = np.zeros(len(points), dtype=bool)
+    gained[owner] = True
+    grown = add_rays(points, owner, cent, rows)
+    grown = refine(grown, rig.P, sigma * _FRAGMENT_CHI, max_drop=p.max_outlier_drops,
+                   sigma_px=sigma, only=gained)
+    return grown, int(np.count_nonzero(intsets.isin(grown.ray_gid, cent.gid[rows])))
+
+
 def borrow(points: Hypotheses, cent: Centroids, rig: Rig, params: ReconstructionParams, pairs, F,
            grid=None, candidates=None):
     """Markers whose rays a stronger point took: a short candidate borrows the centroids it lacks.
@@ -402,13 +476,14 @@ def borrow(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
 
 def finish_frame(points: Hypotheses, cent: Centroids, rig: Rig, params: ReconstructionParams,
                  pairs, F, recover, grid=None, small=()):
-    """The end of a frame, the same in both modes: settle, recover, take fragments, borrow, C.2.
+    """The end of a frame, the same in both modes: settle, recover, take fragments, borrow, take
+    along the depth, C.2.
 
     `settle` the points over the frame's centroids; then up to ``RECOVERY_PASSES`` times,
     ``recover(free)`` makes points from the centroids no point holds (a wrong claim may have
     hidden a marker whose every centroid the settling set free) and the points are settled
     again with them; then `take_fragments`, `borrow` (over `pairs`, reusing the last recovery's
-    candidates when it made no point), and C.2 for the SMALL hypotheses when two-ray output is
+    candidates when it made no point), `take_along_depth`, and C.2 for the SMALL hypotheses when two-ray output is
     wanted (``min_rays_out < min_rays``); the points with ``min_rays_out`` rays or more go out.
 
     Parameters
@@ -426,7 +501,8 @@ def finish_frame(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstr
     -------
     points : Hypotheses
     small : list of Hypotheses, every SMALL hypothesis made
-    stats : dict, ``merged``, ``fragments_taken``, ``borrowed``
+    stats : dict, ``merged``, ``fragments_taken`` (by `take_fragments` and `take_along_depth`),
+        ``borrowed``
     """
     p = params
     points, merged = settle(points, cent, rig, p, grid)
@@ -445,6 +521,8 @@ def finish_frame(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstr
         merged += n
     points, taken = take_fragments(points, cent, rig, p, grid)
     points, borrowed = borrow(points, cent, rig, p, pairs, F, grid, candidates=unchanged)
+    points, along = take_along_depth(points, cent, rig, p)
+    taken += along
     if p.rays_out < p.min_rays and small:
         extra, _, _ = resolve(concat_hypotheses(small), rig.P, p.rays_out, points.ray_gid)
         points = concat_hypotheses([points, extra])
