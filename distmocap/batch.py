@@ -190,6 +190,9 @@ def _merge_summaries(summaries) -> dict:
                     "dropped_centroids", "compute_s", "wall_s"):
             total[key] += s[key]
         total["lost_frames"] = (total["lost_frames"] + s["lost_frames"])[:100]
+    if len(summaries) > 1 and total.get("camera_error"):
+        # each chunk measured its own frames during its run: no one figure for the capture
+        total["camera_error"] = {k: v for k, v in total["camera_error"].items() if k != "run"}
     total["ms_per_frame"] = 1000.0 * total["compute_s"] / max(total["ok"], 1)
     return total
 

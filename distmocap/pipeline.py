@@ -336,8 +336,15 @@ def camera_error_line(d: dict) -> str:
     text = f"{measured:.3g} px measured ({d['points']} points in {d['frames']} frames{spread})"
     if configured is not None:
         text = f"{configured:.3g} px configured, {text}"
+        if used != configured:
+            text = f"{used:.3g} px used, {text}"
     elif used > measured:
         text = f"{used:.3g} px used (the smallest \"auto\" uses), {text}"
+    run = d.get("run")
+    if run and run.get("rig_px") is not None:
+        text += f"; over the run {run['rig_px']:.3g} px ({run['points']} points)"
+        if run.get("drift_frame") is not None:
+            text += f", {run['drift_px']:.3g} px from frame {run['drift_frame']}"
     return f"camera error: {text}"
 
 
@@ -412,6 +419,11 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
     t_start = time.perf_counter()
     out_path = Path(out_path)
     summary = RunSummary(camera_error=camera_error)
+    monitor = None  # the camera error measured on every frame's points as the run goes
+    if camera_error and camera_error.get("camera_error_px"):
+        from .reconstruct.camera_error import CameraErrorMonitor
+        monitor = CameraErrorMonitor(rig, camera_error["camera_error_px"],
+                                     camera_error.get("outlier_px", float("inf")))
     live = not isinstance(centroids_path, (str, Path))
     if live:
         if frame_slice is not None:
@@ -471,6 +483,10 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
             if status == "ok":
                 summary.ok += 1
                 summary.points += len(points)
+                if monitor is not None:
+                    drift = monitor.observe(f, points)
+                    if drift is not None:
+                        log.warning("%s", drift)
             else:
                 summary.lost += 1
                 summary.lost_frames.append((f, reason))
@@ -526,6 +542,8 @@ def stream_file(rig: Rig, centroids_path, out_path, stream, rate_hz: float = 100
                 account(cf.frame, "lost", len(cf.cam), 0, Hypotheses.empty(), 0.0, reason)
                 out.tick()
     metrics = getattr(stream, "metrics", None)
+    if monitor is not None:
+        summary.camera_error = dict(camera_error, run=monitor.to_dict(rig.names))
     if live and hasattr(centroids_path, "summary"):
         summary.live = centroids_path.summary()
         summary.live["latency_ms"] = (

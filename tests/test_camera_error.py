@@ -14,6 +14,7 @@ from distmocap.cli import main
 from distmocap.geometry.camera import Rig
 from distmocap.reconstruct.camera_error import measure_camera_error, resolve_camera_error
 from distmocap.reconstruct.centralized import CentralizedReconstructor, centroids_from_frame
+from distmocap.reconstruct.frame import Hypotheses
 from distmocap.reconstruct.params import ReconstructionParams
 from distmocap.scene.scenarios import generate_scene, load_scene_config, write_scene
 from distmocap.io.calibration import read_calibration
@@ -84,6 +85,43 @@ def test_auto_resolves_and_a_configured_value_far_off_is_warned(caplog):
     assert not [r for r in caplog.records if "measured" in r.getMessage()]
 
 
+def test_too_few_points_fall_back_with_a_warning(caplog):
+    rig, frames = _frames(0.5, frames=1)
+    few = [frames[0].take(np.flatnonzero(frames[0].cam < 3))]  # three cameras: no 4-ray point
+    with caplog.at_level(logging.WARNING):
+        params, error = resolve_camera_error(ReconstructionParams(), rig, few)
+    assert error.rig_px is None and params.camera_error_px == 0.25
+    assert any("too few well-supported points" in r.getMessage() for r in caplog.records)
+
+
+def test_cli_reports_the_measured_error(tmp_path):
+    cfg = load_scene_config(ROOT / "configs" / "small-5m.toml",
+                            {"detection": {"noise_px": 0.5}, "frames": 4, "seed": 3})
+    write_scene(cfg, tmp_path / "scene")
+    s = tmp_path / "scene"
+    args = ["reconstruct", "--calibration", str(s / "calibration.toml"), "--centroids",
+            str(s / "centroids.csv")]
+    result = CliRunner().invoke(main, args + ["--out", str(tmp_path / "a.csv"), "--json"])
+    assert result.exit_code == 0, result.output
+    d = json.loads(result.output.strip().splitlines()[-1])
+    measured = d["camera_error"]["measured_px"]
+    assert measured == pytest.approx(0.5, rel=0.06)
+    names = read_calibration(s / "calibration.toml").names
+    assert set(d["camera_error"]["per_camera_px"]) == set(names)
+    log = (tmp_path / "a.frames.csv").read_text().splitlines()
+    assert log[0].endswith(",camera_error_px")
+    assert all(line.endswith(f",{measured:.4g}") for line in log[1:])
+    # measured on every frame as the run goes: the run's value, the same points' in each mode
+    run = d["camera_error"]["run"]
+    assert run["frames"] == 4 and run["points"] >= 100 and run["drift_frame"] is None
+    assert run["rig_px"] == pytest.approx(0.5, rel=0.1)
+    assert set(run["per_camera_px"]) <= set(names)
+    result = CliRunner().invoke(main, args + ["--out", str(tmp_path / "b.csv"), "--mode", "tree"])
+    assert result.exit_code == 0, result.output
+    assert f"camera error: {measured:.3g} px measured" in result.output
+    assert "over the run" in result.output
+
+
 def test_a_configured_underestimate_settles_at_the_measured_error():
     # within 1.5x of the measured value the configured one sets the thresholds, and the final
     # settling tests at the measured one
@@ -119,3 +157,41 @@ def test_a_noise_free_rig_uses_the_floor_and_finds_every_marker():
     for f, cent in zip(scene.frames(), frames):
         s = score_frame(f.X, f.n_views, rec.reconstruct(cent).points.X)
         assert s.missed == 0 and s.ghosts == 0
+
+
+@pytest.mark.parametrize("sigma", [0.3, 1.0])
+def test_untruncated_sigma_undoes_the_outlier_cut(sigma):
+    from distmocap.reconstruct.camera_error import untruncated_sigma
+
+    rng = np.random.default_rng(4)
+    r2 = np.sum(rng.normal(0.0, sigma, (100000, 2)) ** 2, axis=1)
+    gate = 1.5 * 0.5  # 3 x a camera error of 0.25 px
+    kept = r2[r2 < gate ** 2]
+    assert untruncated_sigma(np.median(kept), gate) == pytest.approx(sigma, rel=0.03)
+    assert untruncated_sigma(np.median(r2), np.inf) == pytest.approx(sigma, rel=0.03)
+    assert untruncated_sigma(0.5 * gate ** 2, gate) == np.inf
+
+
+def test_the_monitor_reads_the_error_of_each_frame_and_says_once_when_it_drifts():
+    from distmocap.reconstruct.camera_error import CameraErrorMonitor
+
+    rig, frames = _frames(0.3, frames=2, seed=4)
+    params, _ = resolve_camera_error(ReconstructionParams(), rig, frames)
+    rec = CentralizedReconstructor(rig, params)
+    points = [rec.reconstruct(f).points for f in frames]
+    monitor = CameraErrorMonitor(rig, params.camera_error_px, params.distance2d3d)
+    assert [monitor.observe(k, p) for k, p in enumerate(points)] == [None, None]
+    assert monitor.run_px() == pytest.approx(0.3, rel=0.1)
+    # the same points with 2x the centroid error on every ray (a lens fogged): one line, once
+    rng = np.random.default_rng(1)
+    worse = []
+    for p in points:
+        noisy = Hypotheses._raw(p.frame, p.X, p.rms_px, p.ray_ptr, p.ray_gid, p.ray_cam,
+                                p.ray_uv + rng.normal(0.0, 0.5, p.ray_uv.shape))
+        worse.append(noisy)
+    said = [monitor.observe(k, worse[k % 2]) for k in range(2, 400)]
+    lines = [s for s in said if s is not None]
+    assert len(lines) == 1 and "the thresholds use" in lines[0]
+    assert monitor.drift_frame is not None and monitor.recent_px() > 1.5 * 0.3
+    d = monitor.to_dict(rig.names)
+    assert d["drift_frame"] == monitor.drift_frame and d["frames"] == 400

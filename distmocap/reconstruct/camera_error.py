@@ -24,6 +24,11 @@ camera's value is the median over its own rays, shrunk toward its prior with the
 ``PRIOR_RAYS`` rays: the calibration's image error where it states one (`Rig.image_error`),
 else the rig's value; a camera with no measured ray takes its prior. The per-camera values are
 reported; the thresholds use the rig's value.
+
+During the run `CameraErrorMonitor` goes on measuring it on every frame's points, over the
+whole run and over the recent frames, and says when the recent value leaves the one the
+thresholds use by more than ``DISAGREEMENT`` times (a camera knocked, a lens fogged, lighting
+changed); the summary reports both.
 """
 
 from __future__ import annotations
@@ -38,7 +43,8 @@ from ..geometry.camera import Rig, project_ideal
 from .frame import Centroids, concat_hypotheses
 from .params import ReconstructionParams
 
-__all__ = ["CameraError", "measure_camera_error", "resolve_camera_error", "AUTO_FRAMES",
+__all__ = ["CameraError", "CameraErrorMonitor", "measure_camera_error", "resolve_camera_error",
+           "untruncated_sigma", "MONITOR_HALF_LIFE_FRAMES", "AUTO_FRAMES",
            "FIRST_GUESS_PX", "FLOOR_PX", "MEASURE_MIN_RAYS", "PRIOR_RAYS", "DISAGREEMENT"]
 
 logger = logging.getLogger(__name__)
@@ -83,6 +89,7 @@ class CameraError:
     passes : int
     configured_px : float or None, the value the configuration gave (None: "auto")
     used_px : float, the camera error the run uses
+    outlier_px : float, the outlier limit of a ray the run uses (``distance2d3d_px``)
     """
 
     rig_px: float | None
@@ -93,9 +100,11 @@ class CameraError:
     passes: int
     configured_px: float | None = None
     used_px: float = float("nan")
+    outlier_px: float = float("inf")
 
     def to_dict(self, names) -> dict:
         return {"camera_error_px": self.used_px, "measured_px": self.rig_px,
+                "outlier_px": self.outlier_px,
                 "configured_px": self.configured_px, "frames": self.frames,
                 "points": self.points, "passes": self.passes,
                 "per_camera_px": {n: round(float(v), 4) for n, v in
@@ -247,12 +256,15 @@ def resolve_camera_error(params: ReconstructionParams, rig: Rig, frames,
                            "measured value (a configured value below the measured one by more "
                            "than %gx splits markers)", configured, measured, error.frames,
                            error.points, DISAGREEMENT)
-            return params.model_copy(update={"camera_error_px": measured}), error
+            params = params.model_copy(update={"camera_error_px": measured})
+            error.outlier_px = params.distance2d3d
+            return params, error
         if measured is not None and configured > DISAGREEMENT * measured:
             logger.warning("camera_error_px = %.3g px is configured, but %.3g px is measured "
                            "from the first %d frames (%d points): the thresholds follow the "
                            "configured value; \"auto\" would use the measured one", configured,
                            measured, error.frames, error.points)
+        error.outlier_px = params.distance2d3d
         return params, error
     if error.rig_px is not None:
         error.used_px = max(error.rig_px, FLOOR_PX)
@@ -268,4 +280,145 @@ def resolve_camera_error(params: ReconstructionParams, rig: Rig, frames,
         logger.warning("camera_error_px = \"auto\": too few well-supported points in the first "
                        "%d frames (%d) to measure it; %.3g px from %s", error.frames,
                        error.points, error.used_px, why)
-    return params.resolved(error.used_px), error
+    params = params.resolved(error.used_px)
+    error.outlier_px = params.distance2d3d
+    return params, error
+
+
+MONITOR_HALF_LIFE_FRAMES = 100
+"""Frames after which a frame's residuals weigh half in the monitor's recent estimate (1 s at
+100 Hz)."""
+MONITOR_MIN_RAYS = 200
+"""Rays (decayed weight) the recent estimate needs before it is compared with the value used."""
+_R2_EDGES = np.geomspace(1e-8, 1e4, 241)
+"""Bin edges of the monitor's histograms of squared residuals, px^2 (about 9 % wide in px)."""
+
+
+def untruncated_sigma(median_r2: float, gate_px: float) -> float:
+    """The camera error whose residuals, cut at `gate_px`, have the median squared residual
+    `median_r2` (px^2).
+
+    A ray further than the outlier limit from its point's projection was dropped, so the kept
+    residuals are a truncated Rayleigh distribution: for an error ``s`` per axis the median of
+    the kept squared residuals is ``-2 s^2 ln(1 - (1 - exp(-g^2 / 2 s^2)) / 2)``, which grows
+    with ``s`` toward ``g^2 / 2``. Without a gate (``inf``) it is ``2 s^2 ln 2``. Returns inf
+    when the median is at that bound (the error is beyond the gate's reach).
+    """
+    if not np.isfinite(gate_px):
+        return math.sqrt(median_r2 / _CHI2_2_MEDIAN)
+    g2 = gate_px * gate_px
+
+    def median_of(s):
+        return -2.0 * s * s * math.log(1.0 - 0.5 * (1.0 - math.exp(-g2 / (2.0 * s * s))))
+
+    lo = math.sqrt(median_r2 / _CHI2_2_MEDIAN)  # the untruncated reading: a lower bound
+    if median_r2 >= 0.499 * g2:
+        return float("inf")
+    hi = lo
+    while median_of(hi) < median_r2:
+        hi *= 2.0
+        if hi > 1e3 * gate_px:
+            return float("inf")
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if median_of(mid) < median_r2:
+            lo = mid
+        else:
+            hi = mid
+    return 0.5 * (lo + hi)
+
+
+def _histogram_median(counts, edges) -> float:
+    """Median of a histogram (counts over bins `edges`), interpolated within its bin."""
+    total = counts.sum()
+    if total <= 0:
+        return float("nan")
+    cum = np.cumsum(counts)
+    b = int(np.searchsorted(cum, 0.5 * total))
+    before = cum[b - 1] if b else 0.0
+    frac = (0.5 * total - before) / counts[b] if counts[b] > 0 else 0.5
+    return float(edges[b] * (edges[b + 1] / edges[b]) ** frac)  # log-uniform within the bin
+
+
+class CameraErrorMonitor:
+    """The camera error measured on every frame of a run as it goes (events in, lines out).
+
+    Each frame's points (from any mode: the same points give the same figures) feed the
+    dof-corrected squared reprojection residuals of their well-supported points' rays (as
+    `measure_camera_error` reads them) into per-camera histograms: one over the whole run, one
+    whose weights halve every ``MONITOR_HALF_LIFE_FRAMES`` frames (the recent error). The
+    residuals were cut at the outlier limit (`gate_px`) when the points were made, so the
+    readings are corrected for that truncation (`untruncated_sigma`). The first time the recent
+    error leaves ``[used / DISAGREEMENT, used * DISAGREEMENT]`` (with at least
+    ``MONITOR_MIN_RAYS`` rays of weight), `observe` returns one line that names the frame and
+    both values. The thresholds stay those of the run's start: every mode reconstructs with the
+    same numbers, and the distributed nodes have theirs from their start.
+
+    Parameters
+    ----------
+    rig : Rig
+    used_px : float, the camera error the run's thresholds use
+    gate_px : float, the outlier limit of a ray (``distance2d3d_px``), pixels
+    """
+
+    def __init__(self, rig: Rig, used_px: float, gate_px: float):
+        self._P = rig.P
+        self.used_px = float(used_px)
+        self.gate_px = float(gate_px)
+        C, B = len(rig), len(_R2_EDGES) - 1
+        self._min_rays = MEASURE_MIN_RAYS if C >= 2 * MEASURE_MIN_RAYS else 4
+        self._run = np.zeros((C, B))
+        self._recent = np.zeros(B)
+        self._decay = 0.5 ** (1.0 / MONITOR_HALF_LIFE_FRAMES)
+        self.frames = 0
+        self.points = 0
+        self.drift_frame = None
+        self.drift_px = None
+
+    def observe(self, frame: int, points) -> str | None:
+        """Take one frame's points; returns a warning line the first time the recent error
+        disagrees with the value used, else None."""
+        self.frames += 1
+        self._recent *= self._decay
+        if len(points) == 0:
+            return None
+        strong = points.take(np.diff(points.ray_ptr) >= self._min_rays)
+        if len(strong) == 0:
+            return None
+        self.points += len(strong)
+        r2, cam = _residuals(strong, self._P)
+        b = np.clip(np.searchsorted(_R2_EDGES, r2) - 1, 0, len(_R2_EDGES) - 2)
+        B = len(_R2_EDGES) - 1
+        self._run += np.bincount(cam * B + b, minlength=self._run.size).reshape(self._run.shape)
+        self._recent += np.bincount(b, minlength=B)
+        if self.drift_frame is not None or self._recent.sum() < MONITOR_MIN_RAYS:
+            return None
+        recent = self.recent_px()
+        if 1.0 / DISAGREEMENT <= recent / self.used_px <= DISAGREEMENT:
+            return None
+        self.drift_frame, self.drift_px = int(frame), float(recent)
+        return (f"camera error: from frame {frame} the points measure {recent:.3g} px over the "
+                f"last ~{MONITOR_HALF_LIFE_FRAMES} frames, {recent / self.used_px:.2g}x the "
+                f"{self.used_px:.3g} px the thresholds use (set camera_error_px, or rerun with "
+                f"\"auto\" from there)")
+
+    def recent_px(self) -> float:
+        """The camera error of the recent frames, pixels (nan before any ray)."""
+        return untruncated_sigma(_histogram_median(self._recent, _R2_EDGES), self.gate_px)
+
+    def run_px(self, camera: int | None = None) -> float:
+        """The camera error over the whole run, of the rig or of one camera (nan: no ray)."""
+        counts = self._run.sum(axis=0) if camera is None else self._run[camera]
+        return untruncated_sigma(_histogram_median(counts, _R2_EDGES), self.gate_px)
+
+    def to_dict(self, names) -> dict:
+        rays = self._run.sum(axis=1)
+        return {"rig_px": _rounded(self.run_px()), "recent_px": _rounded(self.recent_px()),
+                "frames": self.frames, "points": self.points,
+                "per_camera_px": {n: _rounded(self.run_px(c)) for c, n in enumerate(names)
+                                  if rays[c] > 0},
+                "drift_frame": self.drift_frame, "drift_px": _rounded(self.drift_px)}
+
+
+def _rounded(x):
+    return None if x is None or not np.isfinite(x) else round(float(x), 4)
