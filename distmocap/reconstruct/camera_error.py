@@ -288,6 +288,9 @@ def resolve_camera_error(params: ReconstructionParams, rig: Rig, frames,
 MONITOR_HALF_LIFE_FRAMES = 100
 """Frames after which a frame's residuals weigh half in the monitor's recent estimate (1 s at
 100 Hz)."""
+MONITOR_POINTS = 64
+"""Well-supported points a frame gives the monitor at most (every k-th: about 600 rays a frame,
+90,000 in the recent weight; the cost stays that of a few hundred rays a frame)."""
 MONITOR_MIN_RAYS = 200
 """Rays (decayed weight) the recent estimate needs before it is compared with the value used."""
 _R2_EDGES = np.geomspace(1e-8, 1e4, 241)
@@ -345,7 +348,7 @@ class CameraErrorMonitor:
 
     Each frame's points (from any mode: the same points give the same figures) feed the
     dof-corrected squared reprojection residuals of their well-supported points' rays (as
-    `measure_camera_error` reads them) into per-camera histograms: one over the whole run, one
+    `measure_camera_error` reads them; at most ``MONITOR_POINTS`` points a frame, evenly spread) into per-camera histograms: one over the whole run, one
     whose weights halve every ``MONITOR_HALF_LIFE_FRAMES`` frames (the recent error). The
     residuals were cut at the outlier limit (`gate_px`) when the points were made, so the
     readings are corrected for that truncation (`untruncated_sigma`). The first time the recent
@@ -382,9 +385,10 @@ class CameraErrorMonitor:
         self._recent *= self._decay
         if len(points) == 0:
             return None
-        strong = points.take(np.diff(points.ray_ptr) >= self._min_rays)
+        strong = np.flatnonzero(np.diff(points.ray_ptr) >= self._min_rays)
         if len(strong) == 0:
             return None
+        strong = points.take(strong[::-(-len(strong) // MONITOR_POINTS)])
         self.points += len(strong)
         r2, cam = _residuals(strong, self._P)
         b = np.clip(np.searchsorted(_R2_EDGES, r2) - 1, 0, len(_R2_EDGES) - 2)
