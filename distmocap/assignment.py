@@ -101,6 +101,40 @@ def _local_ranks(comp, values):
     return rank
 
 
+def _one_sided(edges, comp, rows, cols, cost, one_row):
+    """The chosen edge of each component with one row or one column (E,) -> (K,).
+
+    Its cheapest edge; among equal costs the one at the smallest node of the many-node side
+    (``linear_sum_assignment`` on the component's dense matrix scans that side in order and
+    keeps the first minimum), and among repeated edges of that node pair the last one (the
+    dense matrix holds the last of equal costs written)."""
+    other = np.where(one_row, cols, rows)
+    order = np.lexsort((-edges, other, cost, comp))
+    first = np.r_[True, comp[order][1:] != comp[order][:-1]]
+    return edges[order[first]]
+
+
+def _two_by_two(edges, comp, rows, cols, cost):
+    """The chosen edges of components of two rows and two columns (E,): (chosen edges,
+    components solved). A node pair's cost is its cheapest edge's (the last of equal ones, as
+    the dense matrix holds); the matching of the smaller summed cost wins; components whose
+    two matchings cost the same are left unsolved."""
+    key = _local_ranks(comp, rows) * 2 + _local_ranks(comp, cols)
+    order = np.lexsort((-edges, cost, key, comp))
+    first = np.r_[True, (comp[order][1:] != comp[order][:-1]) |
+                  (key[order][1:] != key[order][:-1])]
+    best = order[first]
+    ids, local = np.unique(comp[best], return_inverse=True)
+    D = np.full((len(ids), 4), np.inf)
+    at = np.full((len(ids), 4), -1, np.int64)
+    D[local, key[best]] = cost[best]
+    at[local, key[best]] = edges[best]
+    straight, crossed = D[:, 0] + D[:, 3], D[:, 1] + D[:, 2]
+    take = np.where((straight < crossed)[:, None], at[:, [0, 3]], at[:, [1, 2]])
+    done = straight != crossed
+    return take[done].ravel(), ids[done]
+
+
 def sparse_assignment(rows, cols, cost, n_rows: int, n_cols: int) -> np.ndarray:
     """The edges of an optimal one-to-one matching.
 
@@ -125,12 +159,30 @@ def sparse_assignment(rows, cols, cost, n_rows: int, n_cols: int) -> np.ndarray:
         raise ValueError(f"rows must be in 0..{n_rows - 1} and cols in 0..{n_cols - 1}")
     comp, n_r, n_c = _components(rows, cols, int(n_rows), int(n_cols))
     chosen = [np.flatnonzero(comp < 0)]
+    # a component with one row (or one column) takes its cheapest edge: vectorized, with the
+    # Hungarian method's choice among equal costs (`_one_sided`)
+    one = np.flatnonzero(comp >= 0)
+    one = one[np.minimum(n_r, n_c)[comp[one]] == 1]
+    if len(one):
+        chosen.append(_one_sided(one, comp[one], rows[one], cols[one], cost[one],
+                                 n_r[comp[one]] == 1))
+    # 2 x 2 components: the cheaper of their two perfect matchings (every connected 2 x 2
+    # graph has one); a tie goes to the Hungarian method below
+    solved = np.minimum(n_r, n_c) == 1
+    square = np.flatnonzero(comp >= 0)
+    square = square[(n_r[comp[square]] == 2) & (n_c[comp[square]] == 2)]
+    if len(square):
+        picked, done = _two_by_two(square, comp[square], rows[square], cols[square],
+                                   cost[square])
+        chosen.append(picked)
+        solved[done] = True
     hard = np.flatnonzero(comp >= 0)
+    hard = hard[~solved[comp[hard]]]
     edges = hard[np.argsort(comp[hard], kind="stable")]  # by component, ascending within
     ptr = np.searchsorted(comp[edges], np.arange(len(n_r) + 1))
     local_r = _local_ranks(comp[edges], rows[edges])
     local_c = _local_ranks(comp[edges], cols[edges])
-    for k in range(len(n_r)):
+    for k in np.flatnonzero(~solved):
         sel = edges[ptr[k]:ptr[k + 1]]
         ri, ci = local_r[ptr[k]:ptr[k + 1]], local_c[ptr[k]:ptr[k + 1]]
         gate = (float(cost[sel].max()) + 1.0) * (min(n_r[k], n_c[k]) + 1) * 2.0

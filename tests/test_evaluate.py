@@ -363,3 +363,20 @@ def test_sparse_assignment_equals_per_component_hungarian(seed):
     assert len(set(rows[chosen])) == len(chosen) == len(set(cols[chosen]))
     with pytest.raises(ValueError):
         sparse_assignment(np.array([n_rows]), np.array([0]), np.array([1.0]), n_rows, n_cols)
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_sparse_assignment_of_many_small_components_equals_the_hungarian_method(seed):
+    """Sparse graphs of mostly one-row, one-column and 2 x 2 components (the settling's: a
+    point with two centroids in its gate, two points at one centroid), equal costs and repeated
+    edges included: the same edges as the Hungarian method per component."""
+    from distmocap.assignment import sparse_assignment
+
+    rng = np.random.default_rng(100 + seed)
+    n_rows, n_cols, E = 300, 280, 260
+    rows = rng.integers(0, n_rows, E)
+    cols = rng.integers(0, n_cols, E)
+    cost = rng.integers(0, 3, E).astype(float) if seed % 2 else rng.uniform(0, 9, E)
+    rows[:30], cols[:30] = rows[30:60], cols[30:60]  # repeated edges
+    chosen = sparse_assignment(rows, cols, cost, n_rows, n_cols)
+    assert chosen.tolist() == _reference_assignment(rows, cols, cost, n_rows, n_cols)
