@@ -314,11 +314,12 @@ def take_along_depth(points: Hypotheses, cent: Centroids, rig: Rig,
     from the projection and ``S = J_c cov J_c^T + sigma^2 I``. It takes its nearest
     (Mahalanobis) centroid per camera, a centroid two points want goes to the nearer, and it is
     re-triangulated with the outlier test at the `take_fragments` gate and the whole-fit test
-    (rays that fail go free again).
+    (taken rays that fail go free again); a point whose refit drops one of the rays it had, or
+    that the refit loses, stays as it was.
 
     Returns
     -------
-    points : Hypotheses
+    points : Hypotheses (those that stayed as they were after the others)
     n_taken : int, centroids the points hold after their refit that they did not hold before
     """
     p = params.settling()
@@ -365,9 +366,18 @@ def take_along_depth(points: Hypotheses, cent: Centroids, rig: Rig,
     gained = np.zeros(len(points), dtype=bool)
     gained[owner] = True
     grown = add_rays(points, owner, cent, rows)
-    grown = refine(grown, rig.P, sigma * _FRAGMENT_CHI, max_drop=p.max_outlier_drops,
-                   sigma_px=sigma, only=gained)
-    return grown, int(np.count_nonzero(intsets.isin(grown.ray_gid, cent.gid[rows])))
+    refit, kept = refine(grown, rig.P, sigma * _FRAGMENT_CHI, max_drop=p.max_outlier_drops,
+                         sigma_px=sigma, only=gained, return_kept=True)
+    # a point keeps what it took only when its refit keeps every ray it had: a wrong centroid
+    # along its rays that passes the fit while pushing out one of its own is not taken
+    idx = np.flatnonzero(kept)
+    span = int(max(points.ray_gid.max(), cent.gid.max())) + 1
+    lost = ~intsets.isin(points.ray_owner * span + points.ray_gid,
+                         idx[refit.ray_owner] * span + refit.ray_gid)
+    revert = ~kept
+    revert[points.ray_owner[lost]] = True
+    out = concat_hypotheses([refit.take(~revert[idx]), points.take(np.flatnonzero(revert))])
+    return out, int(len(out.ray_gid) - len(points.ray_gid))
 
 
 def borrow(points: Hypotheses, cent: Centroids, rig: Rig, params: ReconstructionParams, pairs, F,
