@@ -266,13 +266,7 @@ def take_fragments(points: Hypotheses, cent: Centroids, rig: Rig, params: Recons
     owner, rows, dist = owner[ok], rows[ok], dist[ok]
     if len(owner) == 0:
         return points, 0
-    order = np.lexsort((dist, rows))  # per centroid the nearest host first
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = rows[order[1:]] != rows[order[:-1]]
-    pick = order[first]
-    owner, rows = owner[pick], rows[pick]
-    sort = np.argsort(owner, kind="stable")
-    owner, rows = owner[sort], rows[sort]
+    owner, rows = _to_the_nearest(owner, rows, dist)
     gained = np.zeros(len(points), dtype=bool)
     gained[owner] = True
     grown = add_rays(points, owner, cent, rows)
@@ -295,6 +289,18 @@ def take_fragments(points: Hypotheses, cent: Centroids, rig: Rig, params: Recons
     grown = drop_rays(grown, lose)
     grown = refine(grown, rig.P, p.distance2d3d, max_drop=0, only=losers)
     return grown.take(grown.n_rays >= p.min_rays), int(len(taken))
+
+
+def _to_the_nearest(owner, rows, dist):
+    """Candidate takes (point `owner` takes centroid `rows`, at `dist`), each centroid to its
+    nearest point: the (owner, rows) kept, by owner (stable)."""
+    order = np.lexsort((dist, rows))
+    first = np.ones(len(order), dtype=bool)
+    first[1:] = rows[order[1:]] != rows[order[:-1]]
+    pick = order[first]
+    owner, rows = owner[pick], rows[pick]
+    sort = np.argsort(owner, kind="stable")
+    return owner[sort], rows[sort]
 
 
 def take_along_depth(points: Hypotheses, cent: Centroids, rig: Rig,
@@ -355,14 +361,7 @@ def take_along_depth(points: Hypotheses, cent: Centroids, rig: Rig,
     first = np.ones(len(order), dtype=bool)
     first[1:] = (owner[order[1:]] != owner[order[:-1]]) | (cam[order[1:]] != cam[order[:-1]])
     pick = order[first]
-    owner, rows, d2 = owner[pick], rows[pick], d2[pick]
-    order = np.lexsort((d2, rows))
-    first = np.ones(len(order), dtype=bool)
-    first[1:] = rows[order[1:]] != rows[order[:-1]]
-    pick = order[first]
-    owner, rows = owner[pick], rows[pick]
-    sort = np.argsort(owner, kind="stable")
-    owner, rows = owner[sort], rows[sort]
+    owner, rows = _to_the_nearest(owner[pick], rows[pick], d2[pick])
     gained = np.zeros(len(points), dtype=bool)
     gained[owner] = True
     grown = add_rays(points, owner, cent, rows)
