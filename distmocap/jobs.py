@@ -238,7 +238,7 @@ def reconstruct_capture(mode, rig, centroids, out, params, plan=None, runtime=No
         first = first_frames(rig, centroids)
     else:
         from .reconstruct.camera_error import AUTO_FRAMES
-        from .reconstruct.centralized import centroids_from_frame
+        from .reconstruct.frame import centroids_from_frame
         first = [centroids_from_frame(f.frame, f.cam, f.uv, rig)
                  for f in centroids.first_frames(AUTO_FRAMES)]
     params, camera_error = resolve_camera_error(params, rig, first)

@@ -29,7 +29,7 @@ from .errors import DistmocapError, NodeFailed
 from .geometry.camera import Rig
 from .io.centroids import count_frames, iter_centroids
 from .io.recon import ReconFrame, ReconWriter
-from .reconstruct.centralized import centroids_from_frame
+from .reconstruct.frame import centroids_from_frame
 from .reconstruct.frame import Hypotheses
 from .reconstruct.stream import LocalStream
 

@@ -13,7 +13,7 @@ import _common as common
 import numpy as np
 
 from distmocap.plan.affinity import make_plan
-from distmocap.reconstruct.centralized import centroids_from_frame
+from distmocap.reconstruct.frame import centroids_from_frame
 from distmocap.reconstruct.params import ReconstructionParams
 from distmocap.reconstruct.tree import TreeReconstructor
 
@@ -80,7 +80,7 @@ def _frame_table(tables, f: int):
     from distmocap.reconstruct.frame import Centroids
 
     c = tables[f % len(tables)]
-    return Centroids._raw(np.full(len(c), f, np.int64), c.cam, c.uv, c.gid)
+    return Centroids.unchecked(np.full(len(c), f, np.int64), c.cam, c.uv, c.gid)
 
 
 def _batched(tables, start: int, batch: int):

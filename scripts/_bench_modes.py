@@ -20,11 +20,9 @@ import numpy as np
 
 from distmocap.evaluate import score_frame
 from distmocap.plan.affinity import make_plan
-from distmocap.plan.volume import CaptureVolume, visibility_grid
-from distmocap.reconstruct.centralized import (
-    CentralizedReconstructor,
-    centroids_from_frame,
-)
+from distmocap.geometry.volume import CaptureVolume, visibility_grid
+from distmocap.reconstruct.centralized import CentralizedReconstructor
+from distmocap.reconstruct.frame import centroids_from_frame
 from distmocap.reconstruct.params import ReconstructionParams
 from distmocap.reconstruct.tree import TreeReconstructor
 from distmocap.scene.scenarios import generate_scene, load_scene_config

@@ -13,10 +13,8 @@ import _common as common
 import numpy as np
 
 from distmocap.plan.affinity import make_plan
-from distmocap.reconstruct.centralized import (
-    CentralizedReconstructor,
-    centroids_from_frame,
-)
+from distmocap.reconstruct.centralized import CentralizedReconstructor
+from distmocap.reconstruct.frame import centroids_from_frame
 from distmocap.reconstruct.params import ReconstructionParams
 from distmocap.reconstruct.tree import TreeReconstructor
 

@@ -317,7 +317,7 @@ def scenario_frames(scenario: str, n_frames: int, sigma_px: float):
     """(rig, centroid tables of `n_frames` generated frames) of a configs/ scenario."""
     import _common as common
 
-    from distmocap.reconstruct.centralized import centroids_from_frame
+    from distmocap.reconstruct.frame import centroids_from_frame
     from distmocap.scene.scenarios import generate_scene, load_scene_config
 
     path = common.scenario_path(scenario)
@@ -346,7 +346,7 @@ def measure_tree(scenario: str, sigma_px: float = 0.25, n_frames: int = 16,
     import time
 
     from distmocap.plan.affinity import make_plan
-    from distmocap.plan.volume import visibility_grid
+    from distmocap.geometry.volume import visibility_grid
     from distmocap.reconstruct.centralized import CentralizedReconstructor
     from distmocap.reconstruct.frame import Centroids, Hypotheses, stack_frames
     from distmocap.reconstruct.params import ReconstructionParams

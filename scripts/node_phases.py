@@ -27,7 +27,7 @@ from _bench_centralized import _prepare  # noqa: E402
 from _bench_modes import _grid  # noqa: E402
 
 from distmocap.plan.affinity import make_plan  # noqa: E402
-from distmocap.reconstruct.centralized import centroids_from_frame  # noqa: E402
+from distmocap.reconstruct.frame import centroids_from_frame  # noqa: E402
 from distmocap.reconstruct.params import ReconstructionParams  # noqa: E402
 from distmocap.reconstruct.tree import TreeReconstructor  # noqa: E402
 

@@ -53,10 +53,8 @@ import numpy as np
 
 from distmocap.evaluate import score_frame
 from distmocap.geometry.triangulate import triangulate
-from distmocap.reconstruct.centralized import (
-    CentralizedReconstructor,
-    centroids_from_frame,
-)
+from distmocap.reconstruct.centralized import CentralizedReconstructor
+from distmocap.reconstruct.frame import centroids_from_frame
 from distmocap.reconstruct.params import ReconstructionParams
 from distmocap.scene.scenarios import generate_scene, load_scene_config
 

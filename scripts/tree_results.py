@@ -48,11 +48,9 @@ import numpy as np
 import results as accuracy  # scripts/results.py: the scorings of the centralized section
 
 from distmocap.plan.affinity import make_plan
-from distmocap.plan.volume import CaptureVolume, visibility_grid
-from distmocap.reconstruct.centralized import (
-    CentralizedReconstructor,
-    centroids_from_frame,
-)
+from distmocap.geometry.volume import CaptureVolume, visibility_grid
+from distmocap.reconstruct.centralized import CentralizedReconstructor
+from distmocap.reconstruct.frame import centroids_from_frame
 from distmocap.reconstruct.params import ReconstructionParams
 from distmocap.reconstruct.tree import (
     LEVEL_KEYS,

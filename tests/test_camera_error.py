@@ -13,7 +13,8 @@ from click.testing import CliRunner
 from distmocap.cli import main
 from distmocap.geometry.camera import Rig
 from distmocap.reconstruct.camera_error import measure_camera_error, resolve_camera_error
-from distmocap.reconstruct.centralized import CentralizedReconstructor, centroids_from_frame
+from distmocap.reconstruct.centralized import CentralizedReconstructor
+from distmocap.reconstruct.frame import centroids_from_frame
 from distmocap.reconstruct.params import ReconstructionParams
 from distmocap.scene.scenarios import generate_scene, load_scene_config, write_scene
 from distmocap.io.calibration import read_calibration
@@ -107,11 +108,11 @@ def test_cli_reports_the_measured_error(tmp_path):
 def test_a_configured_underestimate_settles_at_the_measured_error():
     rig, frames = _frames(0.6)
     params, error = resolve_camera_error(ReconstructionParams(camera_error_px=0.25), rig, frames)
-    assert params.camera_error_px == 0.25 and params.sampson == 0.75
+    assert params.camera_error_px == 0.25 and params.sampson_tol_px == 0.75
     assert params.measured_error_px == error.rig_px
     settling = params.settling()
     assert settling.camera_error_px == pytest.approx(0.6, rel=0.06)
-    assert settling.distance2d3d == 3 * settling.camera_error_px
+    assert settling.distance2d3d_tol_px == 3 * settling.camera_error_px
     # an overestimate keeps its value everywhere; "auto" has nothing to raise
     over, _ = resolve_camera_error(ReconstructionParams(camera_error_px=1.0), rig, frames)
     assert over.settling().camera_error_px == 1.0

@@ -53,7 +53,7 @@ def kernel_index_paths() -> list:
 
     from numba.core.registry import CPUDispatcher
 
-    for name in ("distmocap.reconstruct.kernels", "distmocap.plan.volume",
+    for name in ("distmocap.reconstruct.kernels", "distmocap.geometry.volume",
                  "distmocap.assignment", "distmocap.geometry.triangulate"):
         importlib.import_module(name)
     paths = set()

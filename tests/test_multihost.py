@@ -113,7 +113,7 @@ def workers(tmp_path):
 
 
 def reconstruction_scene(n_cameras=8, n_frames=6, seed=11):
-    from distmocap.reconstruct.centralized import centroids_from_frame
+    from distmocap.reconstruct.frame import centroids_from_frame
 
     rng = np.random.default_rng(seed)
     rig = ring_rig(n_cameras, radius=3.5)

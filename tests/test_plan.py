@@ -19,7 +19,7 @@ from distmocap.plan.affinity import (affinity, angle_cost, angle_matrix, build_t
                                      greedy_pairs, group_matrix, make_plan, plan_random,
                                      random_pairs, volume_matrix)
 from distmocap.plan.tree import Plan, PlanNode
-from distmocap.plan.volume import visibility_grid
+from distmocap.geometry.volume import visibility_grid
 
 from conftest import make_rig, ring_rig
 

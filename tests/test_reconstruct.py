@@ -7,7 +7,8 @@ import pytest
 from scipy.spatial import cKDTree
 
 from distmocap.geometry.epipolar import fundamental_matrices, sampson_px
-from distmocap.reconstruct.centralized import (CentralizedReconstructor, centroids_from_frame)
+from distmocap.reconstruct.centralized import CentralizedReconstructor
+from distmocap.reconstruct.frame import centroids_from_frame
 from distmocap.reconstruct.frame import (Centroids, Hypotheses, concat_hypotheses,
                                          stack_frames)
 from distmocap.reconstruct.kernels import (gather_rays, match_pairs, merge_close, refine,
@@ -449,7 +450,8 @@ def test_refine_only_flagged_equals_refine_of_all(seed):
 def test_nearest_neighbours_equal_kdtree_query(seed):
     """merge_close's neighbour sweep finds what a KD-tree query for k neighbours finds: the
     nearest other point (of the other side) within the radius, if among the k nearest."""
-    from distmocap.reconstruct.kernels import _frame_offset_points, _nearest_neighbours
+    from distmocap.reconstruct.kernels.cluster import _nearest_neighbours
+    from distmocap.reconstruct.kernels.slots import _frame_offset_points
     rng = np.random.default_rng(seed)
     H = 400
     centres = rng.uniform(-1, 1, (40, 3))
@@ -498,6 +500,19 @@ def test_intsets_equal_numpy(a, b):
     np.testing.assert_array_equal(inverse, want_inverse.ravel())
     assert intsets.has_duplicates(a) == (len(np.unique(a)) != len(a))
     assert intsets.unique(a).dtype == a.dtype
+
+
+@settings(max_examples=300, deadline=None)
+@given(_ids, _ids)
+def test_intsets_lookup_finds_each_querys_key(keys, queries):
+    keys = np.unique(np.asarray(keys, dtype=np.int64))[::-1].copy()  # distinct, not sorted
+    queries = np.asarray(queries, dtype=np.int64)
+    values = np.arange(len(keys), dtype=np.int64) * 7 + 3
+    where = {k: v for k, v in zip(keys.tolist(), values.tolist())}
+    want = np.array([where.get(q, -1) for q in queries.tolist()], dtype=np.int64)
+    got = intsets.lookup(keys, values, queries)
+    assert got.dtype == np.int64
+    np.testing.assert_array_equal(got, want)
 
 
 def test_intsets_refuse_floats():
@@ -678,7 +693,7 @@ def test_gather_rays_equals_brute_force(seed):
 def test_nearest_and_carried_hits_equal_a_fresh_search(seed):
     """The nearest hits taken from an all-hits search are what nearest=True finds; hits carried
     over to moved, dropped and reordered points are what a new search finds."""
-    from distmocap.reconstruct.kernels import _nearest_hits, carry_hits
+    from distmocap.reconstruct.kernels.gather import _nearest_hits, carry_hits
 
     rng = np.random.default_rng(seed)
     rig = ring_rig(6)
@@ -769,7 +784,8 @@ def test_add_rays_appends_in_given_order():
 
 def test_take_drop_and_unique_rays_keep_rays_with_their_points():
     """take (indices, repeats, masks), drop_rays and _unique_rays against per-hypothesis lists."""
-    from distmocap.reconstruct.kernels import _unique_rays, drop_rays
+    from distmocap.reconstruct.kernels import drop_rays
+    from distmocap.reconstruct.kernels.rays import _unique_rays
 
     rng = np.random.default_rng(11)
     n_rays = rng.integers(0, 6, 20)
@@ -810,7 +826,7 @@ def test_one_ray_per_camera_keeps_the_nearest_ray_of_each_camera():
     """Of two rays of one camera the one with the smaller residual stays (the first among equal
     residuals); hypotheses without a repeated camera are untouched."""
     from distmocap.geometry.triangulate import triangulate
-    from distmocap.reconstruct.kernels import _one_ray_per_camera
+    from distmocap.reconstruct.kernels.rays import _one_ray_per_camera
 
     rng = np.random.default_rng(3)
     rig = ring_rig(8)
@@ -866,7 +882,7 @@ def round_candidates_chain(alive, rig, p, pairs, F, grid):
     while start < len(use):
         end = max(start + 1, int(np.searchsorted(csum, csum[start] + p.pair_budget,
                                                  side="right")) - 1)
-        a, b, _, _ = match_pairs(alive, F, pairs, p.sampson, C, only=use[start:end])
+        a, b, _, _ = match_pairs(alive, F, pairs, p.sampson_tol_px, C, only=use[start:end])
         ia.append(a)
         ib.append(b)
         start = end
@@ -879,7 +895,7 @@ def round_candidates_chain(alive, rig, p, pairs, F, grid):
     moved = None
     unfinished = np.zeros(len(hyp), dtype=bool)
     for gather_pass in range(GATHER_PASSES):
-        radius = p.distance2d3d * (FIRST_GATHER_FACTOR if gather_pass == 0 else 1.0)
+        radius = p.distance2d3d_tol_px * (FIRST_GATHER_FACTOR if gather_pass == 0 else 1.0)
         if search:
             owner, rows, _ = gather_rays(hyp, alive, rig, radius, grid, index=index, only=moved)
         else:
@@ -888,14 +904,14 @@ def round_candidates_chain(alive, rig, p, pairs, F, grid):
         redo = unfinished.copy()
         redo[owner] = True
         n_before = hyp.n_rays
-        hyp, kept = refine(hyp, rig.P, p.distance2d3d, max_drop=p.max_outlier_drops, only=redo,
+        hyp, kept = refine(hyp, rig.P, p.distance2d3d_tol_px, max_drop=p.max_outlier_drops, only=redo,
                            return_kept=True)
         moved = redo[kept]
         unfinished = moved & (n_before[kept] - hyp.n_rays >= max(p.max_outlier_drops, 1))
         if gather_pass == 0:
             rank = np.empty(len(hyp))
             rank[score_order(hyp)] = np.arange(len(hyp))
-            keep = dedupe_close(hyp, min(p.distance3d, DEDUPE_RADIUS_M), rank)
+            keep = dedupe_close(hyp, min(p.distance3d_tol_m, DEDUPE_RADIUS_M), rank)
             hyp, moved, unfinished = hyp.take(keep), moved[keep], unfinished[keep]
     return hyp, len(ia)
 
@@ -911,7 +927,7 @@ def test_compiled_round_equals_the_chain_of_kernel_calls(rng, monkeypatch, with_
     import distmocap.reconstruct.node as node_mod
     import distmocap.reconstruct.stages as stages_mod
     from distmocap.plan.affinity import make_plan
-    from distmocap.plan.volume import visibility_grid
+    from distmocap.geometry.volume import visibility_grid
     from distmocap.reconstruct.tree import TreeReconstructor
 
     rig = ring_rig(10)
@@ -961,7 +977,8 @@ def test_merge_close_compiled_equals_the_chain_of_calls(rng, with_side, sigma):
     # two centroids of one camera (a split blob): the compiled rounds give the chain's result,
     # array for array
     from distmocap.geometry.triangulate import rms_residual, triangulate
-    from distmocap.reconstruct.kernels import MERGE_CHI2_3DOF, _merge_close_rounds
+    from distmocap.reconstruct.kernels import MERGE_CHI2_3DOF
+    from distmocap.reconstruct.kernels.merge import _merge_close_rounds
 
     rig = ring_rig(10)
     X = spread_points(rng, 30, [-1, -1, 0.3], [1, 1, 1.7], min_sep=0.05)

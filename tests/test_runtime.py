@@ -496,7 +496,7 @@ def test_latency_policy_drops_frames_and_reports_them(tmp_path):
 def test_distributed_equals_the_in_process_tree(tmp_path):
     from conftest import observe
 
-    from distmocap.reconstruct.centralized import centroids_from_frame
+    from distmocap.reconstruct.frame import centroids_from_frame
     from distmocap.reconstruct.params import ReconstructionParams
     from distmocap.reconstruct.tree import TreeReconstructor
 
@@ -851,9 +851,11 @@ import importlib, sys
 import numpy as np
 from numba.core.registry import CPUDispatcher
 from distmocap.runtime.forkserver import warm_kernels
-MODULES = ["distmocap.reconstruct.kernels", "distmocap.reconstruct.frame",
-           "distmocap.reconstruct.intsets", "distmocap.geometry.triangulate",
-           "distmocap.plan.volume", "distmocap.assignment"]
+import distmocap.reconstruct.kernels
+MODULES = ["distmocap.reconstruct.frame", "distmocap.reconstruct.intsets",
+           "distmocap.reconstruct.candidates", "distmocap.reconstruct.camera_pair",
+           "distmocap.geometry.triangulate", "distmocap.geometry.volume", "distmocap.assignment"]
+MODULES += sorted(m for m in sys.modules if m.startswith("distmocap.reconstruct.kernels."))
 def compiled():
     return {m + "." + k: len(v.signatures) for m in MODULES
             for k, v in vars(importlib.import_module(m)).items() if isinstance(v, CPUDispatcher)}
@@ -862,7 +864,7 @@ before = compiled()
 sys.path.insert(0, sys.argv[1])
 from conftest import observe, ring_rig, spread_points
 from distmocap.plan.affinity import make_plan
-from distmocap.reconstruct.centralized import centroids_from_frame
+from distmocap.reconstruct.frame import centroids_from_frame
 from distmocap.reconstruct.frame import concat_centroids
 from distmocap.reconstruct.node import NodeOutput
 from distmocap.reconstruct.params import ReconstructionParams

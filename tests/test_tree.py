@@ -9,7 +9,8 @@ from distmocap.evaluate import score_frame
 from distmocap.geometry.triangulate import triangulate
 from distmocap.plan.affinity import make_plan
 from distmocap.plan.tree import Plan, PlanNode
-from distmocap.reconstruct.centralized import CentralizedReconstructor, centroids_from_frame
+from distmocap.reconstruct.centralized import CentralizedReconstructor
+from distmocap.reconstruct.frame import centroids_from_frame
 from distmocap.reconstruct.frame import (Centroids, Hypotheses, concat_centroids,
                                          concat_hypotheses)
 from distmocap.reconstruct.node import NodeOutput, NodeStats, cross_pairs, node_step
@@ -790,7 +791,7 @@ def test_level_stats_table_and_markers_by_level(rng):
 
 
 def test_markers_by_level_counts_only_big_hypotheses_with_enough_rays_of_the_marker():
-    from distmocap.reconstruct.centralized import FrameResult
+    from distmocap.reconstruct.frame import FrameResult
     # level 1: a BIG hypothesis with 2 rays of marker 0 and one of marker 1 (a ghost): nothing;
     # level 2: one with 3 rays of marker 0 (found), level 3: marker 1 found
     big_rays = [(np.array([0, 3]), np.array([0, 1, 3])),

@@ -34,8 +34,8 @@ import numpy as np
 
 from ..errors import ConfigError
 from ..geometry.camera import Rig
+from ..geometry.volume import CaptureVolume, VisibilityGrid, visibility_grid
 from .tree import STRATEGIES, Plan, PlanNode
-from .volume import CaptureVolume, VisibilityGrid, visibility_grid
 
 __all__ = ["ANGLE_WEIGHT", "VOLUME_WEIGHT", "VOXEL_M", "Affinity", "affinity", "angle_cost",
            "angle_matrix", "build_tree", "greedy_pairs", "group_matrix", "make_plan",

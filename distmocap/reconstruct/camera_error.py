@@ -195,7 +195,7 @@ def measure_camera_error(rig: Rig, frames, params: ReconstructionParams,
 def first_frames(rig: Rig, centroids_path, count: int = AUTO_FRAMES) -> list:
     """The first `count` frames with centroids of a centroid file, as reconstructor tables."""
     from ..io.centroids import iter_centroids
-    from .centralized import centroids_from_frame
+    from .frame import centroids_from_frame
 
     out = []
     for cf in iter_centroids(centroids_path, rig):

@@ -19,8 +19,8 @@ from numba import njit
 
 from ..geometry.triangulate import MIN_ANGLE_DEG, rcond_for_angle, camera_table_of
 from .frame import Centroids, Hypotheses
-from .candidates import _cent_arrays, _own, _round
-from .kernels import _resolve_passes, _segment_rays
+from .candidates import _cent_arrays, _round
+from .kernels import owned, resolve_passes, segment_rays
 
 __all__ = ["pair_round"]
 
@@ -51,12 +51,12 @@ def pair_round(cent: Centroids, pair, F, P, sampson_px: float, dedupe_radius_m: 
     small : Hypotheses, two-ray points, no centroid in two, in `resolve`'s output order
     n_candidates : int, epipolar candidates
     """
-    P = _own(P, np.float64)
+    P = owned(P, np.float64)
     ptr, gid, cam, uv, frame, X, rms, n_cand = _pair_round(
-        *_cent_arrays(cent), _own(pair, np.int64).reshape(1, 2),
-        _own(F, np.float64).reshape(1, 3, 3), len(P), camera_table_of(P), rcond_for_angle(MIN_ANGLE_DEG),
+        *_cent_arrays(cent), owned(pair, np.int64).reshape(1, 2),
+        owned(F, np.float64).reshape(1, 3, 3), len(P), camera_table_of(P), rcond_for_angle(MIN_ANGLE_DEG),
         float(sampson_px), float(dedupe_radius_m))
-    return Hypotheses._raw(frame, X, rms, ptr, gid, cam, uv), int(n_cand)
+    return Hypotheses.unchecked(frame, X, rms, ptr, gid, cam, uv), int(n_cand)
 
 
 @njit(cache=True, nogil=True)
@@ -88,10 +88,10 @@ def _pair_round(frame, cam, uv, gid, pairs, F, n_cameras, table, rcond, max_err,
                 G += 1
             local[srt[i]] = G
         taken = np.zeros(G + 1, np.bool_)
-    acc, _, Xr, rmsr, n, rix = _resolve_passes(table, rcond, 1, h_ptr, local,
-                                               h_cam.astype(np.int64), h_uv, h_X, h_rms, taken,
-                                               2, 64)
-    o_ptr, o_gid, o_cam, o_uv = _segment_rays(acc, h_ptr, n, rix, h_gid, h_cam, h_uv)
+    acc, _, Xr, rmsr, n, rix = resolve_passes(table, rcond, 1, h_ptr, local,
+                                              h_cam.astype(np.int64), h_uv, h_X, h_rms, taken,
+                                              2, 64)
+    o_ptr, o_gid, o_cam, o_uv = segment_rays(acc, h_ptr, n, rix, h_gid, h_cam, h_uv)
     A = len(acc)
     o_frame = np.empty(A, np.int64)
     o_X = np.empty((A, 3))

@@ -4,8 +4,8 @@
 recovery pass, every tree node's 2D+2D. As a chain of numpy and compiled calls it cost about
 0.4-0.6 ms a call whatever its data (thesis-256, single frames; a frame runs it about 70 times
 in the tree); `compiled_round` is the same chain in one compiled call over the CSR arrays,
-with the same compiled bodies (`_epipolar_candidates`, `triangulate_csr`, `_cell_grid`,
-`_project_search`, `_add_rays_csr`, `drop_worst_csr`, `_score_order`, `_close_components`)
+with the same compiled bodies (`epipolar_candidates`, `triangulate_csr`, `cell_grid`,
+`project_search`, `add_rays_csr`, `drop_worst_csr`, `rank_by_score`, `close_components`)
 in the same order, so that its output is the same, array for array (tests/test_reconstruct.py
 compares it with the chain of calls it replaces).
 
@@ -32,23 +32,23 @@ from numba import njit
 from ..geometry.triangulate import (MIN_ANGLE_DEG, drop_worst_csr, rcond_for_angle, camera_table_of,
                                     rms_csr, triangulate_csr)
 from .frame import Centroids, Hypotheses
-from .kernels import (CELLS_PER_CENTROID, FRAME_SEPARATION_M, _add_rays_csr, _cell_grid,
-                      _close_components, _concat_csr, _epipolar_candidates, _own,
-                      _project_search, _resolve_passes, _score_order, _segment_rays,
-                      _slot_x_sort, _take_csr)
+from .kernels import (CELLS_PER_CENTROID, FRAME_SEPARATION_M, add_rays_csr, cell_grid,
+                      close_components, concat_csr, epipolar_candidates, owned,
+                      project_search, resolve_passes, rank_by_score, segment_rays,
+                      slot_x_order, take_csr)
 
 __all__ = ["compiled_association", "compiled_claims", "compiled_round"]
 
 
 def _hyp_arrays(hyp: Hypotheses) -> tuple:
-    return (_own(hyp.frame, np.int64), _own(hyp.X, np.float64), _own(hyp.rms_px, np.float64),
-            _own(hyp.ray_ptr, np.int64), _own(hyp.ray_gid, np.int64),
-            _own(hyp.ray_cam, np.int32), _own(hyp.ray_uv, np.float64))
+    return (owned(hyp.frame, np.int64), owned(hyp.X, np.float64), owned(hyp.rms_px, np.float64),
+            owned(hyp.ray_ptr, np.int64), owned(hyp.ray_gid, np.int64),
+            owned(hyp.ray_cam, np.int32), owned(hyp.ray_uv, np.float64))
 
 
 def _cent_arrays(cent: Centroids) -> tuple:
-    return (_own(cent.frame, np.int64), _own(cent.cam, np.int32), _own(cent.uv, np.float64),
-            _own(cent.gid, np.int64))
+    return (owned(cent.frame, np.int64), owned(cent.cam, np.int32), owned(cent.uv, np.float64),
+            owned(cent.gid, np.int64))
 
 
 def _scene_arrays(rig, grid) -> tuple:
@@ -63,10 +63,10 @@ def _scene_arrays(rig, grid) -> tuple:
         lo, voxel_m, shape = np.zeros(3), 1.0, (1, 1, 1)
         itype = np.int32  # scipy's index type: one compiled version for both
         indptr, indices = np.array([0, C]), np.arange(C)
-    P = _own(rig.P, np.float64)
-    return (camera_table_of(P), rcond_for_angle(MIN_ANGLE_DEG), P, _own(rig.centers, np.float64),
-            _own(rig.d_min, np.float64), _own(rig.d_max, np.float64), _own(lo, np.float64),
-            voxel_m, _own(shape, np.int64), _own(indptr, itype), _own(indices, itype))
+    P = owned(rig.P, np.float64)
+    return (camera_table_of(P), rcond_for_angle(MIN_ANGLE_DEG), P, owned(rig.centers, np.float64),
+            owned(rig.d_min, np.float64), owned(rig.d_max, np.float64), owned(lo, np.float64),
+            voxel_m, owned(shape, np.int64), owned(indptr, itype), owned(indices, itype))
 
 
 def compiled_round(cent: Centroids, rig, pairs, F, grid, sampson_px: float, pair_budget: int,
@@ -96,12 +96,12 @@ def compiled_round(cent: Centroids, rig, pairs, F, grid, sampson_px: float, pair
     table, rcond, P, centers, d_min, d_max, lo, voxel_m, shape, indptr, indices = \
         _scene_arrays(rig, grid)
     (frame, X, rms, ptr, gid, cam, uv), n = _round(
-        *_cent_arrays(cent), _own(pairs, np.int64).reshape(-1, 2),
-        _own(F, np.float64).reshape(-1, 3, 3), len(rig), float(sampson_px), int(pair_budget),
+        *_cent_arrays(cent), owned(pairs, np.int64).reshape(-1, 2),
+        owned(F, np.float64).reshape(-1, 3, 3), len(rig), float(sampson_px), int(pair_budget),
         table, rcond, P, centers, d_min, d_max, lo, voxel_m, shape, indptr, indices,
         float(first_radius_px), float(radius_px), int(max_drop), float(dedupe_radius_m),
         int(gather_passes))
-    return Hypotheses._raw(frame, X, rms, ptr, gid, cam, uv), int(n)
+    return Hypotheses.unchecked(frame, X, rms, ptr, gid, cam, uv), int(n)
 
 
 @njit(cache=True, nogil=True)
@@ -133,7 +133,7 @@ def _refine_flagged(redo, frame, X, rms, ptr, gid, cam, uv, table, rcond, outlie
             s_uv[k, 0], s_uv[k, 1] = uv[r, 0], uv[r, 1]
             k += 1
     sX, sres, skeep = drop_worst_csr(table, s_ptr, s_cam, s_uv, 1, rcond, outlier_px,
-                                      max_drop, np.zeros(0))
+                                     max_drop, np.zeros(0))
     # per hypothesis its new ray count, position and residual
     n_new = ptr[1:] - ptr[:-1]
     X2 = X.copy()
@@ -244,8 +244,8 @@ def _round(frame, cam, uv, gid, pairs, F, n_cameras, max_err, budget, table, rco
                     va[nv], vb[nv], vp[nv] = a_, b_, q
                     nv += 1
         if nv:
-            a, bb, _, _ = _epipolar_candidates(uv, order, start, counts, va[:nv], vb[:nv],
-                                               vp[:nv], F, max_err)
+            a, bb, _, _ = epipolar_candidates(uv, order, start, counts, va[:nv], vb[:nv],
+                                              vp[:nv], F, max_err)
             ia = np.concatenate((ia, a))
             ib = np.concatenate((ib, bb))
         s0 = e0
@@ -293,8 +293,8 @@ def _round(frame, cam, uv, gid, pairs, F, n_cameras, max_err, budget, table, rco
             n_cams += 1
     search = n_cams > 2
     if search:
-        box, dims, cell_ptr, cell_row, cell_uv = _cell_grid(keys, uv, B * C,
-                                                             CELLS_PER_CENTROID)
+        box, dims, cell_ptr, cell_row, cell_uv = cell_grid(keys, uv, B * C,
+                                                           CELLS_PER_CENTROID)
     else:
         box, dims = np.zeros((0, 5)), np.zeros((0, 3), np.int64)
         cell_ptr, cell_row, cell_uv = np.zeros(1, np.int64), np.zeros(0, np.int64), \
@@ -310,16 +310,16 @@ def _round(frame, cam, uv, gid, pairs, F, n_cameras, max_err, budget, table, rco
         rows = np.zeros(0, np.int64)
         if search and H:
             hslot = np.minimum(np.searchsorted(frames, f_), max(B - 1, 0))
-            o, r, _ = _project_search(X_, moved, hslot, ptr_, cam_, True, cam_ok, lo, voxel_m,
-                                      shape, indptr, indices, P, centers, d_min, d_max, C, uv,
-                                      box, dims, cell_ptr, cell_row, cell_uv, rad, True)
+            o, r, _ = project_search(X_, moved, hslot, ptr_, cam_, True, cam_ok, lo, voxel_m,
+                                     shape, indptr, indices, P, centers, d_min, d_max, C, uv,
+                                     box, dims, cell_ptr, cell_row, cell_uv, rad, True)
             same = np.empty(len(o), np.bool_)
             for i in range(len(o)):
                 same[i] = frame[r[i]] == f_[o[i]]
             owner, rows = o[same], r[same]
         if len(owner):
-            ptr_, gid_, cam_, uv_ = _add_rays_csr(ptr_, gid_, cam_, uv_, owner, rows, gid, cam,
-                                                  uv)
+            ptr_, gid_, cam_, uv_ = add_rays_csr(ptr_, gid_, cam_, uv_, owner, rows, gid, cam,
+                                                 uv)
         redo = unfinished.copy()
         for i in range(len(owner)):
             redo[owner[i]] = True
@@ -335,7 +335,7 @@ def _round(frame, cam, uv, gid, pairs, F, n_cameras, max_err, budget, table, rco
         H = len(hyp[0])
         if gather_pass == 0 and H > 1:
             f_, X_, rms_ = hyp[0], hyp[1], hyp[2]
-            order_s = _score_order(np.arange(H), n_after, rms_)
+            order_s = rank_by_score(np.arange(H), n_after, rms_)
             rank = np.empty(H)
             for i in range(H):
                 rank[order_s[i]] = i
@@ -343,9 +343,9 @@ def _round(frame, cam, uv, gid, pairs, F, n_cameras, max_err, budget, table, rco
             Y = X_.copy()
             for i in range(H):
                 Y[i, 2] += hs[i] * FRAME_SEPARATION_M
-            keep = np.flatnonzero(_close_components(Y, _slot_x_sort(hs, Y[:, 0].copy()), hs,
-                                                    dedupe_radius, rank))
-            hyp = _take_csr(keep, hyp[0], hyp[1], hyp[2], hyp[3], hyp[4], hyp[5], hyp[6])
+            keep = np.flatnonzero(close_components(Y, slot_x_order(hs, Y[:, 0].copy()), hs,
+                                                   dedupe_radius, rank))
+            hyp = take_csr(keep, hyp[0], hyp[1], hyp[2], hyp[3], hyp[4], hyp[5], hyp[6])
             moved, unfinished = moved[keep], unfinished[keep]
             H = len(keep)
     return hyp, N
@@ -380,10 +380,10 @@ def compiled_association(hyp: Hypotheses, alive: Centroids, rig, grid, groups, c
     table, rcond, P, centers, d_min, d_max, lo, voxel_m, shape, indptr, indices = \
         _scene_arrays(rig, grid)
     (frame, X, rms, ptr, gid, cam, uv), n = _associate(
-        *_hyp_arrays(hyp), *_cent_arrays(alive), _own(groups, np.int64),
-        _own(cameras, np.bool_), len(rig), table, rcond, P, centers, d_min, d_max, lo, voxel_m,
+        *_hyp_arrays(hyp), *_cent_arrays(alive), owned(groups, np.int64),
+        owned(cameras, np.bool_), len(rig), table, rcond, P, centers, d_min, d_max, lo, voxel_m,
         shape, indptr, indices, float(radius_px), float(outlier_px), int(max_drop))
-    return Hypotheses._raw(frame, X, rms, ptr, gid, cam, uv), int(n)
+    return Hypotheses.unchecked(frame, X, rms, ptr, gid, cam, uv), int(n)
 
 
 @njit(cache=True, nogil=True)
@@ -394,8 +394,8 @@ def _associate(h_frame, h_X, h_rms, h_ptr, h_gid, h_cam, h_uv, frame, cam, uv, g
     C = n_cameras
     frames, slot = _slots(frame)
     B = len(frames)
-    box, dims, cell_ptr, cell_row, cell_uv = _cell_grid(slot * C + cam, uv, B * C,
-                                                         CELLS_PER_CENTROID)
+    box, dims, cell_ptr, cell_row, cell_uv = cell_grid(slot * C + cam, uv, B * C,
+                                                       CELLS_PER_CENTROID)
     hslot = np.minimum(np.searchsorted(frames, h_frame), max(B - 1, 0))
     owner = np.zeros(0, np.int64)
     rows = np.zeros(0, np.int64)
@@ -405,9 +405,9 @@ def _associate(h_frame, h_X, h_rms, h_ptr, h_gid, h_cam, h_uv, frame, cam, uv, g
         if not active.any() or not cameras[g].any():
             continue
         searched = True
-        o, r, _ = _project_search(h_X, active, hslot, h_ptr, h_cam, True, cameras[g], lo,
-                                  voxel_m, shape, indptr, indices, P, centers, d_min, d_max, C,
-                                  uv, box, dims, cell_ptr, cell_row, cell_uv, radius, True)
+        o, r, _ = project_search(h_X, active, hslot, h_ptr, h_cam, True, cameras[g], lo,
+                                 voxel_m, shape, indptr, indices, P, centers, d_min, d_max, C,
+                                 uv, box, dims, cell_ptr, cell_row, cell_uv, radius, True)
         same = np.empty(len(o), np.bool_)
         for i in range(len(o)):
             same[i] = frame[r[i]] == h_frame[o[i]]
@@ -417,18 +417,18 @@ def _associate(h_frame, h_X, h_rms, h_ptr, h_gid, h_cam, h_uv, frame, cam, uv, g
         return (h_frame, h_X, h_rms, h_ptr, h_gid, h_cam, h_uv), 0
     ptr, rgid, rcam, ruv = h_ptr, h_gid, h_cam, h_uv
     if len(owner):
-        ptr, rgid, rcam, ruv = _add_rays_csr(h_ptr, h_gid, h_cam, h_uv, owner, rows, gid, cam,
-                                             uv)
+        ptr, rgid, rcam, ruv = add_rays_csr(h_ptr, h_gid, h_cam, h_uv, owner, rows, gid, cam,
+                                            uv)
     changed = groups == 2
     for i in range(len(owner)):
         changed[owner[i]] = True
     same_ = np.flatnonzero(~changed)
     moved = np.flatnonzero(changed)
-    a = _take_csr(same_, h_frame, h_X, h_rms, ptr, rgid, rcam, ruv)
-    b = _take_csr(moved, h_frame, h_X, h_rms, ptr, rgid, rcam, ruv)
+    a = take_csr(same_, h_frame, h_X, h_rms, ptr, rgid, rcam, ruv)
+    b = take_csr(moved, h_frame, h_X, h_rms, ptr, rgid, rcam, ruv)
     b, _ = _refine_flagged(np.ones(len(moved), np.bool_), b[0], b[1], b[2], b[3], b[4], b[5],
                            b[6], table, rcond, outlier_px, max_drop)
-    return _concat_csr(a, b), len(owner)  # the unchanged ones, then the refined
+    return concat_csr(a, b), len(owner)  # the unchanged ones, then the refined
 
 
 def compiled_claims(hyp: Hypotheses, alive: Centroids, rig, grid, pairs, F, p):
@@ -457,13 +457,13 @@ def compiled_claims(hyp: Hypotheses, alive: Centroids, rig, grid, pairs, F, p):
     table, rcond, P, centers, d_min, d_max, lo, voxel_m, shape, indptr, indices = \
         _scene_arrays(rig, grid)
     big, small, n = _claims(
-        _hyp_arrays(hyp), *_cent_arrays(alive), _own(pairs, np.int64).reshape(-1, 2),
-        _own(F, np.float64).reshape(-1, 3, 3), len(rig), float(p.sampson), int(p.pair_budget),
-        table, rcond, P, centers, d_min, d_max, lo, voxel_m, shape, indptr, indices,
-        float(FIRST_GATHER_FACTOR * p.distance2d3d), float(p.distance2d3d),
-        int(p.max_outlier_drops), float(min(p.distance3d, DEDUPE_RADIUS_M)), int(GATHER_PASSES),
-        int(p.min_rays))
-    return Hypotheses._raw(*big), Hypotheses._raw(*small), int(n)
+        _hyp_arrays(hyp), *_cent_arrays(alive), owned(pairs, np.int64).reshape(-1, 2),
+        owned(F, np.float64).reshape(-1, 3, 3), len(rig), float(p.sampson_tol_px),
+        int(p.pair_budget), table, rcond, P, centers, d_min, d_max, lo, voxel_m, shape, indptr,
+        indices, float(FIRST_GATHER_FACTOR * p.distance2d3d_tol_px), float(p.distance2d3d_tol_px),
+        int(p.max_outlier_drops), float(min(p.distance3d_tol_m, DEDUPE_RADIUS_M)),
+        int(GATHER_PASSES), int(p.min_rays))
+    return Hypotheses.unchecked(*big), Hypotheses.unchecked(*small), int(n)
 
 
 _RESOLVE_SLACK, _RESOLVE_FLOOR = 64, 65536
@@ -500,12 +500,12 @@ def _resolve_csr(h, claimed_in, table, rcond, min_rays):  # pragma: no cover
         taken = np.zeros(len(values), np.bool_)
         for i in range(Q):
             taken[rank[R + i]] = True
-    acc, dem, X2, rms2, n, rix = _resolve_passes(table, rcond, 1, ptr, local,
-                                                 cam.astype(np.int64), uv, X, rms, taken,
-                                                 min_rays, 64)
+    acc, dem, X2, rms2, n, rix = resolve_passes(table, rcond, 1, ptr, local,
+                                                cam.astype(np.int64), uv, X, rms, taken,
+                                                min_rays, 64)
     out = []
     for ids in (acc, dem):
-        o_ptr, o_gid, o_cam, o_uv = _segment_rays(ids, ptr, n, rix, gid, cam, uv)
+        o_ptr, o_gid, o_cam, o_uv = segment_rays(ids, ptr, n, rix, gid, cam, uv)
         o_frame = np.empty(len(ids), np.int64)
         o_X = np.empty((len(ids), 3))
         o_rms = np.empty(len(ids))
@@ -535,6 +535,6 @@ def _claims(h, frame, cam, uv, gid, pairs, F, n_cameras, max_err, budget, table,
     cand, N = _round(frame[rows], cam[rows], uv[rows], gid[rows], pairs, F, n_cameras, max_err,
                      budget, table, rcond, P, centers, d_min, d_max, lo, voxel_m, shape, indptr,
                      indices, first_radius, radius, max_drop, dedupe_radius, gather_passes)
-    big2, small, claimed = _resolve_csr(_concat_csr(cand, small), claimed, table, rcond, min_rays)
+    big2, small, claimed = _resolve_csr(concat_csr(cand, small), claimed, table, rcond, min_rays)
     small, _, _ = _resolve_csr(small, claimed, table, rcond, 2)
-    return _concat_csr(big1, big2), small, N
+    return concat_csr(big1, big2), small, N

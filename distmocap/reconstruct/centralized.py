@@ -2,7 +2,7 @@
 
 Per frame:
 
-1. Every centroid is undistorted to ideal pixels (`centroids_from_frame`).
+1. Every centroid is undistorted to ideal pixels (`frame.centroids_from_frame`).
 2. C.1 — camera pairs are taken in order of how much capture volume they share (pairs that
    share none are never tried). For each pair, the free centroid pairs whose Sampson error is
    under ``sampson_px`` are triangulated; each two-ray point is back-projected into every other
@@ -42,44 +42,18 @@ placed 17-105 mm off by that narrow baseline (at 1 px on ring-64, the oracle's 0
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..geometry.camera import Rig
 from ..geometry.epipolar import fundamental_matrices
-from ..plan.volume import CaptureVolume, VisibilityGrid, visibility_grid
-from .frame import Centroids, Hypotheses, concat_hypotheses
+from ..geometry.volume import CaptureVolume, VisibilityGrid, visibility_grid
+from .frame import Centroids, FrameResult, Hypotheses, concat_hypotheses
 from .kernels import resolve
 from .params import ReconstructionParams
 from .stages import finish_frame, round_candidates
 
-__all__ = ["centroids_from_frame", "CentralizedReconstructor", "FrameResult", "pair_order"]
-
-
-def centroids_from_frame(frame: int, cam, uv_distorted, rig: Rig, gid_offset: int = 0) -> Centroids:
-    """The centroid table of one frame as it enters the reconstructor (undistorted once).
-
-    A centroid that cannot be undistorted (non-finite, or where the lens model folds over) is
-    left out; the others keep their row as global id, so ``len(result) < len(cam)`` tells how many
-    were dropped.
-
-    Parameters
-    ----------
-    frame : int, capture frame number
-    cam : (K,) int, camera index of each centroid
-    uv_distorted : (K, 2) float, pixels as the cameras report them
-    rig : Rig
-    gid_offset : int, first global id (ids are ``gid_offset + row``)
-    """
-    cam = np.asarray(cam, dtype=np.int32)
-    K = len(cam)
-    uv = rig.undistort(cam, np.asarray(uv_distorted, dtype=float)) if K else np.zeros((0, 2))
-    gid = np.arange(gid_offset, gid_offset + K, dtype=np.int64)
-    ok = np.all(np.isfinite(uv), axis=1)
-    if not ok.all():
-        cam, uv, gid = cam[ok], uv[ok], gid[ok]
-    return Centroids(np.full(len(cam), frame, np.int64), cam, uv, gid)
+__all__ = ["CentralizedReconstructor", "pair_order"]
 
 
 def pair_order(grid: VisibilityGrid, cameras=None) -> np.ndarray:
@@ -125,16 +99,6 @@ def pair_order(grid: VisibilityGrid, cameras=None) -> np.ndarray:
         layer[k] = L
     order = np.argsort(layer, kind="stable")
     return np.stack([a[order], b[order]], axis=1).astype(np.int64)
-
-
-@dataclass
-class FrameResult:
-    """What the reconstructor made of one frame."""
-
-    frame: int
-    points: Hypotheses
-    n_centroids: int
-    stats: dict = field(default_factory=dict)
 
 
 class CentralizedReconstructor:

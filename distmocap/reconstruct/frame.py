@@ -12,17 +12,23 @@ Per frame everything is arrays (struct of arrays, never a Python object per poin
 
 Claiming a centroid (the thesis's "marking") is dropping its gid from the alive table; merging two
 hypotheses is concatenating their ray lists.
+
+What enters and leaves every mode: `centroids_from_frame` makes a frame's table from the
+centroids as the cameras report them (undistorted once), and a reconstructor returns a
+`FrameResult` per frame.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit
 
-__all__ = ["Centroids", "Hypotheses", "by_frame", "concat_hypotheses", "concat_centroids",
-           "stack_frames", "unstack_frames"]
+from ..geometry.camera import Rig
+
+__all__ = ["Centroids", "FrameResult", "Hypotheses", "by_frame", "centroids_from_frame",
+           "concat_hypotheses", "concat_centroids", "stack_frames", "unstack_frames"]
 
 _I4, _I8, _F8 = np.dtype(np.int32), np.dtype(np.int64), np.dtype(np.float64)
 
@@ -64,7 +70,7 @@ class Centroids:
     @classmethod
     def empty(cls):
         return cls.unchecked(np.zeros(0, np.int64), np.zeros(0, np.int32), np.zeros((0, 2)),
-                        np.zeros(0, np.int64))
+                             np.zeros(0, np.int64))
 
     @classmethod
     def unchecked(cls, frame, cam, uv, gid) -> "Centroids":
@@ -77,12 +83,10 @@ class Centroids:
         object.__setattr__(obj, "gid", np.asarray(gid, dtype=np.int64))
         return obj
 
-    _raw = unchecked  # the name reconstruct.kernels and reconstruct.node use (same package)
-
     def take(self, index) -> "Centroids":
         """Rows `index` (bool mask or integer indices)."""
         return Centroids.unchecked(self.frame[index], self.cam[index], self.uv[index],
-                              self.gid[index])
+                                   self.gid[index])
 
 
 @dataclass(frozen=True, eq=False)
@@ -139,13 +143,11 @@ class Hypotheses:
             object.__setattr__(obj, name, value)
         return obj
 
-    _raw = unchecked  # the name reconstruct.kernels and reconstruct.node use (same package)
-
     @classmethod
     def empty(cls):
         return cls.unchecked(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0),
-                        np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int32),
-                        np.zeros((0, 2)))
+                             np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int32),
+                             np.zeros((0, 2)))
 
     @property
     def n_rays(self) -> np.ndarray:
@@ -161,7 +163,7 @@ class Hypotheses:
         """Hypotheses `index` (bool mask or integer indices), rays carried along."""
         index = np.asarray(index)
         index = np.flatnonzero(index) if index.dtype == bool else index.astype(np.int64,
-                                                                                copy=False)
+                                                                               copy=False)
         frame = self.frame[index]  # IndexError here, before the compiled part
         if len(index) and index.min() < 0:  # numpy's negative indices, for the compiled part
             index = np.where(index < 0, index + len(self), index)
@@ -208,12 +210,12 @@ def concat_hypotheses(parts) -> Hypotheses:
         ptrs.append(p.ray_ptr[1:] + shift)
         shift += p.ray_ptr[-1]
     return Hypotheses.unchecked(np.concatenate([p.frame for p in parts]),
-                      np.concatenate([p.X for p in parts]),
-                      np.concatenate([p.rms_px for p in parts]),
-                      np.concatenate(ptrs),
-                      np.concatenate([p.ray_gid for p in parts]),
-                      np.concatenate([p.ray_cam for p in parts]),
-                      np.concatenate([p.ray_uv for p in parts]))
+                                np.concatenate([p.X for p in parts]),
+                                np.concatenate([p.rms_px for p in parts]),
+                                np.concatenate(ptrs),
+                                np.concatenate([p.ray_gid for p in parts]),
+                                np.concatenate([p.ray_cam for p in parts]),
+                                np.concatenate([p.ray_uv for p in parts]))
 
 
 def by_frame(hyp: Hypotheses, *along):
@@ -245,9 +247,9 @@ def concat_centroids(parts) -> Centroids:
     if len(parts) == 1:
         return parts[0]
     return Centroids.unchecked(np.concatenate([p.frame for p in parts]),
-                          np.concatenate([p.cam for p in parts]),
-                          np.concatenate([p.uv for p in parts]),
-                          np.concatenate([p.gid for p in parts]))
+                               np.concatenate([p.cam for p in parts]),
+                               np.concatenate([p.uv for p in parts]),
+                               np.concatenate([p.gid for p in parts]))
 
 
 def stack_frames(tables) -> tuple:
@@ -309,3 +311,38 @@ def unstack_frames(cent: Centroids, hyp: Hypotheses, frames, offsets) -> list:
                            h.ray_uv)
         out.append((c, h))
     return out
+
+
+def centroids_from_frame(frame: int, cam, uv_distorted, rig: Rig, gid_offset: int = 0) -> Centroids:
+    """The centroid table of one frame as it enters the reconstructor (undistorted once).
+
+    A centroid that cannot be undistorted (non-finite, or where the lens model folds over) is
+    left out; the others keep their row as global id, so ``len(result) < len(cam)`` tells how many
+    were dropped.
+
+    Parameters
+    ----------
+    frame : int, capture frame number
+    cam : (K,) int, camera index of each centroid
+    uv_distorted : (K, 2) float, pixels as the cameras report them
+    rig : Rig
+    gid_offset : int, first global id (ids are ``gid_offset + row``)
+    """
+    cam = np.asarray(cam, dtype=np.int32)
+    K = len(cam)
+    uv = rig.undistort(cam, np.asarray(uv_distorted, dtype=float)) if K else np.zeros((0, 2))
+    gid = np.arange(gid_offset, gid_offset + K, dtype=np.int64)
+    ok = np.all(np.isfinite(uv), axis=1)
+    if not ok.all():
+        cam, uv, gid = cam[ok], uv[ok], gid[ok]
+    return Centroids(np.full(len(cam), frame, np.int64), cam, uv, gid)
+
+
+@dataclass
+class FrameResult:
+    """What the reconstructor made of one frame."""
+
+    frame: int
+    points: Hypotheses
+    n_centroids: int
+    stats: dict = field(default_factory=dict)

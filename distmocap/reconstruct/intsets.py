@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["isin", "unique", "unique_inverse", "has_duplicates"]
+__all__ = ["isin", "unique", "unique_inverse", "has_duplicates", "lookup", "dense_span"]
 
 # A table costs about its span in memory traffic; hashing or sorting costs tens of ns per
 # element. Membership only clears and indexes the table (cheap per span element); the others
@@ -23,8 +23,10 @@ _ISIN_SLACK, _ISIN_FLOOR = 256, 65536
 _SCAN_SLACK, _SCAN_FLOOR = 16, 4096
 
 
-def _range(*arrays, slack=_SCAN_SLACK, floor=_SCAN_FLOOR):
-    """(lo, span) over the arrays, or None when a table would not pay (or no elements)."""
+def dense_span(*arrays, slack=_SCAN_SLACK, floor=_SCAN_FLOOR):
+    """(lo, span) over the arrays: a table indexed by ``value - lo`` holds every value of
+    them; None when the span exceeds ``slack * n + floor`` (n values: a table would not pay)
+    or the arrays are empty."""
     lo = hi = None
     n = 0
     for a in arrays:
@@ -55,7 +57,7 @@ def isin(a, b) -> np.ndarray:
     a, b = _ints(a), _ints(b)
     if len(a) == 0 or len(b) == 0:
         return np.zeros(len(a), dtype=bool)
-    r = _range(a, b, slack=_ISIN_SLACK, floor=_ISIN_FLOOR)
+    r = dense_span(a, b, slack=_ISIN_SLACK, floor=_ISIN_FLOOR)
     if r is None:
         return np.isin(a, b)
     lo, span = r
@@ -67,7 +69,7 @@ def isin(a, b) -> np.ndarray:
 def unique(a) -> np.ndarray:
     """``np.unique(a)`` for an integer array: sorted distinct values, a's dtype."""
     a = _ints(a)
-    r = _range(a)
+    r = dense_span(a)
     if r is None:
         return np.unique(a)
     lo, span = r
@@ -79,7 +81,7 @@ def unique(a) -> np.ndarray:
 def unique_inverse(a) -> tuple:
     """``np.unique(a, return_inverse=True)`` for an integer array: (values, inverse int64)."""
     a = _ints(a)
-    r = _range(a)
+    r = dense_span(a)
     if r is None:
         values, inverse = np.unique(a, return_inverse=True)
         return values, inverse.astype(np.int64, copy=False).ravel()
@@ -94,8 +96,33 @@ def unique_inverse(a) -> tuple:
 def has_duplicates(a) -> bool:
     """True when some value occurs twice in the integer array `a`."""
     a = _ints(a)
-    r = _range(a)
+    r = dense_span(a)
     if r is None:
         return len(np.unique(a)) != len(a)
     lo, span = r
     return bool((np.bincount(a - lo, minlength=span) > 1).any())
+
+
+def lookup(keys, values, queries, missing=-1) -> np.ndarray:
+    """The value of each query's key: (Q,) int64, ``values[i]`` where ``keys[i] == queries[q]``,
+    `missing` where no key equals it.
+
+    keys : (N,) int, distinct; values : (N,) int; queries : (Q,) int
+    """
+    keys, queries = _ints(keys), _ints(queries)
+    values = np.asarray(values, dtype=np.int64)
+    out = np.full(len(queries), missing, np.int64)
+    if len(keys) == 0 or len(queries) == 0:
+        return out
+    r = dense_span(keys, queries)
+    if r is not None:
+        lo, span = r
+        table = np.full(span, missing, np.int64)
+        table[keys - lo] = values
+        return table[queries - lo]
+    order = np.argsort(keys, kind="stable")
+    sorted_keys = keys[order]
+    at = np.minimum(np.searchsorted(sorted_keys, queries), len(keys) - 1)
+    hit = sorted_keys[at] == queries
+    out[hit] = values[order[at[hit]]]
+    return out

@@ -304,8 +304,8 @@ def node_step(left: NodeOutput, right: NodeOutput, rig: Rig, params: Reconstruct
     hyp, side = by_frame(hyp, side)  # locality of the searches over a batch
     merged_n = 0
     if len(left.hyp) and len(right.hyp):
-        hyp, merged_n = merge_close(hyp, P, p.distance3d, side=side,
-                                    max_residual_px=MERGE_RESIDUAL_FACTOR * p.distance2d3d,
+        hyp, merged_n = merge_close(hyp, P, p.distance3d_tol_m, side=side,
+                                    max_residual_px=MERGE_RESIDUAL_FACTOR * p.distance2d3d_tol_px,
                                     sigma_px=p.camera_error_px)
     H = len(hyp)
     is_merged = np.arange(H) >= H - merged_n
@@ -319,7 +319,7 @@ def node_step(left: NodeOutput, right: NodeOutput, rig: Rig, params: Reconstruct
         groups = np.where(is_merged, 2, np.where(on_right, 1, 0))
         hyp, associated = compiled_association(
             hyp, alive, rig, grid, groups, np.stack([mask_r, mask_l, mask_l | mask_r]),
-            FIRST_GATHER_FACTOR * p.distance2d3d, p.distance2d3d, p.max_outlier_drops)
+            FIRST_GATHER_FACTOR * p.distance2d3d_tol_px, p.distance2d3d_tol_px, p.max_outlier_drops)
     # claims: every centroid to at most one BIG hypothesis, best first; then 2D+2D: epipolar
     # pairs across the children over the centroids still alive, and the claims of its BIG
     # points; SMALL hypotheses lose the rays BIG ones claimed and are made one-to-one too (best
@@ -450,8 +450,8 @@ def _camera_pair_step(alive: Centroids, rig: Rig, p: ReconstructionParams, pairs
     none = np.zeros(0, np.int64)
     small, n_candidates = Hypotheses.empty(), 0
     if len(pairs) and len(alive) >= 2:
-        small, n_candidates = pair_round(alive, pairs[0], F[0], rig.P, p.sampson,
-                                         min(p.distance3d, DEDUPE_RADIUS_M))
+        small, n_candidates = pair_round(alive, pairs[0], F[0], rig.P, p.sampson_tol_px,
+                                         min(p.distance3d_tol_m, DEDUPE_RADIUS_M))
     stats = NodeStats(
         node=-1, level=0, compute_s=0.0, n2d_in=len(alive), n2d_deleted=0, n2d_out=len(alive),
         n3d_in=0, n3d_big=0, n3d_small=len(small), merged=0, associated=0,
@@ -512,7 +512,7 @@ def _resolve(hyp, P, min_rays, claimed):
 
 def _pool(alive: Centroids, hyp: Hypotheses) -> Centroids:
     """Every centroid a node holds: the alive ones and its hypotheses' rays, once per gid."""
-    rays = Centroids._raw(hyp.frame[hyp.ray_owner], hyp.ray_cam, hyp.ray_uv, hyp.ray_gid)
+    rays = Centroids.unchecked(hyp.frame[hyp.ray_owner], hyp.ray_cam, hyp.ray_uv, hyp.ray_gid)
     if len(rays) == 0:
         return alive
     rays = rays.take(~intsets.isin(rays.gid, alive.gid))  # alive ones are listed once already

@@ -83,7 +83,7 @@ class ReconstructionParams(StrictModel):
         return self.camera_error_px == AUTO
 
     @property
-    def sigma(self) -> float:
+    def sigma_px(self) -> float:
         """The camera error in pixels (resolved parameters only)."""
         if self.is_auto:
             raise ValueError("camera_error_px is \"auto\": measure it first "
@@ -98,32 +98,37 @@ class ReconstructionParams(StrictModel):
         """The parameters of the final settling: the camera error raised to the measured one
         where that is larger (`measured_error_px`)."""
         m = self.measured_error_px
-        if m is None or self.is_auto or m <= self.sigma:
+        if m is None or self.is_auto or m <= self.sigma_px:
             return self
         return self.model_copy(update={"camera_error_px": float(m)})
 
     def require_resolved(self) -> "ReconstructionParams":
         """These parameters, checked to hold a camera error in pixels (not ``"auto"``)."""
-        self.sigma
+        self.sigma_px
         return self
 
     @property
-    def sampson(self) -> float:
+    def sampson_tol_px(self) -> float:
+        """The Sampson gate in use, pixels: `sampson_px`, else 3 camera errors."""
         return self.sampson_px if self.sampson_px is not None else \
-            SAMPSON_FACTOR * self.sigma
+            SAMPSON_FACTOR * self.sigma_px
 
     @property
-    def distance2d3d(self) -> float:
+    def distance2d3d_tol_px(self) -> float:
+        """The back-projection radius and ray outlier limit in use, pixels: `distance2d3d_px`,
+        else 3 camera errors."""
         return self.distance2d3d_px if self.distance2d3d_px is not None else \
-            DISTANCE2D3D_FACTOR * self.sigma
+            DISTANCE2D3D_FACTOR * self.sigma_px
 
     @property
-    def distance3d(self) -> float:
+    def distance3d_tol_m(self) -> float:
+        """The merge radius in use, metres: `distance3d_m`, else max(0.01, 0.025 camera errors)."""
         return self.distance3d_m if self.distance3d_m is not None else \
-            max(0.01, 0.025 * self.sigma)
+            max(0.01, 0.025 * self.sigma_px)
 
     @property
     def rays_out(self) -> int:
+        """Fewest rays of an output point in use: `min_rays_out`, else `min_rays`."""
         return self.min_rays_out if self.min_rays_out is not None else self.min_rays
 
 

@@ -66,9 +66,10 @@ def round_candidates(alive: Centroids, rig: Rig, p: ReconstructionParams, pairs,
     """
     if len(pairs) == 0 or len(alive) < 2:
         return Hypotheses.empty(), 0
-    return compiled_round(alive, rig, pairs, F, grid, p.sampson, p.pair_budget,
-                          FIRST_GATHER_FACTOR * p.distance2d3d, p.distance2d3d,
-                          p.max_outlier_drops, min(p.distance3d, DEDUPE_RADIUS_M), GATHER_PASSES)
+    return compiled_round(alive, rig, pairs, F, grid, p.sampson_tol_px, p.pair_budget,
+                          FIRST_GATHER_FACTOR * p.distance2d3d_tol_px, p.distance2d3d_tol_px,
+                          p.max_outlier_drops, min(p.distance3d_tol_m, DEDUPE_RADIUS_M),
+                          GATHER_PASSES)
 
 
 def settle(points: Hypotheses, cent: Centroids, rig: Rig, params: ReconstructionParams,
@@ -113,10 +114,10 @@ def settle(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
         return _settle_all(points, cent, rig, params, grid)
     p = params.settling()
     index = CentroidIndex(cent, len(rig))
-    owner, rows, dist = gather_rays(points, cent, rig, p.distance2d3d, grid, skip_held=False,
+    owner, rows, dist = gather_rays(points, cent, rig, p.distance2d3d_tol_px, grid, skip_held=False,
                                     nearest=False, index=index)
-    # holder of each centroid row (-1: free); a point holds one ray per centroid at most
-    holder = _holders(points, cent)
+    # holder of each centroid row (-1: free); a centroid is a ray of one point at most
+    holder = intsets.lookup(points.ray_gid, points.ray_owner, cent.gid)
     own = holder[rows] == owner
     contested = np.bincount(owner[own], minlength=len(points)) != points.n_rays
     contested[owner[~own]] = True
@@ -128,7 +129,7 @@ def settle(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
     active[reached[reached >= 0]] = True
     # what the whole settling would do to a kept point: reassociate's refinement (its rays
     # unchanged), with the whole-fit test at the settling camera error
-    kept = refine(points.take(~active), rig.P, p.distance2d3d, max_drop=p.max_outlier_drops,
+    kept = refine(points.take(~active), rig.P, p.distance2d3d_tol_px, max_drop=p.max_outlier_drops,
                   sigma_px=p.camera_error_px)
     kept = kept.take(kept.n_rays >= p.min_rays)
     free = cent.take(~intsets.isin(cent.gid, kept.ray_gid))
@@ -136,31 +137,6 @@ def settle(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
         return kept, 0
     settled, n = _settle_all(points.take(active), free, rig, params, grid)
     return concat_hypotheses([kept, settled]), n
-
-
-def _holders(points: Hypotheses, cent: Centroids) -> np.ndarray:
-    """(K,) int64: for each row of `cent`, the point of `points` that holds it as a ray, or -1
-    (a centroid is a ray of one point at most; rays that are not rows of `cent` are ignored)."""
-    gid = cent.gid
-    if len(gid) == 0:
-        return np.zeros(0, np.int64)
-    lo, hi = int(gid.min()), int(gid.max())
-    if hi - lo < 4 * len(gid) + 1024:  # dense gids (a frame's, a batch's): a direct map
-        row_of = np.full(hi - lo + 1, -1, np.int64)
-        row_of[gid - lo] = np.arange(len(gid))
-        g = points.ray_gid - lo
-        inside = (g >= 0) & (g <= hi - lo)
-        rows = np.where(inside, row_of[np.clip(g, 0, hi - lo)], -1)
-        holder = np.full(len(gid), -1, np.int64)
-        holder[rows[rows >= 0]] = points.ray_owner[rows >= 0]
-        return holder
-    order = np.argsort(gid, kind="stable")
-    sorted_gid = gid[order]
-    at = np.minimum(np.searchsorted(sorted_gid, points.ray_gid), max(len(cent) - 1, 0))
-    found = sorted_gid[at] == points.ray_gid
-    holder = np.full(len(cent), -1, np.int64)
-    holder[order[at[found]]] = points.ray_owner[found]
-    return holder
 
 
 def _settle_all(points: Hypotheses, cent: Centroids, rig: Rig, params: ReconstructionParams,
@@ -171,8 +147,8 @@ def _settle_all(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstru
     n_merged = 0
     if p.merge_duplicates:
         before_merge = len(points)
-        points, n = merge_close(points, rig.P, MERGE_RADIUS_FACTOR * p.distance3d,
-                                max_residual_px=MERGE_RESIDUAL_FACTOR * p.distance2d3d,
+        points, n = merge_close(points, rig.P, MERGE_RADIUS_FACTOR * p.distance3d_tol_m,
+                                max_residual_px=MERGE_RESIDUAL_FACTOR * p.distance2d3d_tol_px,
                                 sigma_px=p.camera_error_px)
         n_merged += n
         if n or len(points) != before_merge:
@@ -180,8 +156,8 @@ def _settle_all(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstru
     index = index if index is not None else CentroidIndex(cent, len(rig))
 
     def hits_of(hyp, only=None):
-        return gather_rays(hyp, cent, rig, p.distance2d3d, grid, skip_held=False, nearest=False,
-                           index=index, only=only)
+        return gather_rays(hyp, cent, rig, p.distance2d3d_tol_px, grid, skip_held=False,
+                           nearest=False, index=index, only=only)
 
     # one search serves both: absorb takes the nearest hits, reassociate all of them for the
     # points absorb left where they were (most), searching again only for those it moved
@@ -189,16 +165,16 @@ def _settle_all(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstru
     before, order = by_frame(points, np.arange(len(points)))
     if hits is None or not np.array_equal(order, np.arange(len(points))):
         hits = hits_of(before)
-    points, source = absorb(before, cent, rig, p.distance2d3d, p.min_rays, grid,
+    points, source = absorb(before, cent, rig, p.distance2d3d_tol_px, p.min_rays, grid,
                             p.max_outlier_drops, index=index, hits=hits, return_source=True)
     points, source = by_frame(points, source)
     hits = carry_hits(hits, before, points, source, lambda only: hits_of(points, only))
-    points = reassociate(points, cent, rig, p.distance2d3d, p.min_rays, grid,
+    points = reassociate(points, cent, rig, p.distance2d3d_tol_px, p.min_rays, grid,
                          p.max_outlier_drops, index=index, sigma_px=p.camera_error_px,
                          hits=hits)
     if p.merge_duplicates:
-        points, n = merge_close(points, rig.P, MERGE_RADIUS_FACTOR * p.distance3d,
-                                max_residual_px=MERGE_RESIDUAL_FACTOR * p.distance2d3d,
+        points, n = merge_close(points, rig.P, MERGE_RADIUS_FACTOR * p.distance3d_tol_m,
+                                max_residual_px=MERGE_RESIDUAL_FACTOR * p.distance2d3d_tol_px,
                                 sigma_px=p.camera_error_px)
         n_merged += n
     return points, n_merged
@@ -245,7 +221,7 @@ def take_fragments(points: Hypotheses, cent: Centroids, rig: Rig, params: Recons
         return points, 0
     # only the cameras holding a centroid that some host could take (free, or held by a point
     # with at most 1/FRAGMENT_HOST_FACTOR of the most rays) are searched: the same hits
-    holder = _holders(points, cent)
+    holder = intsets.lookup(points.ray_gid, points.ray_owner, cent.gid)
     most_takeable = int(points.n_rays[hosts].max()) // FRAGMENT_HOST_FACTOR
     takeable = (holder < 0) | (points.n_rays[np.maximum(holder, 0)] <= most_takeable)
     cameras = np.zeros(len(rig), dtype=bool)
@@ -259,7 +235,7 @@ def take_fragments(points: Hypotheses, cent: Centroids, rig: Rig, params: Recons
     h = holder[rows]
     hh = np.maximum(h, 0)
     near = np.linalg.norm(points.X[hh] - points.X[owner], axis=1) <= \
-        MERGE_RADIUS_FACTOR * p.distance3d
+        MERGE_RADIUS_FACTOR * p.distance3d_tol_m
     weak = points.n_rays[hh] * FRAGMENT_HOST_FACTOR <= points.n_rays[owner]
     ok = (h < 0) | ((h != owner) & near & weak)
     owner, rows, dist = owner[ok], rows[ok], dist[ok]
@@ -279,12 +255,9 @@ def take_fragments(points: Hypotheses, cent: Centroids, rig: Rig, params: Recons
                    sigma_px=p.camera_error_px, only=gained)
     # the rays a host kept after its refit (refine keeps every point here: each was
     # triangulated before and gained rays); their former holders lose them
-    want_gid = cent.gid[rows]
-    sort = np.argsort(want_gid)
-    want_gid, taker = want_gid[sort], owner[sort]
-    at = np.minimum(np.searchsorted(want_gid, grown.ray_gid), len(want_gid) - 1)
-    wanted = want_gid[at] == grown.ray_gid
-    kept_by_taker = wanted & (grown.ray_owner == taker[at])
+    taker = intsets.lookup(cent.gid[rows], owner, grown.ray_gid)  # one taker per centroid
+    wanted = taker >= 0
+    kept_by_taker = wanted & (grown.ray_owner == taker)
     taken = grown.ray_gid[kept_by_taker]
     if len(taken) == 0:
         return points, 0
@@ -292,7 +265,7 @@ def take_fragments(points: Hypotheses, cent: Centroids, rig: Rig, params: Recons
     losers = np.zeros(len(grown), dtype=bool)
     losers[grown.ray_owner[lose]] = True
     grown = drop_rays(grown, lose)
-    grown = refine(grown, rig.P, p.distance2d3d, max_drop=0, only=losers)
+    grown = refine(grown, rig.P, p.distance2d3d_tol_px, max_drop=0, only=losers)
     return grown.take(grown.n_rays >= p.min_rays), int(len(taken))
 
 
@@ -341,26 +314,22 @@ def borrow(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
     cand = candidates.take((candidates.n_rays >= 2) & (candidates.n_rays < p.min_rays))
     if len(cand) == 0:
         return points, 0
-    owner, rows, _ = gather_rays(cand, cent, rig, p.distance2d3d, grid)
+    owner, rows, _ = gather_rays(cand, cent, rig, p.distance2d3d_tol_px, grid)
     lent = held[rows]
     if not lent.any():
         return points, 0
     cand = add_rays(cand, owner, cent, rows)
-    cand = refine(cand, rig.P, p.distance2d3d, max_drop=p.max_outlier_drops,
+    cand = refine(cand, rig.P, p.distance2d3d_tol_px, max_drop=p.max_outlier_drops,
                   sigma_px=p.camera_error_px)
     cand, _, _ = resolve(cand.take(cand.n_rays >= p.min_rays), rig.P, p.min_rays)
     if len(cand) == 0:
         return points, 0
     # which point holds each ray of the candidates (-1: a free centroid; a centroid is in one
-    # point at most, so the rays of the points that hold one are few and unique)
-    held_rays = np.flatnonzero(intsets.isin(points.ray_gid, cand.ray_gid))
-    if len(held_rays) == 0:  # nothing to borrow
+    # point at most)
+    holder = intsets.lookup(points.ray_gid, points.ray_owner, cand.ray_gid)
+    is_lent = holder >= 0
+    if not is_lent.any():  # nothing to borrow
         return points, 0
-    order = held_rays[np.argsort(points.ray_gid[held_rays])]
-    sorted_gid = points.ray_gid[order]
-    at = np.minimum(np.searchsorted(sorted_gid, cand.ray_gid), len(sorted_gid) - 1)
-    is_lent = sorted_gid[at] == cand.ray_gid
-    holder = np.where(is_lent, points.ray_owner[order[at]], -1)
     cand_of_ray = cand.ray_owner
     # a lent centroid must fit the borrower better, and the lender (triangulated from its other
     # rays, so that the centroid does not pull it) badly
@@ -382,7 +351,7 @@ def borrow(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
     near = np.zeros(len(cand.ray_gid), dtype=bool)
     if is_lent.any():
         gap = np.linalg.norm(cand.X[cand_of_ray[is_lent]] - points.X[holder[is_lent]], axis=1)
-        near[is_lent] = gap < MERGE_RADIUS_FACTOR * p.distance3d
+        near[is_lent] = gap < MERGE_RADIUS_FACTOR * p.distance3d_tol_m
     bad = np.zeros(len(cand), dtype=bool)
     bad[cand_of_ray[is_lent & (poor[np.maximum(holder, 0)] | near)]] = True
     bad[cand_of_ray[misfit]] = True
@@ -395,7 +364,7 @@ def borrow(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
     lenders = np.zeros(len(points), dtype=bool)
     lenders[points.ray_owner[lose]] = True
     points = drop_rays(points, lose)
-    redone = refine(points.take(lenders), rig.P, p.distance2d3d, max_drop=0)
+    redone = refine(points.take(lenders), rig.P, p.distance2d3d_tol_px, max_drop=0)
     points = concat_hypotheses([points.take(~lenders), redone, cand.take(keep)])
     return points, int(keep.sum())
 

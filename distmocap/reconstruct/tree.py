@@ -25,8 +25,8 @@ import time
 import numpy as np
 
 from ..geometry.camera import Rig
-from ..plan.volume import CaptureVolume, VisibilityGrid, visibility_grid
-from .centralized import FrameResult
+from ..geometry.volume import CaptureVolume, VisibilityGrid, visibility_grid
+from .frame import FrameResult
 from .frame import Centroids
 from .node import NodeOutput, node_setups
 from .params import ReconstructionParams

@@ -87,7 +87,8 @@ def warm_kernels() -> float:
     t0 = time.perf_counter()
     from ..geometry.camera import Rig, look_at
     from ..plan.affinity import make_plan
-    from ..reconstruct.centralized import CentralizedReconstructor, centroids_from_frame
+    from ..reconstruct.centralized import CentralizedReconstructor
+    from ..reconstruct.frame import centroids_from_frame
     from ..reconstruct.frame import concat_centroids
     from ..reconstruct.node import NodeOutput
     from ..reconstruct.params import ReconstructionParams

@@ -27,7 +27,7 @@ from ..evaluate import score_frame
 from ..geometry.camera import Rig, pixels_to_normalized
 from ..io.recon import ReconFrame
 from ..plan.tree import Plan
-from ..plan.volume import CaptureVolume, default_volume
+from ..geometry.volume import CaptureVolume, default_volume
 
 __all__ = ["Layer", "Drawing", "PLAN_GROUPS", "TRACK_WINDOW", "plan_groups", "draw"]
 

@@ -214,7 +214,7 @@ class ReconstructProgram:
         self.setups = None
 
     def prepare(self, rig, plan):
-        from ...plan.volume import CaptureVolume, visibility_grid
+        from ...geometry.volume import CaptureVolume, visibility_grid
         from ...reconstruct.node import node_setups
 
         p = self.params

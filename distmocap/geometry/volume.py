@@ -22,7 +22,7 @@ import numpy as np
 import scipy.sparse as sp
 from numba import njit
 
-from ..geometry.camera import Rig
+from .camera import Rig
 
 __all__ = ["CaptureVolume", "VisibilityGrid", "default_volume", "visibility_grid"]
 

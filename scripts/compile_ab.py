@@ -1,0 +1,89 @@
+"""The kernels' cold compile and cached load of two revisions, in one run, alternated.
+
+A new user's first run compiles every numba kernel (``cache=True``: into the package's
+``__pycache__`` or ``NUMBA_CACHE_DIR``); every later run loads them from that cache. This
+script exports a baseline revision (``git archive``) into a temporary directory and, for it and
+for this checkout one after the other, ``--rounds`` times, starts a fresh process with an empty
+``NUMBA_CACHE_DIR`` that imports distmocap and runs `distmocap.runtime.preload.warm_kernels`
+(what the fork server runs before it forks: the centralized reconstructor and the tree over a
+small scene, so every kernel a run uses is compiled), then a second process on the filled
+cache. It reports per revision the median wall time of the cold and the cached process, the
+ratio of this checkout's to the baseline's, and the cache files each left.
+
+Usage::
+
+    python scripts/compile_ab.py --base 96c6dc6
+    python scripts/compile_ab.py --base 96c6dc6 --rounds 3
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tarfile
+import tempfile
+import time
+from io import BytesIO
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import _common as common
+
+CHILD = ("import time; t0 = time.perf_counter(); "
+         "from distmocap.runtime.preload import warm_kernels; warm_kernels(); "
+         "print(time.perf_counter() - t0)")
+
+
+def export(rev: str, into: Path) -> Path:
+    data = subprocess.run(["git", "-C", str(common.REPO), "archive", rev], check=True,
+                          capture_output=True).stdout
+    with tarfile.open(fileobj=BytesIO(data)) as tar:
+        tar.extractall(into, filter="data")
+    return into
+
+
+def one_process(root: Path, cache: Path) -> float:
+    """Wall seconds of one process that imports the package at `root` and warms the kernels
+    with numba's cache in `cache`."""
+    env = {**os.environ, "PYTHONPATH": str(root), "NUMBA_CACHE_DIR": str(cache)}
+    t0 = time.perf_counter()
+    out = subprocess.run([sys.executable, "-c", CHILD], env=env, capture_output=True, text=True,
+                         cwd=root)
+    wall = time.perf_counter() - t0
+    if out.returncode != 0:
+        raise SystemExit(f"compile_ab: {root}: {out.stderr[-2000:]}")
+    return wall
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--base", required=True, help="baseline revision (git)")
+    ap.add_argument("--rounds", type=int, default=2)
+    args = ap.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="compile-ab-") as tmp:
+        tmp = Path(tmp)
+        roots = {"base": export(args.base, tmp / "base"), "this": common.REPO}
+        times = {k: {"cold": [], "cached": [], "files": 0} for k in roots}
+        for r in range(args.rounds):
+            for which in (("base", "this") if r % 2 == 0 else ("this", "base")):
+                cache = tmp / f"cache-{which}-{r}"
+                cold = one_process(roots[which], cache)
+                cached = one_process(roots[which], cache)
+                times[which]["cold"].append(cold)
+                times[which]["cached"].append(cached)
+                times[which]["files"] = sum(1 for _ in cache.rglob("*.nb[ic]"))
+                common.log(f"round {r + 1} {which}: cold {cold:.1f} s, cached {cached:.1f} s")
+    med = {k: {m: statistics.median(v[m]) for m in ("cold", "cached")} for k, v in times.items()}
+    print(f"warm_kernels in a fresh process, {args.base} against this checkout "
+          f"({common.git_commit()}), {args.rounds} alternated rounds; median wall seconds:")
+    print(common.md_table(["process", "base (s)", "this (s)", "this / base"], [
+        [m, f"{med['base'][m]:.1f}", f"{med['this'][m]:.1f}",
+         f"{med['this'][m] / med['base'][m]:.2f}"] for m in ("cold", "cached")]))
+    print(f"cache files: base {times['base']['files']}, this {times['this']['files']}")
+
+
+if __name__ == "__main__":
+    main()
