@@ -7,8 +7,9 @@ for this checkout one after the other, ``--rounds`` times, starts a fresh proces
 ``NUMBA_CACHE_DIR`` that imports distmocap and runs `distmocap.runtime.preload.warm_kernels`
 (what the fork server runs before it forks: the centralized reconstructor and the tree over a
 small scene, so every kernel a run uses is compiled), then a second process on the filled
-cache. It reports per revision the median wall time of the cold and the cached process, the
-ratio of this checkout's to the baseline's, and the cache files each left.
+cache, then a third that only imports the reconstructors and the node process (no kernel
+called). It reports per revision the median wall time of each process, the ratio of this
+checkout's to the baseline's, and the cache files each left.
 
 Usage::
 
@@ -32,9 +33,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as common
 
-CHILD = ("import time; t0 = time.perf_counter(); "
-         "from distmocap.runtime.preload import warm_kernels; warm_kernels(); "
-         "print(time.perf_counter() - t0)")
+CHILD = ("from distmocap.runtime.preload import warm_kernels; warm_kernels()")
+IMPORT = ("import distmocap.reconstruct.centralized, distmocap.reconstruct.tree, "
+          "distmocap.runtime.node")
 
 
 def export(rev: str, into: Path) -> Path:
@@ -45,12 +46,12 @@ def export(rev: str, into: Path) -> Path:
     return into
 
 
-def one_process(root: Path, cache: Path) -> float:
-    """Wall seconds of one process that imports the package at `root` and warms the kernels
-    with numba's cache in `cache`."""
+def one_process(root: Path, cache: Path, code: str = CHILD) -> float:
+    """Wall seconds of one process that runs `code` (default: imports the package at `root`
+    and warms the kernels) with numba's cache in `cache`."""
     env = {**os.environ, "PYTHONPATH": str(root), "NUMBA_CACHE_DIR": str(cache)}
     t0 = time.perf_counter()
-    out = subprocess.run([sys.executable, "-c", CHILD], env=env, capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          cwd=root)
     wall = time.perf_counter() - t0
     if out.returncode != 0:
@@ -66,22 +67,26 @@ def main(argv=None):
     with tempfile.TemporaryDirectory(prefix="compile-ab-") as tmp:
         tmp = Path(tmp)
         roots = {"base": export(args.base, tmp / "base"), "this": common.REPO}
-        times = {k: {"cold": [], "cached": [], "files": 0} for k in roots}
+        times = {k: {"cold": [], "cached": [], "import": [], "files": 0} for k in roots}
         for r in range(args.rounds):
             for which in (("base", "this") if r % 2 == 0 else ("this", "base")):
                 cache = tmp / f"cache-{which}-{r}"
                 cold = one_process(roots[which], cache)
                 cached = one_process(roots[which], cache)
+                imported = one_process(roots[which], cache, IMPORT)
                 times[which]["cold"].append(cold)
                 times[which]["cached"].append(cached)
+                times[which]["import"].append(imported)
                 times[which]["files"] = sum(1 for _ in cache.rglob("*.nb[ic]"))
-                common.log(f"round {r + 1} {which}: cold {cold:.1f} s, cached {cached:.1f} s")
-    med = {k: {m: statistics.median(v[m]) for m in ("cold", "cached")} for k, v in times.items()}
+                common.log(f"round {r + 1} {which}: cold {cold:.1f} s, cached {cached:.1f} s, "
+                           f"import {imported:.2f} s")
+    kinds = ("cold", "cached", "import")
+    med = {k: {m: statistics.median(v[m]) for m in kinds} for k, v in times.items()}
     print(f"warm_kernels in a fresh process, {args.base} against this checkout "
           f"({common.git_commit()}), {args.rounds} alternated rounds; median wall seconds:")
     print(common.md_table(["process", "base (s)", "this (s)", "this / base"], [
         [m, f"{med['base'][m]:.1f}", f"{med['this'][m]:.1f}",
-         f"{med['this'][m] / med['base'][m]:.2f}"] for m in ("cold", "cached")]))
+         f"{med['this'][m] / med['base'][m]:.2f}"] for m in kinds]))
     print(f"cache files: base {times['base']['files']}, this {times['this']['files']}")
 
 

@@ -2,9 +2,9 @@
 
 Every speed claim of issue 15 is a ratio against a baseline measured in the same run on this
 shared machine. This script exports a baseline revision (`git archive`) into a temporary
-directory, lays this checkout's measuring files over it (``--overlay``: the bench itself, and
-``TreeReconstructor.run_nodes(clock=)`` that it times node steps with; the node steps stay the
-baseline's), then runs ``scripts/bench.py --sections tree-cost`` of the baseline and of this
+directory, lays this checkout's measuring files over it (``--overlay``: the bench itself; and
+``distmocap/reconstruct/tree.py`` for ``TreeReconstructor.run_nodes(clock=)``, that it times
+node steps with, where the baseline's has none; the node steps stay the baseline's), then runs ``scripts/bench.py --sections tree-cost`` of the baseline and of this
 checkout one after the other, ``--rounds`` times, and reports per revision the median over the
 rounds of each ratio the bench prints (``tree work / centralized``, ``eq. 3.1 /
 centralized``, on single frames and batches of 8, and the root's share of eq. 3.1).
@@ -32,7 +32,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import _common as common
 
 SECTION = "tree-cost-ab"
-OVERLAY = ("scripts/bench.py", "scripts/_common.py", "distmocap/reconstruct/tree.py")
+OVERLAY = ("scripts/bench.py", "scripts/_common.py")
+CLOCK_FILE = "distmocap/reconstruct/tree.py"
+"""Laid over a baseline whose ``run_nodes`` takes no ``clock`` (revisions before 9bc38fa); a later
+baseline keeps its own (this checkout's may import modules the baseline does not have)."""
 ROW = re.compile(r"^\| ([\w-]+) \| (single frames|batches of \d+) \| ([\d.]+) \| "
                  r"([\d.]+) \| ([\d.]+) \| ([\d.]+) \| ([\d.]+)x \| ([\d.]+)x \| "
                  r"(\d+) % \|$")
@@ -40,15 +43,18 @@ FIELDS = ("central_ms", "work_ms", "eq31_ms", "root_ms", "work_ratio", "eq31_rat
           "root_pct")
 
 
-def export(rev: str, into: Path, overlay) -> Path:
-    """Revision `rev` of this repository under `into`, with this checkout's `overlay` files."""
+def export(rev: str, into: Path, overlay) -> tuple:
+    """Revision `rev` of this repository under `into`, with this checkout's `overlay` files
+    (and `CLOCK_FILE` where the baseline needs it); returns the folder and the files laid."""
     data = subprocess.run(["git", "-C", str(common.REPO), "archive", rev], check=True,
                           capture_output=True).stdout
     with tarfile.open(fileobj=BytesIO(data)) as tar:
         tar.extractall(into, filter="data")
+    if "clock=None" not in (into / CLOCK_FILE).read_text():
+        overlay = [*overlay, CLOCK_FILE]
     for rel in overlay:
         (into / rel).write_bytes((common.REPO / rel).read_bytes())
-    return into
+    return into, list(overlay)
 
 
 def run_bench(root: Path, reps: int, scenarios) -> dict:
@@ -84,8 +90,8 @@ def main(argv=None):
     ap.add_argument("--scenarios", nargs="+", default=["thesis-256"],
                     help="--cost-scenarios of each bench run (default thesis-256).")
     ap.add_argument("--overlay", nargs="*", default=list(OVERLAY),
-                    help="Files of this checkout laid over the baseline (default: the bench "
-                         "and run_nodes(clock=)).")
+                    help="Files of this checkout laid over the baseline (default: the bench; "
+                         "run_nodes(clock=) too where the baseline has none).")
     ap.add_argument("--write", action="store_true", help="Write the section into --out.")
     ap.add_argument("--out", type=Path, default=common.RESULTS_MD)
     args = ap.parse_args(argv)
@@ -95,7 +101,7 @@ def main(argv=None):
     t0 = time.perf_counter()
     runs = {"base": [], "head": []}
     with tempfile.TemporaryDirectory(prefix="tree-cost-ab-") as tmp:
-        base = export(args.base, Path(tmp), args.overlay)
+        base, args.overlay = export(args.base, Path(tmp), args.overlay)
         for r in range(args.rounds):
             for name, root in (("base", base), ("head", common.REPO)):
                 runs[name].append(run_bench(root, args.reps, args.scenarios))
@@ -119,9 +125,10 @@ def main(argv=None):
         f"{args.rounds} times for each revision, alternated. The baseline `{args.base}` is "
         "exported with `git archive` and runs with this revision's "
         f"{', '.join(f'`{o}`' for o in args.overlay)} (the bench, and `run_nodes(clock=)` it "
-        "times node steps with; the node steps are the baseline's). Each figure is the median "
-        "over the rounds of what the bench printed; the ratios are each run's own (tree and "
-        "centralized of the same minutes), so compare ratios, not milliseconds.", "",
+        "times node steps with where the baseline had none; the node steps are the "
+        "baseline's). Each figure is the median over the rounds of what the bench printed; "
+        "the ratios are each run's own (tree and centralized of the same minutes), so compare "
+        "ratios, not milliseconds.", "",
         common.md_table(("scenario", "tree on", "revision", "centralized ms / frame", "tree work ms / frame",
                          "eq. 3.1 ms / frame", "root ms / frame", "work / centralized",
                          "eq. 3.1 / centralized", "root / eq. 3.1"), rows), "",

@@ -1,4 +1,4 @@
-"""The node step of a node over two cameras, compiled whole (issue 15: per-call cost).
+"""The node step of a node over two cameras, compiled whole (one call instead of many small ones).
 
 Half the nodes of a plan join two cameras (level 1). Such a node receives no hypotheses, and
 its three phases reduce to one round of 2D+2D over its one camera pair: epipolar candidates
@@ -54,8 +54,8 @@ def pair_round(cent: Centroids, pair, F, P, sampson_px: float, dedupe_radius_m: 
     P = owned(P, np.float64)
     ptr, gid, cam, uv, frame, X, rms, n_cand = _pair_round(
         *_cent_arrays(cent), owned(pair, np.int64).reshape(1, 2),
-        owned(F, np.float64).reshape(1, 3, 3), len(P), camera_table_of(P), rcond_for_angle(MIN_ANGLE_DEG),
-        float(sampson_px), float(dedupe_radius_m))
+        owned(F, np.float64).reshape(1, 3, 3), len(P), camera_table_of(P),
+        rcond_for_angle(MIN_ANGLE_DEG), float(sampson_px), float(dedupe_radius_m))
     return Hypotheses.unchecked(frame, X, rms, ptr, gid, cam, uv), int(n_cand)
 
 

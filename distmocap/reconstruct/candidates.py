@@ -1,4 +1,4 @@
-"""One round of C.1 (2D+2D) over camera pairs, compiled whole (issue 15: per-call cost).
+"""One round of C.1 (2D+2D) over camera pairs, compiled whole (one call instead of many small ones).
 
 `round_candidates` (`stages`) is the round both modes run: every centralized round and
 recovery pass, every tree node's 2D+2D. As a chain of numpy and compiled calls it cost about
@@ -7,7 +7,7 @@ in the tree); `compiled_round` is the same chain in one compiled call over the C
 with the same compiled bodies (`epipolar_candidates`, `triangulate_csr`, `cell_grid`,
 `project_search`, `add_rays_csr`, `drop_worst_csr`, `rank_by_score`, `close_components`)
 in the same order, so that its output is the same, array for array (tests/test_reconstruct.py
-compares it with the chain of calls it replaces).
+compares it with that chain of calls).
 
 The round, for the centroids `cent` and the camera pairs ``pairs``:
 

@@ -13,8 +13,8 @@ from .slots import frame_slots
 __all__ = ["CELLS_PER_CENTROID", "CentroidIndex", "cell_grid", "project_search"]
 
 CELLS_PER_CENTROID = 4.0
-"""Cells of a camera's search grid per centroid it holds (measured on thesis-256: 2-8 equally
-fast, about half the time of the binary search in a u-sorted strip it replaced)."""
+"""Cells of a camera's search grid per centroid it holds (thesis-256: 2-8 are equally fast, and
+about twice as fast as a binary search in a strip of centroids sorted by u)."""
 
 
 @njit(cache=True, nogil=True)

@@ -10,7 +10,7 @@ from ...geometry.triangulate import triangulate
 from ..frame import Hypotheses
 from .csr import drop_rays
 
-__all__: list = []
+__all__ = []  # used by merge and settle, inside this package
 
 
 @njit(cache=True, nogil=True)
@@ -27,7 +27,6 @@ def _worst_ray(residual, ray_ptr):  # pragma: no cover
                 worst[h] = v
                 idx[h] = r
     return idx, worst
-
 
 
 @njit(cache=True, nogil=True)

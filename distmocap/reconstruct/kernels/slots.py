@@ -16,6 +16,7 @@ __all__ = ["FRAME_SEPARATION_M", "frame_slots", "owned"]
 FRAME_SEPARATION_M = 1.0e6
 """Offset between frames of a batch in 3D KD-trees (far beyond any capture volume)."""
 
+
 def owned(a, dtype):
     """`a` as a writable C-contiguous array of `dtype` (a copy only where it is not one): the
     compiled calls then see one array type whatever made their inputs (a read-only view
@@ -41,6 +42,8 @@ def frame_slots(*frame_arrays):
 
 
 def _frame_offset_points(X, frame):
+    """(H, 3) float: points `X` (H, 3) metres, each frame of the batch `frame` (H,) offset by
+    its slot times `FRAME_SEPARATION_M` in z, so that one 3D index keeps the frames apart."""
     _, (slot,) = frame_slots(frame)
     Y = np.array(X, dtype=float)
     Y[:, 2] += slot * FRAME_SEPARATION_M
