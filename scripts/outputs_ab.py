@@ -14,6 +14,7 @@ Usage::
 
     python scripts/outputs_ab.py --base 96c6dc6
     python scripts/outputs_ab.py --base 96c6dc6 --frames 3 --keep /tmp/outputs-ab
+    python scripts/outputs_ab.py --base 96c6dc6 --write    # docs/results.md
 """
 
 from __future__ import annotations
@@ -98,6 +99,8 @@ def main(argv=None):
     ap.add_argument("--base", required=True, help="baseline revision (git)")
     ap.add_argument("--frames", type=int, default=6, help="frames of thesis-256 (c3d-demo: 4x)")
     ap.add_argument("--keep", type=Path, help="keep the captures and outputs here")
+    ap.add_argument("--write", action="store_true", help="write section outputs-ab of "
+                    "docs/results.md")
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="outputs-ab-") as tmp:
         tmp = Path(tmp)
@@ -115,11 +118,20 @@ def main(argv=None):
             differ += not same
             rows.append([a.name, str(a.stat().st_size), "same" if same else "DIFFERENT"])
         if args.keep:
-            shutil.copytree(tmp, args.keep, dirs_exist_ok=True, ignore=shutil.ignore_patterns("base"))
-    print(f"outputs of {args.base} and of this checkout ({common.git_commit()}), "
-          f"thesis-256 {args.frames} frames at 0.25 and 2 px, c3d-demo {4 * args.frames} frames:")
-    print(common.md_table(["file", "bytes", "base against this"], rows))
-    print("every file identical" if not differ else f"{differ} files differ")
+            shutil.copytree(tmp, args.keep, dirs_exist_ok=True,
+                            ignore=shutil.ignore_patterns("base"))
+    body = "\n".join([
+        "## Outputs: baseline and this revision, byte for byte (issue 16)", "",
+        common.provenance(), "",
+        f"`distmocap reconstruct --mode centralized|tree|distributed` of `{args.base}` "
+        f"(exported with `git archive`) and of this revision on the same captures (thesis-256, "
+        f"{args.frames} frames at 0.25 and 2 px; c3d-demo, {4 * args.frames} frames), each "
+        f"points file compared byte for byte, each frame log without its timing columns.", "",
+        common.md_table(["file", "bytes", f"`{args.base}` against this"], rows), "",
+        "Every file identical." if not differ else f"**{differ} files differ.**"])
+    print(body)
+    if args.write:
+        common.write_section("outputs-ab", body)
     return 1 if differ else 0
 
 

@@ -17,6 +17,7 @@ Usage::
 
     python scripts/sort_ab.py --base 96c6dc6
     python scripts/sort_ab.py --base 96c6dc6 --rounds 15 --points 2000
+    python scripts/sort_ab.py --base 96c6dc6 --write      # docs/results.md
 """
 
 from __future__ import annotations
@@ -85,6 +86,8 @@ def main(argv=None):
     ap.add_argument("--rounds", type=int, default=11)
     ap.add_argument("--reps", type=int, default=2000, help="calls per timing")
     ap.add_argument("--points", type=int, default=850)
+    ap.add_argument("--write", action="store_true", help="write section sort-ab of "
+                    "docs/results.md")
     args = ap.parse_args(argv)
     import numpy as np
 
@@ -107,13 +110,21 @@ def main(argv=None):
             for which in order:
                 fn = old[name] if which == "base" else new[name]
                 times[name][which].append(time_call(fn, a, args.reps))
-    print(f"sorts of {args.base} and of this checkout ({common.git_commit()}), {args.points} "
-          f"elements, {args.rounds} alternated rounds of {args.reps} calls; median per call:")
-    print(common.md_table(["input", "base (us)", "this (us)", "this / base (median of rounds)"], [
-        [name, f"{np.median(t['base']) * 1e6:.2f}", f"{np.median(t['new']) * 1e6:.2f}",
-         f"{np.median(np.array(t['new']) / np.array(t['base'])):.3f}"]
-        for name, t in times.items()]))
-    print("same order from both revisions on every input: yes")
+    body = "\n".join([
+        "## Compiled sorts: baseline and this revision in one run (issue 16)", "",
+        common.provenance(), "",
+        f"The score order and the slot, x order of `{args.base}` (one merge sort per "
+        f"comparator, compiled here) and of this revision (`merge_sort_by`), {args.points} "
+        f"elements, {args.rounds} alternated rounds of {args.reps} calls; the median time per "
+        f"call and the median over the rounds of each round's ratio. Both give the same order "
+        f"on every input.", "",
+        common.md_table(["input", f"`{args.base}` (us)", "this (us)", "this / base"], [
+            [name, f"{np.median(t['base']) * 1e6:.2f}", f"{np.median(t['new']) * 1e6:.2f}",
+             f"{np.median(np.array(t['new']) / np.array(t['base'])):.3f}"]
+            for name, t in times.items()])])
+    print(body)
+    if args.write:
+        common.write_section("sort-ab", body)
 
 
 if __name__ == "__main__":

@@ -342,6 +342,24 @@ def test_score_order_rays_then_residual():
     assert score_order(h).tolist() == [2, 1, 0]
 
 
+@pytest.mark.parametrize("n", [0, 1, 2, 7, 64, 333])
+def test_compiled_sorts_are_stable_and_give_the_numpy_orders(n):
+    # one merge sort per comparator (kernels.sort.merge_sort_by): ties keep their positions
+    from distmocap.reconstruct.kernels import rank_by_score, slot_x_order
+
+    rng = np.random.default_rng(n)
+    slot = rng.integers(0, 3, n).astype(np.int64)
+    x = rng.integers(0, 5, n).astype(float)  # many ties
+    np.testing.assert_array_equal(slot_x_order(slot, x), np.lexsort((x, slot)))
+    H = 2 * n + 1
+    rays = rng.integers(2, 6, H).astype(np.int64)
+    rms = rng.choice([0.1, 0.2, np.nan, np.inf], H)
+    q = rng.permutation(H)[:n].astype(np.int64)
+    key = np.where(np.isfinite(rms), rms, np.inf)
+    want = np.lexsort((q, key[q], -rays[q]))  # more rays, smaller rms, lower index
+    np.testing.assert_array_equal(rank_by_score(q, rays, rms), want)
+
+
 def test_stack_frames_keeps_every_gid_apart_and_says_by_how_much():
     a = Centroids(np.full(3, 7), np.array([0, 1, 2], np.int32), np.zeros((3, 2)), [0, 5, 2])
     empty = Centroids.empty()
