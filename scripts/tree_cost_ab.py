@@ -4,8 +4,9 @@ Every speed claim of issue 15 is a ratio against a baseline measured in the same
 shared machine. This script exports a baseline revision (`git archive`) into a temporary
 directory, lays this checkout's measuring files over it (``--overlay``: the bench itself; and
 ``distmocap/reconstruct/tree.py`` for ``TreeReconstructor.run_nodes(clock=)``, that it times
-node steps with, where the baseline's has none; the node steps stay the baseline's), then runs ``scripts/bench.py --sections tree-cost`` of the baseline and of this
-checkout one after the other, ``--rounds`` times, and reports per revision the median over the
+node steps with, where the baseline's has none; the node steps stay the baseline's), then
+runs ``scripts/bench.py --sections tree-cost`` of the baseline and of this checkout one after
+the other, ``--rounds`` times, and reports per revision the median over the
 rounds of each ratio the bench prints (``tree work / centralized``, ``eq. 3.1 /
 centralized``, on single frames and batches of 8, and the root's share of eq. 3.1).
 

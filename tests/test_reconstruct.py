@@ -922,8 +922,8 @@ def round_candidates_chain(alive, rig, p, pairs, F, grid):
         redo = unfinished.copy()
         redo[owner] = True
         n_before = hyp.n_rays
-        hyp, kept = refine(hyp, rig.P, p.distance2d3d_tol_px, max_drop=p.max_outlier_drops, only=redo,
-                           return_kept=True)
+        hyp, kept = refine(hyp, rig.P, p.distance2d3d_tol_px, max_drop=p.max_outlier_drops,
+                           only=redo, return_kept=True)
         moved = redo[kept]
         unfinished = moved & (n_before[kept] - hyp.n_rays >= max(p.max_outlier_drops, 1))
         if gather_pass == 0:
