@@ -13,8 +13,8 @@ from click.testing import CliRunner
 from distmocap.cli import main
 from distmocap.geometry.camera import Rig
 from distmocap.reconstruct.camera_error import measure_camera_error, resolve_camera_error
-from distmocap.reconstruct.centralized import CentralizedReconstructor, centroids_from_frame
-from distmocap.reconstruct.frame import Hypotheses
+from distmocap.reconstruct.centralized import CentralizedReconstructor
+from distmocap.reconstruct.frame import Hypotheses, centroids_from_frame
 from distmocap.reconstruct.params import ReconstructionParams
 from distmocap.scene.scenarios import generate_scene, load_scene_config, write_scene
 from distmocap.io.calibration import read_calibration
@@ -66,7 +66,7 @@ def test_auto_resolves_and_a_configured_value_far_off_is_warned(caplog):
                                              frames)
     assert error.rig_px == pytest.approx(0.6, rel=0.06)
     assert raised.camera_error_px == error.rig_px == error.used_px
-    assert error.configured_px == 0.25 and raised.sampson == 3 * error.rig_px
+    assert error.configured_px == 0.25 and raised.sampson_tol_px == 3 * error.rig_px
     warned = [r.getMessage() for r in caplog.records if "measured" in r.getMessage()]
     assert len(warned) == 1 and "0.25 px is configured" in warned[0]
     assert f"{error.rig_px:.3g} px is measured" in warned[0]
@@ -127,11 +127,11 @@ def test_a_configured_underestimate_settles_at_the_measured_error():
     # settling tests at the measured one
     rig, frames = _frames(0.6)
     params, error = resolve_camera_error(ReconstructionParams(camera_error_px=0.45), rig, frames)
-    assert params.camera_error_px == 0.45 and params.sampson == pytest.approx(1.35)
+    assert params.camera_error_px == 0.45 and params.sampson_tol_px == pytest.approx(1.35)
     assert params.measured_error_px == error.rig_px
     settling = params.settling()
     assert settling.camera_error_px == pytest.approx(0.6, rel=0.06)
-    assert settling.distance2d3d == 3 * settling.camera_error_px
+    assert settling.distance2d3d_tol_px == 3 * settling.camera_error_px
     # an overestimate keeps its value everywhere; "auto" has nothing to raise
     over, _ = resolve_camera_error(ReconstructionParams(camera_error_px=1.0), rig, frames)
     assert over.settling().camera_error_px == 1.0
@@ -179,14 +179,14 @@ def test_the_monitor_reads_the_error_of_each_frame_and_says_once_when_it_drifts(
     params, _ = resolve_camera_error(ReconstructionParams(), rig, frames)
     rec = CentralizedReconstructor(rig, params)
     points = [rec.reconstruct(f).points for f in frames]
-    monitor = CameraErrorMonitor(rig, params.camera_error_px, params.distance2d3d)
+    monitor = CameraErrorMonitor(rig, params.camera_error_px, params.distance2d3d_tol_px)
     assert [monitor.observe(k, p) for k, p in enumerate(points)] == [None, None]
     assert monitor.run_px() == pytest.approx(0.3, rel=0.1)
     # the same points with 2x the centroid error on every ray (a lens fogged): one line, once
     rng = np.random.default_rng(1)
     worse = []
     for p in points:
-        noisy = Hypotheses._raw(p.frame, p.X, p.rms_px, p.ray_ptr, p.ray_gid, p.ray_cam,
+        noisy = Hypotheses.unchecked(p.frame, p.X, p.rms_px, p.ray_ptr, p.ray_gid, p.ray_cam,
                                 p.ray_uv + rng.normal(0.0, 0.5, p.ray_uv.shape))
         worse.append(noisy)
     said = [monitor.observe(k, worse[k % 2]) for k in range(2, 400)]

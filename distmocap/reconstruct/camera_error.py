@@ -204,7 +204,7 @@ def measure_camera_error(rig: Rig, frames, params: ReconstructionParams,
 def first_frames(rig: Rig, centroids_path, count: int = AUTO_FRAMES) -> list:
     """The first `count` frames with centroids of a centroid file, as reconstructor tables."""
     from ..io.centroids import iter_centroids
-    from .centralized import centroids_from_frame
+    from .frame import centroids_from_frame
 
     out = []
     for cf in iter_centroids(centroids_path, rig):
@@ -257,14 +257,14 @@ def resolve_camera_error(params: ReconstructionParams, rig: Rig, frames,
                            "than %gx splits markers)", configured, measured, error.frames,
                            error.points, DISAGREEMENT)
             params = params.model_copy(update={"camera_error_px": measured})
-            error.outlier_px = params.distance2d3d
+            error.outlier_px = params.distance2d3d_tol_px
             return params, error
         if measured is not None and configured > DISAGREEMENT * measured:
             logger.warning("camera_error_px = %.3g px is configured, but %.3g px is measured "
                            "from the first %d frames (%d points): the thresholds follow the "
                            "configured value; \"auto\" would use the measured one", configured,
                            measured, error.frames, error.points)
-        error.outlier_px = params.distance2d3d
+        error.outlier_px = params.distance2d3d_tol_px
         return params, error
     if error.rig_px is not None:
         error.used_px = max(error.rig_px, FLOOR_PX)
@@ -281,7 +281,7 @@ def resolve_camera_error(params: ReconstructionParams, rig: Rig, frames,
                        "%d frames (%d) to measure it; %.3g px from %s", error.frames,
                        error.points, error.used_px, why)
     params = params.resolved(error.used_px)
-    error.outlier_px = params.distance2d3d
+    error.outlier_px = params.distance2d3d_tol_px
     return params, error
 
 
