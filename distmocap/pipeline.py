@@ -154,11 +154,13 @@ class TrackingWriter:
     points as they are reconstructed, the frames go to the CSV once final (``lag_frames``
     later, at `close` for the last ones) with each point's ``track`` (trajectories numbered
     0, 1, ... in the order they first appear: C3D slot ``T0001`` is trajectory 0), the bridged
-    samples (``n_rays`` 0) and without the rejected points, which go to the rejected writer.
+    samples (``n_rays`` 0: across a gap, or in place of a spike) and without the rejected
+    points and the spikes, which go to the rejected writer.
 
     Attributes
     ----------
-    stats : dict, trajectories written, points kept, rejected and bridged, the lag in frames
+    stats : dict, trajectories written, points kept, rejected (short-lived), spikes (replaced
+        by an interpolated sample) and bridged (across gaps), the lag in frames
         and the latency it adds, the point error the tracker measured (at `close`)
     tracker_s : float, thread CPU time spent inside the tracker (the writing excluded)
     """
@@ -168,7 +170,7 @@ class TrackingWriter:
         self._held: dict = {}
         self.stats = {"lag_frames": tracker.lag_frames,
                       "added_latency_ms": 1000.0 * tracker.lag_frames / tracker.rate_hz,
-                      "tracks": 0, "points": 0, "rejected": 0, "bridged": 0}
+                      "tracks": 0, "points": 0, "rejected": 0, "bridged": 0, "spikes": 0}
         self._number: dict = {}  # tracker id -> trajectory number, in order of appearance
         self.tracker_s = 0.0
 
@@ -186,7 +188,8 @@ class TrackingWriter:
 
     def _emit(self, final):
         rec = self._held.pop(final.frame)
-        keep = ~final.rejected
+        gone = final.rejected | final.spike
+        keep = ~gone
         n_bridged = len(final.bridged_track)
         cams = rec.cameras or ((),) * len(rec)
         ids = np.concatenate([final.track[keep], final.bridged_track])
@@ -198,13 +201,13 @@ class TrackingWriter:
             np.concatenate([rec.residual_px[keep], np.zeros(n_bridged)]),
             tuple(c for c, k in zip(cams, keep) if k) + ((),) * n_bridged,
             number))
-        gone = final.rejected
         self.rejected.write(ReconFrame(rec.frame, rec.X[gone], rec.n_rays[gone],
                                        rec.residual_px[gone],
                                        tuple(c for c, g in zip(cams, gone) if g)))
         self.stats["points"] += int(keep.sum())
-        self.stats["rejected"] += int(gone.sum())
-        self.stats["bridged"] += n_bridged
+        self.stats["rejected"] += int(final.rejected.sum())
+        self.stats["spikes"] += int(final.spike.sum())
+        self.stats["bridged"] += n_bridged - int(final.spike.sum())
 
     def close(self):
         self._track(self.tracker.flush)

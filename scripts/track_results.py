@@ -15,10 +15,8 @@ Scenarios:
   capture (``tests/data/pyc3d_my-motion.c3d``: 26 lower-body markers, real gaps), placed with
   random headings and start samples, a copy leaving when its file ends (``beyond_end =
   "absent"``: a loop would teleport its markers across the room, a switch no tracker can avoid),
-  at the file's own 50 Hz: the scene generator shows file sample
-  ``round(f * file_rate / scene_rate)`` at scene frame f, so at 100 Hz every sample would be
-  held for two frames (a marker that stops, then jumps twice as far), which no tracker should
-  be measured on;
+  at 100 Hz: the file's 50 Hz samples interpolated half-way (the scene generator interpolates
+  a file slower than the scene, `distmocap.scene.subjects.C3DSubjects`);
 - ``thesis-256``: the thesis's scene (256 ceiling cameras, 18 people walking, 846 markers).
 
 Usage::
@@ -41,7 +39,7 @@ common.force_single_thread()
 
 REPO = Path(__file__).resolve().parents[1]
 RING = """seed = 11
-rate_hz = 50.0
+rate_hz = 100.0
 [room]
 size = [8.0, 8.0, 3.5]
 [cameras]
@@ -75,27 +73,45 @@ def scenario_config(name: str, folder: Path) -> Path:
     return common.scenario_path(name)
 
 
-def measure(name: str, sigma: float, frames: int, folder: Path) -> dict:
-    from distmocap.evaluate import evaluate
+def prepare(name: str, sigma: float, frames: int, folder: Path) -> tuple:
+    """The capture and its per-frame points (``plain.csv``) in ``folder/NAME-SIGMA-FRAMES``,
+    generated and reconstructed unless already there (``--cache``). Returns (folder, rate_hz,
+    markers per frame)."""
+    import json
+
     from distmocap.io.calibration import read_calibration
-    from distmocap.io.recon import ReconWriter, iter_recon
-    from distmocap.io.truth import iter_truth
     from distmocap.jobs import load_scene_for_generate
-    from distmocap.pipeline import TrackingWriter, reconstruct_file
+    from distmocap.pipeline import reconstruct_file
     from distmocap.reconstruct.centralized import CentralizedReconstructor
     from distmocap.reconstruct.params import ReconstructionParams
     from distmocap.scene.scenarios import write_scene
-    from distmocap.track import TrackingParams
 
+    cap = folder / f"{name}-{sigma:g}-{frames}"
+    done = cap / "prepared.json"
+    if done.exists():
+        info = json.loads(done.read_text())
+        return cap, info["rate_hz"], info["markers"]
     cfg = load_scene_for_generate(scenario_config(name, folder), frames=frames, noise_px=sigma)
     rate = float(cfg.rate_hz)
-    cap = folder / f"{name}-{sigma:g}"
-    stats = write_scene(cfg, cap, progress=False)
+    stats = write_scene(cfg, cap, progress=False).to_dict()
     rig = read_calibration(cap / "calibration.toml")
     centroids = next(p for p in (cap / "centroids.csv", cap / "centroids.dmcb") if p.exists())
-    plain = cap / "plain.csv"
     rec = CentralizedReconstructor(rig, ReconstructionParams(camera_error_px=sigma))
-    reconstruct_file(rig, centroids, plain, rec, rate_hz=rate, progress=False)
+    reconstruct_file(rig, centroids, cap / "plain.csv", rec, rate_hz=rate, progress=False)
+    markers = stats.get("markers_per_frame")
+    done.write_text(json.dumps({"rate_hz": rate, "markers": markers}))
+    return cap, rate, markers
+
+
+def measure(name: str, sigma: float, frames: int, folder: Path, classify: bool = False) -> dict:
+    from distmocap.evaluate import evaluate
+    from distmocap.io.recon import ReconWriter, iter_recon
+    from distmocap.io.truth import iter_truth
+    from distmocap.pipeline import TrackingWriter
+    from distmocap.track import TrackingParams
+
+    cap, rate, markers = prepare(name, sigma, frames, folder)
+    plain = cap / "plain.csv"
     before = evaluate(iter_truth(cap / "truth.csv"), iter_recon(plain))
     tracked = cap / "tracked.csv"
     params = TrackingParams()
@@ -111,15 +127,23 @@ def measure(name: str, sigma: float, frames: int, folder: Path) -> dict:
     after = evaluate(iter_truth(cap / "truth.csv"), iter_recon(tracked))
     b, a = before.to_dict(), after.to_dict()
     t = a["tracking"]
-    return {"scenario": name, "sigma": sigma, "frames": n, "rate_hz": rate,
-            "markers": round(stats.to_dict().get("markers_per_frame", b["truth"] / n), 1),
-            "ghosts_before": b["ghosts"], "ghosts_after": a["ghosts"],
-            "missed_before": b["missed"], "missed_after": a["missed"],
-            "reconstructable": b["reconstructable"],
-            "switches_per_10k": t["switches_per_10k"], "share_mean": t["majority_share_mean"],
-            "share_min": t["majority_share_min"], "ms_per_frame": 1000.0 * cpu / n,
-            "lag_frames": writer.stats["lag_frames"], "rejected": writer.stats["rejected"],
-            "bridged": writer.stats["bridged"], "tracks": writer.stats["tracks"]}
+    row = {"scenario": name, "sigma": sigma, "frames": n, "rate_hz": rate,
+           "markers": round(markers or b["truth"] / n, 1),
+           "ghosts_before": b["ghosts"], "ghosts_after": a["ghosts"],
+           "missed_before": b["missed"], "missed_after": a["missed"],
+           "reconstructable": b["reconstructable"],
+           "switches_per_10k": t["switches_per_10k"], "share_mean": t["majority_share_mean"],
+           "share_min": t["majority_share_min"], "ms_per_frame": 1000.0 * cpu / n,
+           "lag_frames": writer.stats["lag_frames"], "rejected": writer.stats["rejected"],
+           "bridged": writer.stats["bridged"], "spikes": writer.stats["spikes"],
+           "tracks": writer.stats["tracks"],
+           "point_error_mm": writer.stats["point_error_mm"]}
+    if classify:
+        from _track_ghosts import classify_ghosts
+        row["ghosts_plain"] = classify_ghosts(iter_truth(cap / "truth.csv"), iter_recon(plain))
+        row["ghosts_tracked"] = classify_ghosts(iter_truth(cap / "truth.csv"),
+                                                iter_recon(tracked))
+    return row
 
 
 def main(argv=None) -> int:
@@ -129,15 +153,22 @@ def main(argv=None) -> int:
     ap.add_argument("--frames", type=int, default=None)
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--write", action="store_true", help="write docs/results.md")
+    ap.add_argument("--cache", type=Path, default=None,
+                    help="keep the captures and their per-frame points in this folder and "
+                         "reuse them (the tracker is what changes between runs)")
+    ap.add_argument("--classify", action="store_true",
+                    help="count the ghosts and misses by class (scripts/_track_ghosts.py)")
     args = ap.parse_args(argv)
     sigmas = args.sigmas or ([0.5, 1.0] if args.quick else [0.5, 1.0, 2.0])
     frames = args.frames or (100 if args.quick else 400)
     rows = []
     with tempfile.TemporaryDirectory(prefix="dmc-track-") as tmp:
+        folder = args.cache or Path(tmp)
+        folder.mkdir(parents=True, exist_ok=True)
         for name in args.scenarios:
             for sigma in sigmas:
                 common.log(f"tracking: {name} at {sigma:g} px, {frames} frames")
-                rows.append(measure(name, sigma, frames, Path(tmp)))
+                rows.append(measure(name, sigma, frames, folder, args.classify))
                 common.log(f"  {rows[-1]}")
     table = common.md_table(
         ["scenario", "px", "frames", "Hz", "markers/frame", "ghosts: points / tracked",

@@ -547,6 +547,29 @@ def test_c3d_placement_gaps_and_beyond_end(fake_c3d):
     assert len(absent.frame(44).X) == 4 and len(absent.frame(45).X) == 0
 
 
+def test_c3d_file_slower_than_the_scene_is_interpolated(monkeypatch):
+    # a 50 Hz file played at 100 Hz: every other scene frame lies half-way between two file
+    # samples, interpolated (not the nearest sample held for two frames, then a double jump);
+    # a marker is present only where both samples around a frame are
+    import distmocap.io.c3d as c3d_io
+
+    pts = _fake_capture(T=50, rate=50.0)
+    monkeypatch.setattr(c3d_io, "read_c3d_points", lambda path: pts)
+    sub = {"kind": "c3d", "file": "fake.c3d", "self_occlusion": False, "beyond_end": "absent",
+           "placements": [{"start_frame": 0}]}
+    s = generate_scene(small_config(subjects=[sub], frames=100, rate_hz=100.0))
+    a = np.array([s.subjects.markers(f)[0][0] for f in range(99)])  # marker A
+    step = np.diff(a[:, 0])
+    np.testing.assert_allclose(step, 0.01, atol=1e-12)  # the file's 1 m/s, 1 cm per frame
+    np.testing.assert_allclose(a[1], 0.5 * (a[0] + a[2]), atol=1e-12)
+    present = [f for f in range(100) if "c3d0-00:C" in s.frame(f).marker_ids]
+    # C is invalid at samples 10..19: absent from frame 19 (sample 9.5) to 39 (sample 19.5)
+    assert 18 in present and 40 in present
+    assert not set(range(19, 40)) & set(present)
+    # the file ends at sample 49 (frame 98); frame 99 would need sample 50
+    assert len(s.frame(98).X) == 4 and len(s.frame(99).X) == 0
+
+
 def test_c3d_automatic_copies_stay_in_room(fake_c3d):
     cfg = small_config(subjects=[{"kind": "c3d", "file": "fake.c3d", "copies": 5}], frames=60)
     scene = generate_scene(cfg)

@@ -113,10 +113,15 @@ def test_a_point_a_few_millimetres_off_keeps_its_track(rescue_mm, keeps):
             x = x + [0.009, 0.0, 0.0]
         out += tracker.push(f, np.stack([x, other]))
     out += tracker.flush()
-    ids = {int(d.track[0]) for d in out}
+    # the marker's trajectory each frame: its point's, or the sample that replaced it (a spike)
+    ids = {int(d.bridged_track[0]) if d.spike[0] else int(d.track[0]) for d in out}
     assert (len(ids) == 1) == keeps, ids
     if keeps:
-        assert all(d.track[0] >= 0 and not d.rejected[0] for d in out)
+        assert all(d.track[0] >= 0 or d.spike[0] for d in out)
+        assert not any(d.rejected[0] for d in out)
+        # the point 22 mm off for one frame is a spike: replaced by its neighbours' midpoint
+        assert [d.frame for d in out if d.spike[0]] == [20]
+        np.testing.assert_allclose(out[20].bridged_X[0], [0.0005 * 20, 0.0, 1.0], atol=5e-3)
 
 
 def test_the_rescue_never_takes_a_point_nearer_another_marker():
@@ -216,13 +221,13 @@ def test_reconstruct_track_writes_trajectories_bridges_and_rejects(walk, tmp_pat
     summary = _reconstruct(walk, tmp_path / "tracked.csv", "--track")
     t = summary["tracking"]
     assert plain["tracking"] is None and t["lag_frames"] == 2
-    assert t["points"] + t["rejected"] == plain["points"]
+    assert t["points"] + t["rejected"] + t["spikes"] == plain["points"]
     frames = list(iter_recon(tmp_path / "tracked.csv"))
     rejected = list(iter_recon(tmp_path / "tracked.rejected.csv"))
     assert [f.frame for f in frames] == list(range(40)) and all(f.track is not None
                                                                 for f in frames)
-    assert sum(len(f) for f in rejected) == t["rejected"]
-    assert sum(int((f.n_rays == 0).sum()) for f in frames) == t["bridged"]
+    assert sum(len(f) for f in rejected) == t["rejected"] + t["spikes"]
+    assert sum(int((f.n_rays == 0).sum()) for f in frames) == t["bridged"] + t["spikes"]
     assert all((f.track >= 0).all() for f in frames)
     # a trajectory moves smoothly: consecutive samples of one track are close (people walk
     # at about 1.3 m/s: at most a few cm per frame at 100 Hz)

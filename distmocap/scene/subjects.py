@@ -312,8 +312,10 @@ class C3DSubjects(_SubjectBlock):
     (heights are kept). Each copy is then turned by its yaw and moved by its offset. Copies come
     from ``placements`` or, with ``copies``, are placed automatically: spread over a grid of cells
     over the floor, each with a random yaw, then shifted so that the whole trajectory stays inside
-    the room; with ``random_start`` each copy starts at a random sample. Scene frame f shows file
-    sample ``start_frame + round(f * file_rate / scene_rate)``; past the file's end see
+    the room; with ``random_start`` each copy starts at a random sample. Scene frame f shows
+    the file at time ``start_frame + f * file_rate / scene_rate`` samples: between two samples
+    (a scene rate above the file's, or rates that are no multiple of each other) the marker is
+    linearly interpolated, present where both samples are; past the file's end see
     ``beyond_end``. An invalid sample (the file's residual < 0, NaN, or (0, 0, 0)) means the
     marker is absent that frame. Surface normals, which C3D files lack, are estimated from the
     subject's vertical axis (see `c3d_normals`).
@@ -815,15 +817,35 @@ def _c3d_block(block: C3DSubjects, name, room_size, scene_rate, rng):
     subject = np.repeat(np.arange(n), M)
     mode = block.beyond_end
 
-    def source(frame, t):
-        k = start + int(np.floor(frame * step + 0.5))  # (n,) file samples
+    def sample(k):
+        """File sample index of each copy at whole samples `k` (n,): positions (n, M, 3),
+        validity (n, M) and whether `k` lies inside the file (n,)."""
         inside = k < T
-        if mode == "loop":
-            k = k % T
-        else:
-            k = np.minimum(k, T - 1)
-        Xs = pos[k]  # (n, M, 3)
-        ok = valid[k].copy()
+        k = k % T if mode == "loop" else np.minimum(k, T - 1)
+        return pos[k], valid[k], inside
+
+    def source(frame, t):
+        u = start + frame * step  # (n,) file time, samples
+        k0 = np.floor(u + 1e-9).astype(np.int64)
+        w = u - k0
+        Xs, ok, inside = sample(k0)
+        # between two file samples (a scene faster than the file): linear interpolation, the
+        # marker present where both samples are; at the file's end (no next sample inside it)
+        # the nearest sample, as a loop's wrap is a jump no interpolation should smooth
+        last = (k0 % T if mode == "loop" else k0) + 1 >= T  # no next sample in the file
+        between = (w > 1e-9) & ~last
+        if between.any():
+            X1, ok1, _ = sample(k0 + 1)
+            Xs = np.where(between[:, None, None], (1.0 - w)[:, None, None] * Xs
+                          + w[:, None, None] * X1, Xs)
+            ok = np.where(between[:, None], ok & ok1, ok)
+        late = (w >= 0.5 - 1e-9) & last  # past the file's last sample, by rounding
+        if late.any():
+            Xl, okl, insidel = sample(k0 + 1)
+            Xs = np.where(late[:, None, None], Xl, Xs)
+            ok = np.where(late[:, None], okl, ok)
+            inside = np.where(late, insidel, inside)
+        ok = ok.copy()
         if mode == "absent":
             ok &= inside[:, None]
         X = np.einsum("nij,nmj->nmi", rot, Xs) + offset[:, None, :]

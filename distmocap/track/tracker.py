@@ -60,6 +60,8 @@ FIT_SAMPLES = 5
 """Consecutive samples of a track whose quadratic fit measures the point error."""
 LEARN_EVERY_FRAMES = 5
 """How often the point error is re-estimated, frames."""
+CHI2_3_MEDIAN = 2.366
+"""Median of chi-square with 3 degrees of freedom."""
 OUTLIER_SIGMA = 1.5
 """A linked point further than this many standard deviations (per axis) from its prediction
 corrects its track as a point of larger error would (`Tracker._robust_error`)."""
@@ -77,6 +79,25 @@ _FIT_RESIDUAL = _fit_residual_operator(FIT_SAMPLES)
 _CHI2_6_MEDIAN_OVER_MEAN = 0.8909  # median of chi-square(6) / 6
 
 
+def _lookup(ids_sorted: np.ndarray, X: np.ndarray, query: np.ndarray) -> tuple:
+    """Rows of `X` (n, 3) by id: `ids_sorted` (n,) ascending, `query` (q,) ids. Returns
+    (found (q,) bool, positions (q, 3), NaN where not found)."""
+    out = np.full((len(query), 3), np.nan)
+    if not len(ids_sorted) or not len(query):
+        return np.zeros(len(query), bool), out
+    pos = np.minimum(np.searchsorted(ids_sorted, query), len(ids_sorted) - 1)
+    found = ids_sorted[pos] == query
+    out[found] = X[pos[found]]
+    return found, out
+
+
+def _lookup_frame(pending, query: np.ndarray) -> tuple:
+    """The points of a pending frame by track id (`_lookup`); its points with no track are
+    never found."""
+    order = np.argsort(pending.track, kind="stable")
+    return _lookup(pending.track[order], pending.X[order], query)
+
+
 @dataclass(frozen=True, eq=False)
 class TrackedFrame:
     """One final frame.
@@ -87,8 +108,12 @@ class TrackedFrame:
     track : (N,) int64, track id of each of the frame's points, in the order they were pushed;
         -1 for a rejected point
     rejected : (N,) bool, the point's track was too short-lived (a ghost, most likely)
-    bridged_X : (M, 3) float64, positions of the bridged samples of this frame, metres
+    bridged_X : (M, 3) float64, positions of the bridged samples of this frame, metres: the
+        samples interpolated across a gap, and those that replace a spike
     bridged_track : (M,) int64, their track ids
+    spike : (N,) bool, the point lay far off its trajectory's course between the frames around
+        it (`Tracker._spikes`): its track id is -1 and its trajectory's sample this frame is a
+        bridged one, interpolated between its neighbours
     """
 
     frame: int
@@ -96,6 +121,7 @@ class TrackedFrame:
     rejected: np.ndarray
     bridged_X: np.ndarray
     bridged_track: np.ndarray
+    spike: np.ndarray
 
 
 class _Pending:
@@ -159,6 +185,14 @@ class Tracker:
         self._dead: dict = {}                # ended track id -> (samples, last frame)
         self._pending: deque = deque()
         self._last_frame: int | None = None
+        # the trajectories' samples of the last final frame (ids ascending), for `_spikes`
+        self._final_frame: int | None = None
+        self._final_ids = np.zeros(0, np.int64)
+        self._final_X = np.zeros((0, 3))
+        # variance per axis of a sample's offset from the midpoint of its neighbours, m²
+        # (`_spikes`): the model's until measured
+        self.curve_var_m2 = (1.5 * self.point_error_m ** 2
+                             + (0.5 * self.accel_m_s2 / self.rate_hz ** 2) ** 2)
 
     # -- the stream --------------------------------------------------------------------------
 
@@ -179,8 +213,9 @@ class Tracker:
 
     def flush(self) -> list:
         """Every frame still held, final now (the end of the stream)."""
-        out = [self._final(p, ending=True) for p in self._pending]
-        self._pending.clear()
+        out = []
+        while self._pending:
+            out.append(self._final(self._pending.popleft(), ending=True))
         return out
 
     # -- linking -----------------------------------------------------------------------------
@@ -358,6 +393,7 @@ class Tracker:
     # -- final frames ------------------------------------------------------------------------
 
     def _final(self, pending: _Pending, ending: bool = False) -> TrackedFrame:
+        """`pending` made final (it has left the queue: the frames after it are still there)."""
         track = pending.track.copy()
         rejected = ~self._confirmed(track, ending)
         track[rejected] = -1
@@ -367,7 +403,62 @@ class Tracker:
             bx = np.array([x for _, x in pending.bridged], float).reshape(-1, 3)
             kept = self._confirmed(bt, ending)
             bt, bx = bt[kept], bx[kept]
-        return TrackedFrame(pending.frame, track, rejected, bx, bt)
+        spike, mid = self._spikes(pending.frame, pending.X, track)
+        if spike.any():
+            bt = np.concatenate([bt, track[spike]])
+            bx = np.concatenate([bx, mid])
+            track[spike] = -1
+        ids = np.concatenate([track[track >= 0], bt])
+        X = np.concatenate([pending.X[track >= 0], bx])
+        order = np.argsort(ids, kind="stable")
+        self._final_frame, self._final_ids, self._final_X = pending.frame, ids[order], X[order]
+        return TrackedFrame(pending.frame, track, rejected, bx, bt, spike)
+
+    def _spikes(self, frame, X, track):
+        """Which points of `frame` (final now) are spikes, and the samples that replace them.
+
+        A trajectory's sample with a sample in the frame before (final: a spike there is
+        replaced already) and in the frame after is tested against the midpoint of those two:
+        its offset ``d`` follows, per axis, the point error of three samples and the
+        trajectory's acceleration, variance ``curve_var_m2`` (measured: the median of ``|d|²``
+        over the frame's trajectories, scaled by the median of chi-square(3)), so ``|d|² /
+        curve_var_m2`` is chi-square with 3 degrees of freedom for a sample on its course. A
+        sample beyond the gate's quantile (p = 0.999) is a spike (a marker that lost rays or
+        got a wrong one for a frame) unless the next sample lies further off its own
+        neighbours' midpoint (then the next one is the spike, and this sample's offset is
+        half of it). A spike is replaced by the midpoint. Returns (spike (N,) bool, the
+        replacing positions (S, 3))."""
+        spike = np.zeros(len(X), bool)
+        if self._final_frame != frame - 1 or not self._pending or not len(X):
+            return spike, np.zeros((0, 3))
+        nxt = self._pending[0]
+        if nxt.frame != frame + 1:
+            return spike, np.zeros((0, 3))
+        rows = np.flatnonzero(track >= 0)
+        ids = track[rows]
+        has_prev, x_prev = _lookup(self._final_ids, self._final_X, ids)
+        has_next, x_next = _lookup_frame(nxt, ids)
+        both = has_prev & has_next
+        rows, ids, x_prev, x_next = rows[both], ids[both], x_prev[both], x_next[both]
+        if not len(rows):
+            return spike, np.zeros((0, 3))
+        x = X[rows]
+        mid = 0.5 * (x_prev + x_next)
+        d2 = ((x - mid) ** 2).sum(axis=1)
+        if len(d2) >= 8:
+            measured = float(np.median(d2)) / CHI2_3_MEDIAN
+            self.curve_var_m2 = 0.7 * self.curve_var_m2 + 0.3 * max(
+                measured, 1.5 * MIN_POINT_ERROR_M ** 2)
+        far = d2 > CHI2_3_999 * self.curve_var_m2
+        if far.any() and len(self._pending) > 1 and self._pending[1].frame == frame + 2:
+            # the next sample's own offset, from this sample and the one after it
+            has2, x2 = _lookup_frame(self._pending[1], ids[far])
+            d2_next = np.zeros(int(far.sum()))
+            d2_next[has2] = ((x_next[far][has2] - 0.5 * (x[far][has2] + x2[has2])) ** 2
+                             ).sum(axis=1)
+            far[np.flatnonzero(far)[d2_next > d2[far]]] = False
+        spike[rows[far]] = True
+        return spike, mid[far]
 
     def _confirmed(self, track, ending: bool) -> np.ndarray:
         """Whether each track id's trajectory is long-lived enough to keep (a fragment never
