@@ -570,6 +570,21 @@ def test_c3d_file_slower_than_the_scene_is_interpolated(monkeypatch):
     assert len(s.frame(98).X) == 4 and len(s.frame(99).X) == 0
 
 
+def test_catmull_rom_passes_through_the_samples_and_keeps_a_parabola():
+    from distmocap.scene.subjects import catmull_rom
+
+    t = np.arange(4.0)
+    p = np.stack([t ** 2, 3.0 * t, np.zeros(4)], axis=1)[None]  # (1, 4, 3): one copy
+    at = lambda w: catmull_rom(p[:, 0], p[:, 1], p[:, 2], p[:, 3], np.array([w]))[0]
+    np.testing.assert_allclose(at(0.0), p[0, 1])
+    np.testing.assert_allclose(at(1.0), p[0, 2])
+    np.testing.assert_allclose(at(0.5), [2.25, 4.5, 0.0])  # exact on a quadratic
+    # the line through p1, p2 standing in for the missing neighbours: linear interpolation
+    line = catmull_rom(2 * p[:, 1] - p[:, 2], p[:, 1], p[:, 2], 2 * p[:, 2] - p[:, 1],
+                       np.array([0.25]))[0]
+    np.testing.assert_allclose(line, 0.75 * p[0, 1] + 0.25 * p[0, 2])
+
+
 def test_c3d_automatic_copies_stay_in_room(fake_c3d):
     cfg = small_config(subjects=[{"kind": "c3d", "file": "fake.c3d", "copies": 5}], frames=60)
     scene = generate_scene(cfg)

@@ -315,8 +315,8 @@ class C3DSubjects(_SubjectBlock):
     the room; with ``random_start`` each copy starts at a random sample. Scene frame f shows
     the file at time ``start_frame + f * file_rate / scene_rate`` samples: between two samples
     (a scene rate above the file's, or rates that are no multiple of each other) the marker is
-    linearly interpolated, present where both samples are; past the file's end see
-    ``beyond_end``. An invalid sample (the file's residual < 0, NaN, or (0, 0, 0)) means the
+    interpolated (`catmull_rom`; linearly next to a gap), present where both samples are; past
+    the file's end see ``beyond_end``. An invalid sample (the file's residual < 0, NaN, or (0, 0, 0)) means the
     marker is absent that frame. Surface normals, which C3D files lack, are estimated from the
     subject's vertical axis (see `c3d_normals`).
     """
@@ -829,15 +829,24 @@ def _c3d_block(block: C3DSubjects, name, room_size, scene_rate, rng):
         k0 = np.floor(u + 1e-9).astype(np.int64)
         w = u - k0
         Xs, ok, inside = sample(k0)
-        # between two file samples (a scene faster than the file): linear interpolation, the
-        # marker present where both samples are; at the file's end (no next sample inside it)
-        # the nearest sample, as a loop's wrap is a jump no interpolation should smooth
-        last = (k0 % T if mode == "loop" else k0) + 1 >= T  # no next sample in the file
+        # between two file samples (a scene faster than the file): interpolated, the marker
+        # present where both samples are; at the file's end (no next sample inside it) the
+        # nearest sample, as a loop's wrap is a jump no interpolation should smooth
+        kk = k0 % T if mode == "loop" else k0
+        last = kk + 1 >= T  # no next sample in the file
         between = (w > 1e-9) & ~last
         if between.any():
             X1, ok1, _ = sample(k0 + 1)
-            Xs = np.where(between[:, None, None], (1.0 - w)[:, None, None] * Xs
-                          + w[:, None, None] * X1, Xs)
+            # the samples before and after the two (Catmull-Rom: the velocity is continuous
+            # across file samples, as a marker's is); where one is missing (a gap, the file's
+            # ends), the line through the two stands in for it: linear interpolation there
+            Xm, okm, _ = sample(np.maximum(k0 - 1, 0))
+            X2, ok2, _ = sample(k0 + 2)
+            okm = okm & (kk >= 1)[:, None]
+            ok2 = ok2 & (kk + 2 < T)[:, None]
+            Xm = np.where(okm[..., None], Xm, 2.0 * Xs - X1)
+            X2 = np.where(ok2[..., None], X2, 2.0 * X1 - Xs)
+            Xs = np.where(between[:, None, None], catmull_rom(Xm, Xs, X1, X2, w), Xs)
             ok = np.where(between[:, None], ok & ok1, ok)
         late = (w >= 0.5 - 1e-9) & last  # past the file's last sample, by rounding
         if late.any():
@@ -858,6 +867,18 @@ def _c3d_block(block: C3DSubjects, name, room_size, scene_rate, rng):
                 group_of_subject=np.full(n, -1, dtype=np.intp),
                 min_cos=_occlusion_cos(block.self_occlusion, block.occlusion_angle_deg, n * M),
                 source=source)
+
+
+def catmull_rom(p0, p1, p2, p3, w):
+    """The Catmull-Rom spline between samples `p1` and `p2` (..., 3) at fraction `w` (n,) of
+    the way (per copy: the leading axis), with `p0` and `p3` the samples before and after: it
+    passes through the samples, with the velocity at each the central difference of its
+    neighbours (so continuous); where ``p0 = 2 p1 - p2`` and ``p3 = 2 p2 - p1`` it is the
+    straight line. Positions in any unit."""
+    w = np.asarray(w, dtype=float).reshape((-1,) + (1,) * (np.ndim(p1) - 1))
+    return (p1 + 0.5 * w * (p2 - p0)
+            + w ** 2 * (p0 - 2.5 * p1 + 2.0 * p2 - 0.5 * p3)
+            + w ** 3 * (-0.5 * p0 + 1.5 * p1 - 1.5 * p2 + 0.5 * p3))
 
 
 def _auto_offsets(pos, valid, yaw, room_size, rng):

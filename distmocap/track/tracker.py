@@ -94,8 +94,26 @@ def _lookup(ids_sorted: np.ndarray, X: np.ndarray, query: np.ndarray) -> tuple:
 def _lookup_frame(pending, query: np.ndarray) -> tuple:
     """The points of a pending frame by track id (`_lookup`); its points with no track are
     never found."""
-    order = np.argsort(pending.track, kind="stable")
-    return _lookup(pending.track[order], pending.X[order], query)
+    if pending.by_track is None:  # its tracks are final once linked: sorted once
+        order = np.argsort(pending.track, kind="stable")
+        pending.by_track = (pending.track[order], pending.X[order])
+    return _lookup(*pending.by_track, query)
+
+
+def _pair_distances(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Distances (a, b) between the points `A` (a, 3) and `B` (b, 3), axis by axis (a sum
+    over a last axis of 3 is slow in numpy)."""
+    d2 = (A[:, None, 0] - B[None, :, 0]) ** 2
+    d2 += (A[:, None, 1] - B[None, :, 1]) ** 2
+    d2 += (A[:, None, 2] - B[None, :, 2]) ** 2
+    return np.sqrt(d2)
+
+
+def _others(n: int, taken: np.ndarray) -> np.ndarray:
+    """0..n-1 without `taken` (distinct), ascending."""
+    free = np.ones(n, bool)
+    free[taken] = False
+    return np.flatnonzero(free)
 
 
 @dataclass(frozen=True, eq=False)
@@ -127,13 +145,14 @@ class TrackedFrame:
 class _Pending:
     """A frame not final yet: its points, the track of each, the bridged samples so far."""
 
-    __slots__ = ("frame", "X", "track", "bridged")
+    __slots__ = ("frame", "X", "track", "bridged", "by_track")
 
     def __init__(self, frame, X, track):
         self.frame = frame
         self.X = X
         self.track = track
         self.bridged: list = []  # (track id, position (3,))
+        self.by_track = None     # (track ids ascending, their points), see `_lookup_frame`
 
 
 class Tracker:
@@ -185,7 +204,8 @@ class Tracker:
         self._dead: dict = {}                # ended track id -> (samples, last frame)
         self._pending: deque = deque()
         self._last_frame: int | None = None
-        # the trajectories' samples of the last final frame (ids ascending), for `_spikes`
+        # the trajectories' measured samples of the last final frame (ids ascending), for
+        # `_spikes`
         self._final_frame: int | None = None
         self._final_ids = np.zeros(0, np.int64)
         self._final_X = np.zeros((0, 3))
@@ -266,7 +286,7 @@ class Tracker:
                 self._last[matched_t] = frame
                 self._n[matched_t] += 1
                 track[matched_x] = self._id[matched_t]
-        born = np.setdiff1d(np.arange(N), matched_x, assume_unique=True)
+        born = _others(N, matched_x)
         if len(born) and len(matched_x):
             # a point left over next to a point an established track took is a fragment of the
             # same marker (two markers cannot lie closer than their diameter): no new track
@@ -311,11 +331,14 @@ class Tracker:
 
     def _rescue(self, p, X, matched_t, matched_x):
         """Second chance for an established track whose point fell outside its gate: linked
-        one-to-one to a point left over near its prediction, within `rescue_m` and within half
-        the distance to the nearest other track's prediction (so that the point is nearer to
-        it than to any other marker). Returns the links and each link's measurement error for
-        the filter's update (the point error; `_robust_error` then makes a far point move the
-        track less).
+        one-to-one to a point near its prediction, within `rescue_m` and within half the
+        distance to the nearest other established track's prediction (so that the point is
+        nearer to it than to any other marker): a point left over, or one a young track
+        (fewer than ``min_track_frames`` samples) took, which then loses it (a young track
+        beside an established one that lost its point is most likely a fragment of that
+        marker: a split point started it, and it would take turns with the established one).
+        Returns the links and each link's measurement error for the filter's update (the
+        point error; `_robust_error` then makes a far point move the track less).
 
         The gate is the filter's chi-square test at the median point error; a marker seen by
         few cameras, or whose set of rays changed, comes out several millimetres from where
@@ -323,26 +346,36 @@ class Tracker:
         the same marker (an identity switch)."""
         error = np.full(len(matched_t), self.point_error_m)
         T = len(self._id)
-        if not self.rescue_m or len(matched_t) == T or len(matched_x) == len(X) or T < 2:
+        if not self.rescue_m or len(matched_t) == T or T < 2:
             return matched_t, matched_x, error
-        free_t = np.setdiff1d(np.arange(T), matched_t, assume_unique=True)
-        free_t = free_t[self._n[free_t] >= self.min_track_frames]
-        free_x = np.setdiff1d(np.arange(len(X)), matched_x, assume_unique=True)
-        if not len(free_t) or not len(free_x):
+        established = self._n >= self.min_track_frames
+        free_t = _others(T, matched_t)
+        free_t = free_t[established[free_t]]
+        young = matched_x[~established[matched_t]]
+        if len(matched_x) == len(X) and not len(young):
             return matched_t, matched_x, error
-        neighbour, _ = cKDTree(p).query(p[free_t], k=2)
-        radius = np.minimum(self.rescue_m, 0.5 * neighbour[:, 1])
-        pairs = cKDTree(p[free_t]).sparse_distance_matrix(cKDTree(X[free_x]), self.rescue_m,
-                                                          output_type="ndarray")
-        rows, cols, d = pairs["i"].astype(np.intp), pairs["j"].astype(np.intp), pairs["v"]
-        near = d <= radius[rows]
-        rows, cols, d = rows[near], cols[near], d[near]
+        free_x = np.concatenate([_others(len(X), matched_x), young])
+        markers = np.flatnonzero(established)
+        if not len(free_t) or not len(free_x) or len(markers) < 2:
+            return matched_t, matched_x, error
+        # few tracks lost their point and few points are free: all pairs, no k-d trees
+        pf = p[free_t]
+        to_markers = _pair_distances(pf, p[markers])
+        to_markers[np.arange(len(free_t)), np.searchsorted(markers, free_t)] = np.inf  # itself
+        radius = np.minimum(self.rescue_m, 0.5 * to_markers.min(axis=1))
+        d = _pair_distances(pf, X[free_x])
+        rows, cols = np.nonzero(d <= radius[:, None])
+        d = d[rows, cols]
         if not len(rows):
             return matched_t, matched_x, error
         chosen = sparse_assignment(rows, cols, d ** 2, len(free_t), len(free_x))
-        return (np.concatenate([matched_t, free_t[rows[chosen]]]),
-                np.concatenate([matched_x, free_x[cols[chosen]]]),
-                np.full(len(matched_t) + len(chosen), self.point_error_m))
+        taken = free_x[cols[chosen]]
+        gone = np.zeros(len(X), bool)
+        gone[taken] = True
+        kept = ~gone[matched_x]
+        return (np.concatenate([matched_t[kept], free_t[rows[chosen]]]),
+                np.concatenate([matched_x[kept], taken]),
+                np.full(int(kept.sum()) + len(chosen), self.point_error_m))
 
     def _keep(self, alive):
         """Keep the tracks `alive`; the others end (their sample counts are kept while a frame
@@ -408,17 +441,20 @@ class Tracker:
             bt = np.concatenate([bt, track[spike]])
             bx = np.concatenate([bx, mid])
             track[spike] = -1
-        ids = np.concatenate([track[track >= 0], bt])
-        X = np.concatenate([pending.X[track >= 0], bx])
+        # the next frame's spike test compares with this frame's measured samples only (not
+        # with an interpolated one: across a gap it can lie far off the marker's course)
+        ids = track[track >= 0]
         order = np.argsort(ids, kind="stable")
-        self._final_frame, self._final_ids, self._final_X = pending.frame, ids[order], X[order]
+        self._final_frame, self._final_ids = pending.frame, ids[order]
+        self._final_X = pending.X[track >= 0][order]
         return TrackedFrame(pending.frame, track, rejected, bx, bt, spike)
 
     def _spikes(self, frame, X, track):
         """Which points of `frame` (final now) are spikes, and the samples that replace them.
 
-        A trajectory's sample with a sample in the frame before (final: a spike there is
-        replaced already) and in the frame after is tested against the midpoint of those two:
+        A trajectory's sample with a measured sample in the frame before (final, a point of
+        the reconstruction: neither a spike nor a bridged sample) and in the frame after is
+        tested against the midpoint of those two:
         its offset ``d`` follows, per axis, the point error of three samples and the
         trajectory's acceleration, variance ``curve_var_m2`` (measured: the median of ``|d|²``
         over the frame's trajectories, scaled by the median of chi-square(3)), so ``|d|² /
@@ -426,7 +462,8 @@ class Tracker:
         sample beyond the gate's quantile (p = 0.999) is a spike (a marker that lost rays or
         got a wrong one for a frame) unless the next sample lies further off its own
         neighbours' midpoint (then the next one is the spike, and this sample's offset is
-        half of it). A spike is replaced by the midpoint. Returns (spike (N,) bool, the
+        half of it) or is not there (which one is the spike is not known then). A spike is
+        replaced by the midpoint. Returns (spike (N,) bool, the
         replacing positions (S, 3))."""
         spike = np.zeros(len(X), bool)
         if self._final_frame != frame - 1 or not self._pending or not len(X):
@@ -450,10 +487,14 @@ class Tracker:
             self.curve_var_m2 = 0.7 * self.curve_var_m2 + 0.3 * max(
                 measured, 1.5 * MIN_POINT_ERROR_M ** 2)
         far = d2 > CHI2_3_999 * self.curve_var_m2
-        if far.any() and len(self._pending) > 1 and self._pending[1].frame == frame + 2:
-            # the next sample's own offset, from this sample and the one after it
-            has2, x2 = _lookup_frame(self._pending[1], ids[far])
-            d2_next = np.zeros(int(far.sum()))
+        if far.any():
+            # the next sample's own offset, from this sample and the one after it; without
+            # the one after it, which of the two is the spike is not known: neither is
+            if len(self._pending) > 1 and self._pending[1].frame == frame + 2:
+                has2, x2 = _lookup_frame(self._pending[1], ids[far])
+            else:
+                has2, x2 = np.zeros(int(far.sum()), bool), np.zeros((int(far.sum()), 3))
+            d2_next = np.full(int(far.sum()), np.inf)
             d2_next[has2] = ((x_next[far][has2] - 0.5 * (x[far][has2] + x2[has2])) ** 2
                              ).sum(axis=1)
             far[np.flatnonzero(far)[d2_next > d2[far]]] = False
