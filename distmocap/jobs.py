@@ -104,8 +104,9 @@ class JobConfig(StrictModel):
                                    description="The process runtime of the distributed mode "
                                    "(docs/runtime.md).")
     tracking: TrackingParams = Field(default_factory=TrackingParams,
-                                     description="Trajectories (docs/tracking.md); on with "
-                                     "enabled = true.")
+                                     description="Trajectories (docs/tracking.md); in "
+                                     "distmocap run on by default when the capture has a frame "
+                                     "rate, off with enabled = false.")
     output: PublishConfig = Field(default_factory=PublishConfig,
                                   description="The live points stream (docs/formats.md); on "
                                   "with publish = ENDPOINT.")
@@ -380,6 +381,10 @@ def run_job(path, echo=print, progress=True, detailed=False, listen=None,
         truth = base / cap.truth if cap.truth else None
         rate_hz = cap.rate_hz
         echo(f"[1/3] capture: {centroids or cap.source}")
+    # tracking: on unless switched off, when the frame rate is known (a scene has one; a
+    # recorded capture when its [capture] table gives it)
+    tracking = job.tracking.resolved(scene is not None
+                                     or "rate_hz" in job.capture.model_fields_set)
     rig = read_calibration(calibration)
     live = None
     if listen is not None or (job.capture is not None and job.capture.source is not None):
@@ -411,14 +416,14 @@ def run_job(path, echo=print, progress=True, detailed=False, listen=None,
             done = reconstruct_capture(job.run.mode, rig, source, recon_path,
                                        job.reconstruction, plan,
                                        job.runtime.relative_to(path.parent), rate_hz, False,
-                                       job.tracking, job.output.relative_to(path.parent))
+                                       tracking, job.output.relative_to(path.parent))
     else:
         done = reconstruct_capture(job.run.mode, rig, centroids, recon_path,
                                    job.reconstruction, plan,
                                    job.runtime.relative_to(path.parent), rate_hz, progress,
-                                   job.tracking, job.output.relative_to(path.parent))
+                                   tracking, job.output.relative_to(path.parent))
     run, metrics, levels, failure = done.summary, done.metrics, done.levels, done.failure
-    written += [p.name for p in recon_outputs(recon_path, rig, job.tracking)]
+    written += [p.name for p in recon_outputs(recon_path, rig, tracking)]
     summary["setup_s"] = done.setup_s
     echo("      " + run.format().replace("\n", "\n      "))
     if metrics is not None:

@@ -303,7 +303,8 @@ class RunSummary:
         if self.tracking:
             t = self.tracking
             lines.append(f"tracking: {t['tracks']} trajectories, {t['bridged']} bridged samples, "
-                         f"{t['rejected']} short-lived points rejected, lag {t['lag_frames']} "
+                         f"{t['rejected']} short-lived points rejected, {t['spikes']} "
+                         f"spikes replaced, lag {t['lag_frames']} "
                          f"frames ({t['added_latency_ms']:g} ms), point error "
                          f"{t['point_error_mm']:.2f} mm")
         if self.publish:

@@ -77,6 +77,39 @@ def test_every_marker_keeps_one_track_ghosts_are_rejected_and_gaps_bridged():
         np.testing.assert_allclose(out[f].bridged_X[b][0], X[f, 0], atol=0.01)
 
 
+def test_a_spike_is_replaced_by_its_neighbours_midpoint_and_only_the_spike():
+    # a marker's point 25 mm off for one frame (lost or wrong rays) is a spike: its point is
+    # dropped and its trajectory gets the midpoint of the samples around it; the samples next
+    # to it (whose midpoint offset is half the spike) are kept; noise is never a spike
+    rng = np.random.default_rng(4)
+    F, M = 120, 40
+    X = markers(M, F, rng)
+    off = {(60, 3): [0.025, 0.0, 0.0], (80, 5): [0.0, -0.02, 0.01]}
+    tracker = Tracker(RATE, max_gap_frames=2, min_track_frames=3, point_error_mm=2.0)
+    out = []
+    for f in range(F):
+        pts = X[f] + rng.normal(0, 0.001, (M, 3))
+        for (g, m), d in off.items():
+            if g == f:
+                pts[m] += d
+        out += tracker.push(f, pts)
+    out += tracker.flush()
+    flagged = {(d.frame, int(m)) for d in out for m in np.flatnonzero(d.spike)}
+    assert set(off) <= flagged, flagged
+    assert len(flagged) <= len(off) + 0.002 * F * M, flagged  # p = 0.999 per sample
+    for (g, m) in off:
+        d, before = out[g], out[g - 1]
+        t = before.track[m]  # the marker's trajectory
+        assert d.track[m] == -1 and not d.rejected[m]
+        b = d.bridged_track == t
+        assert b.sum() == 1
+        np.testing.assert_allclose(d.bridged_X[b][0], X[g, m], atol=0.004)
+        assert out[g + 1].track[m] == t and not out[g + 1].spike[m]
+        assert not before.spike[m] and not out[g + 1].spike[m]
+    # the offset's spread is measured: three points of 1 mm, per axis, and a little curvature
+    assert 1.1e-3 < np.sqrt(tracker.curve_var_m2) < 1.6e-3, tracker.curve_var_m2
+
+
 def test_a_long_gap_ends_the_track_and_a_new_one_starts():
     X = np.array([[0.0, 0.0, 1.0]])
     tracker = Tracker(RATE, max_gap_frames=2, min_track_frames=3)
@@ -407,3 +440,36 @@ def test_a_run_with_trc_output_writes_it_and_skips_the_evaluation(walk, tmp_path
     result = CliRunner().invoke(main, ["evaluate", "--truth", str(walk / "truth.csv"),
                                        "--recon", str(tmp_path / "out" / "recon.trc")])
     assert result.exit_code == 1 and "not read back" in result.stderr
+
+
+def test_tracking_is_on_by_default_when_the_frame_rate_is_known():
+    from distmocap.track import TrackingParams
+
+    assert TrackingParams().enabled is None
+    assert TrackingParams().resolved(True).enabled is True
+    assert TrackingParams().resolved(False).enabled is False
+    assert TrackingParams(enabled=False).resolved(True).enabled is False
+    assert TrackingParams(enabled=True).resolved(False).enabled is True
+
+
+@pytest.mark.parametrize("rate, tracked", [("", False), ("rate_hz = 100.0\n", True)])
+def test_a_run_tracks_a_capture_whose_frame_rate_it_is_given(walk, tmp_path, rate, tracked):
+    # no [tracking] table: a recorded capture is tracked when its [capture] table gives the
+    # frame rate (a scene always has one)
+    import json
+
+    from click.testing import CliRunner
+
+    from distmocap.cli import main
+
+    cfg = tmp_path / "job.toml"
+    cfg.write_text(f'[capture]\ncalibration = "{(walk / "calibration.toml").as_posix()}"\n'
+                   f'centroids = "{(walk / "centroids.csv").as_posix()}"\n{rate}'
+                   f'[run]\nout_dir = "{(tmp_path / "out").as_posix()}"\n')
+    result = CliRunner().invoke(main, ["run", "--config", str(cfg), "--quiet"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert (summary["reconstruction"]["tracking"] is not None) == tracked
+    assert (tmp_path / "out" / "recon.rejected.csv").exists() == tracked
+    header = (tmp_path / "out" / "recon.csv").read_text().splitlines()[0]
+    assert ("track" in header.split(",")) == tracked

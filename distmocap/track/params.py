@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Optional
+
 from pydantic import Field
 
 from ..config import StrictModel
@@ -12,9 +14,11 @@ __all__ = ["TrackingParams"]
 class TrackingParams(StrictModel):
     """``[tracking]`` of a run config; ``distmocap reconstruct --track`` uses the defaults."""
 
-    enabled: bool = Field(False, description="Link the points into trajectories in distmocap "
-                          "run (distmocap reconstruct: --track). Off by default until tracking "
-                          "meets its accuracy targets (docs/results.md, Tracking).")
+    enabled: Optional[bool] = Field(None, description="Link the points into trajectories. "
+                                    "distmocap run: by default (unset) on when the capture has "
+                                    "a frame rate (a scene's rate_hz, or rate_hz in "
+                                    "[capture]); true: on; false: off. distmocap reconstruct: "
+                                    "--track.")
     max_gap_frames: int = Field(2, ge=0, le=100, description="Longest gap a trajectory "
                                 "survives; its missed frames get bridged samples, frames.")
     min_track_frames: int = Field(3, ge=1, le=100, description="Samples a trajectory needs by "
@@ -34,6 +38,13 @@ class TrackingParams(StrictModel):
                              "holds no point takes a point left over at most this far from its "
                              "prediction and nearer to it than to any other trajectory, "
                              "millimetres; 0: never.")
+
+    def resolved(self, rate_known: bool) -> "TrackingParams":
+        """These settings with ``enabled`` decided: unset, on exactly when the capture's frame
+        rate is known (`rate_known`)."""
+        if self.enabled is not None:
+            return self
+        return self.model_copy(update={"enabled": bool(rate_known)})
 
     def tracker(self, rate_hz: float):
         """A `Tracker` with these settings for a capture at `rate_hz`."""
