@@ -173,12 +173,43 @@ def main(argv=None) -> int:
     table = common.md_table(
         ["scenario", "px", "frames", "Hz", "markers/frame", "ghosts: points / tracked",
          "missed: points / tracked", "switches per 10k", "on majority track: mean / lowest",
-         "tracker ms/frame", "lag"],
+         "rejected / spikes / bridged", "tracker ms/frame", "lag"],
         [[r["scenario"], f"{r['sigma']:g}", r["frames"], f"{r['rate_hz']:g}", r["markers"],
           f"{r['ghosts_before']} / {r['ghosts_after']}",
           f"{r['missed_before']} / {r['missed_after']}", f"{r['switches_per_10k']:.2f}",
           f"{100 * r['share_mean']:.2f} % / {100 * r['share_min']:.1f} %",
+          f"{r['rejected']} / {r['spikes']} / {r['bridged']}",
           f"{r['ms_per_frame']:.2f}", r["lag_frames"]] for r in rows])
+    classes = ""
+    if args.classify:
+        def cls(c, name):
+            return str(c.get(name, 0))
+        classes = "\n".join([
+            "",
+            "What the ghosts and misses are (`--classify`, `scripts/_track_ghosts.py`), per-frame "
+            "points / tracked output. A ghost is *displaced* when the nearest marker within 100 mm "
+            "is itself missed (a miss and a ghost at the same place: the marker's point 15-100 mm "
+            "off; *on its track*: the ghost's trajectory is that marker's in most of its other "
+            "frames), a *fragment* when the nearest marker lies within 30 mm and was found (a "
+            "second point of a found marker), *near* when it lies 30-100 mm away and was found, "
+            "*far* beyond 100 mm (a wrong correspondence). A miss is *displaced* with a ghost "
+            "within 100 mm, else *lost*.",
+            "",
+            common.md_table(
+                ["scenario", "px", "ghosts", "displaced (15-30 / 30-100 mm)",
+                 "displaced on its track", "fragment", "near", "far",
+                 "missed displaced", "missed lost"],
+                [[r["scenario"], f"{r['sigma']:g}"] + [
+                    " / ".join(v) for v in zip(*[
+                        [cls(c, "ghosts"),
+                         f"{cls(c, 'displaced')} ({cls(c, 'displaced_15_30')} / "
+                         f"{cls(c, 'displaced_30_100')})",
+                         cls(c, "displaced_on_its_track") if c is r["ghosts_tracked"] else "-",
+                         cls(c, "fragment"), cls(c, "near"), cls(c, "far"),
+                         cls(c, "missed_displaced"), cls(c, "missed_lost")]
+                        for c in (r["ghosts_plain"], r["ghosts_tracked"])])]
+                 for r in rows]),
+        ])
     body = "\n".join([
         "## Tracking (issue 19)",
         "",
@@ -186,11 +217,15 @@ def main(argv=None) -> int:
         "",
         "Centralized reconstruction told the noise (`camera_error_px` = px), then the same points "
         "through the tracker at its defaults (docs/tracking.md). Ghosts and missed: "
-        "`distmocap evaluate` (15 mm), per-frame points / tracked output (short-lived points "
-        "rejected, gaps bridged). Switches, majority shares: `evaluate`'s tracking metrics. "
-        "Tracker time: thread CPU time inside the tracker (the writing of the files excluded).",
+        "`distmocap evaluate` (15 mm), per-frame points / tracked output. Switches, majority "
+        "shares: `evaluate`'s tracking metrics. "
+        "Rejected: short-lived points; spikes: points far off their trajectory's course for "
+        "one frame, replaced by the midpoint of its neighbours; bridged: samples interpolated "
+        "over gaps. Tracker time: thread CPU time inside the tracker (the writing of the files "
+        "excluded), on the shared VM under the other engineers' load.",
         "",
         table,
+        classes,
     ])
     print(body)
     if args.write:

@@ -316,9 +316,9 @@ class C3DSubjects(_SubjectBlock):
     the file at time ``start_frame + f * file_rate / scene_rate`` samples: between two samples
     (a scene rate above the file's, or rates that are no multiple of each other) the marker is
     interpolated (`catmull_rom`; linearly next to a gap), present where both samples are; past
-    the file's end see ``beyond_end``. An invalid sample (the file's residual < 0, NaN, or (0, 0, 0)) means the
-    marker is absent that frame. Surface normals, which C3D files lack, are estimated from the
-    subject's vertical axis (see `c3d_normals`).
+    the file's end see ``beyond_end``. An invalid sample (the file's residual < 0, NaN, or
+    (0, 0, 0)) means the marker is absent that frame. Surface normals, which C3D files lack,
+    are estimated from the subject's vertical axis (see `c3d_normals`).
     """
 
     kind: Literal["c3d"] = Field(description="Block type.")
