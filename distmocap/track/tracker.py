@@ -60,6 +60,8 @@ FIT_SAMPLES = 5
 """Consecutive samples of a track whose quadratic fit measures the point error."""
 LEARN_EVERY_FRAMES = 5
 """How often the point error is re-estimated, frames."""
+CHI2_3_MEDIAN = 2.366
+"""Median of chi-square with 3 degrees of freedom."""
 OUTLIER_SIGMA = 1.5
 """A linked point further than this many standard deviations (per axis) from its prediction
 corrects its track as a point of larger error would (`Tracker._robust_error`)."""
@@ -77,6 +79,43 @@ _FIT_RESIDUAL = _fit_residual_operator(FIT_SAMPLES)
 _CHI2_6_MEDIAN_OVER_MEAN = 0.8909  # median of chi-square(6) / 6
 
 
+def _lookup(ids_sorted: np.ndarray, X: np.ndarray, query: np.ndarray) -> tuple:
+    """Rows of `X` (n, 3) by id: `ids_sorted` (n,) ascending, `query` (q,) ids. Returns
+    (found (q,) bool, positions (q, 3), NaN where not found)."""
+    out = np.full((len(query), 3), np.nan)
+    if not len(ids_sorted) or not len(query):
+        return np.zeros(len(query), bool), out
+    pos = np.minimum(np.searchsorted(ids_sorted, query), len(ids_sorted) - 1)
+    found = ids_sorted[pos] == query
+    out[found] = X[pos[found]]
+    return found, out
+
+
+def _lookup_frame(pending, query: np.ndarray) -> tuple:
+    """The points of a pending frame by track id (`_lookup`); its points with no track are
+    never found."""
+    if pending.by_track is None:  # its tracks are final once linked: sorted once
+        order = np.argsort(pending.track, kind="stable")
+        pending.by_track = (pending.track[order], pending.X[order])
+    return _lookup(*pending.by_track, query)
+
+
+def _pair_distances(A: np.ndarray, B: np.ndarray) -> np.ndarray:
+    """Distances (a, b) between the points `A` (a, 3) and `B` (b, 3), axis by axis (a sum
+    over a last axis of 3 is slow in numpy)."""
+    d2 = (A[:, None, 0] - B[None, :, 0]) ** 2
+    d2 += (A[:, None, 1] - B[None, :, 1]) ** 2
+    d2 += (A[:, None, 2] - B[None, :, 2]) ** 2
+    return np.sqrt(d2)
+
+
+def _others(n: int, taken: np.ndarray) -> np.ndarray:
+    """0..n-1 without `taken` (distinct), ascending."""
+    free = np.ones(n, bool)
+    free[taken] = False
+    return np.flatnonzero(free)
+
+
 @dataclass(frozen=True, eq=False)
 class TrackedFrame:
     """One final frame.
@@ -87,8 +126,12 @@ class TrackedFrame:
     track : (N,) int64, track id of each of the frame's points, in the order they were pushed;
         -1 for a rejected point
     rejected : (N,) bool, the point's track was too short-lived (a ghost, most likely)
-    bridged_X : (M, 3) float64, positions of the bridged samples of this frame, metres
+    bridged_X : (M, 3) float64, positions of the bridged samples of this frame, metres: the
+        samples interpolated across a gap, and those that replace a spike
     bridged_track : (M,) int64, their track ids
+    spike : (N,) bool, the point lay far off its trajectory's course between the frames around
+        it (`Tracker._spikes`): its track id is -1 and its trajectory's sample this frame is a
+        bridged one, interpolated between its neighbours
     """
 
     frame: int
@@ -96,18 +139,20 @@ class TrackedFrame:
     rejected: np.ndarray
     bridged_X: np.ndarray
     bridged_track: np.ndarray
+    spike: np.ndarray
 
 
 class _Pending:
     """A frame not final yet: its points, the track of each, the bridged samples so far."""
 
-    __slots__ = ("frame", "X", "track", "bridged")
+    __slots__ = ("frame", "X", "track", "bridged", "by_track")
 
     def __init__(self, frame, X, track):
         self.frame = frame
         self.X = X
         self.track = track
         self.bridged: list = []  # (track id, position (3,))
+        self.by_track = None     # (track ids ascending, their points), see `_lookup_frame`
 
 
 class Tracker:
@@ -159,6 +204,15 @@ class Tracker:
         self._dead: dict = {}                # ended track id -> (samples, last frame)
         self._pending: deque = deque()
         self._last_frame: int | None = None
+        # the trajectories' measured samples of the last final frame (ids ascending), for
+        # `_spikes`
+        self._final_frame: int | None = None
+        self._final_ids = np.zeros(0, np.int64)
+        self._final_X = np.zeros((0, 3))
+        # variance per axis of a sample's offset from the midpoint of its neighbours, m²
+        # (`_spikes`): the model's until measured
+        self.curve_var_m2 = (1.5 * self.point_error_m ** 2
+                             + (0.5 * self.accel_m_s2 / self.rate_hz ** 2) ** 2)
 
     # -- the stream --------------------------------------------------------------------------
 
@@ -179,8 +233,9 @@ class Tracker:
 
     def flush(self) -> list:
         """Every frame still held, final now (the end of the stream)."""
-        out = [self._final(p, ending=True) for p in self._pending]
-        self._pending.clear()
+        out = []
+        while self._pending:
+            out.append(self._final(self._pending.popleft(), ending=True))
         return out
 
     # -- linking -----------------------------------------------------------------------------
@@ -231,7 +286,7 @@ class Tracker:
                 self._last[matched_t] = frame
                 self._n[matched_t] += 1
                 track[matched_x] = self._id[matched_t]
-        born = np.setdiff1d(np.arange(N), matched_x, assume_unique=True)
+        born = _others(N, matched_x)
         if len(born) and len(matched_x):
             # a point left over next to a point an established track took is a fragment of the
             # same marker (two markers cannot lie closer than their diameter): no new track
@@ -276,11 +331,14 @@ class Tracker:
 
     def _rescue(self, p, X, matched_t, matched_x):
         """Second chance for an established track whose point fell outside its gate: linked
-        one-to-one to a point left over near its prediction, within `rescue_m` and within half
-        the distance to the nearest other track's prediction (so that the point is nearer to
-        it than to any other marker). Returns the links and each link's measurement error for
-        the filter's update (the point error; `_robust_error` then makes a far point move the
-        track less).
+        one-to-one to a point near its prediction, within `rescue_m` and within half the
+        distance to the nearest other established track's prediction (so that the point is
+        nearer to it than to any other marker): a point left over, or one a young track
+        (fewer than ``min_track_frames`` samples) took, which then loses it (a young track
+        beside an established one that lost its point is most likely a fragment of that
+        marker: a split point started it, and it would take turns with the established one).
+        Returns the links and each link's measurement error for the filter's update (the
+        point error; `_robust_error` then makes a far point move the track less).
 
         The gate is the filter's chi-square test at the median point error; a marker seen by
         few cameras, or whose set of rays changed, comes out several millimetres from where
@@ -288,26 +346,36 @@ class Tracker:
         the same marker (an identity switch)."""
         error = np.full(len(matched_t), self.point_error_m)
         T = len(self._id)
-        if not self.rescue_m or len(matched_t) == T or len(matched_x) == len(X) or T < 2:
+        if not self.rescue_m or len(matched_t) == T or T < 2:
             return matched_t, matched_x, error
-        free_t = np.setdiff1d(np.arange(T), matched_t, assume_unique=True)
-        free_t = free_t[self._n[free_t] >= self.min_track_frames]
-        free_x = np.setdiff1d(np.arange(len(X)), matched_x, assume_unique=True)
-        if not len(free_t) or not len(free_x):
+        established = self._n >= self.min_track_frames
+        free_t = _others(T, matched_t)
+        free_t = free_t[established[free_t]]
+        young = matched_x[~established[matched_t]]
+        if len(matched_x) == len(X) and not len(young):
             return matched_t, matched_x, error
-        neighbour, _ = cKDTree(p).query(p[free_t], k=2)
-        radius = np.minimum(self.rescue_m, 0.5 * neighbour[:, 1])
-        pairs = cKDTree(p[free_t]).sparse_distance_matrix(cKDTree(X[free_x]), self.rescue_m,
-                                                          output_type="ndarray")
-        rows, cols, d = pairs["i"].astype(np.intp), pairs["j"].astype(np.intp), pairs["v"]
-        near = d <= radius[rows]
-        rows, cols, d = rows[near], cols[near], d[near]
+        free_x = np.concatenate([_others(len(X), matched_x), young])
+        markers = np.flatnonzero(established)
+        if not len(free_t) or not len(free_x) or len(markers) < 2:
+            return matched_t, matched_x, error
+        # few tracks lost their point and few points are free: all pairs, no k-d trees
+        pf = p[free_t]
+        to_markers = _pair_distances(pf, p[markers])
+        to_markers[np.arange(len(free_t)), np.searchsorted(markers, free_t)] = np.inf  # itself
+        radius = np.minimum(self.rescue_m, 0.5 * to_markers.min(axis=1))
+        d = _pair_distances(pf, X[free_x])
+        rows, cols = np.nonzero(d <= radius[:, None])
+        d = d[rows, cols]
         if not len(rows):
             return matched_t, matched_x, error
         chosen = sparse_assignment(rows, cols, d ** 2, len(free_t), len(free_x))
-        return (np.concatenate([matched_t, free_t[rows[chosen]]]),
-                np.concatenate([matched_x, free_x[cols[chosen]]]),
-                np.full(len(matched_t) + len(chosen), self.point_error_m))
+        taken = free_x[cols[chosen]]
+        gone = np.zeros(len(X), bool)
+        gone[taken] = True
+        kept = ~gone[matched_x]
+        return (np.concatenate([matched_t[kept], free_t[rows[chosen]]]),
+                np.concatenate([matched_x[kept], taken]),
+                np.full(int(kept.sum()) + len(chosen), self.point_error_m))
 
     def _keep(self, alive):
         """Keep the tracks `alive`; the others end (their sample counts are kept while a frame
@@ -358,6 +426,7 @@ class Tracker:
     # -- final frames ------------------------------------------------------------------------
 
     def _final(self, pending: _Pending, ending: bool = False) -> TrackedFrame:
+        """`pending` made final (it has left the queue: the frames after it are still there)."""
         track = pending.track.copy()
         rejected = ~self._confirmed(track, ending)
         track[rejected] = -1
@@ -367,7 +436,70 @@ class Tracker:
             bx = np.array([x for _, x in pending.bridged], float).reshape(-1, 3)
             kept = self._confirmed(bt, ending)
             bt, bx = bt[kept], bx[kept]
-        return TrackedFrame(pending.frame, track, rejected, bx, bt)
+        spike, mid = self._spikes(pending.frame, pending.X, track)
+        if spike.any():
+            bt = np.concatenate([bt, track[spike]])
+            bx = np.concatenate([bx, mid])
+            track[spike] = -1
+        # the next frame's spike test compares with this frame's measured samples only (not
+        # with an interpolated one: across a gap it can lie far off the marker's course)
+        ids = track[track >= 0]
+        order = np.argsort(ids, kind="stable")
+        self._final_frame, self._final_ids = pending.frame, ids[order]
+        self._final_X = pending.X[track >= 0][order]
+        return TrackedFrame(pending.frame, track, rejected, bx, bt, spike)
+
+    def _spikes(self, frame, X, track):
+        """Which points of `frame` (final now) are spikes, and the samples that replace them.
+
+        A trajectory's sample with a measured sample in the frame before (final, a point of
+        the reconstruction: neither a spike nor a bridged sample) and in the frame after is
+        tested against the midpoint of those two:
+        its offset ``d`` follows, per axis, the point error of three samples and the
+        trajectory's acceleration, variance ``curve_var_m2`` (measured: the median of ``|d|²``
+        over the frame's trajectories, scaled by the median of chi-square(3)), so ``|d|² /
+        curve_var_m2`` is chi-square with 3 degrees of freedom for a sample on its course. A
+        sample beyond the gate's quantile (p = 0.999) is a spike (a marker that lost rays or
+        got a wrong one for a frame) unless the next sample lies further off its own
+        neighbours' midpoint (then the next one is the spike, and this sample's offset is
+        half of it) or is not there (which one is the spike is not known then). A spike is
+        replaced by the midpoint. Returns (spike (N,) bool, the
+        replacing positions (S, 3))."""
+        spike = np.zeros(len(X), bool)
+        if self._final_frame != frame - 1 or not self._pending or not len(X):
+            return spike, np.zeros((0, 3))
+        nxt = self._pending[0]
+        if nxt.frame != frame + 1:
+            return spike, np.zeros((0, 3))
+        rows = np.flatnonzero(track >= 0)
+        ids = track[rows]
+        has_prev, x_prev = _lookup(self._final_ids, self._final_X, ids)
+        has_next, x_next = _lookup_frame(nxt, ids)
+        both = has_prev & has_next
+        rows, ids, x_prev, x_next = rows[both], ids[both], x_prev[both], x_next[both]
+        if not len(rows):
+            return spike, np.zeros((0, 3))
+        x = X[rows]
+        mid = 0.5 * (x_prev + x_next)
+        d2 = ((x - mid) ** 2).sum(axis=1)
+        if len(d2) >= 8:
+            measured = float(np.median(d2)) / CHI2_3_MEDIAN
+            self.curve_var_m2 = 0.7 * self.curve_var_m2 + 0.3 * max(
+                measured, 1.5 * MIN_POINT_ERROR_M ** 2)
+        far = d2 > CHI2_3_999 * self.curve_var_m2
+        if far.any():
+            # the next sample's own offset, from this sample and the one after it; without
+            # the one after it, which of the two is the spike is not known: neither is
+            if len(self._pending) > 1 and self._pending[1].frame == frame + 2:
+                has2, x2 = _lookup_frame(self._pending[1], ids[far])
+            else:
+                has2, x2 = np.zeros(int(far.sum()), bool), np.zeros((int(far.sum()), 3))
+            d2_next = np.full(int(far.sum()), np.inf)
+            d2_next[has2] = ((x_next[far][has2] - 0.5 * (x[far][has2] + x2[has2])) ** 2
+                             ).sum(axis=1)
+            far[np.flatnonzero(far)[d2_next > d2[far]]] = False
+        spike[rows[far]] = True
+        return spike, mid[far]
 
     def _confirmed(self, track, ending: bool) -> np.ndarray:
         """Whether each track id's trajectory is long-lived enough to keep (a fragment never
