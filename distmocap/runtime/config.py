@@ -85,8 +85,16 @@ class RuntimeConfig(StrictModel):
                                    "(default: the system temp folder).")
     hwm: int = Field(16, ge=1, description="High-water mark of every data socket, messages.")
     credit_window: int = Field(32, ge=1, description="Most frames in flight between source and "
-                               "sink (sent, not yet back).")
-    batch_frames: int = Field(1, ge=1, description="Frames per data message.")
+                               "sink (sent, not yet back); with adaptive batching the most the "
+                               "coordinator may choose.")
+    batch_frames: int | None = Field(None, ge=1, description="Frames per data message, fixed "
+                                     "(the credit window is then credit_window); unset: "
+                                     "chosen during the run to meet latency_budget_ms.")
+    latency_budget_ms: float = Field(100.0, gt=0, le=3_600_000, description="Adaptive "
+                                     "batching (batch_frames unset): the coordinator chooses "
+                                     "frames per message and batches in flight of the highest "
+                                     "throughput whose latency (source to sink, p95) stays "
+                                     "within this; when none can, the least latency, ms.")
     reorder_frames: int = Field(64, ge=1, description="Most batches a node holds while waiting "
                                 "for its other child; beyond it the oldest is lost (a gap).")
     policy: Literal["every_frame", "latency"] = Field(
@@ -146,7 +154,10 @@ class RuntimeConfig(StrictModel):
         if self.transport == "tcp" and self.port_base == 0:
             raise invalid("port_base must be set (> 0) with transport = \"tcp\": node i binds "
                           "port_base + i")
-        if self.batch_frames > self.credit_window:
+        if self.batch_frames is not None and "latency_budget_ms" in self.model_fields_set:
+            raise invalid("set batch_frames (a fixed batch) or latency_budget_ms (adaptive "
+                          "batching), not both")
+        if self.batch_frames is not None and self.batch_frames > self.credit_window:
             raise invalid(f"batch_frames ({self.batch_frames}) must be <= credit_window "
                           f"({self.credit_window})")
         if self.workers:
@@ -174,6 +185,11 @@ class RuntimeConfig(StrictModel):
             raise invalid(f"heartbeat_timeout_s ({self.heartbeat_timeout_s}) must be > "
                           f"heartbeat_interval_s ({self.heartbeat_interval_s})")
         return self
+
+    @property
+    def adaptive(self) -> bool:
+        """Batching chosen during the run (batch_frames unset)."""
+        return self.batch_frames is None
 
     @property
     def connect_host(self) -> str:

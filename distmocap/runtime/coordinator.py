@@ -46,6 +46,7 @@ from . import wire
 from .control import ControlChannel
 from .forkserver import ForkServer
 from .hosts import close_hosts, start_hosts
+from .batching import AdaptiveBatching, FixedBatching
 from .ledger import FrameDone, FrameLedger
 from .lifecycle import Lifecycle, Phase
 from .liveness import NodeLiveness
@@ -104,6 +105,7 @@ class Coordinator:
         self.spawners: dict = {}  # host name -> ForkServer ("local") or RemoteHost
         self.net: RunSockets | None = None
         self.ledger: FrameLedger | None = None
+        self.batching: AdaptiveBatching | FixedBatching | None = None
         self.nodes: Lifecycle | None = None
         self.control: ControlChannel | None = None
         self.supervisor: Supervisor | None = None
@@ -164,8 +166,12 @@ class Coordinator:
             c = self.config
             self.topology = Topology.from_plan(self.plan, c, self.hosts)
             self.metrics = RunMetrics(self.topology)
-            self.ledger = FrameLedger(c.credit_window, c.batch_frames, c.policy,
+            self.ledger = FrameLedger(c.credit_window, c.batch_frames or 1, c.policy,
                                       self.topology.n_cameras)
+            self.batching = AdaptiveBatching(c.latency_budget_ms * 1e-3, c.credit_window) \
+                if c.adaptive else FixedBatching(c.batch_frames, c.credit_window)
+            self._apply(self.batching.decide())
+            self.metrics.batching_mode(c.adaptive, c.latency_budget_ms, c.credit_window)
             self.nodes = Lifecycle(self.topology.nodes, lambda: NodeLiveness(
                 c.heartbeat_timeout_s, c.step_timeout_s, t0), c.max_restarts)
             self.net = RunSockets(c, self.topology)
@@ -302,10 +308,18 @@ class Coordinator:
     def _lose(self, frames, reason):
         self._done(self.ledger.lose(frames, reason, wire.clock_ns()))
 
+    def _apply(self, choice):
+        """The batching's choice into the ledger (fixed: the config's batch and window)."""
+        if self.batching.adaptive:
+            self.ledger.set_batching(choice.batch_frames, choice.window, choice.max_wait_s,
+                                   fill=True)
+
     def _send_batch(self, batch):
         """Split a batch by leaf and push it, one message per leaf."""
         net = self.net
         frames, key, cent = batch.frames, batch.key, batch.cent
+        self.batching.sent(key, len(frames), time.monotonic(), batch.first_s)
+        self.metrics.batch_sent(len(frames), self.ledger.window)
         self._done(())  # max_in_flight
         leaf = net.leaf_of_camera[cent.cam] if len(cent) else np.zeros(0, np.int64)
         order = np.argsort(leaf, kind="stable")
@@ -357,6 +371,7 @@ class Coordinator:
                                                msg.node, msg.kind)
                 self._done(self.ledger.overtaken(msg.frames[0], t_out))
                 if msg.kind == "lost":
+                    self.batching.lost(msg.frames[0])
                     self._lose(msg.frames, msg.fields.get("reason", "lost"))
                     continue
                 if msg.kind not in ("node_output", "points"):
@@ -371,6 +386,8 @@ class Coordinator:
                 logger.warning("bad result at the sink: %s", exc)
                 continue
             self._done(self.ledger.resolve(msg.frames, cent, hyp, t_out))
+            self.batching.result(msg.frames[0], time.monotonic())
+            self._apply(self.batching.decide())
 
     def run(self, frames):
         """Stream `frames` through the tree; yield one `FrameOutcome` per frame, in order.
@@ -397,6 +414,7 @@ class Coordinator:
         latency = self.config.policy == "latency"
         src = iter(frames)
         exhausted = False
+        asked_s = None  # when the coordinator began to wait for the next frame
         try:
             while True:
                 if self._fatal is not None:
@@ -409,6 +427,8 @@ class Coordinator:
                         self._serve_meanwhile()
                         if ledger.head_ready:
                             break  # results came back meanwhile: hand them out first
+                        if asked_s is None:
+                            asked_s = time.monotonic()
                         try:
                             item = next(src)
                         except StopIteration:
@@ -417,7 +437,10 @@ class Coordinator:
                         if item is None:
                             break  # a live source has no frame yet: serve the sockets
                         frame, cent = ledger.check(item)
-                        out = ledger.take(frame, cent, wire.clock_ns(), time.monotonic())
+                        now_s = time.monotonic()
+                        self.batching.arrival(now_s, asked_s)
+                        asked_s = None
+                        out = ledger.take(frame, cent, wire.clock_ns(), now_s)
                         if isinstance(out, FrameDone):
                             self._done((out,))  # dropped: no credit (policy latency)
                             break
@@ -436,6 +459,7 @@ class Coordinator:
         finally:
             self._running = False
             done, forgotten = ledger.abandon(wire.clock_ns())
+            self.batching.reset()
             self._done(done)
             if forgotten and self._fatal is None and not self._closed:
                 # the consumer stopped early (or an exception): every node forgets these frames

@@ -9,8 +9,10 @@ as part of a batch, result not back). The ledger decides:
   ``every_frame`` the source waits (`blocked`), with ``latency`` a frame that finds the window
   full is dropped (lost at once);
 - batching: ``batch_frames`` frames make one batch (`Batch`, its centroids stacked with
-  `stack_frames`), a short batch goes when the source is exhausted or the window is full
-  (`flush`); unbatching: a result of several frames is split per frame and its gids shifted back
+  `stack_frames`), a short batch goes when the source is exhausted, the window is full, or its
+  first frame has waited ``max_wait_s`` (`flush`); the batch size, the window (at most
+  ``credit_window``) and the wait may change between batches (`set_batching`: what
+  `distmocap.runtime.batching` chooses); unbatching: a result of several frames is split per frame and its gids shifted back
   (`unstack_frames`);
 - losses: frames named lost (a node died, a message too big, the run ends), frames overtaken by a
   later batch's result (results come back in batch order, so an earlier batch still in flight
@@ -53,6 +55,7 @@ class Batch:
 
     frames: tuple
     cent: Centroids
+    first_s: float = 0.0  # when its first frame was taken (the caller's clock, seconds)
 
     @property
     def key(self) -> int:
@@ -88,8 +91,12 @@ class FrameLedger:
                              f"({credit_window})")
         if policy not in ("every_frame", "latency"):
             raise ValueError(f"unknown policy {policy!r}")
+        self.capacity = int(credit_window)
         self.window = int(credit_window)
         self.batch_frames = int(batch_frames)
+        self.max_wait_s = float("inf")
+        self.fill = False
+        self.pending_since_s = 0.0  # when the pending batch's first frame was taken
         self.policy = policy
         self.n_cameras = int(n_cameras)
         self.inflight: OrderedDict = OrderedDict()  # frame -> InFlight, in send order
@@ -175,17 +182,44 @@ class FrameLedger:
                       "(policy latency)")
             self.resolved[frame] = FrameOutcome(frame, "lost", reason)
             return FrameDone(frame, False, now_ns, now_ns, reason)
+        if not self.pending:
+            self.pending_since_s = now_s
         self.pending.append((frame, cent, now_ns))
-        if len(self.pending) == self.batch_frames:
+        if len(self.pending) >= self.batch_frames:
             return self._dispatch(now_s)
         return None
 
     def flush(self, exhausted: bool, now_s: float) -> Batch | None:
         """The pending frames as a short batch when no more will come soon: the source is
-        exhausted, or the window is full (its results are what frees credit)."""
-        if self.pending and (exhausted or len(self.inflight) + len(self.pending) >= self.window):
+        exhausted, or the window is full (its results are what frees credit; not after
+        `set_batching` with `fill`, unless nothing is in flight), or its first frame has waited
+        ``max_wait_s`` for the source (with credit left); and a full batch after the batch size
+        shrank."""
+        full = len(self.inflight) + len(self.pending) >= self.window
+        late = not full and now_s - self.pending_since_s >= self.max_wait_s  # the source is slow
+        stuck = full and (not self.fill or not self.inflight)  # no result will free credit
+        if self.pending and (exhausted or late or stuck
+                             or len(self.pending) >= self.batch_frames):  # a smaller batch now
             return self._dispatch(now_s)
         return None
+
+    def set_batching(self, batch_frames: int, window: int, max_wait_s: float = float("inf"),
+                     fill: bool = False):
+        """From now on: `batch_frames` frames per batch, at most `window` frames pending or in
+        flight (clipped to 1..credit_window; frames in flight beyond a smaller window stay, the
+        source waits until they are back), a short batch after `max_wait_s` seconds; with
+        `fill`, a batch waits for its frames when the window is full instead of going short
+        (a window that is not a multiple of the batches in flight would otherwise keep every
+        batch short for ever; `max_wait_s` still bounds the wait)."""
+        self.fill = bool(fill)
+        self.window = max(1, min(int(window), self.capacity))
+        self.batch_frames = max(1, min(int(batch_frames), self.window))
+        self.max_wait_s = float(max_wait_s)
+
+    @property
+    def pending_first_s(self) -> float | None:
+        """When the pending batch's first frame was taken (None: nothing pending)."""
+        return self.pending_since_s if self.pending else None
 
     def _dispatch(self, now_s: float) -> Batch:
         batch, self.pending = self.pending, []
@@ -196,7 +230,7 @@ class FrameLedger:
         for (f, _, t_in), offset in zip(batch, offsets):
             self.inflight[f] = InFlight(f, t_in, frames[0], offset)
         self.max_in_flight = max(self.max_in_flight, len(self.inflight))
-        return Batch(frames, cent)
+        return Batch(frames, cent, self.pending_since_s)
 
     # -- results and losses -------------------------------------------------------------------
 

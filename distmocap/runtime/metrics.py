@@ -207,6 +207,9 @@ class RunMetrics:
         self._reasons: dict = {}
         self.t_first_ns: int | None = None
         self.t_last_ns: int | None = None
+        self._batching: dict = {"adaptive": False, "budget_ms": None, "credit_window": None}
+        self._batch_frames: list = []  # frames of every batch sent, in send order
+        self._batch_window: list = []  # the credit window when it was sent, frames
 
     # -- recording ---------------------------------------------------------------------------
 
@@ -223,7 +226,54 @@ class RunMetrics:
         if self.t_last_ns is None or t_out_ns > self.t_last_ns:
             self.t_last_ns = t_out_ns
 
+    def batching_mode(self, adaptive: bool, budget_ms: float, credit_window: int) -> None:
+        self._batching = {"adaptive": bool(adaptive), "budget_ms": float(budget_ms),
+                          "credit_window": int(credit_window)}
+
+    def batch_sent(self, n_frames: int, window: int) -> None:
+        self._batch_frames.append(int(n_frames))
+        self._batch_window.append(int(window))
+
     # -- derived -----------------------------------------------------------------------------
+
+    def batching(self) -> dict:
+        """What the run chose: adaptive or fixed, the budget, and over the batches sent the frames
+        per message and the batches in flight (credit window / batch size): median, min, max,
+        and the first and last; the p95 latency against the budget."""
+        b = np.asarray(self._batch_frames, dtype=float)
+        k = np.asarray(self._batch_window, dtype=float) / np.maximum(b, 1)
+
+        def spread(v):
+            if not len(v):
+                return {"median": None, "min": None, "max": None, "first": None, "last": None}
+            return {"median": float(np.median(v)), "min": float(v.min()), "max": float(v.max()),
+                    "first": float(v[0]), "last": float(v[-1])}
+
+        p95 = _stats(self.frames["latency_s"])["p95"]
+        out = dict(self._batching, batches=len(b), batch_frames=spread(b),
+                   batches_in_flight=spread(np.floor(k)),
+                   p95_latency_ms=p95 * 1e3 if p95 is not None else None)
+        budget = out["budget_ms"]
+        out["budget_met"] = None if not out["adaptive"] or p95 is None \
+            else bool(p95 * 1e3 <= budget)
+        return out
+
+    def batching_line(self) -> str:
+        """One line of the summary: what the batching chose."""
+        d = self.batching()
+        bf, bk = d["batch_frames"], d["batches_in_flight"]
+        if bf["median"] is None:
+            return "batching: no batch sent"
+        sizes = (f"frames per message median {bf['median']:g} ({bf['min']:g}-{bf['max']:g}, "
+                 f"last {bf['last']:g}), batches in flight median {bk['median']:g} "
+                 f"({bk['min']:g}-{bk['max']:g}) over {d['batches']} batches")
+        if not d["adaptive"]:
+            return f"batching: fixed, {sizes}"
+        p95 = d["p95_latency_ms"]
+        verdict = "-" if p95 is None else ("met" if d["budget_met"] else "missed")
+        p95_text = "-" if p95 is None else f"{p95:.0f}"
+        return (f"batching: adaptive, budget {d['budget_ms']:g} ms: {sizes}; p95 latency "
+                f"{p95_text} ms, budget {verdict}")
 
     @property
     def frames(self) -> dict:
@@ -374,6 +424,7 @@ class RunMetrics:
             "cpu_s": self.cpu_s(),
             "memory_mb": self.memory_mb(),
             "max_in_flight": self.max_in_flight,
+            "batching": self.batching(),
             "bad_messages": self.bad_messages,
             "late_results": self.late_results,
             "failures": [x.to_dict() for x in self.failures],
@@ -431,6 +482,7 @@ class RunMetrics:
             f"coordinator {cpu['coordinator']:.2f}); memory: nodes PSS "
             f"{num(mem.get('nodes_pss_sum'), '{:.0f}')} "
             f"MiB, per node USS {num(mem.get('node_uss_mean'), '{:.1f}')} MiB")
+        lines.append(self.batching_line())
         for name, h in self.hosts.items():
             n = sum(1 for m in self.nodes.values() if m.host == name)
             rtt = h.get("clock_rtt_ns")

@@ -61,7 +61,7 @@ def limits_of(config: RuntimeConfig) -> wire.Limits:
     """The decoder limits of a run (message and array bytes from ``max_message_bytes``)."""
     size = config.max_message_bytes
     return wire.Limits(max_message_bytes=size, max_array_bytes=size,
-                       max_elements=max(size // 8, 1), max_frames=max(config.batch_frames,
+                       max_elements=max(size // 8, 1), max_frames=max(config.batch_frames or 1,
                                                                       config.credit_window))
 
 
