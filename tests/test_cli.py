@@ -1133,6 +1133,18 @@ def test_reconstruct_distributed_equals_tree_and_writes_metrics(tiny, tmp_path):
     assert len(log) == 1 + tiny.stats["frames"] and all(",ok," in row for row in log[1:])
     data = json.loads(metrics.read_text())
     assert data and "frames" in data
+    assert data["batching"]["adaptive"] and data["batching"]["budget_ms"] == 100.0
+    assert data["batching"]["batches"] >= 1 and data["batching"]["p95_latency_ms"] > 0
+
+
+def test_reconstruct_refuses_a_fixed_batch_with_a_latency_budget(tiny, tmp_path):
+    cfg = tmp_path / "both.toml"
+    cfg.write_text("[runtime]\nbatch_frames = 4\nlatency_budget_ms = 50\n")
+    result = invoke(*reconstruct_args(tiny, tmp_path / "o.csv", "--mode", "distributed",
+                                      "--config", str(cfg)))
+    assert result.exit_code == 1
+    lines = stderr_lines(result.stderr)
+    assert len(lines) == 1 and "both.toml" in lines[0] and "not both" in lines[0], lines
 
 
 # --------------------------------------------------------------------------------------------

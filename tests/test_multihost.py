@@ -145,6 +145,8 @@ def remote_config(worker_endpoints, n_nodes, keys=None, **kw):
     (`run_keys`) CURVE on, the coordinator's and the workers' key files set."""
     kw.setdefault("preload_kernels", False)
     kw.setdefault("max_restarts", 0)  # a failure ends the run (the tests of failures)
+    if "latency_budget_ms" not in kw:  # these tests name frames per message: a fixed batch
+        kw.setdefault("batch_frames", 1)
     workers = [WorkerConfig(address=e) for e in worker_endpoints]
     if keys is not None:
         kw["secret_key"] = str(keys.coordinator)

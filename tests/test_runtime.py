@@ -113,6 +113,8 @@ def config(tmp_path, **kw):
     kw.setdefault("preload_kernels", False)
     kw.setdefault("ipc_dir", str(tmp_path))
     kw.setdefault("max_restarts", 0)  # a failure ends the run (the tests of failures)
+    if "latency_budget_ms" not in kw:  # these tests name frames per message: a fixed batch
+        kw.setdefault("batch_frames", 1)
     return RuntimeConfig(**kw)
 
 
@@ -191,6 +193,8 @@ def test_topology_errors_name_the_key(tmp_path):
     for bad, match in (({"transport": "tcp"}, "port_base must be set"),
                        ({"batch_frames": 8, "credit_window": 4}, "batch_frames"),
                        ({"heartbeat_timeout_s": 0.1}, "heartbeat_timeout_s"),
+                       ({"batch_frames": 2, "latency_budget_ms": 50}, "not both"),
+                       ({"latency_budget_ms": 0}, "latency_budget_ms"),
                        ({"hwmm": 3}, "hwmm")):
         with pytest.raises(ValueError, match=match):
             RuntimeConfig(**bad)
@@ -365,7 +369,8 @@ def test_node_loop_joins_out_of_order_and_counts_bad_messages(tmp_path):
 # streaming
 
 @pytest.mark.parametrize("n_cameras, batch, bind", [(4, 1, "receiver"), (4, 4, "receiver"),
-                                                    (3, 2, "sender"), (1, 1, "receiver")])
+                                                    (3, 2, "sender"), (1, 1, "receiver"),
+                                                    (4, None, "receiver")])  # None: adaptive
 def test_tree_over_ipc_every_frame_in_order(tmp_path, n_cameras, batch, bind):
     t0 = time.monotonic()
     rig = ring_rig(n_cameras)
@@ -392,6 +397,11 @@ def test_tree_over_ipc_every_frame_in_order(tmp_path, n_cameras, batch, bind):
     reasons = m.to_dict()["frames"]["lost_reasons"]
     assert all(int(f) > 52 and r.startswith("abandoned") for f, r in reasons.items())
     assert coord.exit_codes == {n: 0 for n in pids}
+    chose = m.to_dict()["batching"]
+    assert chose["adaptive"] == (batch is None) and chose["batches"] >= 1
+    assert chose["batch_frames"]["max"] <= (batch or 8) and chose["budget_met"] in (
+        (True, False) if batch is None else (None,))
+    assert "batching: adaptive, budget 100 ms" in m.summary_table() or batch is not None
     assert all(_gone(p) for p in pids.values())
     for node in plan.nodes:
         nm = m.nodes[node.id]
@@ -453,7 +463,7 @@ def test_backpressure_bounds_frames_in_flight_without_loss(tmp_path):
     rig = ring_rig(4)
     plan = seq_plan(4)
     slow = {"node": 2, "slow_s": 0.02}  # the root takes 20 ms per frame, the source is instant
-    cfg = config(tmp_path, credit_window=4, hwm=2)
+    cfg = config(tmp_path, credit_window=4, hwm=2, batch_frames=1)  # a fixed window
     with Coordinator(rig, plan, (FAULT, slow), cfg) as coord:
         out = list(coord.run(frames_of(4, 40)))
     assert [o.frame for o in out] == list(range(40)) and all(o.ok for o in out)
@@ -511,7 +521,7 @@ def test_distributed_equals_the_in_process_tree(tmp_path):
         frames.append((f, centroids_from_frame(f, cam, uv, rig)))
     tree = TreeReconstructor(rig, plan, ReconstructionParams(**params))
     program = ("reconstruct", {"params": params})
-    for batch in (1, 3):
+    for batch in (1, 3, None):  # None: adaptive batching
         with Coordinator(rig, plan, program, config(tmp_path, preload_kernels=True,
                                                     batch_frames=batch)) as coord:
             out = list(coord.run(frames))

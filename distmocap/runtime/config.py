@@ -19,6 +19,8 @@ from ..config import StrictModel, invalid
 __all__ = ["LOCAL", "NODES_PER_CORE_AT_DEFAULTS", "SCALED_TIMINGS", "RuntimeConfig",
            "WorkerConfig", "scaled_for", "usable_cores"]
 
+DEFAULT_LATENCY_BUDGET_MS = 100.0
+"""``runtime.latency_budget_ms`` when it is not set."""
 LOCAL = "local"
 """Host name of the nodes the coordinator's own fork server runs."""
 _TCP_ADDRESS = re.compile(r"tcp://(?P<host>[A-Za-z0-9_.\-]+|\[[0-9A-Fa-f:.]+\]):(?P<port>\d{1,5})")
@@ -90,11 +92,12 @@ class RuntimeConfig(StrictModel):
     batch_frames: int | None = Field(None, ge=1, description="Frames per data message, fixed "
                                      "(the credit window is then credit_window); unset: "
                                      "chosen during the run to meet latency_budget_ms.")
-    latency_budget_ms: float = Field(100.0, gt=0, le=3_600_000, description="Adaptive "
-                                     "batching (batch_frames unset): the coordinator chooses "
-                                     "frames per message and batches in flight of the highest "
-                                     "throughput whose latency (source to sink, p95) stays "
-                                     "within this; when none can, the least latency, ms.")
+    latency_budget_ms: float | None = Field(None, gt=0, le=3_600_000, description="Adaptive "
+                                            "batching (batch_frames unset): the coordinator "
+                                            "chooses frames per message and batches in flight "
+                                            "of the highest throughput whose latency (source to "
+                                            "sink, p95) stays within this; when none can, the "
+                                            "least latency, ms (default 100).")
     reorder_frames: int = Field(64, ge=1, description="Most batches a node holds while waiting "
                                 "for its other child; beyond it the oldest is lost (a gap).")
     policy: Literal["every_frame", "latency"] = Field(
@@ -154,7 +157,7 @@ class RuntimeConfig(StrictModel):
         if self.transport == "tcp" and self.port_base == 0:
             raise invalid("port_base must be set (> 0) with transport = \"tcp\": node i binds "
                           "port_base + i")
-        if self.batch_frames is not None and "latency_budget_ms" in self.model_fields_set:
+        if self.batch_frames is not None and self.latency_budget_ms is not None:
             raise invalid("set batch_frames (a fixed batch) or latency_budget_ms (adaptive "
                           "batching), not both")
         if self.batch_frames is not None and self.batch_frames > self.credit_window:
@@ -190,6 +193,12 @@ class RuntimeConfig(StrictModel):
     def adaptive(self) -> bool:
         """Batching chosen during the run (batch_frames unset)."""
         return self.batch_frames is None
+
+    @property
+    def budget_ms(self) -> float:
+        """The latency budget of adaptive batching, ms."""
+        return self.latency_budget_ms if self.latency_budget_ms is not None \
+            else DEFAULT_LATENCY_BUDGET_MS
 
     @property
     def connect_host(self) -> str:

@@ -168,10 +168,10 @@ class Coordinator:
             self.metrics = RunMetrics(self.topology)
             self.ledger = FrameLedger(c.credit_window, c.batch_frames or 1, c.policy,
                                       self.topology.n_cameras)
-            self.batching = AdaptiveBatching(c.latency_budget_ms * 1e-3, c.credit_window) \
+            self.batching = AdaptiveBatching(c.budget_ms * 1e-3, c.credit_window) \
                 if c.adaptive else FixedBatching(c.batch_frames, c.credit_window)
             self._apply(self.batching.decide())
-            self.metrics.batching_mode(c.adaptive, c.latency_budget_ms, c.credit_window)
+            self.metrics.batching_mode(c.adaptive, c.budget_ms, c.credit_window)
             self.nodes = Lifecycle(self.topology.nodes, lambda: NodeLiveness(
                 c.heartbeat_timeout_s, c.step_timeout_s, t0), c.max_restarts)
             self.net = RunSockets(c, self.topology)
