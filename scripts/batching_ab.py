@@ -1,7 +1,7 @@
 """Fixed against adaptive batching through the real process tree, in one run (issue 17, target 3).
 
     python scripts/batching_ab.py [--scenario thesis-256] [--frames 48] [--rounds 1]
-        [--budgets 100 500] [--json out.json]
+        [--budgets 100 500] [--json out.json] [--write]
 
 One generated capture (frames made before any clock starts), one plan, then per round each
 choice in turn (interleaved, so that the load of a shared machine falls on all of them alike):
@@ -62,14 +62,56 @@ def run_one(rig, plan, params, frames, runtime) -> dict:
             "batching": m.batching(), "line": m.batching_line(), "X": X}
 
 
+def report(records, scenario, n_nodes, n_frames) -> str:
+    """The markdown section: one row per run, and the summary line of what each chose."""
+    base = {r["round"]: r for r in records if r["name"] == "fixed 1"}
+    rows = []
+    for rec in records:
+        b = base[rec["round"]]
+        bb = rec["batching"]
+        chose = (f"B median {bb['batch_frames']['median']:g} ({bb['batch_frames']['min']:g}-"
+                 f"{bb['batch_frames']['max']:g}), k median {bb['batches_in_flight']['median']:g}"
+                 f" ({bb['batches_in_flight']['min']:g}-{bb['batches_in_flight']['max']:g})")
+        rows.append((rec["name"], rec["round"], f"{rec['fps']:.2f}", f"{rec['fps'] / b['fps']:.2f}",
+                     f"{rec['p50_ms']:.0f}", f"{rec['p95_ms']:.0f}",
+                     f"{rec['ok']} / {len(rec['lost'])}",
+                     "yes" if rec["same_points_as_fixed_1"] else "NO", chose))
+    lines = [f"## Adaptive batching against fixed batches, {scenario} (issue 17)", "",
+             f"`{common.command_line()}` (commit {common.git_commit()}): {scenario}, "
+             f"{n_nodes} node processes, {n_frames} generated frames streamed from memory "
+             "(undistorted before the stream) through the real process tree with "
+             "`ReconstructProgram`, one fresh `Coordinator` per run, the runs interleaved in "
+             "each round. fixed 1: `batch_frames = 1`, `credit_window = 1`; fixed 8: 8 and 8 "
+             "(the bench's distributed default); adaptive: `latency_budget_ms` as named, "
+             "`credit_window = 32` (the most it may choose). frames/s: first frame in to last "
+             "result out; latency: source to sink per frame. Only ratios within one run "
+             "mean anything on this shared 2-core machine.", "",
+             common.md_table(("choice", "round", "frames/s", "x fixed 1", "p50 ms", "p95 ms",
+                              "ok / lost", "points = fixed 1", "what it chose"), rows,
+                             align="lrrrrrrll"), ""]
+    lines += [f"- {rec['name']} (round {rec['round']}): {rec['line']}" for rec in records]
+    return "\n".join(lines)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scenario", default="thesis-256")
     ap.add_argument("--frames", type=int, default=48)
     ap.add_argument("--rounds", type=int, default=1)
     ap.add_argument("--budgets", type=float, nargs="+", default=[100.0, 500.0])
-    ap.add_argument("--json", type=Path, default=None)
+    ap.add_argument("--json", type=Path, default=None, help="Also save the records here.")
+    ap.add_argument("--write", action="store_true",
+                    help="Also write the section 'batching-ab' of docs/results.md.")
+    ap.add_argument("--report", type=Path, default=None,
+                    help="Only print (and with --write, write) the section from saved records.")
     args = ap.parse_args(argv)
+    if args.report is not None:
+        saved = json.loads(args.report.read_text())
+        body = report(saved["records"], saved["scenario"], saved["nodes"], saved["frames"])
+        print(body)
+        if args.write:
+            common.write_section("batching-ab", body)
+        return
     scene = generate_scene(load_scene_config(common.scenario_path(args.scenario),
                                              {"frames": args.frames,
                                               "detection": {"noise_px": SIGMA_PX}}))
@@ -95,24 +137,16 @@ def main(argv=None):
         same = rec["X"].keys() == ref.keys() and all(np.array_equal(rec["X"][f], ref[f])
                                                      for f in ref)
         rec["same_points_as_fixed_1"] = bool(same)
-    base = {r["round"]: r for r in records if r["name"] == "fixed 1"}
-    print(f"| choice | round | frames/s | x fixed 1 | p50 ms | p95 ms | ok / lost | same points "
-          f"| what it chose |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    for rec in records:
-        b = base[rec["round"]]
-        bb = rec["batching"]
-        chose = (f"B median {bb['batch_frames']['median']:g} ({bb['batch_frames']['min']:g}-"
-                 f"{bb['batch_frames']['max']:g}), k median {bb['batches_in_flight']['median']:g}"
-                 f" ({bb['batches_in_flight']['min']:g}-{bb['batches_in_flight']['max']:g})")
-        print(f"| {rec['name']} | {rec['round']} | {rec['fps']:.2f} | {rec['fps'] / b['fps']:.2f} "
-              f"| {rec['p50_ms']:.0f} | {rec['p95_ms']:.0f} | {rec['ok']} / {len(rec['lost'])} "
-              f"| {'yes' if rec['same_points_as_fixed_1'] else 'NO'} | {chose} |")
-    for rec in records:
-        print(f"{rec['name']} (round {rec['round']}): {rec['line']}")
+    body = report(records, args.scenario, len(plan.nodes), args.frames)
+    print(body)
+    if args.write:
+        common.log(f"wrote section 'batching-ab' of {common.write_section('batching-ab', body)}")
     if args.json:
-        args.json.write_text(json.dumps([{k: v for k, v in r.items() if k != "X"}
-                                         for r in records], indent=1, default=str))
+        args.json.write_text(json.dumps(
+            {"command": common.command_line(), "commit": common.git_commit(),
+             "scenario": args.scenario, "nodes": len(plan.nodes), "frames": args.frames,
+             "records": [{k: v for k, v in r.items() if k != "X"} for r in records]},
+            indent=1, default=str))
     bad = [r["name"] for r in records if r["lost"] or not r["same_points_as_fixed_1"]]
     if bad:
         print(f"error: frames lost or points differ in: {', '.join(bad)}", file=sys.stderr)

@@ -197,9 +197,8 @@ class AdaptiveBatching:
         self.choice = Choice(1, min(2, self.max_batches, self.max_frames))
         self.since_change = 0
         self.results = 0  # results so far (the age of a measurement)
-        self._flight: dict = {}  # key -> (n, sent_s, first_s, predicted latency), send order
+        self._flight: dict = {}  # key -> (n, sent_s, first_s, k), in send order
         self._last_out_s = None  # the last result's time
-        self._last_sent_s = -np.inf  # when the batch before the newest one was sent
 
     # -- events ------------------------------------------------------------------------------
 
