@@ -62,7 +62,7 @@ def run_one(rig, plan, params, frames, runtime) -> dict:
             "batching": m.batching(), "line": m.batching_line(), "X": X}
 
 
-def report(records, scenario, n_nodes, n_frames) -> str:
+def report(records, scenario, n_nodes, n_frames, command=None, commit=None) -> str:
     """The markdown section: one row per run, and the summary line of what each chose."""
     base = {r["round"]: r for r in records if r["name"] == "fixed 1"}
     rows = []
@@ -77,7 +77,8 @@ def report(records, scenario, n_nodes, n_frames) -> str:
                      f"{rec['ok']} / {len(rec['lost'])}",
                      "yes" if rec["same_points_as_fixed_1"] else "NO", chose))
     lines = [f"## Adaptive batching against fixed batches, {scenario} (issue 17)", "",
-             f"`{common.command_line()}` (commit {common.git_commit()}): {scenario}, "
+             f"`{command or common.command_line()}` (commit {commit or common.git_commit()}): "
+             f"{scenario}, "
              f"{n_nodes} node processes, {n_frames} generated frames streamed from memory "
              "(undistorted before the stream) through the real process tree with "
              "`ReconstructProgram`, one fresh `Coordinator` per run, the runs interleaved in "
@@ -107,7 +108,8 @@ def main(argv=None):
     args = ap.parse_args(argv)
     if args.report is not None:
         saved = json.loads(args.report.read_text())
-        body = report(saved["records"], saved["scenario"], saved["nodes"], saved["frames"])
+        body = report(saved["records"], saved["scenario"], saved["nodes"], saved["frames"],
+                      saved.get("command"), saved.get("commit"))
         print(body)
         if args.write:
             common.write_section("batching-ab", body)
