@@ -90,23 +90,6 @@ class VisibilityGrid:
         m = self.sees.astype(np.int64)
         return np.asarray((m.T @ m).todense())
 
-    def cameras_of(self, X):
-        """Cameras that may see each point.
-
-        Parameters
-        ----------
-        X : (N, 3) ndarray, metres
-
-        Returns
-        -------
-        point : (Q,) int64, index of the point
-        cam : (Q,) int32, a camera that may see it
-        """
-        X = np.ascontiguousarray(X, dtype=float)
-        return _cameras_of_points(X, self.lo, float(self.voxel_m),
-                                  np.asarray(self.shape, np.int64), self.sees.indptr,
-                                  self.sees.indices)
-
 
 @njit(cache=True, nogil=True)
 def voxel_index(X, n, lo, voxel_m, shape):  # pragma: no cover
@@ -119,27 +102,6 @@ def voxel_index(X, n, lo, voxel_m, shape):  # pragma: no cover
         k = min(max(k, 0), shape[i] - 1)
         v = v * shape[i] + k
     return v
-
-
-@njit(cache=True, nogil=True)
-def _cameras_of_points(X, lo, voxel_m, shape, indptr, indices):  # pragma: no cover
-    """Compiled body of `VisibilityGrid.cameras_of`: expand each point's voxel row."""
-    N = len(X)
-    vox = np.empty(N, np.int64)
-    total = 0
-    for n in range(N):
-        v = voxel_index(X, n, lo, voxel_m, shape)
-        vox[n] = v
-        total += indptr[v + 1] - indptr[v]
-    point = np.empty(total, np.int64)
-    cam = np.empty(total, np.int32)
-    q = 0
-    for n in range(N):
-        for j in range(indptr[vox[n]], indptr[vox[n] + 1]):
-            point[q] = n
-            cam[q] = indices[j]
-            q += 1
-    return point, cam
 
 
 @njit(cache=True, nogil=True)
