@@ -154,9 +154,16 @@ def test_a_noise_free_rig_uses_the_floor_and_finds_every_marker():
     params, error = resolve_camera_error(ReconstructionParams(), scene.rig, frames)
     assert error.rig_px < 1e-6 and error.used_px == params.camera_error_px == FLOOR_PX
     rec = CentralizedReconstructor(scene.rig, params)
+    from distmocap.reconstruct.camera_error import CameraErrorMonitor
+    monitor = CameraErrorMonitor(scene.rig, params.camera_error_px, params.distance2d3d_tol_px)
     for f, cent in zip(scene.frames(), frames):
-        s = score_frame(f.X, f.n_views, rec.reconstruct(cent).points.X)
+        points = rec.reconstruct(cent).points
+        s = score_frame(f.X, f.n_views, points.X)
         assert s.missed == 0 and s.ghosts == 0
+        # reading rounding error below the floor it runs at is no drift
+        for k in range(100):
+            assert monitor.observe(k, points) is None
+    assert monitor.recent_px() < FLOOR_PX
 
 
 @pytest.mark.parametrize("sigma", [0.3, 1.0])

@@ -398,7 +398,8 @@ class CameraErrorMonitor:
         if self.drift_frame is not None or self._recent.sum() < MONITOR_MIN_RAYS:
             return None
         recent = self.recent_px()
-        if 1.0 / DISAGREEMENT <= recent / self.used_px <= DISAGREEMENT:
+        # below the floor "auto" uses is no disagreement (a noise-free rig reads rounding error)
+        if 1.0 / DISAGREEMENT <= max(recent, FLOOR_PX) / self.used_px <= DISAGREEMENT:
             return None
         self.drift_frame, self.drift_px = int(frame), float(recent)
         return (f"camera error: from frame {frame} the points measure {recent:.3g} px over the "
