@@ -1133,8 +1133,8 @@ def test_reconstruct_distributed_equals_tree_and_writes_metrics(tiny, tmp_path):
     assert len(log) == 1 + tiny.stats["frames"] and all(",ok," in row for row in log[1:])
     data = json.loads(metrics.read_text())
     assert data and "frames" in data
-    assert data["batching"]["adaptive"] and data["batching"]["budget_ms"] == 100.0
-    assert data["batching"]["batches"] >= 1 and data["batching"]["p95_latency_ms"] > 0
+    # by default a fixed batch of one frame (adaptive batching needs latency_budget_ms)
+    assert not data["batching"]["adaptive"] and data["batching"]["batches"] >= 1
 
 
 def test_reconstruct_refuses_a_fixed_batch_with_a_latency_budget(tiny, tmp_path):

@@ -376,7 +376,8 @@ def test_tree_over_ipc_every_frame_in_order(tmp_path, n_cameras, batch, bind):
     rig = ring_rig(n_cameras)
     plan = seq_plan(n_cameras)
     frames = frames_of(n_cameras, 30)
-    cfg = config(tmp_path, batch_frames=batch, bind=bind, credit_window=8)
+    batching = {"batch_frames": batch} if batch else {"latency_budget_ms": 100.0}
+    cfg = config(tmp_path, bind=bind, credit_window=8, **batching)
     with Coordinator(rig, plan, CONCAT, cfg) as coord:
         pids = dict(coord.pids)
         out = list(coord.run(frames))
@@ -522,8 +523,9 @@ def test_distributed_equals_the_in_process_tree(tmp_path):
     tree = TreeReconstructor(rig, plan, ReconstructionParams(**params))
     program = ("reconstruct", {"params": params})
     for batch in (1, 3, None):  # None: adaptive batching
+        batching = {"batch_frames": batch} if batch else {"latency_budget_ms": 100.0}
         with Coordinator(rig, plan, program, config(tmp_path, preload_kernels=True,
-                                                    batch_frames=batch)) as coord:
+                                                    **batching)) as coord:
             out = list(coord.run(frames))
         for o, (f, cent) in zip(out, frames):
             assert o.ok, o.reason

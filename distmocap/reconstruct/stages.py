@@ -313,9 +313,17 @@ def take_along_depth(points: Hypotheses, cent: Centroids, rig: Rig,
     if len(loose) == 0:
         return points, 0
     cov = sigma ** 2 * np.linalg.inv(info[loose])
-    # every (loose point, free centroid) pair in a camera the point holds no ray of
-    k = np.repeat(np.arange(len(loose)), len(free))
-    rows = np.tile(free, len(loose))
+    # every (loose point, free centroid of its frame) pair in a camera the point holds no ray
+    # of (a batch holds several frames)
+    free = free[np.argsort(cent.frame[free], kind="stable")]
+    free_frame = cent.frame[free]
+    start = np.searchsorted(free_frame, points.frame[loose], side="left")
+    count = np.searchsorted(free_frame, points.frame[loose], side="right") - start
+    k = np.repeat(np.arange(len(loose)), count)
+    first = np.cumsum(count) - count
+    rows = free[np.repeat(start, count) + np.arange(len(k)) - np.repeat(first, count)]
+    if len(k) == 0:
+        return points, 0
     owner, cam = loose[k], cent.cam[rows]
     local = np.full(len(points), -1)
     local[loose] = np.arange(len(loose))

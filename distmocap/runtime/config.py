@@ -90,14 +90,14 @@ class RuntimeConfig(StrictModel):
                                "sink (sent, not yet back); with adaptive batching the most the "
                                "coordinator may choose.")
     batch_frames: int | None = Field(None, ge=1, description="Frames per data message, fixed "
-                                     "(the credit window is then credit_window); unset: "
-                                     "chosen during the run to meet latency_budget_ms.")
+                                     "(the credit window is then credit_window); 1 when "
+                                     "neither it nor latency_budget_ms is set.")
     latency_budget_ms: float | None = Field(None, gt=0, le=3_600_000, description="Adaptive "
                                             "batching (batch_frames unset): the coordinator "
                                             "chooses frames per message and batches in flight "
                                             "of the highest throughput whose latency (source to "
                                             "sink, p95) stays within this; when none can, the "
-                                            "least latency, ms (default 100).")
+                                            "least latency, ms (unset: fixed batches).")
     reorder_frames: int = Field(64, ge=1, description="Most batches a node holds while waiting "
                                 "for its other child; beyond it the oldest is lost (a gap).")
     policy: Literal["every_frame", "latency"] = Field(
@@ -157,6 +157,9 @@ class RuntimeConfig(StrictModel):
         if self.transport == "tcp" and self.port_base == 0:
             raise invalid("port_base must be set (> 0) with transport = \"tcp\": node i binds "
                           "port_base + i")
+        if self.batch_frames is None and self.latency_budget_ms is None:
+            # adaptive batching is asked for by a budget; by default one frame per message
+            object.__setattr__(self, "batch_frames", 1)
         if self.batch_frames is not None and self.latency_budget_ms is not None:
             raise invalid("set batch_frames (a fixed batch) or latency_budget_ms (adaptive "
                           "batching), not both")
@@ -191,7 +194,7 @@ class RuntimeConfig(StrictModel):
 
     @property
     def adaptive(self) -> bool:
-        """Batching chosen during the run (batch_frames unset)."""
+        """Batching chosen during the run (latency_budget_ms set)."""
         return self.batch_frames is None
 
     @property
