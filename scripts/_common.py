@@ -236,3 +236,16 @@ def md_table(header, rows, align=None) -> str:
 def log(msg: str):
     """Progress line on stderr."""
     print(msg, file=sys.stderr, flush=True)
+
+
+def export_revision(rev: str, into: Path) -> Path:
+    """Revision `rev` of this repository (``git archive``) extracted under `into`; returns
+    `into` (a baseline for the scripts that measure two revisions in one run)."""
+    import tarfile
+    from io import BytesIO
+
+    data = subprocess.run(["git", "-C", str(REPO), "archive", rev], check=True,
+                          capture_output=True).stdout
+    with tarfile.open(fileobj=BytesIO(data)) as tar:
+        tar.extractall(into, filter="data")
+    return into

@@ -25,9 +25,7 @@ import resource
 import statistics
 import subprocess
 import sys
-import tarfile
 import tempfile
-from io import BytesIO
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -36,14 +34,6 @@ import _common as common
 CHILD = ("from distmocap.runtime.preload import warm_kernels; warm_kernels()")
 IMPORT = ("import distmocap.reconstruct.centralized, distmocap.reconstruct.tree, "
           "distmocap.runtime.node")
-
-
-def export(rev: str, into: Path) -> Path:
-    data = subprocess.run(["git", "-C", str(common.REPO), "archive", rev], check=True,
-                          capture_output=True).stdout
-    with tarfile.open(fileobj=BytesIO(data)) as tar:
-        tar.extractall(into, filter="data")
-    return into
 
 
 def one_process(root: Path, cache: Path, code: str = CHILD) -> float:
@@ -69,7 +59,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="compile-ab-") as tmp:
         tmp = Path(tmp)
-        roots = {"base": export(args.base, tmp / "base"), "this": common.REPO}
+        roots = {"base": common.export_revision(args.base, tmp / "base"), "this": common.REPO}
         times = {k: {"cold": [], "cached": [], "import": [], "files": 0} for k in roots}
         for r in range(args.rounds):
             for which in (("base", "this") if r % 2 == 0 else ("this", "base")):

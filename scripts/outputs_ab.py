@@ -26,9 +26,7 @@ import os
 import shutil
 import subprocess
 import sys
-import tarfile
 import tempfile
-from io import BytesIO
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -36,14 +34,6 @@ import _common as common
 
 MODES = ("centralized", "tree", "distributed")
 CLI = "import sys; from distmocap.cli import main; sys.argv[0] = 'distmocap'; main()"
-
-
-def export(rev: str, into: Path) -> Path:
-    data = subprocess.run(["git", "-C", str(common.REPO), "archive", rev], check=True,
-                          capture_output=True).stdout
-    with tarfile.open(fileobj=BytesIO(data)) as tar:
-        tar.extractall(into, filter="data")
-    return into
 
 
 def distmocap(root: Path, *args) -> None:
@@ -104,7 +94,7 @@ def main(argv=None):
     args = ap.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="outputs-ab-") as tmp:
         tmp = Path(tmp)
-        base = export(args.base, tmp / "base")
+        base = common.export_revision(args.base, tmp / "base")
         caps = captures(tmp / "captures", args.frames)
         reconstruct_all(base, caps, tmp / "out-base")
         reconstruct_all(common.REPO, caps, tmp / "out-this")

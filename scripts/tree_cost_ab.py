@@ -23,10 +23,8 @@ import argparse
 import re
 import subprocess
 import sys
-import tarfile
 import tempfile
 import time
-from io import BytesIO
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -47,10 +45,7 @@ FIELDS = ("central_ms", "work_ms", "eq31_ms", "root_ms", "work_ratio", "eq31_rat
 def export(rev: str, into: Path, overlay) -> tuple:
     """Revision `rev` of this repository under `into`, with this checkout's `overlay` files
     (and `CLOCK_FILE` where the baseline needs it); returns the folder and the files laid."""
-    data = subprocess.run(["git", "-C", str(common.REPO), "archive", rev], check=True,
-                          capture_output=True).stdout
-    with tarfile.open(fileobj=BytesIO(data)) as tar:
-        tar.extractall(into, filter="data")
+    common.export_revision(rev, into)
     if "clock=None" not in (into / CLOCK_FILE).read_text():
         overlay = [*overlay, CLOCK_FILE]
     for rel in overlay:
