@@ -271,12 +271,16 @@ def _file_run(capture, mode, out, params=None):
                                params or ReconstructionParams(), plan, progress=False).summary
 
 
-def _live_run(capture, mode, out, endpoint, senders, **live):
+def _live_run(capture, mode, out, endpoint, senders, sources=None, **live):
+    """Reconstruct a live run fed by the threads `senders`; `sources`, when a list, gets the
+    `LiveSource` (a sender may watch its stats)."""
     from distmocap.jobs import reconstruct_capture
     from distmocap.reconstruct.params import ReconstructionParams
     from distmocap.runtime.cameras import LiveConfig, LiveSource
     d, rig, plan = capture
     with LiveSource(LiveConfig(source=endpoint, **live), rig.names) as src:
+        if sources is not None:
+            sources.append(src)
         threads = [threading.Thread(target=s, daemon=True) for s in senders]
         for t in threads:
             t.start()
@@ -373,18 +377,27 @@ def test_ctrl_c_ends_a_live_run_cleanly_with_the_frames_received(capture, tmp_pa
     d, rig, _ = capture
     endpoint = f"tcp://127.0.0.1:{free_port()}"
     stop = threading.Event()
+    sources = []
+    # imports and compiled kernels loaded first: then the run loop starts within the replay
+    _file_run(capture, "centralized", tmp_path / "warm.csv")
 
     def ctrl_c():
-        time.sleep(0.35)
+        # Ctrl-C once the run loop has taken 3 frames from the source, after the camera
+        # error's (a signal before the loop runs is an `Interrupted`, as in any command)
+        from distmocap.reconstruct.camera_error import AUTO_FRAMES
+        deadline = time.monotonic() + 60
+        while ((not sources or sources[0].stats["frames"] < AUTO_FRAMES + 3)
+               and time.monotonic() < deadline):
+            time.sleep(0.01)
         os.kill(os.getpid(), signal.SIGINT)
 
     old = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     interrupt.install()
     try:
         summary = _live_run(capture, "centralized", tmp_path / "live.csv", endpoint,
-                            [lambda: replay(d / "centroids.csv", rig, endpoint, 40.0,
-                                            stop=stop), ctrl_c], frame_timeout_ms=1000,
-                            max_latency_ms=600000)
+                            [lambda: replay(d / "centroids.csv", rig, endpoint, 10.0,
+                                            stop=stop), ctrl_c], sources,
+                            frame_timeout_ms=1000, max_latency_ms=600000)
     finally:
         stop.set()
         signal.signal(signal.SIGINT, old[0])
@@ -393,6 +406,39 @@ def test_ctrl_c_ends_a_live_run_cleanly_with_the_frames_received(capture, tmp_pa
     assert 3 <= summary.frames < 30 and summary.lost == 0
     log = _rows(tmp_path / "live.frames.csv")
     assert len(log) == summary.frames and (tmp_path / "live.csv").is_file()
+
+
+def test_on_ctrl_c_the_frames_queued_in_the_socket_are_still_yielded():
+    # they arrived before the signal: "the frames received are reconstructed" includes them
+    import os
+    import signal
+
+    import zmq
+
+    from distmocap import interrupt
+    from distmocap.runtime.cameras import LiveConfig, LiveSource
+    endpoint = f"tcp://127.0.0.1:{free_port()}"
+    names = ["a", "b"]
+    old = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
+    interrupt.install()
+    ctx = zmq.Context()
+    try:
+        with LiveSource(LiveConfig(source=endpoint, max_latency_ms=600000), names) as src:
+            push = ctx.socket(zmq.PUSH)
+            push.linger = 0
+            push.connect(endpoint)
+            for frame in range(5):
+                for n in names:
+                    push.send(cs.encode_frame(n, frame, frame / 100.0, np.ones((1, 2))))
+            time.sleep(0.5)  # delivered into the source's socket, none read yet
+            with interrupt.deferred():
+                os.kill(os.getpid(), signal.SIGINT)  # noted, taken by the source
+                frames = [f.frame for f in src]
+    finally:
+        ctx.destroy(linger=0)
+        signal.signal(signal.SIGINT, old[0])
+        signal.signal(signal.SIGTERM, old[1])
+    assert frames == [0, 1, 2, 3, 4] and src.stats["ended_by"] == "SIGINT"
 
 
 def test_beyond_loopback_the_source_needs_keys_or_insecure(capture):
@@ -627,6 +673,7 @@ PAUSING_SENDER = textwrap.dedent("""
     from distmocap.io.calibration import read_calibration
     from distmocap.io.centroids import iter_centroids
     folder, endpoint, pause = sys.argv[1], sys.argv[2], float(sys.argv[3])
+    paused = sys.argv[4] if len(sys.argv) > 4 else None  # a file made when the pause starts
     rig = read_calibration(folder + "/calibration.toml")
     ctx = zmq.Context()
     socks = {n: ctx.socket(zmq.PUSH) for n in rig.names}
@@ -636,6 +683,8 @@ PAUSING_SENDER = textwrap.dedent("""
     t0 = time.monotonic()
     for cf in iter_centroids(folder + "/centroids.csv", rig):
         if cf.frame == 10:
+            if paused:
+                open(paused, "w").close()
             time.sleep(pause)  # every camera silent: between two takes
         for i, n in enumerate(rig.names):
             socks[n].send(cs.encode_frame(n, cf.frame, time.monotonic() - t0,
@@ -697,12 +746,19 @@ def test_ctrl_c_ends_a_distributed_live_run_cleanly(capture, tmp_path):
     endpoint = f"tcp://127.0.0.1:{free_port()}"
     old = signal.getsignal(signal.SIGINT), signal.getsignal(signal.SIGTERM)
     interrupt.install()
-    proc = subprocess.Popen([sys.executable, "-c", PAUSING_SENDER, str(d), endpoint, "30"])
+    paused = tmp_path / "paused"
+    proc = subprocess.Popen([sys.executable, "-c", PAUSING_SENDER, str(d), endpoint, "30",
+                             str(paused)])
     try:
         with LiveSource(LiveConfig(source=endpoint, frame_timeout_ms=500, silent_ms=60000,
                                    max_latency_ms=600000), rig.names) as src:
             def ctrl_c():
-                time.sleep(7)  # the runtime is up, the cameras pause
+                # the cameras pause after 10 frames (on a loaded machine the runtime may still
+                # be starting: the source still holds the 10 frames in its socket)
+                deadline = time.monotonic() + 60
+                while not paused.exists() and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                time.sleep(1.0)
                 os.kill(os.getpid(), signal.SIGINT)
             threading.Thread(target=ctrl_c, daemon=True).start()
             done = reconstruct_capture("distributed", rig, src, tmp_path / "live.csv",

@@ -187,28 +187,37 @@ class LiveSource:
             log.warning("%s: %s: stopping; the frames received are reconstructed",
                         self.what, signal.Signals(signum).name)
             self.stats["ended_by"] = signal.Signals(signum).name
-            return self._act(a.finish(time.monotonic()))
+            # "received" includes what waits in the socket: it arrived before the signal
+            actions = self._read_queued()
+            return self._act(actions + a.finish(time.monotonic()))
         actions = []
         # every message queued is handed over before the timeouts are judged (`tick`): while
         # the reconstruction was busy they queued here, none of them late
         if self._sock.poll(int(POLL_S * 1000)):
-            for _ in range(100000):
-                try:
-                    data = self._sock.recv(zmq.NOBLOCK)
-                except zmq.Again:
-                    break
-                now = time.monotonic()
-                self.stats["messages"] += 1
-                try:
-                    msg = camera_stream.decode(data, self.endpoint)
-                except FormatError as exc:
-                    actions += a.malformed(exc.reason, now, exc.camera)
-                    continue
-                actions += a.message(msg, now)
-                if a.done:
-                    break
+            actions = self._read_queued()
         actions += a.tick(time.monotonic())
         return self._act(actions)
+
+    def _read_queued(self) -> list:
+        """Feed every message queued in the socket to the assembler, without waiting; its
+        actions."""
+        a, actions = self.assembler, []
+        for _ in range(100000):
+            if a.done:
+                break
+            try:
+                data = self._sock.recv(zmq.NOBLOCK)
+            except zmq.Again:
+                break
+            now = time.monotonic()
+            self.stats["messages"] += 1
+            try:
+                msg = camera_stream.decode(data, self.endpoint)
+            except FormatError as exc:
+                actions += a.malformed(exc.reason, now, exc.camera)
+                continue
+            actions += a.message(msg, now)
+        return actions
 
     def _act(self, actions) -> list:
         out = []
