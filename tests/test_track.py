@@ -297,6 +297,35 @@ def test_every_mode_gives_the_same_tracks_for_the_same_points(walk, tmp_path):
     assert cent.read_bytes().splitlines()[0].endswith(b",track")
 
 
+def test_a_batch_of_frames_gives_each_frame_exactly_its_points_alone(walk):
+    # the distributed runtime sends several frames per message: each frame's points, their
+    # order included (tracks are numbered in it), are those of the frame alone. Before, a batch
+    # settled every frame again when the root's recovery made a point in any one of them, and
+    # frame 39 of this scene came out in another order in a batch of 4.
+    from distmocap.io.calibration import read_calibration
+    from distmocap.io.centroids import iter_centroids
+    from distmocap.plan.affinity import make_plan
+    from distmocap.reconstruct.camera_error import resolve_camera_error
+    from distmocap.reconstruct.frame import centroids_from_frame, stack_frames, unstack_frames
+    from distmocap.reconstruct.params import ReconstructionParams
+    from distmocap.reconstruct.tree import TreeReconstructor
+    rig = read_calibration(walk / "calibration.toml")
+    tables = [centroids_from_frame(c.frame, c.cam, c.uv, rig)
+              for c in iter_centroids(walk / "centroids.csv", rig)]
+    params, _ = resolve_camera_error(ReconstructionParams(), rig, tables[:3])
+    tree = TreeReconstructor(rig, make_plan(rig), params)
+    for start in range(0, len(tables), 4):
+        group = tables[start:start + 4]
+        cent, offsets = stack_frames(group)
+        outputs, _ = tree.run_nodes(cent)
+        root = outputs[tree.plan.root.id]
+        batch = unstack_frames(root.cent, root.hyp, [int(t.frame[0]) for t in group], offsets)
+        for table, (_, got) in zip(group, batch):
+            alone = tree.reconstruct(table).points
+            assert np.array_equal(got.X, alone.X) and np.array_equal(got.ray_gid, alone.ray_gid)
+            assert np.array_equal(got.ray_ptr, alone.ray_ptr), int(table.frame[0])
+
+
 def test_tracked_c3d_has_one_slot_per_trajectory_readable_by_both_libraries(walk, tmp_path):
     import ezc3d
 

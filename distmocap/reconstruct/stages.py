@@ -387,8 +387,9 @@ def borrow(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
     pairs : (P, 2) int64 camera pairs to match the free centroids over
     F : (P, 3, 3) fundamental matrices of `pairs`
     grid : VisibilityGrid or None
-    candidates : Hypotheses or None, ``round_candidates`` of the free centroids over `pairs`
-        when the caller has them already (a last recovery pass that found nothing)
+    candidates : None, or ``(Hypotheses, frames)`` when the caller has the ``round_candidates``
+        of the free centroids over `pairs` of those frames already (a last recovery pass that
+        found nothing); the other frames' are made here
 
     Returns
     -------
@@ -400,8 +401,13 @@ def borrow(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
     if np.count_nonzero(~held) < 2 or len(pairs) == 0:
         return points, 0
     if candidates is None:
-        free = cent.take(np.flatnonzero(~held))
-        candidates, _ = round_candidates(free, rig, p, pairs, F, grid)
+        free = ~held
+    else:
+        candidates, known_frames = candidates
+        free = ~held & ~np.isin(cent.frame, known_frames)
+    if np.count_nonzero(free) >= 2:
+        made, _ = round_candidates(cent.take(np.flatnonzero(free)), rig, p, pairs, F, grid)
+        candidates = made if candidates is None else concat_hypotheses([candidates, made])
     cand = candidates.take((candidates.n_rays >= 2) & (candidates.n_rays < p.min_rays))
     if len(cand) == 0:
         return points, 0
@@ -493,20 +499,39 @@ def finish_frame(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstr
     p = params
     points, merged = settle(points, cent, rig, p, grid)
     small = list(small)
-    unchanged = None  # the candidates of a pass that changed nothing: those of the free ones
+    # A batch of frames ends as each of its frames would alone: a frame leaves the recovery
+    # when it has fewer than two free centroids or a pass makes no point of it, and only the
+    # frames a pass made points of are settled again.
+    active = np.unique(cent.frame)
+    unchanged, unchanged_frames = [], []  # the candidates of the frames a pass left unchanged
     for _ in range(RECOVERY_PASSES):
-        free = cent.take(~intsets.isin(cent.gid, points.ray_gid))
-        if len(free) < 2:
+        free = ~intsets.isin(cent.gid, points.ray_gid)
+        frames, count = np.unique(cent.frame[free], return_counts=True)
+        active = np.intersect1d(active, frames[count >= 2])
+        if len(active) == 0:
             break
+        free = cent.take(np.flatnonzero(free & np.isin(cent.frame, active)))
         more, more_small, candidates = recover(free)
         small += more_small
-        if len(more) == 0:
-            unchanged = candidates
+        made = np.unique(more.frame)
+        idle = np.setdiff1d(active, made)
+        if candidates is not None and len(idle):
+            unchanged.append(candidates.take(np.isin(candidates.frame, idle)))
+            unchanged_frames.append(idle)
+        active = made
+        if len(made) == 0:
             break
-        points, n = settle(concat_hypotheses([points, more]), cent, rig, p, grid)
+        again = np.isin(points.frame, made)
+        if again.all():
+            points, n = settle(concat_hypotheses([points, more]), cent, rig, p, grid)
+        else:
+            settled, n = settle(concat_hypotheses([points.take(again), more]),
+                                cent.take(np.isin(cent.frame, made)), rig, p, grid)
+            points = concat_hypotheses([points.take(~again), settled])
         merged += n
     points, taken = take_fragments(points, cent, rig, p, grid)
-    points, borrowed = borrow(points, cent, rig, p, pairs, F, grid, candidates=unchanged)
+    known = (concat_hypotheses(unchanged), np.concatenate(unchanged_frames)) if unchanged else None
+    points, borrowed = borrow(points, cent, rig, p, pairs, F, grid, candidates=known)
     points, along = take_along_depth(points, cent, rig, p)
     taken += along
     if p.rays_out < p.min_rays and small:
