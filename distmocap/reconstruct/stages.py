@@ -350,12 +350,17 @@ def take_along_depth(points: Hypotheses, cent: Centroids, rig: Rig,
                          sigma_px=sigma, only=gained, return_kept=True)
     # a point keeps what it took only when its refit keeps every ray it had: a wrong centroid
     # along its rays that passes the fit while pushing out one of its own is not taken
+    # (only the points that took a centroid were refit: the others keep their rays)
     idx = np.flatnonzero(kept)
+    which = np.full(len(points), -1)
+    which[gained] = np.arange(int(gained.sum()))
     span = int(max(points.ray_gid.max(), cent.gid.max())) + 1
-    lost = ~intsets.isin(points.ray_owner * span + points.ray_gid,
-                         idx[refit.ray_owner] * span + refit.ray_gid)
+    before = which[points.ray_owner] >= 0
+    after = which[idx[refit.ray_owner]] >= 0
+    lost = ~intsets.isin(which[points.ray_owner[before]] * span + points.ray_gid[before],
+                         which[idx[refit.ray_owner[after]]] * span + refit.ray_gid[after])
     revert = ~kept
-    revert[points.ray_owner[lost]] = True
+    revert[points.ray_owner[before][lost]] = True
     out = concat_hypotheses([refit.take(~revert[idx]), points.take(np.flatnonzero(revert))])
     return out, int(len(out.ray_gid) - len(points.ray_gid))
 
@@ -404,7 +409,7 @@ def borrow(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstruction
         free = ~held
     else:
         candidates, known_frames = candidates
-        free = ~held & ~np.isin(cent.frame, known_frames)
+        free = ~held & ~intsets.isin(cent.frame, known_frames)
     if np.count_nonzero(free) >= 2:
         made, _ = round_candidates(cent.take(np.flatnonzero(free)), rig, p, pairs, F, grid)
         candidates = made if candidates is None else concat_hypotheses([candidates, made])
@@ -510,23 +515,23 @@ def finish_frame(points: Hypotheses, cent: Centroids, rig: Rig, params: Reconstr
         active = np.intersect1d(active, frames[count >= 2])
         if len(active) == 0:
             break
-        free = cent.take(np.flatnonzero(free & np.isin(cent.frame, active)))
+        free = cent.take(np.flatnonzero(free & intsets.isin(cent.frame, active)))
         more, more_small, candidates = recover(free)
         small += more_small
         made = np.unique(more.frame)
         idle = np.setdiff1d(active, made)
         if candidates is not None and len(idle):
-            unchanged.append(candidates.take(np.isin(candidates.frame, idle)))
+            unchanged.append(candidates.take(intsets.isin(candidates.frame, idle)))
             unchanged_frames.append(idle)
         active = made
         if len(made) == 0:
             break
-        again = np.isin(points.frame, made)
+        again = intsets.isin(points.frame, made)
         if again.all():
             points, n = settle(concat_hypotheses([points, more]), cent, rig, p, grid)
         else:
             settled, n = settle(concat_hypotheses([points.take(again), more]),
-                                cent.take(np.isin(cent.frame, made)), rig, p, grid)
+                                cent.take(intsets.isin(cent.frame, made)), rig, p, grid)
             points = concat_hypotheses([points.take(~again), settled])
         merged += n
     points, taken = take_fragments(points, cent, rig, p, grid)
