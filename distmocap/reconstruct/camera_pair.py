@@ -67,9 +67,11 @@ def _pair_round(frame, cam, uv, gid, pairs, F, n_cameras, table, rcond, max_err,
     # the round: two cameras hold centroids, so no back-projection (no grid, no pair groups)
     C = n_cameras
     (h_frame, h_X, h_rms, h_ptr, h_gid, h_cam, h_uv), N = _round(
-        frame, cam, uv, gid, pairs, F, C, max_err, 1 << 62, table, rcond, np.zeros((C, 3, 4)),
+        frame, cam, uv, gid, pairs, F, C, max_err, np.int64(1 << 62), table, rcond,
+        np.zeros((C, 3, 4)),
         np.zeros((C, 3)), np.zeros(C), np.zeros(C), np.zeros(3), 1.0, np.ones(3, np.int64),
-        np.array([0, C], np.int32), np.arange(C).astype(np.int32), 0.0, 0.0, 0, radius, 2)
+        np.array([0, C], np.int32), np.arange(C).astype(np.int32), 0.0, 0.0, np.int64(0), radius,
+        np.int64(2))
     M = len(h_frame)
     if M == 0:
         return (np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int32),
@@ -88,9 +90,9 @@ def _pair_round(frame, cam, uv, gid, pairs, F, n_cameras, table, rcond, max_err,
                 G += 1
             local[srt[i]] = G
         taken = np.zeros(G + 1, np.bool_)
-    acc, _, Xr, rmsr, n, rix = resolve_passes(table, rcond, 1, h_ptr, local,
+    acc, _, Xr, rmsr, n, rix = resolve_passes(table, rcond, np.int64(1), h_ptr, local,
                                               h_cam.astype(np.int64), h_uv, h_X, h_rms, taken,
-                                              2, 64)
+                                              np.int64(2), np.int64(64))
     o_ptr, o_gid, o_cam, o_uv = segment_rays(acc, h_ptr, n, rix, h_gid, h_cam, h_uv)
     A = len(acc)
     o_frame = np.empty(A, np.int64)

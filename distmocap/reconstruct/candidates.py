@@ -132,7 +132,7 @@ def _refine_flagged(redo, frame, X, rms, ptr, gid, cam, uv, table, rcond, outlie
             s_cam[k] = cam[r]
             s_uv[k, 0], s_uv[k, 1] = uv[r, 0], uv[r, 1]
             k += 1
-    sX, sres, skeep = drop_worst_csr(table, s_ptr, s_cam, s_uv, 1, rcond, outlier_px,
+    sX, sres, skeep = drop_worst_csr(table, s_ptr, s_cam, s_uv, np.int64(1), rcond, outlier_px,
                                      max_drop, np.zeros(0))
     # per hypothesis its new ray count, position and residual
     n_new = ptr[1:] - ptr[:-1]
@@ -260,7 +260,7 @@ def _round(frame, cam, uv, gid, pairs, F, n_cameras, max_err, budget, table, rco
         rcam[2 * k], rcam[2 * k + 1] = cam[ia[k]], cam[ib[k]]
         ruv[2 * k, 0], ruv[2 * k, 1] = uv[ia[k], 0], uv[ia[k], 1]
         ruv[2 * k + 1, 0], ruv[2 * k + 1, 1] = uv[ib[k], 0], uv[ib[k], 1]
-    X0, res0 = triangulate_csr(table, ptr0, rcam, ruv, 1, rcond)
+    X0, res0 = triangulate_csr(table, ptr0, rcam, ruv, np.int64(1), rcond)
     H = 0
     for k in range(N):
         if np.isfinite(X0[k, 0]) and np.isfinite(X0[k, 1]) and np.isfinite(X0[k, 2]):
@@ -310,9 +310,10 @@ def _round(frame, cam, uv, gid, pairs, F, n_cameras, max_err, budget, table, rco
         rows = np.zeros(0, np.int64)
         if search and H:
             hslot = np.minimum(np.searchsorted(frames, f_), max(B - 1, 0))
-            o, r, _ = project_search(X_, moved, hslot, ptr_, cam_, True, cam_ok, lo, voxel_m,
-                                     shape, indptr, indices, P, centers, d_min, d_max, C, uv,
-                                     box, dims, cell_ptr, cell_row, cell_uv, rad, True)
+            o, r, _ = project_search(X_, moved, hslot, ptr_, cam_, np.bool_(True), cam_ok, lo,
+                                     voxel_m, shape, indptr, indices, P, centers, d_min, d_max,
+                                     C, uv, box, dims, cell_ptr, cell_row, cell_uv, rad,
+                                     np.bool_(True))
             same = np.empty(len(o), np.bool_)
             for i in range(len(o)):
                 same[i] = frame[r[i]] == f_[o[i]]
@@ -405,9 +406,9 @@ def _associate(h_frame, h_X, h_rms, h_ptr, h_gid, h_cam, h_uv, frame, cam, uv, g
         if not active.any() or not cameras[g].any():
             continue
         searched = True
-        o, r, _ = project_search(h_X, active, hslot, h_ptr, h_cam, True, cameras[g], lo,
+        o, r, _ = project_search(h_X, active, hslot, h_ptr, h_cam, np.bool_(True), cameras[g], lo,
                                  voxel_m, shape, indptr, indices, P, centers, d_min, d_max, C,
-                                 uv, box, dims, cell_ptr, cell_row, cell_uv, radius, True)
+                                 uv, box, dims, cell_ptr, cell_row, cell_uv, radius, np.bool_(True))
         same = np.empty(len(o), np.bool_)
         for i in range(len(o)):
             same[i] = frame[r[i]] == h_frame[o[i]]
@@ -500,9 +501,9 @@ def _resolve_csr(h, claimed_in, table, rcond, min_rays):  # pragma: no cover
         taken = np.zeros(len(values), np.bool_)
         for i in range(Q):
             taken[rank[R + i]] = True
-    acc, dem, X2, rms2, n, rix = resolve_passes(table, rcond, 1, ptr, local,
+    acc, dem, X2, rms2, n, rix = resolve_passes(table, rcond, np.int64(1), ptr, local,
                                                 cam.astype(np.int64), uv, X, rms, taken,
-                                                min_rays, 64)
+                                                min_rays, np.int64(64))
     out = []
     for ids in (acc, dem):
         o_ptr, o_gid, o_cam, o_uv = segment_rays(ids, ptr, n, rix, gid, cam, uv)
@@ -536,5 +537,5 @@ def _claims(h, frame, cam, uv, gid, pairs, F, n_cameras, max_err, budget, table,
                      budget, table, rcond, P, centers, d_min, d_max, lo, voxel_m, shape, indptr,
                      indices, first_radius, radius, max_drop, dedupe_radius, gather_passes)
     big2, small, claimed = _resolve_csr(concat_csr(cand, small), claimed, table, rcond, min_rays)
-    small, _, _ = _resolve_csr(small, claimed, table, rcond, 2)
+    small, _, _ = _resolve_csr(small, claimed, table, rcond, np.int64(2))
     return concat_csr(big1, big2), small, N

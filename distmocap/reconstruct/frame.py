@@ -162,8 +162,8 @@ class Hypotheses:
     def take(self, index) -> "Hypotheses":
         """Hypotheses `index` (bool mask or integer indices), rays carried along."""
         index = np.asarray(index)
-        index = np.flatnonzero(index) if index.dtype == bool else index.astype(np.int64,
-                                                                               copy=False)
+        index = np.flatnonzero(index) if index.dtype == bool else \
+            np.ascontiguousarray(index, dtype=np.int64)
         frame = self.frame[index]  # IndexError here, before the compiled part
         if len(index) and index.min() < 0:  # numpy's negative indices, for the compiled part
             index = np.where(index < 0, index + len(self), index)

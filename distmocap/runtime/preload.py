@@ -45,7 +45,7 @@ RECONSTRUCTION_MODULES = ("distmocap.reconstruct.", "distmocap.geometry.", "dist
 
 
 COMPILING_NOTICE = ("compiling the reconstruction kernels (the first run after an install "
-                    "only: 30-40 s on a quiet 2-core machine, longer on a busy one) ...")
+                    "only: 2-3 minutes on a quiet 2-core machine, longer on a busy one) ...")
 """What a user is told while the kernels compile (on the ``distmocap.status`` logger)."""
 
 

@@ -7,6 +7,7 @@ import numpy as np
 from numba import njit
 
 from ..frame import Centroids, Hypotheses
+from .slots import owned
 
 __all__ = ["add_rays", "drop_rays", "add_rays_csr", "concat_csr", "segment_rays", "take_csr"]
 
@@ -52,8 +53,10 @@ def add_rays(hyp: Hypotheses, owner, cent: Centroids, rows) -> Hypotheses:
     rows = np.asarray(rows, dtype=np.int64)
     if len(owner) == 0:
         return hyp
-    ptr, gid, cam, uv = add_rays_csr(hyp.ray_ptr, hyp.ray_gid, hyp.ray_cam, hyp.ray_uv, owner,
-                                     rows, cent.gid, cent.cam, cent.uv)
+    ptr, gid, cam, uv = add_rays_csr(owned(hyp.ray_ptr, np.int64), owned(hyp.ray_gid, np.int64),
+                                     owned(hyp.ray_cam, np.int32), owned(hyp.ray_uv, np.float64),
+                                     owner, rows, owned(cent.gid, np.int64),
+                                     owned(cent.cam, np.int32), owned(cent.uv, np.float64))
     return Hypotheses.unchecked(hyp.frame, hyp.X, hyp.rms_px, ptr, gid, cam, uv)
 
 

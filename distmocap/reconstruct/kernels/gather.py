@@ -8,6 +8,7 @@ from numba import njit
 
 from ..frame import Centroids, Hypotheses
 from .index import CentroidIndex, project_search
+from .slots import owned
 
 __all__ = ["gather_rays", "carry_hits"]
 
@@ -60,8 +61,9 @@ def gather_rays(hyp: Hypotheses, cent: Centroids, rig, radius_px, grid=None, cam
         raise ValueError(f"only must be ({len(hyp)},), got {active.shape}")
     owner, row, dist = project_search(
         np.ascontiguousarray(hyp.X), active, hslot, hyp.ray_ptr, hyp.ray_cam, bool(skip_held),
-        cam_ok, np.asarray(lo, dtype=float), voxel_m, shape, indptr, indices, rig.P, rig.centers,
-        rig.d_min, rig.d_max, C, index.uv, index.box, index.dims, index.cell_ptr,
+        cam_ok, np.asarray(lo, dtype=float), voxel_m, shape, indptr, indices,
+        owned(rig.P, np.float64), owned(rig.centers, np.float64), owned(rig.d_min, np.float64),
+        owned(rig.d_max, np.float64), C, index.uv, index.box, index.dims, index.cell_ptr,
         index.cell_row, index.cell_uv, float(radius_px), bool(nearest))
     # a hypothesis frame the centroids do not hold maps onto a neighbouring slot: reject
     same = cent.frame[row] == hyp.frame[owner]

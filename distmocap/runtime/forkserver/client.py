@@ -262,8 +262,8 @@ class ForkServer:
     def waiting(timeout_s: float) -> NodeLiveness:
         """The judge of one wait for the server (`poll_for`), started now: it fails when the
         server made no progress (neither ran nor gained CPU time) for `timeout_s`, or after
-        `STARTUP_LIMIT_S` in all. A cold compile of the kernels takes 30-40 s on a quiet 2-core
-        machine and minutes on a loaded one: a fixed limit failed a new user's first run."""
+        `STARTUP_LIMIT_S` in all. A cold compile of the kernels takes 2-3 minutes on a quiet
+        2-core machine and several on a loaded one: a fixed limit failed a new user's first run."""
         return NodeLiveness(timeout_s, STARTUP_LIMIT_S, time.monotonic())
 
     def poll_for(self, cls, wait: NodeLiveness):
