@@ -30,7 +30,7 @@ from _bench_base import RUNTIME_TIMEOUTS, SIGMA_PX
 from _bench_modes import _grid
 
 from distmocap.plan.affinity import make_plan
-from distmocap.reconstruct.centralized import centroids_from_frame
+from distmocap.reconstruct.frame import centroids_from_frame
 from distmocap.reconstruct.params import ReconstructionParams
 from distmocap.runtime.config import RuntimeConfig
 from distmocap.runtime.coordinator import Coordinator

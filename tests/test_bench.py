@@ -249,3 +249,11 @@ def test_tree_cost_sums_node_steps_and_slowest_per_level_per_frame():
     rec = {"central_ms": 500.0, "batched": costs}
     assert bench.cost_line(rec) == (f"tree work / centralized = {len(plan.nodes) / 2:.2f}x; "
                                     f"eq. 3.1 / centralized = {len(plan.levels) / 2:.2f}x")
+
+
+@pytest.mark.parametrize("script", sorted(p.stem for p in SCRIPTS.glob("*.py")))
+def test_every_script_imports(script):
+    # a module moved inside the package breaks a script only when it runs: import each (the
+    # command-line ones run nothing on import)
+    import importlib
+    importlib.import_module(script)
