@@ -506,7 +506,7 @@ def replay(centroids_path, calibration_path, endpoint, rate_hz, cameras, secret_
 
     from .interrupt import Interrupted
     from .io.calibration import read_calibration
-    from .runtime.cameras import replay as play
+    from .runtime.replay import replay as play
 
     rig = read_calibration(_existing_file(calibration_path, "calibration"))
     _existing_file(centroids_path, "centroids")

@@ -297,7 +297,7 @@ def _rows(path):
 
 @pytest.mark.parametrize("mode", ["centralized", "tree", "distributed"])
 def test_a_replayed_capture_gives_the_points_of_the_file(capture, tmp_path, mode):
-    from distmocap.runtime.cameras import replay
+    from distmocap.runtime.replay import replay
     d, rig, _ = capture
     endpoint = f"tcp://127.0.0.1:{free_port()}"
     file_sum = _file_run(capture, mode, tmp_path / "file.csv")
@@ -333,7 +333,7 @@ KILLED_SENDER = textwrap.dedent("""
 
 def test_a_killed_camera_sender_leaves_its_camera_missing_and_the_run_goes_on(capture,
                                                                               tmp_path):
-    from distmocap.runtime.cameras import replay
+    from distmocap.runtime.replay import replay
     d, rig, _ = capture
     endpoint = f"tcp://127.0.0.1:{free_port()}"
     victim = rig.names[3]
@@ -373,7 +373,7 @@ def test_ctrl_c_ends_a_live_run_cleanly_with_the_frames_received(capture, tmp_pa
     import signal
 
     from distmocap import interrupt
-    from distmocap.runtime.cameras import replay
+    from distmocap.runtime.replay import replay
     d, rig, _ = capture
     endpoint = f"tcp://127.0.0.1:{free_port()}"
     stop = threading.Event()
@@ -451,7 +451,7 @@ def test_beyond_loopback_the_source_needs_keys_or_insecure(capture):
 
 
 def test_curve_keys_admit_an_authorized_camera(capture, tmp_path):
-    from distmocap.runtime.cameras import replay
+    from distmocap.runtime.replay import replay
     from distmocap.runtime.keys import make_keys
     d, rig, _ = capture
     make_keys("run", tmp_path / "keys")
@@ -469,7 +469,7 @@ def test_curve_keys_admit_an_authorized_camera(capture, tmp_path):
 
 
 def test_cli_reconstruct_listen_cameras(capture, tmp_path):
-    from distmocap.runtime.cameras import replay
+    from distmocap.runtime.replay import replay
     d, rig, _ = capture
     endpoint = f"tcp://127.0.0.1:{free_port()}"
     out = tmp_path / "cli.csv"
@@ -493,7 +493,7 @@ def test_cli_reconstruct_listen_cameras(capture, tmp_path):
 def test_run_config_capture_source_and_listen_cameras(capture, tmp_path):
     import json
 
-    from distmocap.runtime.cameras import replay
+    from distmocap.runtime.replay import replay
     d, rig, _ = capture
     port = free_port()
     cfg = tmp_path / "live.toml"
@@ -556,7 +556,7 @@ def test_a_live_run_refuses_bad_messages_in_one_line_each_and_goes_on(capture, t
                                                                       caplog):
     import zmq
 
-    from distmocap.runtime.cameras import replay
+    from distmocap.runtime.replay import replay
     d, rig, _ = capture
     endpoint = f"tcp://127.0.0.1:{free_port()}"
 
@@ -588,7 +588,8 @@ def test_frames_older_than_max_latency_are_dropped_and_every_frame_accounted_for
     # cameras at 100 Hz, a reader that takes 40 ms a frame: without a bound the latency grows
     # by 30 ms a frame; with max_latency_ms = 150 the old frames are dropped, the ones handed
     # over are recent, and every frame comes out once, handed over or dropped
-    from distmocap.runtime.cameras import DroppedFrame, LiveConfig, LiveSource, replay
+    from distmocap.runtime.cameras import DroppedFrame, LiveConfig, LiveSource
+    from distmocap.runtime.replay import replay
     d, rig, _ = capture
     endpoint = f"tcp://127.0.0.1:{free_port()}"
     got, ages = [], []
