@@ -1302,3 +1302,11 @@ def test_take_fragments_leaves_centroids_of_other_markers_and_outside_the_gate()
     host = out.take(np.array([int(out.ray_owner[np.flatnonzero(out.ray_gid == first)[0]])]))
     assert set(host.ray_gid.tolist()) == set(wide.gid[np.flatnonzero(mk == 0)].tolist()) - {
         int(wide.gid[off[0]])}
+
+
+def test_concat_ranges_joins_the_index_ranges_in_order():
+    from distmocap.reconstruct.kernels import concat_ranges
+    start, count = np.array([5, 0, 9, 2]), np.array([2, 0, 3, 1])
+    want = [i for s, c in zip(start, count) for i in range(s, s + c)]
+    assert concat_ranges(start, count).tolist() == want == [5, 6, 9, 10, 11, 2]
+    assert concat_ranges([], []).dtype == np.int64 and len(concat_ranges([], [])) == 0

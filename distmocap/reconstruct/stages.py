@@ -16,8 +16,8 @@ from ..geometry.triangulate import covariance_gate, point_information, triangula
 from . import intsets
 from .candidates import compiled_round
 from .frame import Centroids, Hypotheses, by_frame, concat_hypotheses
-from .kernels import (CentroidIndex, absorb, add_rays, carry_hits, drop_rays, gather_rays,
-                      merge_close, reassociate, refine, resolve)
+from .kernels import (CentroidIndex, absorb, add_rays, carry_hits, concat_ranges, drop_rays,
+                      gather_rays, merge_close, reassociate, refine, resolve)
 from .params import ReconstructionParams
 
 __all__ = ["GATHER_PASSES", "FIRST_GATHER_FACTOR", "DEDUPE_RADIUS_M", "RECOVERY_PASSES",
@@ -320,8 +320,7 @@ def take_along_depth(points: Hypotheses, cent: Centroids, rig: Rig,
     start = np.searchsorted(free_frame, points.frame[loose], side="left")
     count = np.searchsorted(free_frame, points.frame[loose], side="right") - start
     k = np.repeat(np.arange(len(loose)), count)
-    first = np.cumsum(count) - count
-    rows = free[np.repeat(start, count) + np.arange(len(k)) - np.repeat(first, count)]
+    rows = free[concat_ranges(start, count)]
     if len(k) == 0:
         return points, 0
     owner, cam = loose[k], cent.cam[rows]

@@ -15,7 +15,8 @@ Kernels, by module
 - `index`: `CentroidIndex`, the centroids in a cell grid per (frame slot, camera).
 - `gather`: `gather_rays`, back-project hypotheses into cameras, the nearest free centroid (or
   all) within a radius in each; `carry_hits`, reuse the hits of unmoved points.
-- `csr`: `add_rays`, `drop_rays`, edits of the hypotheses' rays.
+- `csr`: `add_rays`, `drop_rays`, edits of the hypotheses' rays; `concat_ranges`, the rows of
+  several CSR segments.
 - `rays`: predicates on each hypothesis' rays (repeated centroids, one camera twice).
 - `cluster`: `dedupe_close`, one representative of hypotheses closer than a radius (same frame).
 - `refine`: re-triangulate, dropping the worst ray while it is an outlier.
@@ -35,7 +36,8 @@ Shape letters: C cameras, K centroids, H hypotheses, R rays, P camera pairs.
 from __future__ import annotations
 
 from .cluster import close_components, dedupe_close
-from .csr import add_rays, add_rays_csr, concat_csr, drop_rays, segment_rays, take_csr
+from .csr import (add_rays, add_rays_csr, concat_csr, concat_ranges, drop_rays, segment_rays,
+                  take_csr)
 from .epipolar import epipolar_candidates, match_pairs, pair_hypotheses
 from .gather import carry_hits, gather_rays
 from .index import CELLS_PER_CENTROID, CentroidIndex, cell_grid, project_search
@@ -61,6 +63,7 @@ __all__ = [
     "resolve",
     "merge_close",
     "drop_rays",
+    "concat_ranges",
     "score_order",
     "FIT_QUANTILE",
     "MERGE_CHI2_3DOF",

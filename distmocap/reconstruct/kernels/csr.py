@@ -9,7 +9,8 @@ from numba import njit
 from ..frame import Centroids, Hypotheses
 from .slots import owned
 
-__all__ = ["add_rays", "drop_rays", "add_rays_csr", "concat_csr", "segment_rays", "take_csr"]
+__all__ = ["add_rays", "drop_rays", "add_rays_csr", "concat_csr", "concat_ranges", "segment_rays",
+           "take_csr"]
 
 
 @njit(cache=True, nogil=True)
@@ -44,6 +45,15 @@ def add_rays_csr(ray_ptr, ray_gid, ray_cam, ray_uv, owner, rows, gid, cam,
         out_uv[k, 0], out_uv[k, 1] = uv[r, 0], uv[r, 1]
         fill[owner[i]] = k + 1
     return ptr, out_gid, out_cam, out_uv
+
+
+def concat_ranges(start, count) -> np.ndarray:
+    """The index ranges ``start[i] .. start[i] + count[i] - 1`` of every i, concatenated in
+    order: (sum(count),) int64 (the rows of CSR segments, or of sorted runs, taken together)."""
+    start = np.asarray(start, dtype=np.int64)
+    count = np.asarray(count, dtype=np.int64)
+    first = np.cumsum(count) - count  # where each range starts in the output
+    return np.repeat(start - first, count) + np.arange(int(count.sum()))
 
 
 def add_rays(hyp: Hypotheses, owner, cent: Centroids, rows) -> Hypotheses:

@@ -7,6 +7,7 @@ import numpy as np
 from numba import njit
 
 from ..frame import Centroids, Hypotheses
+from .csr import concat_ranges
 from .index import CentroidIndex, project_search
 from .slots import owned
 
@@ -122,8 +123,7 @@ def carry_hits(hits, before: Hypotheses, after: Hypotheses, source, hits_of):
     ptr = np.searchsorted(owner, np.arange(len(before) + 1))
     take = np.flatnonzero(same)
     start, count = ptr[source[take]], np.diff(ptr)[source[take]]
-    first = np.cumsum(count) - count  # where each reused block starts in the output
-    idx = np.repeat(start - first, count) + np.arange(count.sum())
+    idx = concat_ranges(start, count)
     o = np.concatenate([np.repeat(take, count), fresh_owner])
     r = np.concatenate([rows[idx], fresh_rows])
     d = np.concatenate([dist[idx], fresh_dist])
