@@ -528,24 +528,34 @@ def point_information(P, ray_ptr, ray_cam, X):
 
 
 @njit(cache=True, nogil=True)
+def _projection_jacobian(Pc, X, h, J):  # pragma: no cover
+    """Pinhole projection of point ``X[h]`` by camera matrix `Pc` (3, 4): returns (u, v, w),
+    pixels and the depth term, and fills `J` (2, 3) with its Jacobian, pixels per metre
+    (meaningless when w <= 0: behind the camera)."""
+    x0 = Pc[0, 0] * X[h, 0] + Pc[0, 1] * X[h, 1] + Pc[0, 2] * X[h, 2] + Pc[0, 3]
+    x1 = Pc[1, 0] * X[h, 0] + Pc[1, 1] * X[h, 1] + Pc[1, 2] * X[h, 2] + Pc[1, 3]
+    w = Pc[2, 0] * X[h, 0] + Pc[2, 1] * X[h, 1] + Pc[2, 2] * X[h, 2] + Pc[2, 3]
+    u = x0 / w
+    v = x1 / w
+    for i in range(3):
+        J[0, i] = (Pc[0, i] - u * Pc[2, i]) / w
+        J[1, i] = (Pc[1, i] - v * Pc[2, i]) / w
+    return u, v, w
+
+
+@njit(cache=True, nogil=True)
 def _point_information(P, ray_ptr, ray_cam, X):  # pragma: no cover
     H = len(ray_ptr) - 1
     info = np.zeros((H, 3, 3))
     elongated = np.zeros(H, dtype=np.bool_)
+    J = np.empty((2, 3))
     for h in range(H):
         a = info[h]
         for r in range(ray_ptr[h], ray_ptr[h + 1]):
-            Pc = P[ray_cam[r]]
-            x0 = Pc[0, 0] * X[h, 0] + Pc[0, 1] * X[h, 1] + Pc[0, 2] * X[h, 2] + Pc[0, 3]
-            x1 = Pc[1, 0] * X[h, 0] + Pc[1, 1] * X[h, 1] + Pc[1, 2] * X[h, 2] + Pc[1, 3]
-            w = Pc[2, 0] * X[h, 0] + Pc[2, 1] * X[h, 1] + Pc[2, 2] * X[h, 2] + Pc[2, 3]
-            u = x0 / w
-            v = x1 / w
+            _projection_jacobian(P[ray_cam[r]], X, h, J)
             for i in range(3):
-                ji = (Pc[0, i] - u * Pc[2, i]) / w
-                ki = (Pc[1, i] - v * Pc[2, i]) / w
                 for j in range(i, 3):
-                    a[i, j] += ji * (Pc[0, j] - u * Pc[2, j]) / w + ki * (Pc[1, j] - v * Pc[2, j]) / w
+                    a[i, j] += J[0, i] * J[0, j] + J[1, i] * J[1, j]
         for i in range(3):
             for j in range(i):
                 a[i, j] = a[j, i]
@@ -610,18 +620,10 @@ def _covariance_gate(P, X, cov, sigma_px, point, cam, uv):  # pragma: no cover
     s2 = sigma_px * sigma_px
     J = np.empty((2, 3))
     for n in range(N):
-        Pc = P[cam[n]]
         h = point[n]
-        x0 = Pc[0, 0] * X[h, 0] + Pc[0, 1] * X[h, 1] + Pc[0, 2] * X[h, 2] + Pc[0, 3]
-        x1 = Pc[1, 0] * X[h, 0] + Pc[1, 1] * X[h, 1] + Pc[1, 2] * X[h, 2] + Pc[1, 3]
-        w = Pc[2, 0] * X[h, 0] + Pc[2, 1] * X[h, 1] + Pc[2, 2] * X[h, 2] + Pc[2, 3]
+        u, v, w = _projection_jacobian(P[cam[n]], X, h, J)
         if not w > 0.0:
             continue
-        u = x0 / w
-        v = x1 / w
-        for i in range(3):
-            J[0, i] = (Pc[0, i] - u * Pc[2, i]) / w
-            J[1, i] = (Pc[1, i] - v * Pc[2, i]) / w
         c = cov[h]
         s00 = s2
         s01 = 0.0
