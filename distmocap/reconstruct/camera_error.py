@@ -257,9 +257,7 @@ def resolve_camera_error(params: ReconstructionParams, rig: Rig, frames,
                            "than %gx splits markers)", configured, measured, error.frames,
                            error.points, DISAGREEMENT)
             params = params.model_copy(update={"camera_error_px": measured})
-            error.outlier_px = params.distance2d3d_tol_px
-            return params, error
-        if measured is not None and configured > DISAGREEMENT * measured:
+        elif measured is not None and configured > DISAGREEMENT * measured:
             logger.warning("camera_error_px = %.3g px is configured, but %.3g px is measured "
                            "from the first %d frames (%d points): the thresholds follow the "
                            "configured value; \"auto\" would use the measured one", configured,
