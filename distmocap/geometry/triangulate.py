@@ -36,7 +36,8 @@ import weakref
 import numpy as np
 from numba import njit
 
-__all__ = ["point_information", "covariance_gate", "triangulate", "triangulate_dropping", "triangulate_pairs", "rms_residual",
+__all__ = ["point_information", "covariance_gate", "triangulate", "triangulate_dropping",
+           "triangulate_pairs", "rms_residual",
            # the compiled cores, for the reconstruction's own compiled kernels
            # (distmocap.reconstruct): one implementation of the DLT, its refinement, its
            # outlier drops and its residuals
