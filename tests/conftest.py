@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import random
+import socket
 from pathlib import Path
 
 # the test suite's node programs (fault injection), in this process and in every fork server and
@@ -115,3 +117,36 @@ motion = {motion}
 [detection]
 noise_px = {noise_px}
 {spurious}"""
+
+
+def _ephemeral_start() -> int:
+    """The first port of the kernel's ephemeral range (where outgoing connections take their
+    local ports), 32768 where it cannot be read."""
+    try:
+        return int(Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return 32768
+
+
+def free_port_base(n: int, host: str = "127.0.0.1") -> int:
+    """A port p such that p .. p + n - 1 are free on `host` now, below the kernel's ephemeral
+    range: a port the kernel hands out (the local end of any connection made meanwhile, by
+    the workers, the nodes or zmq) could otherwise be taken before a node binds it (a test
+    failed with "cannot bind tcp://*:40974: Address already in use")."""
+    top = _ephemeral_start() - n
+    rng = random.Random(os.getpid() ^ id(object()))
+    for _ in range(200):
+        base = rng.randrange(10000, top)
+        socks = []
+        try:
+            for p in range(base, base + n):
+                t = socket.socket()
+                socks.append(t)
+                t.bind((host, p))
+            return base
+        except OSError:
+            continue
+        finally:
+            for t in socks:
+                t.close()
+    raise RuntimeError("no free port range")

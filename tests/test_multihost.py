@@ -8,7 +8,6 @@ import os
 import re
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -17,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import psutil
 import pytest
-from conftest import observe, ring_rig
+from conftest import free_port_base, observe, ring_rig
 from test_runtime import CONCAT, FAULT, frames_of, seq_plan
 
 from distmocap.errors import ConfigError, NodeFailed
@@ -35,29 +34,6 @@ LISTENING = re.compile(r"listening on (tcp://\S+) \(pid (\d+)\)")
 
 
 # --- helpers ------------------------------------------------------------------------------------
-
-def free_port_base(n: int, host: str = "127.0.0.1") -> int:
-    """A port p such that p .. p + n - 1 are free on `host` now."""
-    for _ in range(200):
-        with socket.socket() as s:
-            s.bind((host, 0))
-            base = s.getsockname()[1]
-        if base + n > 65000:
-            continue
-        socks = []
-        try:
-            for p in range(base, base + n):
-                t = socket.socket()
-                socks.append(t)
-                t.bind((host, p))
-            return base
-        except OSError:
-            continue
-        finally:
-            for t in socks:
-                t.close()
-    raise RuntimeError("no free port range")
-
 
 class WorkerProc:
     """A `distmocap worker` subprocess (optionally inside a network namespace)."""

@@ -20,7 +20,7 @@ import numpy as np
 import psutil
 import pytest
 import zmq
-from conftest import ring_rig
+from conftest import free_port_base, ring_rig
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -131,26 +131,6 @@ def check_concat(outcome, source: Centroids, plan: Plan):
     np.testing.assert_array_equal(tags[:, 0], [n.id for n in plan.nodes])
     np.testing.assert_array_equal(tags[:, 1], [PER_CAMERA * len(n.cameras) for n in plan.nodes])
     np.testing.assert_array_equal(tags[:, 2], outcome.frame)
-
-
-def free_port_block(n):
-    """A base port with n free consecutive ports on 127.0.0.1 (best effort)."""
-    rng = np.random.default_rng(os.getpid())
-    for _ in range(50):
-        base = int(rng.integers(20000, 60000))
-        socks = []
-        try:
-            for i in range(n):
-                s = socket.socket()
-                s.bind(("127.0.0.1", base + i))
-                socks.append(s)
-            return base
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-    pytest.skip("no block of free ports")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -710,7 +690,7 @@ def test_ports_in_use_give_an_error_naming_the_endpoint(tmp_path):
 def test_tree_over_tcp(tmp_path):
     rig = ring_rig(4)
     plan = seq_plan(4)
-    base = free_port_block(3)
+    base = free_port_base(3)
     cfg = RuntimeConfig(transport="tcp", port_base=base, preload_kernels=False, bind="sender")
     frames = frames_of(4, 10)
     with Coordinator(rig, plan, CONCAT, cfg) as coord:
